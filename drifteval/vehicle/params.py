@@ -1,0 +1,78 @@
+"""Vehicle parameters of an AWD Lexus LC 500-like car (the paper's simulated vehicle).
+
+Field names follow the paper's symbols where it has one (eq. (1)): ``m, I_z, a, b, h_cg, K, I_wf,
+I_wr, R_f, R_r, C_f, C_r, f_eng``. SI units throughout. Each default names its source; "estimate"
+means no public source gives the number and it was chosen to be plausible for the car.
+
+``I_wf``/``I_wr`` and ``C_f``/``C_r`` are per AXLE (as in the single-track model); the
+double-track plant gives each wheel half.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from drifteval._pytree import pytree_dataclass
+
+G = 9.81  # m/s^2
+
+
+@pytree_dataclass
+class VehicleParams:
+    m: float = 2048.0  # kg; Djeumou et al. 2024, Table 4 (LC 500)
+    I_z: float = 3675.0  # kg m^2; same
+    a: float = 1.345  # m, CoM to front axle; same
+    b: float = 1.522  # m, CoM to rear axle; same (wheelbase 2.867 m, LC 500 spec 2870 mm)
+    h_cg: float = 0.48  # m; estimate
+    K: float = 10.0  # 1/s, load-transfer rate (time constant 0.1 s); DDL parameter files
+    K_lat: float = 10.0  # 1/s, lateral load-transfer rate (plant only); estimate, as K
+    I_wf: float = 3.0  # kg m^2 per front axle; estimate (Djeumou et al. give ~6 for the rear)
+    I_wr: float = 6.0  # kg m^2 per rear axle; Djeumou et al. 2024
+    R_f: float = 0.368  # m; Djeumou et al. 2024, Table 4
+    R_r: float = 0.368  # m; same
+    # Cornering/slip stiffness per axle on snow: C = c1 * Fz_static with c1 = 8 (front) and
+    # 13 (rear) 1/rad, the ice-snow values in the DDL parameter files (vehicle_params_gti.yaml),
+    # scaled to the LC's static axle loads (10.67 kN, 9.43 kN).
+    C_f: float = 85_000.0  # N/rad
+    C_r: float = 122_000.0  # N/rad
+    f_eng: float = 0.4  # engine torque share to the front axle; paper section II
+    drag_quad: float = 0.45  # N s^2/m^2 (0.5 rho cd A ~ 0.5*1.2*0.33*2.3); estimate
+    drag_roll: float = 300.0  # N rolling resistance (~1.5% of weight); estimate
+    track_m: float = 1.63  # m; estimate (LC 500 front/rear track 1.63/1.65 m)
+    roll_share_front: float = 0.55  # front share of lateral load transfer (plant only); estimate
+    body_length_m: float = 4.76  # m; Lexus LC 500 spec
+    body_width_m: float = 1.92  # m; same
+    # Actuator limits.
+    delta_max: float = 0.52  # rad; Djeumou et al. 2024, App. A.5
+    delta_rate_max: float = 0.9  # rad/s; same (used by the ESC's steering and reported)
+    tau_eng_max: float = 4000.0  # N m at the wheels, total; estimate (471 hp, 540 N m engine)
+    tau_brake_f_max: float = 4500.0  # N m per front axle (magnitude); estimate
+    tau_brake_r_max: float = 3000.0  # N m per rear axle (magnitude); estimate
+    omega_max: float = 100.0  # rad/s wheel speed limit (36.8 m/s at the tread); estimate
+    # Numerical regularisation (not physics): slip ratio and slip angle divide by the wheel's
+    # longitudinal speed, floored here (design.md pitfalls); zero-slip smoothing of sigma.
+    v_floor: float = 2.0  # m/s
+    sigma_eps: float = 1e-6
+
+    @property
+    def L(self) -> float:
+        return self.a + self.b
+
+    @property
+    def Fz_front_static(self) -> float:
+        return self.m * G * self.b / self.L
+
+    @property
+    def Fz_rear_static(self) -> float:
+        return self.m * G * self.a / self.L
+
+    @property
+    def K_us(self) -> float:
+        """Understeer gradient, rad/(m/s^2): K_us = m/L (b/C_f - a/C_r) (textbook)."""
+        return self.m / self.L * (self.b / self.C_f - self.a / self.C_r)
+
+    def replace(self, **changes) -> "VehicleParams":
+        return dataclasses.replace(self, **changes)
+
+
+LC500 = VehicleParams()
