@@ -1,0 +1,161 @@
+"""The drift-capable MPC as a closed-loop controller (protocol of :mod:`drifteval.control.base`).
+
+Each replan (every control period, 20 ms by default): shift the previous plan forward in time by
+the control period (linear interpolation between stages, the last stage held), pin
+``(x^0, u^0) = (x_meas, u_meas)``, run ``sqp_iters`` SQP iterations, and send the plant the
+first-order hold from ``u^0`` toward ``u^1`` over the control period. A failed QP falls back to
+the shifted previous plan; the count and the longest run of consecutive fallbacks go into the
+run's metrics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drifteval.control.base import Command, Measurement
+from drifteval.control.mpc.ocp import NP, NX, NZ, OCP, P_EREF, P_VREF
+from drifteval.control.mpc.params import MPCParams
+from drifteval.control.mpc.sqp import STATUS_OK, SQPSolver
+from drifteval.vehicle.params import LC500, VehicleParams
+
+_OCP_CACHE: dict[tuple, OCP] = {}
+
+
+def get_ocp(vp: VehicleParams, mp: MPCParams, knots_s, knots_kappa) -> OCP:
+    """One OCP (and so one compiled linearisation) per process and configuration."""
+    key = (vp, mp, tuple(knots_s), tuple(knots_kappa))
+    if key not in _OCP_CACHE:
+        _OCP_CACHE[key] = OCP(vp, mp, tuple(map(float, knots_s)), tuple(map(float, knots_kappa)))
+    return _OCP_CACHE[key]
+
+
+def plant_to_st_input(u6):
+    """Single-track input ``(4,)`` of a plant input ``(6,)``: axle brake = sum of its wheels."""
+    return np.array([u6[0], u6[1], u6[2] + u6[3], u6[4] + u6[5]])
+
+
+def st_to_plant_input(u4):
+    return np.array([u4[0], u4[1], 0.5 * u4[2], 0.5 * u4[2], 0.5 * u4[3], 0.5 * u4[3]])
+
+
+def shift_plan(Z, shift_stages: float):
+    """The plan ``Z: (N+1, 13)`` evaluated ``shift_stages`` stages later (hold past the end)."""
+    n = Z.shape[0]
+    tau = np.minimum(np.arange(n) + shift_stages, n - 1)
+    i0 = np.floor(tau).astype(int)
+    i1 = np.minimum(i0 + 1, n - 1)
+    frac = (tau - i0)[:, None]
+    return (1.0 - frac) * Z[i0] + frac * Z[i1]
+
+
+@dataclass
+class MPCState:
+    solver: SQPSolver
+    P: np.ndarray  # (N+1, NP) stage data
+    Z: np.ndarray | None = None  # current plan
+    n_solves: int = 0
+    fallbacks: int = 0
+    consecutive_fallbacks: int = 0
+    max_consecutive_fallbacks: int = 0
+    solve_ms: list[float] = field(default_factory=list)
+    sqp_iters: list[int] = field(default_factory=list)
+    osqp_iters: list[int] = field(default_factory=list)
+    t_lin_ms: list[float] = field(default_factory=list)
+    t_upd_ms: list[float] = field(default_factory=list)
+    t_qp_ms: list[float] = field(default_factory=list)
+    obstacle: Any = None  # prediction hook for scenarios with another vehicle
+
+
+class MPCController:
+    name = "mpc"
+
+    def __init__(self, params: MPCParams | None = None, vehicle: VehicleParams = LC500):
+        self.mp = params or MPCParams()
+        self.vp = vehicle
+
+    def init(self, scenario) -> MPCState:
+        road = scenario.road
+        ocp = get_ocp(self.vp, self.mp, road.knots_s, road.knots_kappa)
+        self.control_period_s = scenario.control_period_s
+        P = np.zeros((self.mp.N + 1, NP))
+        P[:, P_VREF] = scenario.v_ref_mps
+        P[:, P_EREF] = scenario.e_ref_m
+        return MPCState(solver=SQPSolver(ocp), P=P)
+
+    def _cold_guess(self, x, u):
+        """Hold the measured state and input, advancing ``s`` at the current speed."""
+        N, dt = self.mp.N, self.mp.dt_s
+        Z = np.tile(np.concatenate([x, u]), (N + 1, 1))
+        Z[:, 6] = x[6] + x[2] * dt * np.arange(N + 1)
+        return Z
+
+    def step(self, state: MPCState, meas: Measurement):
+        mp = self.mp
+        x = np.asarray(meas.x_st, dtype=float)
+        u_meas = plant_to_st_input(np.asarray(meas.u_applied, dtype=float))
+        cold = state.Z is None
+        guess = self._cold_guess(x, u_meas) if cold else shift_plan(
+            state.Z, self.control_period_s / mp.dt_s
+        )
+        guess[0, :NX], guess[0, NX:] = x, u_meas
+        P = state.P if state.obstacle is None else state.obstacle(state.P, meas)
+        Z, info = state.solver.solve(
+            guess, P, x, u_meas,
+            max_iters=mp.sqp_iters_cold if cold else mp.sqp_iters,
+            step_tol=mp.sqp_step_tol,
+            osqp_max_iter=10 * mp.osqp_max_iter if cold else mp.osqp_max_iter,
+        )  # fmt: skip
+        fallback = info.status != STATUS_OK and info.sqp_iters == 0
+        if fallback:
+            Z = guess
+            state.fallbacks += 1
+            state.consecutive_fallbacks += 1
+            state.max_consecutive_fallbacks = max(
+                state.max_consecutive_fallbacks, state.consecutive_fallbacks
+            )
+        else:
+            state.consecutive_fallbacks = 0
+        state.Z = Z
+        state.n_solves += 1
+        if not cold:  # the first solve of a run is a cold start, reported apart
+            state.solve_ms.append(1e3 * info.t_total_s)
+            state.sqp_iters.append(info.sqp_iters)
+            state.osqp_iters.append(info.osqp_iters)
+            state.t_lin_ms.append(1e3 * info.t_linearise_s)
+            state.t_upd_ms.append(1e3 * info.t_update_s)
+            state.t_qp_ms.append(1e3 * info.t_solve_s)
+        # first-order hold from u^0 = u_meas toward u^1 over one control period
+        frac = min(self.control_period_s / mp.dt_s, 1.0)
+        u_end = u_meas + frac * (Z[1, NX:] - u_meas)
+        cmd = Command(
+            u_start=np.asarray(meas.u_applied, dtype=float), u_end=st_to_plant_input(u_end)
+        )
+        diag = {
+            "mpc_solve_ms": 1e3 * info.t_total_s,
+            "mpc_sqp_iters": float(info.sqp_iters),
+            "mpc_osqp_iters": float(info.osqp_iters),
+            "mpc_fallback": float(fallback),
+            "mpc_cost": info.cost,
+        }
+        return cmd, state, diag
+
+    def summary(self, state: MPCState) -> dict[str, float]:
+        ms = np.asarray(state.solve_ms) if state.solve_ms else np.array([np.nan])
+        return {
+            "mpc_solve_ms_median": float(np.median(ms)),
+            "mpc_solve_ms_p99": float(np.percentile(ms, 99)),
+            "mpc_solve_ms_max": float(np.max(ms)),
+            "mpc_fallbacks": int(state.fallbacks),
+            "mpc_max_consecutive_fallbacks": int(state.max_consecutive_fallbacks),
+            "mpc_sqp_iters_mean": float(np.mean(state.sqp_iters)) if state.sqp_iters else 0.0,
+            "mpc_osqp_iters_mean": float(np.mean(state.osqp_iters)) if state.osqp_iters else 0.0,
+        }
+
+
+def make_mpc(scenario=None, **options) -> MPCController:
+    """Registry factory: ``options`` are :class:`MPCParams` fields (weights, solver settings)."""
+    vehicle = options.pop("params", None) or options.pop("vehicle", LC500)
+    return MPCController(MPCParams(**options) if options else None, vehicle)

@@ -1,0 +1,49 @@
+"""Weights, limits and timing of the drift-capable MPC (paper section III, eq. (5)).
+
+Everything the MPC is tuned by lives here, with its reason. The cost per stage ``i = 0..N`` is
+
+    W_e (e - e_ref)^2 + W_V (V - V_ref)^2 + W_dphi dphi^2 + u' R u + udot' S udot + J_safety,
+
+``udot = (u^{i+1} - u^i) / dt``; ``J_safety`` is a quadratic penalty on the penetration of the
+car's two circles beyond the road edges (``W_road``) and into another vehicle's circles
+(``W_collision``, well above ``W_road``: a collision is worse than leaving the road). There is
+no cost and no constraint on sideslip or yaw rate: drifting must emerge.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from drifteval._pytree import pytree_dataclass, static_field
+
+
+@pytree_dataclass
+class MPCParams:
+    N: int = static_field(32)  # stages; paper section III
+    dt_s: float = static_field(0.12)  # stage length; paper (96 m ahead at 25 m/s)
+    mu_plan: float = 0.4  # the MPC always plans with the nominal snow friction (paper V-B)
+    # Cost weights (per stage). Tuned on S1/S2, see the README's MPC section for the sweep.
+    W_e: float = 1.0  # 1/m^2, lateral error from e_ref
+    W_V: float = 0.1  # s^2/m^2, speed error
+    W_dphi: float = 1.0  # 1/rad^2, velocity heading error
+    R_delta: float = 0.1  # 1/rad^2
+    R_tau: float = 1e-8  # 1/(N m)^2, engine and brake torques (1e-2 at 1 kN m)
+    S_delta: float = 1.0  # s^2/rad^2, steering rate
+    S_tau: float = 1e-8  # s^2/(N m)^2, torque rates
+    W_road: float = 100.0  # 1/m^2, circle penetration beyond a road edge
+    W_collision: float = 1000.0  # 1/m^2, circle penetration into another vehicle's circles
+    # The car as two circles (design.md, from the 4.76 m x 1.92 m body).
+    circle_radius_m: float = 1.53
+    circle_offset_m: float = 1.19
+    # Solver.
+    sqp_iters: int = static_field(2)  # SQP iterations per replan in closed loop
+    sqp_iters_cold: int = static_field(15)  # at the first solve of a run
+    sqp_lm_reg: float = static_field(0.01)  # Levenberg-Marquardt weight on the scaled step
+    sqp_step_tol: float = static_field(1e-3)  # stop when the scaled step's inf-norm is below
+    osqp_eps: float = static_field(1e-3)  # OSQP eps_abs = eps_rel
+    osqp_max_iter: int = static_field(400)
+    osqp_scaling: int = static_field(0)  # our own units scaling (ocp.D_STAGE); OSQP's made it 3-7x slower
+    osqp_rho: float = static_field(3.0)  # initial ADMM rho; 1-10 best on S2 QPs (bench)
+
+    def replace(self, **changes) -> "MPCParams":
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,118 @@
+"""SQP over OSQP for the MPC's OCP (Nocedal & Wright ch. 18; osqp-python's update pattern).
+
+One :class:`SQPSolver` per controller: OSQP is set up once with the fixed sparsity pattern of
+:class:`~drifteval.control.mpc.ocp.OCP` and afterwards only updated
+(``update(Px=, Ax=, q=, l=, u=)``), warm-started from the previous solution. Every solve returns
+an :class:`SQPInfo`: iterations, OSQP iterations, status and where the time went.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+
+from drifteval.control.mpc.ocp import OCP, D_STAGE, NZ
+
+STATUS_OK = "ok"
+STATUS_QP_FAILED = "qp_failed"
+STATUS_NONFINITE = "nonfinite"
+
+
+@dataclass
+class SQPInfo:
+    status: str = STATUS_OK
+    sqp_iters: int = 0
+    osqp_iters: int = 0
+    step_inf: float = np.inf  # scaled step of the last iteration
+    cost: float = np.nan
+    max_defect: float = np.nan  # scaled, at the returned trajectory's linearisation point
+    t_linearise_s: float = 0.0
+    t_update_s: float = 0.0
+    t_solve_s: float = 0.0
+    t_total_s: float = 0.0
+    osqp_status: list[str] = field(default_factory=list)
+
+
+class SQPSolver:
+    def __init__(self, ocp: OCP):
+        self.ocp = ocp
+        mp = ocp.mp
+        S = ocp.structure
+        self._D = np.tile(D_STAGE, mp.N + 1)
+        self._lin = ocp.jitted_linearise
+        self._qp = None  # set up at the first solve, with the first QP's values
+        self._settings = dict(
+            eps_abs=mp.osqp_eps, eps_rel=mp.osqp_eps, max_iter=mp.osqp_max_iter,
+            warm_starting=True, polishing=False, verbose=False, scaling=mp.osqp_scaling,
+            adaptive_rho=True, check_termination=10, rho=mp.osqp_rho,
+        )  # fmt: skip
+        self._S = S
+        self._max_iter = mp.osqp_max_iter
+        self._zero = np.zeros(ocp.n_var)
+
+    def _linearise(self, Z, P, x_meas, u_meas):
+        out = self._lin(Z, P, x_meas, u_meas)
+        return [np.asarray(o) for o in out]
+
+    def solve(
+        self, Z, P, x_meas, u_meas, max_iters: int, step_tol: float, damping: float = 1.0,
+        osqp_max_iter: int | None = None,
+    ):
+        """Run up to ``max_iters`` SQP iterations from the guess ``Z: (N+1, 13)``.
+
+        Returns ``(Z_new, info)``. On a failed or non-finite QP the iteration stops and the last
+        good trajectory is returned with ``info.status`` saying why.
+        """
+        info = SQPInfo()
+        t_start = time.perf_counter()
+        Z = np.array(Z, dtype=float)
+        for _ in range(max_iters):
+            t0 = time.perf_counter()
+            Px, q, Ax, l, u, cost, max_def = self._linearise(Z, P, x_meas, u_meas)
+            t1 = time.perf_counter()
+            if self._qp is None:
+                self._qp = osqp.OSQP()
+                self._qp.setup(
+                    P=self.ocp.csc("P", Px), q=q, A=self.ocp.csc("A", Ax), l=l, u=u,
+                    **self._settings,
+                )  # fmt: skip
+            else:
+                self._qp.update(Px=Px, Ax=Ax, q=q, l=l, u=u)
+            if osqp_max_iter is not None and osqp_max_iter != self._max_iter:
+                self._qp.update_settings(max_iter=osqp_max_iter)
+                self._max_iter = osqp_max_iter
+            # The step of the previous QP is no guess for this one (the linearisation point
+            # moved by it); its multipliers are.
+            self._qp.warm_start(x=self._zero)
+            t2 = time.perf_counter()
+            res = self._qp.solve()
+            t3 = time.perf_counter()
+            info.t_linearise_s += t1 - t0
+            info.t_update_s += t2 - t1
+            info.t_solve_s += t3 - t2
+            info.cost, info.max_defect = float(cost), float(max_def)
+            info.osqp_iters += int(res.info.iter)
+            info.osqp_status.append(str(res.info.status))
+            # 1 solved, 2 solved inaccurate (accepted: the next iteration refines it)
+            if res.info.status_val not in (1, 2):
+                info.status = STATUS_QP_FAILED
+                break
+            dz = res.x
+            if not np.all(np.isfinite(dz)):
+                info.status = STATUS_NONFINITE
+                break
+            Z = Z + damping * (dz * self._D).reshape(Z.shape)
+            info.sqp_iters += 1
+            info.step_inf = float(np.max(np.abs(dz)))
+            if info.step_inf < step_tol:
+                break
+        info.t_total_s = time.perf_counter() - t_start
+        return Z, info
+
+    def reset_warm_start(self):
+        if self._qp is not None:
+            n, m = self.ocp.n_var, self.ocp.n_con
+            self._qp.warm_start(x=np.zeros(n), y=np.zeros(m))
