@@ -66,6 +66,7 @@ class MPCState:
     t_lin_ms: list[float] = field(default_factory=list)
     t_upd_ms: list[float] = field(default_factory=list)
     t_qp_ms: list[float] = field(default_factory=list)
+    qp_capped: list[int] = field(default_factory=list)
     obstacle: Any = None  # prediction hook for scenarios with another vehicle
 
 
@@ -83,7 +84,9 @@ class MPCController:
         P = np.zeros((self.mp.N + 1, NP))
         P[:, P_VREF] = scenario.v_ref_mps
         P[:, P_EREF] = scenario.e_ref_m
-        return MPCState(solver=SQPSolver(ocp), P=P)
+        state = MPCState(solver=SQPSolver(ocp), P=P)
+        self.last_state = state  # for benchmarks and diagnostics after a run
+        return state
 
     def _cold_guess(self, x, u):
         """Hold the measured state and input, advancing ``s`` at the current speed."""
@@ -127,6 +130,7 @@ class MPCController:
             state.t_lin_ms.append(1e3 * info.t_linearise_s)
             state.t_upd_ms.append(1e3 * info.t_update_s)
             state.t_qp_ms.append(1e3 * info.t_solve_s)
+            state.qp_capped.append(info.qp_capped)
         # first-order hold from u^0 = u_meas toward u^1 over one control period
         frac = min(self.control_period_s / mp.dt_s, 1.0)
         u_end = u_meas + frac * (Z[1, NX:] - u_meas)

@@ -16,6 +16,9 @@ import osqp
 
 from drifteval.control.mpc.ocp import OCP, D_STAGE, NZ
 
+# OSQP 1.x status values (osqp.ext_builtin.osqp_status_type)
+OSQP_SOLVED, OSQP_SOLVED_INACCURATE, OSQP_MAX_ITER_REACHED = 1, 2, 7
+MAX_ACCEPTED_PRIM_RES = 0.05  # scaled units: 5 cm, 0.05 rad, 50 N m, 0.5 m/s
 STATUS_OK = "ok"
 STATUS_QP_FAILED = "qp_failed"
 STATUS_NONFINITE = "nonfinite"
@@ -26,6 +29,7 @@ class SQPInfo:
     status: str = STATUS_OK
     sqp_iters: int = 0
     osqp_iters: int = 0
+    qp_capped: int = 0  # QPs that ended at OSQP's iteration cap (and were accepted)
     step_inf: float = np.inf  # scaled step of the last iteration
     cost: float = np.nan
     max_defect: float = np.nan  # scaled, at the returned trajectory's linearisation point
@@ -48,6 +52,9 @@ class SQPSolver:
             eps_abs=mp.osqp_eps, eps_rel=mp.osqp_eps, max_iter=mp.osqp_max_iter,
             warm_starting=True, polishing=False, verbose=False, scaling=mp.osqp_scaling,
             adaptive_rho=True, check_termination=10, rho=mp.osqp_rho,
+            # a fixed interval: OSQP's default (0) adapts rho on a fraction of the measured setup
+            # TIME, which makes iterates, and so campaign results, depend on machine load
+            adaptive_rho_interval=25,
         )  # fmt: skip
         self._S = S
         self._max_iter = mp.osqp_max_iter
@@ -88,7 +95,7 @@ class SQPSolver:
             # moved by it); its multipliers are.
             self._qp.warm_start(x=self._zero)
             t2 = time.perf_counter()
-            res = self._qp.solve()
+            res = self._qp.solve(raise_error=False)
             t3 = time.perf_counter()
             info.t_linearise_s += t1 - t0
             info.t_update_s += t2 - t1
@@ -96,8 +103,15 @@ class SQPSolver:
             info.cost, info.max_defect = float(cost), float(max_def)
             info.osqp_iters += int(res.info.iter)
             info.osqp_status.append(str(res.info.status))
-            # 1 solved, 2 solved inaccurate (accepted: the next iteration refines it)
-            if res.info.status_val not in (1, 2):
+            # Accepted: solved, solved inaccurate, and an iteration-capped ADMM iterate whose
+            # primal residual is small (real-time iteration: the next replan refines it).
+            # Anything else (infeasible, non-convex, ...) is a failure.
+            status = res.info.status_val
+            capped = status == OSQP_MAX_ITER_REACHED
+            info.qp_capped += int(capped)
+            if not (status in (OSQP_SOLVED, OSQP_SOLVED_INACCURATE) or (
+                capped and res.info.prim_res <= MAX_ACCEPTED_PRIM_RES
+            )):
                 info.status = STATUS_QP_FAILED
                 break
             dz = res.x
