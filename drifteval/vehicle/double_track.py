@@ -92,10 +92,12 @@ def derivative(p: VehicleParams, x, u, kappa, mu):
     Fx_b, Fy_b = Fx_w * cd - Fy_w * sd, Fx_w * sd + Fy_w * cd
     Fx_tyres, Fy_tyres = jnp.sum(Fx_b), jnp.sum(Fy_b)
     V = jnp.hypot(vx, vy)
-    F_drag = single_track.drag_force(p, V)  # body-x, negative, as eq. (1)
-
-    vx_dot = (Fx_tyres + F_drag) / p.m + r * vy
-    vy_dot = Fy_tyres / p.m - r * vx
+    # Drag magnitude as eq. (1), but along the velocity: eq. (1)'s body-x drag would push a car
+    # that has spun past |beta| = 90 deg faster backwards. Identical to first order in beta.
+    F_drag = single_track.drag_force(p, V)  # negative
+    V_safe = jnp.maximum(V, 1e-3)
+    vx_dot = (Fx_tyres + F_drag * vx / V_safe) / p.m + r * vy
+    vy_dot = (Fy_tyres + F_drag * vy / V_safe) / p.m - r * vx
     r_dot = jnp.sum(xi * Fy_b - yi * Fx_b) / p.I_z
     dFzx_dot = -p.K * (x[IDFZX] - p.h_cg / p.L * Fx_tyres)
     dFzy_dot = -p.K_lat * (x[IDFZY] - p.h_cg / p.track_m * Fy_tyres)

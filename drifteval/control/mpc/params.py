@@ -38,7 +38,7 @@ class MPCParams:
     # Solver.
     sqp_iters: int = static_field(2)  # SQP iterations per replan in closed loop
     sqp_iters_cold: int = static_field(15)  # at the first solve of a run
-    sqp_lm_reg: float = static_field(0.01)  # Levenberg-Marquardt weight on the scaled step
+    sqp_lm_reg: float = static_field(1.0)  # Levenberg-Marquardt weight on the scaled step
     sqp_step_tol: float = static_field(1e-3)  # stop when the scaled step's inf-norm is below
     osqp_eps: float = static_field(1e-3)  # OSQP eps_abs = eps_rel
     osqp_max_iter: int = static_field(400)

@@ -1,0 +1,341 @@
+"""Plant benchmark: how fast the double-track plant runs, and what its JIT costs.
+
+Two figures bound the cost of a closed-loop run apart from the controller:
+
+1. **Throughput**: simulated seconds per wall second of ``sim.plant.advance`` called in 20 ms
+   chunks (``n_steps=20`` at 1 ms), as the closed loop calls it, with the process pinned to one
+   core (``os.sched_setaffinity`` on every thread; a campaign worker is pinned the same way,
+   design.md). Measured twice, median over the repeats each:
+
+   - ``closed_loop``: every chunk reads the state back to the host and computes the next input
+     in numpy (a lane-keeping and speed P-controller), then ramps to it (first-order hold):
+     what the closed loop pays per chunk, less the controller's own cost;
+   - ``device_only``: the same input sequence replayed with no host round trip, so the
+     difference is Python dispatch and transfer, not plant arithmetic.
+
+2. **JIT compile time** of ``plant.advance``, each in a fresh ``python -c`` subprocess (never a
+   fork of a JAX process) pinned to one core, with ``DRIFTEVAL_JAX_CACHE`` set to a new, EMPTY
+   temporary folder (``cold``) and then again with the folder the cold run filled (``warm``).
+   Reported: the first call's wall time (trace, lower, compile or cache load, run), the import
+   time, and the whole subprocess's wall time.
+
+``run_plant_bench(seconds=20.0) -> dict``, ``format_plant_bench(d) -> str``;
+``python -m drifteval.bench.plant [--json] [--seconds S] [--repeats N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from statistics import median
+
+import numpy as np
+
+CHUNK_STEPS = 20  # plant steps per advance call: the closed loop's 20 ms at 1 ms
+V_REF_MPS = 25.0  # scenario S2's desired speed (paper Sec. V-B)
+LOOKAHEAD_GAIN_E = 0.05  # rad/m, lateral-error feedback of the bench's lane keeper
+LOOKAHEAD_GAIN_THETA = 0.5  # rad/rad, heading-error feedback
+SPEED_GAIN = 3000.0  # N m per m/s of speed error (total engine torque at the wheels)
+
+
+# -- the workload --------------------------------------------------------------------------------
+
+
+def bench_scenario():
+    """``(params, road, env, x0)``: the paper road with scenario S2's three ice patches, the car
+    in the right lane at s = 0 and 25 m/s, wheels rolling."""
+    import jax.numpy as jnp
+
+    from drifteval.scenario.friction import FrictionMap, paper_s2_patches
+    from drifteval.scenario.road import paper_road
+    from drifteval.sim import plant as sim_plant
+    from drifteval.vehicle import double_track, single_track
+    from drifteval.vehicle.params import LC500
+
+    road = paper_road()
+    env = sim_plant.make_env(road, FrictionMap(patches=paper_s2_patches()))
+    x_st = single_track.steady_state(LC500, V_REF_MPS, e=road.e_ref_m, s=0.0)
+    X, Y = road.frenet_to_xy(0.0, road.e_ref_m)
+    x0 = double_track.from_single_track(LC500, x_st, float(X), float(Y), float(road.heading(0.0)))
+    return LC500, road, env, jnp.asarray(x0)
+
+
+def _lane_keeping_input(p, road, x: np.ndarray) -> np.ndarray:
+    """Plant input ``(6,)``: kinematic feedforward ``L kappa`` plus feedback on ``e`` and
+    ``theta``; engine torque on the speed error. Simple and cheap, not a controller under test."""
+    from drifteval.vehicle import double_track as dtk
+
+    steer = (
+        p.L * float(road.kappa(x[dtk.IS]))
+        - LOOKAHEAD_GAIN_E * (x[dtk.IE] - road.e_ref_m)
+        - LOOKAHEAD_GAIN_THETA * x[dtk.ITHETA]
+    )
+    tau = SPEED_GAIN * (V_REF_MPS - x[dtk.IVX]) + 600.0
+    u = np.zeros(dtk.NU)
+    u[0] = np.clip(steer, -p.delta_max, p.delta_max)
+    u[1] = np.clip(tau, 0.0, p.tau_eng_max)
+    return u
+
+
+# -- pinning ---------------------------------------------------------------------------------------
+
+
+def _thread_ids() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+@contextlib.contextmanager
+def pinned_to_one_core(core: int | None = None):
+    """Pin every thread of this process (XLA's pool included) to ``core`` (default: the lowest
+    allowed one), restore each thread's affinity afterwards. Yields the core, or ``None`` where
+    the OS has no ``sched_setaffinity``."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield None
+        return
+    process_cpus = os.sched_getaffinity(0)
+    core = min(process_cpus) if core is None else core
+    saved: dict[int, set[int]] = {}
+    for tid in _thread_ids():
+        try:
+            saved[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {core})
+        except OSError:  # the thread has exited meanwhile
+            pass
+    try:
+        yield core
+    finally:
+        for tid in _thread_ids():  # threads started while pinned inherited the pin: undo it too
+            try:
+                os.sched_setaffinity(tid, saved.get(tid, process_cpus))
+            except OSError:
+                pass
+
+
+# -- throughput ------------------------------------------------------------------------------------
+
+
+def measure_throughput(seconds: float = 20.0, repeats: int = 5, core: int | None = None) -> dict:
+    """Simulated seconds per wall second of the plant in 20 ms chunks, pinned to one core."""
+    import jax
+    import jax.numpy as jnp
+
+    from drifteval.sim import plant as sim_plant
+    from drifteval.vehicle import double_track as dtk
+
+    p, road, env, x0 = bench_scenario()
+    dt_s = sim_plant.DT_PLANT_S
+    chunk_s = CHUNK_STEPS * dt_s
+    n_chunks = int(round(seconds / chunk_s))
+    if n_chunks < 1:
+        raise ValueError(f"seconds must cover one {chunk_s * 1e3:g} ms chunk, got {seconds}")
+    advance = sim_plant.advance
+
+    u0 = jnp.asarray(_lane_keeping_input(p, road, np.asarray(x0)))
+    advance(p, env, x0, u0, u0, CHUNK_STEPS).block_until_ready()  # compile outside the clock
+
+    closed_wall, replay_wall = [], []
+    inputs: list = []
+    x_final = None
+    with pinned_to_one_core(core) as pinned:
+        for _ in range(repeats):
+            x, u_prev, record = x0, u0, []
+            t0 = time.perf_counter()
+            for _ in range(n_chunks):
+                u = jnp.asarray(_lane_keeping_input(p, road, np.asarray(x)))  # host round trip
+                x = advance(p, env, x, u_prev, u, CHUNK_STEPS)
+                record.append(u)
+                u_prev = u
+            x.block_until_ready()
+            closed_wall.append(time.perf_counter() - t0)
+            inputs, x_final = record, x
+        for _ in range(repeats):
+            x, u_prev = x0, u0
+            t0 = time.perf_counter()
+            for u in inputs:
+                x = advance(p, env, x, u_prev, u, CHUNK_STEPS)
+                u_prev = u
+            x.block_until_ready()
+            replay_wall.append(time.perf_counter() - t0)
+
+    x_final = np.asarray(x_final)
+    closed, replay = median(closed_wall), median(replay_wall)
+    sim_s = n_chunks * chunk_s
+    return {
+        "simulated_s": sim_s,
+        "n_chunks": n_chunks,
+        "chunk_steps": CHUNK_STEPS,
+        "dt_s": dt_s,
+        "repeats": repeats,
+        "pinned_core": pinned,
+        "closed_loop": {
+            "realtime_factor": sim_s / closed,
+            "wall_s_median": closed,
+            "wall_s_all": closed_wall,
+            "ms_per_chunk": 1e3 * closed / n_chunks,
+        },
+        "device_only": {
+            "realtime_factor": sim_s / replay,
+            "wall_s_median": replay,
+            "wall_s_all": replay_wall,
+            "ms_per_chunk": 1e3 * replay / n_chunks,
+        },
+        "us_per_rk4_step": 1e6 * replay / (n_chunks * CHUNK_STEPS),
+        "final_state_finite": bool(np.all(np.isfinite(x_final))),
+        "final_s_m": float(x_final[dtk.IS]),
+        "final_e_m": float(x_final[dtk.IE]),
+        "jax_devices": [str(d) for d in jax.devices()],
+    }
+
+
+# -- compile time ----------------------------------------------------------------------------------
+
+_COMPILE_SCRIPT = r"""
+import json, os, sys, time
+t_start = time.perf_counter()
+core = int(sys.argv[1])
+if core >= 0:
+    os.sched_setaffinity(0, {core})  # before JAX starts any thread: all of them inherit it
+import drifteval
+import jax
+from drifteval.bench.plant import CHUNK_STEPS, bench_scenario, _lane_keeping_input
+from drifteval.sim import plant
+p, road, env, x0 = bench_scenario()
+import jax.numpy as jnp
+import numpy as np
+u = jnp.asarray(_lane_keeping_input(p, road, np.asarray(x0)))
+jax.block_until_ready((env, x0, u))
+t_import = time.perf_counter()
+plant.advance(p, env, x0, u, u, CHUNK_STEPS).block_until_ready()
+t_first = time.perf_counter()
+plant.advance(p, env, x0, u, u, CHUNK_STEPS).block_until_ready()
+t_second = time.perf_counter()
+print(json.dumps({
+    "import_and_setup_s": t_import - t_start,
+    "first_call_s": t_first - t_import,
+    "second_call_ms": 1e3 * (t_second - t_first),
+    "in_process_s": t_second - t_start,
+    "cache_dir": str(drifteval._jax.cache_dir()),
+}))
+"""
+
+
+def _compile_run(cache_dir: str, core: int) -> dict:
+    env = dict(os.environ, DRIFTEVAL_JAX_CACHE=cache_dir)
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-c", _COMPILE_SCRIPT, str(core)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"compile-time subprocess failed ({proc.returncode}):\n{proc.stderr}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    if os.path.realpath(out["cache_dir"]) != os.path.realpath(cache_dir):
+        raise RuntimeError(f"subprocess used cache {out['cache_dir']}, not {cache_dir}")
+    out["subprocess_wall_s"] = wall
+    return out
+
+
+def _cache_files(path: str) -> int:
+    return sum(len(files) for _, _, files in os.walk(path))
+
+
+def measure_compile(core: int | None = None) -> dict:
+    """Cold (empty cache) and warm (the same cache, filled) first-call times of plant.advance."""
+    if core is None:
+        core = min(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else -1
+    with tempfile.TemporaryDirectory(prefix="drifteval-jax-cache-") as cache:
+        assert _cache_files(cache) == 0
+        cold = _compile_run(cache, core)
+        n_files = _cache_files(cache)
+        warm = _compile_run(cache, core)
+    return {"pinned_core": core if core >= 0 else None, "cold": cold, "warm": warm,
+            "cache_files_after_cold": n_files}  # fmt: skip
+
+
+# -- the whole bench -------------------------------------------------------------------------------
+
+
+def run_plant_bench(seconds: float = 20.0, repeats: int = 5) -> dict:
+    """Throughput (``seconds`` simulated per repeat, median of ``repeats``) and compile times."""
+    import jax
+
+    import drifteval
+
+    return {
+        "bench": "plant",
+        "drifteval_version": drifteval.__version__,
+        "jax_version": jax.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus_allowed": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "throughput": measure_throughput(seconds=seconds, repeats=repeats),
+        "compile": measure_compile(),
+    }
+
+
+def format_plant_bench(d: dict) -> str:
+    t, c = d["throughput"], d["compile"]
+    cl, dev = t["closed_loop"], t["device_only"]
+    core = "unpinned" if t["pinned_core"] is None else f"pinned to core {t['pinned_core']}"
+    lines = [
+        f"plant bench (jax {d['jax_version']}, python {d['python']}, {d['machine']}, "
+        f"{d['cpus_allowed']} cpus allowed, load {d['load_avg_1min']:.2f})",
+        f"throughput: {t['simulated_s']:g} s simulated in {t['n_chunks']} chunks of "
+        f"{t['chunk_steps']} x {t['dt_s'] * 1e3:g} ms RK4, median of {t['repeats']}, {core}",
+        f"  closed loop (state to host, numpy input, FOH): {cl['realtime_factor']:7.1f} x real "
+        f"time  ({cl['ms_per_chunk']:.3f} ms per 20 ms chunk)",
+        f"  device only (same inputs, no host round trip): {dev['realtime_factor']:7.1f} x real "
+        f"time  ({dev['ms_per_chunk']:.3f} ms per chunk, {t['us_per_rk4_step']:.1f} us per "
+        f"RK4 step)",
+        f"  final state finite: {t['final_state_finite']}, s = {t['final_s_m']:.1f} m, "
+        f"e = {t['final_e_m']:.2f} m",
+        "JIT of plant.advance (fresh subprocess, "
+        + ("unpinned" if c["pinned_core"] is None else f"pinned to core {c['pinned_core']}")
+        + "):",
+    ]
+    for name, label in (("cold", "cold (empty cache)"), ("warm", "warm (cache filled)")):
+        r = c[name]
+        lines.append(
+            f"  {label:20s} first call {r['first_call_s']:6.2f} s, import+setup "
+            f"{r['import_and_setup_s']:5.2f} s, subprocess wall {r['subprocess_wall_s']:5.2f} s, "
+            f"next call {r['second_call_ms']:.2f} ms"
+        )
+    lines.append(f"  cache files written by the cold run: {c['cache_files_after_cold']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m drifteval.bench.plant",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--seconds", type=float, default=20.0,
+                        help="simulated seconds per throughput repeat (default 20)")  # fmt: skip
+    parser.add_argument("--repeats", type=int, default=5, help="throughput repeats (default 5)")
+    args = parser.parse_args(argv)
+    if not args.seconds > 0 or args.repeats < 1:
+        parser.error("--seconds must be > 0 and --repeats >= 1")
+    d = run_plant_bench(seconds=args.seconds, repeats=args.repeats)
+    print(json.dumps(d, indent=2) if args.json else format_plant_bench(d))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
