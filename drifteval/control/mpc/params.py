@@ -38,11 +38,12 @@ class MPCParams:
     # Solver.
     sqp_iters: int = static_field(2)  # SQP iterations per replan in closed loop
     sqp_iters_cold: int = static_field(15)  # at the first solve of a run
-    sqp_lm_reg: float = static_field(1.0)  # Levenberg-Marquardt weight on the scaled step
+    sqp_lm_reg: float = static_field(3.0)  # Levenberg-Marquardt weight on the scaled step
     sqp_step_tol: float = static_field(1e-3)  # stop when the scaled step's inf-norm is below
     osqp_eps: float = static_field(1e-3)  # OSQP eps_abs = eps_rel
-    osqp_max_iter: int = static_field(400)
-    osqp_scaling: int = static_field(0)  # our own units scaling (ocp.D_STAGE); OSQP's made it 3-7x slower
+    osqp_warm_duals: bool = static_field(True)  # warm-start OSQP's multipliers (primal: 0)
+    osqp_max_iter: int = static_field(200)
+    osqp_scaling: int = static_field(10)  # OSQP's Ruiz scaling on top of ocp.D_STAGE (halves iterations)
     osqp_rho: float = static_field(3.0)  # initial ADMM rho; 1-10 best on S2 QPs (bench)
 
     def replace(self, **changes) -> "MPCParams":

@@ -59,6 +59,7 @@ class SQPSolver:
         self._S = S
         self._max_iter = mp.osqp_max_iter
         self._zero = np.zeros(ocp.n_var)
+        self._zero_y = np.zeros(ocp.n_con)
 
     def _linearise(self, Z, P, x_meas, u_meas):
         out = self._lin(Z, P, x_meas, u_meas)
@@ -93,7 +94,10 @@ class SQPSolver:
                 self._max_iter = osqp_max_iter
             # The step of the previous QP is no guess for this one (the linearisation point
             # moved by it); its multipliers are.
-            self._qp.warm_start(x=self._zero)
+            if self.ocp.mp.osqp_warm_duals:
+                self._qp.warm_start(x=self._zero)
+            else:
+                self._qp.warm_start(x=self._zero, y=self._zero_y)
             t2 = time.perf_counter()
             res = self._qp.solve(raise_error=False)
             t3 = time.perf_counter()
