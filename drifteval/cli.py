@@ -153,7 +153,8 @@ def simulate(
         help="Scenario: s1 (too fast for the curves, V_ref 32 m/s, snow) or s2 (ice patches, "
              "V_ref 25 m/s).")] = "s2",
     controller: Annotated[str, typer.Option(
-        metavar="NAME", help="Controller: esc (lane keeping + cruise control with ESC).")] = "esc",
+        metavar="NAME", help="Controller: esc (lane keeping + cruise control with ESC) or mpc "
+                             "(the drift-capable nonlinear MPC).")] = "esc",
     speed: Annotated[Optional[str], typer.Option(
         metavar="M/S",
         help="Reference speed V_ref in m/s; default: the scenario's (S1 32, S2 25).")] = None,

@@ -22,9 +22,12 @@ class MPCParams:
     N: int = static_field(32)  # stages; paper section III
     dt_s: float = static_field(0.12)  # stage length; paper (96 m ahead at 25 m/s)
     mu_plan: float = 0.4  # the MPC always plans with the nominal snow friction (paper V-B)
-    # Cost weights (per stage). Tuned on S1/S2, see the README's MPC section for the sweep.
-    W_e: float = 1.0  # 1/m^2, lateral error from e_ref
-    W_V: float = 0.1  # s^2/m^2, speed error
+    # Cost weights (per stage). Tuned on S1 (32 m/s) and S2 (25 m/s, paper patches) over
+    # W_e in {1, 3, 5, 10} x W_V in {0.1, 0.03} (README, "MPC tuning"): W_e = 5, W_V = 0.03 is
+    # the first pair that slows below 28 m/s in S1 (the point-mass limit), holds S1 within
+    # 0.15 m, and gives the smallest S2 errors; larger W_e changed S2 by < 2 cm.
+    W_e: float = 5.0  # 1/m^2, lateral error from e_ref
+    W_V: float = 0.03  # s^2/m^2, speed error
     W_dphi: float = 1.0  # 1/rad^2, velocity heading error
     R_delta: float = 0.1  # 1/rad^2
     R_tau: float = 1e-8  # 1/(N m)^2, engine and brake torques (1e-2 at 1 kN m)
