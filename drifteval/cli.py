@@ -248,6 +248,42 @@ def plot_trace_cmd(
     typer.echo(f"figure: {output}")
 
 
+bench_app = typer.Typer(
+    help="Benchmarks: plant throughput and MPC real-time performance on this machine "
+    "(measured, never asserted; quote medians from one run).",
+    no_args_is_help=True,
+)
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("plant")
+def bench_plant_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
+    seconds: Annotated[float, typer.Option(help="Simulated seconds per repeat.", min=0.1)] = 20.0,
+) -> None:
+    """Plant throughput (simulated s per wall s, one core) and JIT compile time, cold and cached."""
+    from drifteval.bench.plant import format_plant_bench, run_plant_bench
+
+    d = run_plant_bench(seconds=seconds)
+    typer.echo(json.dumps(d, indent=2) if as_json else format_plant_bench(d))
+
+
+@bench_app.command("mpc")
+def bench_mpc_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
+    speed: Annotated[float, typer.Option(help="V_ref of the S2 run, m/s.", min=1.0, max=40.0)] = 25.0,
+    tight: Annotated[bool, typer.Option(
+        help="Also run the tight-tolerance reference (eps 1e-6, 8 SQP iterations).")] = True,
+    compile_times: Annotated[bool, typer.Option(
+        help="Also measure fresh-process start-up with an empty and a filled JAX cache.")] = True,
+) -> None:
+    """MPC closed loop on S2: solve time per replan (median/p90/p99/max), SQP and OSQP iterations, where the time goes, solution quality vs a tight solve, compile time."""  # noqa: E501
+    from drifteval.bench.mpc import format_mpc_bench, run_mpc_bench
+
+    d = run_mpc_bench(speed_mps=speed, tight=tight, compile_times=compile_times)
+    typer.echo(json.dumps(d, indent=2) if as_json else format_mpc_bench(d))
+
+
 def main() -> None:
     """Console-script entry point ``drifteval``."""
     app(prog_name="drifteval")

@@ -39,7 +39,10 @@ class MPCParams:
     circle_radius_m: float = 1.53
     circle_offset_m: float = 1.19
     # Solver.
-    sqp_iters: int = static_field(2)  # SQP iterations per replan in closed loop
+    # One SQP iteration per replan (real-time iteration, as acados SQP-RTI): on S2 at 25 m/s the
+    # closed-loop metrics with 1, 2, 3 iterations and a tight solve (eps 1e-6, 8 iterations)
+    # agree within 3 mm mean and 7 cm max lateral error (README, "MPC tuning").
+    sqp_iters: int = static_field(1)  # SQP iterations per replan in closed loop
     sqp_iters_cold: int = static_field(15)  # at the first solve of a run
     sqp_lm_reg: float = static_field(3.0)  # Levenberg-Marquardt weight on the scaled step
     sqp_step_tol: float = static_field(1e-3)  # stop when the scaled step's inf-norm is below
