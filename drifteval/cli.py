@@ -1,4 +1,5 @@
-"""Command line: ``drifteval simulate | road | demo | plot trace``.
+"""Command line: ``drifteval simulate | road | demo | plot trace | run | resume | status | table |
+query``.
 
 One :class:`typer.Typer` app with a sub-app per command group (``plot``; later ``bench`` and
 ``analyze``). Heavy imports (JAX models, pandas, matplotlib) happen inside the commands, so
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Any, NoReturn, Optional
@@ -26,7 +28,7 @@ app = typer.Typer(
 plot_app = typer.Typer(help="Figures from stored results.", no_args_is_help=True)
 app.add_typer(plot_app, name="plot")
 
-SCENARIOS = ("s1", "s2")
+SCENARIOS = ("s1", "s2", "s3")
 ICE_METAVAR = "AXLE:START:LEN"
 ICE_HELP = (
     "Ice patch AXLE:START_M:LENGTH_M[:MU], AXLE one of front, rear, both; MU defaults to 0.1. "
@@ -137,6 +139,11 @@ def _simulate(scenario_obj, controller: str, trace_path: Path | None, as_json: b
         patches = ", ".join(f"{p.axle}:{p.start_m:g}:{p.length_m:g}" for p in scenario_obj.patches)
         title = (f"{controller.upper()} on {scenario_obj.kind.upper()} at "
                  f"{scenario_obj.v_ref_mps:g} m/s, ice: {patches or 'none'}")
+        if scenario_obj.other is not None:
+            o = scenario_obj.other
+            title += (f"; oncoming car at {o.v0_mps:g} m/s, ice {o.ice_s_m - o.ice_length_m:g}-"
+                      f"{o.ice_s_m:g} m, delay {o.reaction_delay_s:g} s, brake {o.brake_level:g}, "
+                      f"steer gain {o.steer_gain_radpm:g} rad/m")
         message = f"{outcome.status}: {outcome.message}"
         if trace_path is not None:
             message += f"\ntrace: {trace_path}"
@@ -146,12 +153,42 @@ def _simulate(scenario_obj, controller: str, trace_path: Path | None, as_json: b
 # -- commands -------------------------------------------------------------------------------------
 
 
+# The oncoming car's options of 'simulate' (S3 only): option name -> OtherVehicle field, unit.
+OTHER_OPTIONS = {
+    "--other-speed": ("v0_mps", "m/s"),
+    "--other-encounter-s": ("encounter_s_m", "m"),
+    "--other-ice-s": ("ice_s_m", "m"),
+    "--other-ice-length": ("ice_length_m", "m"),
+    "--other-delay": ("reaction_delay_s", "s"),
+    "--other-brake": ("brake_level", ""),
+    "--other-steer-gain": ("steer_gain_radpm", "rad/m"),
+}
+
+
+def _with_other_options(scenario_obj, values: dict[str, Optional[float]]):
+    """S3 with the given oncoming-car options (None = the scenario's default) applied."""
+    given = {name: v for name, v in values.items() if v is not None}
+    if not given:
+        return scenario_obj
+    if scenario_obj.other is None:
+        fail(next(iter(given)), f"needs --scenario s3 (got {scenario_obj.kind})")
+    for name, value in given.items():
+        if not math.isfinite(value):
+            fail(name, f"must be a finite number (got {value})")
+    changes = {OTHER_OPTIONS[name][0]: value for name, value in given.items()}
+    try:
+        return scenario_obj.replace(other=scenario_obj.other.replace(**changes))
+    except ValueError as err:
+        fail(next(iter(given)) if len(given) == 1 else "--other-*", str(err))
+
+
 @app.command()
 def simulate(
     scenario: Annotated[str, typer.Option(
-        metavar="s1|s2",
-        help="Scenario: s1 (too fast for the curves, V_ref 32 m/s, snow) or s2 (ice patches, "
-             "V_ref 25 m/s).")] = "s2",
+        metavar="s1|s2|s3",
+        help="Scenario: s1 (too fast for the curves, V_ref 32 m/s, snow), s2 (ice patches, "
+             "V_ref 25 m/s) or s3 (an oncoming car slides on ice into the ego lane, V_ref "
+             "25 m/s, 380 m from s = 200 m).")] = "s2",
     controller: Annotated[str, typer.Option(
         metavar="NAME", help="Controller: esc (lane keeping + cruise control with ESC) or mpc "
                              "(the drift-capable nonlinear MPC).")] = "esc",
@@ -169,12 +206,43 @@ def simulate(
                        "instead of a table.")] = False,
     trace_every: Annotated[int, typer.Option(
         help="Keep every n-th 20 ms control step in the trace.")] = 5,
+    other_speed: Annotated[Optional[float], typer.Option(
+        "--other-speed", metavar="M/S", help="S3: the oncoming car's speed (default 25).")] = None,
+    other_encounter_s: Annotated[Optional[float], typer.Option(
+        "--other-encounter-s", metavar="M",
+        help="S3: where both cars would meet at their initial speeds; sets the oncoming car's "
+             "start (default 385).")] = None,
+    other_ice_s: Annotated[Optional[float], typer.Option(
+        "--other-ice-s", metavar="M",
+        help="S3: s where the oncoming car reaches its ice patch (both axles, mu 0.1, in its "
+             "lane only; default 500).")] = None,
+    other_ice_length: Annotated[Optional[float], typer.Option(
+        "--other-ice-length", metavar="M", help="S3: length of that patch (default 30).")] = None,
+    other_delay: Annotated[Optional[float], typer.Option(
+        "--other-delay", metavar="S",
+        help="S3: the other driver's reaction time from both axles on ice to the panic "
+             "(default 0.25).")] = None,
+    other_brake: Annotated[Optional[float], typer.Option(
+        "--other-brake", metavar="FRAC",
+        help="S3: panic brake torque as a fraction of the brake limits, 0-1, no ABS "
+             "(default 0.15).")] = None,
+    other_steer_gain: Annotated[Optional[float], typer.Option(
+        "--other-steer-gain", metavar="RAD/M",
+        help="S3: panic steering back toward its lane, rad per m of lateral offset "
+             "(default 0.3).")] = None,
 ) -> None:
-    """Simulate one closed-loop run (800 m, stop at |e| > 20 m) and print its metrics.
+    """Simulate one closed-loop run (S1/S2: 800 m; S3: 380 m; stop at |e| > 20 m or, in S3, at
+    a collision) and print its metrics.
 
-    Lateral errors are |e - e_ref| of the centre of mass from the centre of the right lane; 'departed' means it exceeded half a lane (1.85 m); 'max_off_road_m' is the farthest a body corner got beyond a road edge. Metrics use every 1 ms plant step.
+    Lateral errors are |e - e_ref| of the centre of mass from the centre of the right lane; 'departed' means it exceeded half a lane (1.85 m); 'max_off_road_m' is the farthest a body corner got beyond a road edge; in S3 'collided' means the two body rectangles overlapped and 'min_clearance_m' is the smallest gap between them. Metrics use every 1 ms plant step.
     """
     scenario_obj = _scenario_from_options(scenario, speed, ice, no_ice)
+    scenario_obj = _with_other_options(scenario_obj, {
+        "--other-speed": other_speed, "--other-encounter-s": other_encounter_s,
+        "--other-ice-s": other_ice_s, "--other-ice-length": other_ice_length,
+        "--other-delay": other_delay, "--other-brake": other_brake,
+        "--other-steer-gain": other_steer_gain,
+    })  # fmt: skip
     if trace_every < 1:
         fail("--trace-every", f"must be >= 1 (got {trace_every})")
     if trace is not None and trace.suffix.lower() != ".parquet":
@@ -216,11 +284,18 @@ def road(
 
 
 @app.command()
-def demo() -> None:
-    """Run ESC on S2 at 25 m/s with the paper's ice patches and print its metrics."""
-    from drifteval.scenario.scenarios import make_scenario
-
-    _simulate(make_scenario("s2", 25.0), "esc", None, False, 5)
+def demo(
+    spec: Annotated[Optional[Path], typer.Option(
+        metavar="TOML", help="Campaign spec; default: the repository's campaigns/smoke.toml.")] = None,
+    results: Annotated[Path, typer.Option(
+        metavar="DIR", help="Results folder; the campaign goes to DIR/<name>/.")] = Path("results"),
+    jobs: Annotated[Optional[int], typer.Option(
+        metavar="N", help="Worker processes; default: one per core.")] = None,
+) -> None:
+    """Run the smoke campaign (MPC and ESC on S2 with random ice patches at two speeds; a few
+    minutes on 2 cores), resuming it if results/smoke exists, and print its Table I."""
+    path = spec if spec is not None else _smoke_spec()
+    _launch(_load_spec(path), results, jobs, extend=False, retry_failed=False, max_runs=None)
 
 
 @plot_app.command("trace")
@@ -245,6 +320,55 @@ def plot_trace_cmd(
     title = (f"{str(controller).upper()}, {scenario_obj.kind.upper()}, "
              f"{scenario_obj.v_ref_mps:g} m/s")
     save_figure(plot_trace(frame, scenario_obj, title=title), output)
+    typer.echo(f"figure: {output}")
+
+
+@plot_app.command("snapshots")
+def plot_snapshots_cmd(
+    trace: Annotated[Path, typer.Argument(help="An S3 trace written by 'simulate --trace'.")],
+    output: Annotated[Path, typer.Option(
+        "--output", "-o", help="Figure file, .png or .svg.")] = Path("snapshots.png"),
+    panels: Annotated[int, typer.Option(min=1, max=8, help="Number of stacked panels.")] = 3,
+    times: Annotated[Optional[str], typer.Option(
+        metavar="T1,T2,...",
+        help="Snapshot instants in s, split evenly over the panels; default: 12 instants from "
+             "1.6 s before to 2.4 s after the closest approach.")] = None,
+) -> None:
+    """Draw both cars on the road at several instants (the paper's S3 figure): body
+    rectangles along the body heading, arrows along the velocity, so sideslip shows."""
+    _check_figure_path("--output", output)
+    if not trace.is_file():
+        fail("TRACE", f"is not a file (got {str(trace)!r})")
+    instants = None
+    if times is not None:
+        try:
+            instants = [float(v) for v in times.split(",") if v.strip()]
+        except ValueError:
+            fail("--times", f"must be comma-separated numbers in s (got {times!r})")
+        if not instants or not all(math.isfinite(v) for v in instants):
+            fail("--times", f"must be comma-separated numbers in s (got {times!r})")
+    from drifteval.plots.road import save_figure
+    from drifteval.plots.snapshots import plot_snapshots
+    from drifteval.sim.closed_loop import read_trace
+
+    try:
+        frame, scenario_obj = read_trace(trace)
+    except Exception as err:  # noqa: BLE001 - any unreadable file is bad input here
+        fail("TRACE", f"is not a drifteval trace ({err})")
+    controller = frame.attrs.get("controller") or "run"
+    metrics = frame.attrs.get("metrics") or {}
+    title = f"{str(controller).upper()}, {scenario_obj.kind.upper()}"
+    if "collided" in metrics:
+        title += (f": collided {'yes' if metrics['collided'] else 'no'}, min clearance "
+                  f"{metrics.get('min_clearance_m') or 0.0:.2f} m, off road "
+                  f"{metrics.get('max_off_road_m') or 0.0:.2f} m, max |beta| "
+                  f"{metrics.get('max_abs_beta_deg') or 0.0:.0f} deg")
+    try:
+        figure = plot_snapshots(frame, scenario_obj, times=instants, n_panels=panels,
+                                title=title)  # fmt: skip
+    except ValueError as err:
+        fail("TRACE", str(err))
+    save_figure(figure, output)
     typer.echo(f"figure: {output}")
 
 
@@ -284,9 +408,462 @@ def bench_mpc_cmd(
     typer.echo(json.dumps(d, indent=2) if as_json else format_mpc_bench(d))
 
 
+# -- campaigns --------------------------------------------------------------------------------------
+
+TABLE_FORMAT_HELP = "Output format: text, md, csv or json."
+FolderArg = Annotated[Path, typer.Argument(metavar="FOLDER", help="A campaign folder, "
+                                           "e.g. results/paper-table1.")]  # fmt: skip
+JobsOpt = Annotated[Optional[int], typer.Option(
+    "--jobs", "-j", metavar="N", help="Worker processes (one per core, each pinned to its own "
+                                      "core); default: the number of cores.")]  # fmt: skip
+RetryOpt = Annotated[bool, typer.Option(
+    "--retry-failed", help="Also rerun finished runs whose status is not ok.")]
+MaxRunsOpt = Annotated[Optional[int], typer.Option(
+    "--max-runs", metavar="N", help="Run at most N of the remaining runs, then stop.")]
+
+
+def _error(message: str, code: int = 2) -> NoReturn:
+    typer.echo(f"Error: {message}", err=True)
+    raise typer.Exit(code=code)
+
+
+def _smoke_spec() -> Path:
+    here = Path(__file__).resolve().parent.parent / "campaigns" / "smoke.toml"
+    return here if here.is_file() else Path("campaigns") / "smoke.toml"
+
+
+def _load_spec(path: Path):
+    from drifteval.campaign.spec import SpecError, load_campaign
+
+    try:
+        return load_campaign(path)
+    except SpecError as err:
+        _error(str(err))
+
+
+def _load_folder(folder: Path):
+    from drifteval.campaign.launch import CampaignError, load_folder_campaign
+    from drifteval.campaign.spec import SpecError
+
+    if not folder.is_dir():
+        _error(f"FOLDER is not a directory (got {str(folder)!r})")
+    try:
+        return load_folder_campaign(folder)
+    except (CampaignError, SpecError) as err:
+        _error(str(err))
+    except (OSError, ValueError, KeyError) as err:
+        _error(f"FOLDER {folder} has an unreadable manifest.json ({err})")
+
+
+def _check_jobs(jobs: Optional[int]) -> int:
+    from drifteval.campaign.pool import default_jobs
+
+    if jobs is None:
+        return default_jobs()
+    if jobs < 1:
+        _error(f"--jobs must be >= 1 (got {jobs})")
+    return jobs
+
+
+def _check_format(fmt: str, allowed: tuple[str, ...]) -> str:
+    if fmt not in allowed:
+        _error(f"--format must be one of {', '.join(allowed)} (got {fmt!r})")
+    return fmt
+
+
+def _launch(campaign, results: Path, jobs: Optional[int], *, extend: bool, retry_failed: bool,
+            max_runs: Optional[int]) -> None:
+    from drifteval.campaign.aggregate import format_frame, table_title
+    from drifteval.campaign.launch import CampaignError, launch
+    from drifteval.campaign.store import LockError
+
+    n_jobs = _check_jobs(jobs)
+    if max_runs is not None and max_runs < 0:
+        _error(f"--max-runs must be >= 0 (got {max_runs})")
+    try:
+        report = launch(campaign, results, jobs=n_jobs, extend=extend,
+                        retry_failed=retry_failed, max_runs=max_runs)  # fmt: skip
+    except CampaignError as err:
+        _error(str(err))
+    except LockError as err:
+        _error(str(err), code=1)
+    except KeyboardInterrupt:
+        _error("interrupted before any run was stored", code=130)
+    folder = report.folder
+    rate = report.n_ran / report.elapsed_s * 3600.0 if report.elapsed_s > 0 and report.n_ran else 0
+    typer.echo(format_frame(report.table, "text", title=table_title(campaign, report.table)))
+    typer.echo(f"tables: {folder / 'tables'}/summary.{{parquet,md,csv}}")
+    typer.echo(f"this launch: {report.n_ran} run(s) finished ({report.n_failed} failed) in "
+               f"{report.elapsed_s:.1f} s on {n_jobs} worker(s)"
+               + (f", {rate:.0f} runs/hour" if rate else ""))  # fmt: skip
+    if report.interrupted:
+        n_done = int(report.table.n_done.sum())
+        typer.echo(f"interrupted: {n_done} runs done of {report.n_expected}, resume with: "
+                   f"drifteval resume {folder}", err=True)  # fmt: skip
+        raise typer.Exit(code=130)
+
+
+@app.command("run")
+def run_cmd(
+    spec: Annotated[Path, typer.Argument(metavar="SPEC", help="Campaign spec (TOML), e.g. "
+                                         "campaigns/paper-table1.toml.")],  # fmt: skip
+    results: Annotated[Path, typer.Option(
+        metavar="DIR", help="Results folder; the campaign goes to DIR/<name>/.")] = Path("results"),
+    jobs: JobsOpt = None,
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="List the runs (id, grid point, ice patches, done or not); run "
+                          "nothing, write nothing.")] = False,
+    extend: Annotated[bool, typer.Option(
+        "--extend", help="Accept a spec that only adds runs (ice sets, speeds, controllers) to "
+                         "the folder's.")] = False,
+    retry_failed: RetryOpt = False,
+    max_runs: MaxRunsOpt = None,
+) -> None:
+    """Run a campaign: every (ice set, controller, speed) of the spec on a pool of workers, one
+    Parquet row per run under DIR/<name>/runs/, then Table I. Running it again resumes it."""
+    campaign = _load_spec(spec)
+    if dry_run:
+        _dry_run(campaign, results, retry_failed)
+        return
+    _launch(campaign, results, jobs, extend=extend, retry_failed=retry_failed, max_runs=max_runs)
+
+
+def _dry_run(campaign, results: Path, retry_failed: bool) -> None:
+    from drifteval.campaign.launch import campaign_folder, check_against_folder, plan
+    from drifteval.campaign.launch import CampaignError
+    from drifteval.campaign.store import CampaignStore
+
+    folder = campaign_folder(campaign, results)
+    try:
+        note = check_against_folder(campaign, CampaignStore(folder), extend=True)
+    except CampaignError as err:
+        note = f"warning: {err}"
+    runs, done, failed = plan(campaign, results, retry_failed=retry_failed)
+    typer.echo(f"{'run_id':16}  {'controller':10}  {'v_ref_mps':>9}  {'ice_set':>7}  "
+               f"{'state':6}  patches (axle:start_m+length_m@mu)")  # fmt: skip
+    for r in runs:
+        state = "failed" if r.run_id in failed else "done" if r.run_id in done else "todo"
+        patches = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
+                           for p in r.patches)  # fmt: skip
+        typer.echo(f"{r.run_id:16}  {r.controller:10}  {r.v_ref_mps:9g}  {r.ice_set:7d}  "
+                   f"{state:6}  {patches or '-'}")  # fmt: skip
+    todo = sum(r.run_id not in done or r.run_id in failed for r in runs)
+    typer.echo(f"{campaign.name}: {len(runs)} runs ({campaign.sets} ice sets x "
+               f"{len(campaign.v_ref_mps)} speeds x {len(campaign.controllers)} controllers), "
+               f"{len(done)} done, {todo} to run -> {folder}")  # fmt: skip
+    if note:
+        typer.echo(note)
+
+
+@app.command()
+def resume(
+    folder: FolderArg,
+    jobs: JobsOpt = None,
+    retry_failed: RetryOpt = False,
+    max_runs: MaxRunsOpt = None,
+) -> None:
+    """Resume a campaign from its folder (the spec stored in its manifest): run what is left."""
+    campaign = _load_folder(folder)
+    _launch(campaign, folder.parent, jobs, extend=False, retry_failed=retry_failed,
+            max_runs=max_runs)  # fmt: skip
+
+
+@app.command()
+def status(folder: FolderArg) -> None:
+    """Runs done by status, controller and speed, and what is left."""
+    from drifteval.campaign.aggregate import format_frame, status_table
+    from drifteval.campaign.store import CampaignStore
+
+    campaign = _load_folder(folder)
+    store = CampaignStore(folder)
+    frame = status_table(campaign, store)
+    holder = store.lock_holder()
+    state = (f"running (pid {holder.get('pid')} on {holder.get('host')} since "
+             f"{holder.get('started_at')})" if holder else "not running")  # fmt: skip
+    expected, left = int(frame.n_expected.sum()), int(frame.left.sum())
+    statuses = [c for c in frame.columns if c not in ("controller", "v_ref_mps", "n_expected",
+                                                      "left")]  # fmt: skip
+    by_status = ", ".join(f"{s} {int(frame[s].sum())}" for s in statuses)
+    typer.echo(f"{campaign.name}: {expected - left} of {expected} runs done ({by_status}), "
+               f"{left} left; {state}")  # fmt: skip
+    typer.echo(format_frame(frame, "text"))
+    stray = len(store.done_ids() - set(_expected_ids(campaign)))
+    if stray:
+        typer.echo(f"{stray} run file(s) in {store.runs_dir} are not runs of this spec")
+    if left:
+        typer.echo(f"resume with: drifteval resume {folder}")
+
+
+def _expected_ids(campaign) -> list[str]:
+    from drifteval.campaign.expand import expand
+
+    return [r.run_id for r in expand(campaign)]
+
+
+@app.command()
+def table(
+    folder: FolderArg,
+    fmt: Annotated[str, typer.Option("--format", metavar="FORMAT",
+                                     help=TABLE_FORMAT_HELP)] = "text",  # fmt: skip
+) -> None:
+    """The paper's Table I per (speed, controller): median mean and max |e - e_ref|, runs with
+    max |beta| > 10 deg, runs that left the lane, runs done of runs expected."""
+    from drifteval.campaign.aggregate import (TABLE_FORMATS, format_frame, summary_table,
+                                              table_title)  # fmt: skip
+    from drifteval.campaign.store import CampaignStore
+
+    _check_format(fmt, TABLE_FORMATS)
+    campaign = _load_folder(folder)
+    frame = summary_table(campaign, CampaignStore(folder))
+    title = table_title(campaign, frame) if fmt in ("text", "md") else None
+    typer.echo(format_frame(frame, fmt, title=title))
+
+
+@app.command()
+def query(
+    folder: FolderArg,
+    sql: Annotated[str, typer.Argument(metavar="SQL", help="DuckDB SQL over the view 'runs' "
+                                       "(one row per run) and 'traces' (every trace row, with "
+                                       "run_id).")],  # fmt: skip
+    fmt: Annotated[str, typer.Option("--format", metavar="FORMAT",
+                                     help="Output format: text, csv or json.")] = "text",
+) -> None:
+    """Query the run rows with SQL, e.g. "SELECT controller, median(max_abs_lat_err_m) FROM runs
+    WHERE v_ref_mps = 25 GROUP BY controller"."""
+    from drifteval.campaign.aggregate import QUERY_FORMATS, format_frame
+    from drifteval.campaign.aggregate import query as run_query
+    from drifteval.campaign.store import CampaignStore
+
+    _check_format(fmt, QUERY_FORMATS)
+    if not (folder / "manifest.json").is_file():
+        _load_folder(folder)  # the same messages as the other commands
+    import duckdb
+
+    try:
+        frame = run_query(CampaignStore(folder), sql)
+    except duckdb.Error as err:
+        _error(f"SQL {' '.join(str(err).split())}")
+    typer.echo(format_frame(frame, fmt, digits=None))
+
+
+# -- analysis, campaign figures and the report (issue 6) ------------------------------------------
+
+analyze_app = typer.Typer(help="Analyses of stored runs.", no_args_is_help=True)
+app.add_typer(analyze_app, name="analyze")
+
+
+def _parse_range(option: str, text: Optional[str]) -> Optional[tuple[float, float]]:
+    """``S0:S1`` in metres of s, S0 < S1."""
+    if text is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        fail(option, f"must be S_START:S_END in m, e.g. 415:520 (got {text!r})")
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        fail(option, f"must have S_START < S_END (got {text!r})")
+    return (lo, hi)
+
+
+def _read_traces(paths: list[Path]) -> dict[str, tuple[Any, Any]]:
+    """label -> (trace, scenario) for each file; the label is the controller name (upper case),
+    or the file name when two files share a controller. All must share road and ice."""
+    from drifteval.sim.closed_loop import read_trace
+
+    loaded = []
+    for path in paths:
+        if path.suffix.lower() != ".parquet" or not path.is_file():
+            fail("TRACE", f"is not a .parquet file (got {str(path)!r})")
+        try:
+            frame, scenario_obj = read_trace(path)
+        except Exception as err:  # noqa: BLE001 - any unreadable file is bad input here
+            fail("TRACE", f"{str(path)!r} is not a drifteval trace ({' '.join(str(err).split())})")
+        loaded.append((path, frame, scenario_obj))
+    names = [str(f.attrs.get("controller") or p.stem).upper() for p, f, _ in loaded]
+    labels = [n if names.count(n) == 1 else f"{n} ({p.stem})"
+              for n, (p, _, _) in zip(names, loaded)]
+    first = loaded[0][2]
+    for path, _, sc in loaded[1:]:
+        if sc.friction != first.friction or sc.road != first.road:
+            fail("TRACE", f"{str(path)!r} has other ice patches or another road than "
+                          f"{str(loaded[0][0])!r}; compare runs of the same scenario")
+    return {label: (frame, sc) for label, (_, frame, sc) in zip(labels, loaded)}
+
+
+@analyze_app.command("stability")
+def analyze_stability_cmd(
+    traces: Annotated[list[Path], typer.Argument(
+        metavar="TRACE...", help="One or more traces of the same scenario ('simulate --trace "
+                                 "--trace-every 1' for 50 Hz), e.g. an MPC and an ESC run.")],
+    output: Annotated[Optional[Path], typer.Option(
+        "--output", "-o", help="Write the per-step table (all traces, column 'label') to this "
+                               ".parquet file.")] = None,
+    plot: Annotated[Optional[Path], typer.Option(
+        help="Figure of max Re(eig), d rdot/d delta, d betadot/d delta against s (.png or "
+             ".svg).")] = None,
+    window: Annotated[Optional[str], typer.Option(
+        metavar="S0:S1", help="Stretch of s to summarise and plot; default: from the first "
+                              "rear-axle patch to 105 m after it (S2: 415:520), else the whole "
+                              "run.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Local stability and steering authority along a run (paper Sec. VI-A): the single-track
+    model linearised at every logged state and input, with the friction under each axle.
+    Largest Re(eig) of A over [r, beta, V, dFz, omega_f, omega_r] (> 0: locally unstable), and
+    d rdot/d delta, d betadot/d delta. Prints how long each run is unstable and which has the
+    larger steering authority where."""
+    if output is not None and output.suffix.lower() != ".parquet":
+        fail("--output", f"must end in .parquet (got {str(output)!r})")
+    if plot is not None:
+        _check_figure_path("--plot", plot)
+    s_window = _parse_range("--window", window)
+    loaded = _read_traces(traces)
+    import pandas as pd
+
+    from drifteval.analysis import stability
+
+    tables = {label: stability.stability_table(frame, sc) for label, (frame, sc) in loaded.items()}
+    scenario_obj = next(iter(loaded.values()))[1]
+    if s_window is None:
+        s_all = pd.concat([t["s_m"] for t in tables.values()])
+        s_window = stability.default_window(scenario_obj, float(s_all.min()), float(s_all.max()))
+    summary = stability.summarise(tables, s_window)
+    if output is not None:
+        import os
+
+        output.parent.mkdir(parents=True, exist_ok=True)
+        frame = pd.concat([t.assign(label=label) for label, t in tables.items()],
+                          ignore_index=True)  # fmt: skip
+        tmp = output.with_name(f".{output.name}.{os.getpid()}.tmp")
+        frame.to_parquet(tmp, index=False)
+        os.replace(tmp, output)
+    if plot is not None:
+        from drifteval.plots.compare import plot_stability
+        from drifteval.plots.road import save_figure
+
+        pad = 0.1 * (s_window[1] - s_window[0])
+        fig = plot_stability(tables, scenario_obj, (s_window[0] - pad, s_window[1] + pad))
+        save_figure(fig, plot)
+    typer.echo(json.dumps(summary, indent=1) if as_json else stability.format_summary(summary))
+    if not as_json:
+        for what, path in (("table", output), ("figure", plot)):
+            if path is not None:
+                typer.echo(f"{what}: {path}")
+
+
+@plot_app.command("compare")
+def plot_compare_cmd(
+    traces: Annotated[list[Path], typer.Argument(
+        metavar="TRACE...", help="Traces of the same scenario, e.g. an MPC and an ESC run.")],
+    output: Annotated[Path, typer.Option(
+        "--output", "-o", help="Figure file, .png or .svg.")] = Path("compare.png"),
+    layout: Annotated[str, typer.Option(
+        metavar="LAYOUT", help="Panels: compare (V, e - e_ref, beta, r, delta), s1 (V, "
+                               "e - e_ref, delta, torques) or s2 (all six).")] = "compare",
+    s_range: Annotated[Optional[str], typer.Option(
+        "--range", metavar="S0:S1", help="Only this stretch of s, e.g. 405:530.")] = None,
+) -> None:
+    """Overlay runs of the same scenario against s (MPC blue, ESC orange), ice shaded; with
+    one trace, the paper's single-run layouts (--layout s1 or s2)."""
+    from drifteval.plots.compare import LAYOUTS
+
+    _check_figure_path("--output", output)
+    if layout not in LAYOUTS:
+        fail("--layout", f"must be one of {', '.join(LAYOUTS)} (got {layout!r})")
+    rng = _parse_range("--range", s_range)
+    loaded = _read_traces(traces)
+    from drifteval.plots.compare import plot_runs
+    from drifteval.plots.road import save_figure
+
+    scenario_obj = next(iter(loaded.values()))[1]
+    title = f"{scenario_obj.kind.upper()}, {scenario_obj.v_ref_mps:g} m/s"
+    fig = plot_runs({k: v[0] for k, v in loaded.items()}, scenario_obj, layout, rng, title)
+    save_figure(fig, output)
+    typer.echo(f"figure: {output}")
+
+
+def _campaign_folder_or_fail(folder: Path) -> None:
+    """A results folder with a readable manifest and its spec, else one line and exit 2."""
+    from drifteval.campaign.launch import CampaignError, load_folder_campaign
+    from drifteval.campaign.spec import SpecError
+
+    if not folder.is_dir():
+        fail("FOLDER", f"is not a directory (got {str(folder)!r})")
+    try:
+        load_folder_campaign(folder)
+    except (CampaignError, SpecError) as err:
+        fail("FOLDER", " ".join(str(err).split()))
+    except (OSError, ValueError, KeyError) as err:
+        fail("FOLDER", f"{folder} has an unreadable manifest.json ({err})")
+
+
+@plot_app.command("campaign")
+def plot_campaign_cmd(
+    folder: Annotated[Path, typer.Argument(metavar="FOLDER", help="A campaign results folder, "
+                                           "e.g. results/paper-table1.")],  # fmt: skip
+    output: Annotated[Path, typer.Option(
+        "--output", "-o", metavar="DIR", help="Folder for the figures.")] = Path("figures"),
+    formats: Annotated[str, typer.Option(
+        "--format", metavar="png,svg", help="Comma-separated figure formats.")] = "png,svg",
+) -> None:
+    """All campaign figures: box plots of mean and max |e - e_ref| and max |beta| per controller
+    at each speed (the paper's Monte Carlo figure) and across speeds, MPC against ESC per ice
+    set, max |e - e_ref| against the rear patch length."""
+    fmts = tuple(f.strip().lower() for f in formats.split(",") if f.strip())
+    if not fmts or any(f not in ("png", "svg") for f in fmts):
+        fail("--format", f"must be png, svg or png,svg (got {formats!r})")
+    if output.exists() and not output.is_dir():
+        fail("--output", f"must be a folder (got the file {str(output)!r})")
+    _campaign_folder_or_fail(folder)
+    from drifteval.analysis.stats import load_runs, ok_runs
+    from drifteval.plots.campaign import write_campaign_figures
+
+    runs = load_runs(folder)
+    if not len(ok_runs(runs)):
+        fail("FOLDER", f"{folder} has no finished ok runs yet")
+    for path in write_campaign_figures(runs, output, fmts):
+        typer.echo(f"figure: {path}")
+
+
+@app.command("report")
+def report_cmd(
+    folder: Annotated[Path, typer.Argument(metavar="FOLDER", help="A campaign results folder, "
+                                           "e.g. results/paper-table1.")],  # fmt: skip
+    output: Annotated[Path, typer.Option(
+        "--output", "-o", help="The HTML page; outlier trace figures go to <stem>_files/ next "
+                               "to it.")] = Path("report.html"),
+    outliers: Annotated[int, typer.Option(
+        metavar="N", help="How many outlier runs (largest max |e - e_ref|) to list.")] = 10,
+    trace_figures: Annotated[bool, typer.Option(
+        help="Draw the outliers' trace figures (needs the stored traces).")] = True,
+) -> None:
+    """One self-contained HTML page of a campaign: spec, provenance, Table I, box plots,
+    bootstrap 95% CIs of the medians, Wilcoxon signed-rank tests MPC vs ESC paired by ice set,
+    the outlier runs with links to their trace figures, the failed runs."""
+    if output.suffix.lower() not in (".html", ".htm"):
+        fail("--output", f"must end in .html (got {str(output)!r})")
+    if outliers < 0:
+        fail("--outliers", f"must be >= 0 (got {outliers})")
+    _campaign_folder_or_fail(folder)
+    from drifteval.analysis.report import build_report
+
+    path = build_report(folder, output, n_outliers=outliers, trace_figures=trace_figures)
+    typer.echo(f"report: {path}")
+
+
 def main() -> None:
     """Console-script entry point ``drifteval``."""
-    app(prog_name="drifteval")
+    try:
+        app(prog_name="drifteval")
+    except SystemExit as exc:
+        if exc.code == 130:
+            # Interrupted campaign: every result is already stored and the lock released. Skip
+            # the interpreter's teardown, where loky can deadlock on a lock that the
+            # KeyboardInterrupt left held.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        raise
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ runner = CliRunner()
 @pytest.mark.parametrize(
     "args, start",
     [
-        (["simulate", "--scenario", "s7"], "Error: --scenario must be one of s1, s2 (got 's7')"),
+        (["simulate", "--scenario", "s7"], "Error: --scenario must be one of s1, s2, s3 (got 's7')"),
         (["simulate", "--speed", "-3"], "Error: --speed must be > 0 m/s (got -3)"),
         (["simulate", "--speed", "0"], "Error: --speed must be > 0 m/s (got 0)"),
         (["simulate", "--speed", "nan"], "Error: --speed must be > 0 m/s"),

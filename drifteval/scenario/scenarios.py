@@ -5,6 +5,13 @@
 - **S2** (paper Sec. V-B, VI): ``V_ref = 25 m/s`` (55 mph) on snow with ice (``mu = 0.1``) on the
   front axle at ``s = 147 m``, the rear axle at 415 m and both axles at 600 m, 10 m each
   (:func:`drifteval.scenario.friction.paper_s2_patches`).
+- **S3** (paper Sec. V-C, VII): ``V_ref = 25 m/s`` on snow, no ice for the ego; an oncoming car
+  (:class:`OtherVehicle`) drives toward it in the left lane (``e = +1.85 m``, heading ``theta``
+  near ``pi``, ``s`` decreasing) at 25 m/s, meets an ice patch on both axles where the two cars
+  approach each other on the left-hand curve (ego frame; a right-hand curve for the other car,
+  so it slides to ITS left, into the ego lane), panic-brakes after a reaction delay and steers
+  back toward its lane. The ice lies in the oncoming lane only, so it is a friction map of the
+  other car alone (:meth:`OtherVehicle.friction`); the ego drives on snow.
 
 A run starts centred in the right lane (``e = e_ref_m``) at ``s = s0_m``, heading along the road,
 at ``v0_mps`` (``None``: at ``V_ref``) with the wheels rolling, and ends when ``s`` has advanced
@@ -23,11 +30,95 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from drifteval.scenario.friction import ICE_MU, SNOW_MU, FrictionMap, IcePatch, paper_s2_patches
+from drifteval.scenario.friction import (
+    ICE_MU,
+    SNOW_MU,
+    FrictionMap,
+    IcePatch,
+    paper_s2_patches,
+    validate_on_road,
+)
 from drifteval.scenario.road import Road, paper_road
 
-KINDS = ("s1", "s2")
-DEFAULT_V_REF_MPS = {"s1": 32.0, "s2": 25.0}  # paper Sec. V-A, V-B
+KINDS = ("s1", "s2", "s3")
+DEFAULT_V_REF_MPS = {"s1": 32.0, "s2": 25.0, "s3": 25.0}  # paper Sec. V-A, V-B, V-C
+# S3's ego run: start at 200 m (end of the right-hand curve), so that the other car starts at
+# 570 m, 70 m before the latest ice a campaign sweeps; the encounter comes 7.4 s into the run;
+# stop 195 m after it (the ego has recovered its lane by then; paper Fig. "fig_avoidado_svse").
+S3_EGO_S0_M = 200.0
+S3_DISTANCE_M = 380.0
+
+
+@dataclass(frozen=True)
+class OtherVehicle:
+    """The oncoming car of S3: where it drives, where it meets the ice, how its driver reacts.
+
+    It is the same car as the ego (same plant parameters). Its start is derived so that the two
+    cars would pass each other at ``encounter_s_m`` if both kept their initial speeds
+    (:meth:`Scenario.other_start_s_m`). Its front axle reaches the ice at ``ice_s_m`` (it drives
+    toward decreasing ``s``): the patch covers ``[ice_s_m - ice_length_m, ice_s_m)`` on both
+    axles. The driver model is :mod:`drifteval.sim.other_vehicle`.
+    """
+
+    v0_mps: float = 25.0  # paper Sec. V-C; also its cruise-control set speed
+    # Where the two cars would meet at constant speeds: on the ego's left-hand arc (385-455 m),
+    # "as the vehicles are approaching each other on a curved section of the road" (Sec. V-C).
+    encounter_s_m: float = 385.0
+    lane_e_m: float = 1.85  # centre of its own lane (the ego's left lane)
+    # Ice (estimates; the paper gives neither place nor length): its front axle reaches it at
+    # 500 m, at the start of its right-hand curve (the ego's clothoid 455-520 m), 4.6 s before
+    # the nominal encounter; 30 m, so both axles slide for about 1 s. On snow the car has
+    # barely more lateral grip than the curve needs at 25 m/s, so it keeps drifting out after
+    # the patch while braking; about 3 s later it is in the middle of the ego lane and turning
+    # back toward its own lane as the ego arrives (checked in tests/test_s3.py).
+    ice_s_m: float = 500.0
+    ice_length_m: float = 30.0
+    ice_mu: float = 0.1  # paper Sec. IV-C
+    # Driver (estimates; the paper describes the reaction qualitatively): reaction time from
+    # both axles on the ice to the panic response (0.2-0.3 s, issue 5); panic brake torque as
+    # a fraction of the brake limits (no ABS; 0.15 decelerates at about 0.3 g on snow without
+    # locking, about 0.4 locks the wheels and the car slides straight off the road); steering
+    # back toward its lane centre, rad per m of lateral offset.
+    reaction_delay_s: float = 0.25
+    brake_level: float = 0.15
+    steer_gain_radpm: float = 0.3
+
+    def __post_init__(self) -> None:
+        _positive("other v0_mps", self.v0_mps, MAX_V_REF_MPS, "m/s")
+        _positive("other ice_length_m", self.ice_length_m, None, "m")
+        _positive("other ice_mu", self.ice_mu, 1.5, "")
+        for name in ("encounter_s_m", "lane_e_m", "ice_s_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f"scenario other {name} must be a finite number, got {value!r}")
+        if not (math.isfinite(self.reaction_delay_s) and 0.0 <= self.reaction_delay_s <= 5.0):
+            raise ValueError(
+                f"scenario other reaction_delay_s must be in [0, 5] s, "
+                f"got {self.reaction_delay_s!r}"
+            )
+        if not (math.isfinite(self.brake_level) and 0.0 <= self.brake_level <= 1.0):
+            raise ValueError(
+                f"scenario other brake_level must be in [0, 1] (fraction of the brake limits), "
+                f"got {self.brake_level!r}"
+            )
+        if not (math.isfinite(self.steer_gain_radpm) and 0.0 <= self.steer_gain_radpm <= 10.0):
+            raise ValueError(
+                f"scenario other steer_gain_radpm must be in [0, 10] rad/m, "
+                f"got {self.steer_gain_radpm!r}"
+            )
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, float(getattr(self, f.name)))
+
+    @property
+    def ice_patch(self) -> IcePatch:
+        return IcePatch("both", self.ice_s_m - self.ice_length_m, self.ice_length_m, self.ice_mu)
+
+    def friction(self, base_mu: float = SNOW_MU) -> FrictionMap:
+        """The friction the other car drives on: the snow baseline and its ice patch."""
+        return FrictionMap(base_mu=base_mu, patches=(self.ice_patch,))
+
+    def replace(self, **changes: Any) -> OtherVehicle:
+        return dataclasses.replace(self, **changes)
 MAX_V_REF_MPS = 60.0  # typo guard (e.g. 90 for km/h); the car's wheels top out near 37 m/s
 PLANT_DT_S = 0.001  # the control period must be a whole number of plant steps
 
@@ -49,8 +140,46 @@ class Scenario:
     # Simulated-time limit (a car that stops on the road never reaches distance_m);
     # None = max(60 s, 4 distance_m / v_ref_mps).
     max_time_s: float | None = None
+    other: OtherVehicle | None = None  # the oncoming car (S3); None = alone on the road
 
     def __post_init__(self) -> None:
+        self._validate()
+        if self.kind == "s3" and self.other is None:
+            raise ValueError("scenario s3 needs an other vehicle (other=OtherVehicle(...))")
+        if self.other is not None:
+            if not isinstance(self.other, OtherVehicle):
+                raise ValueError(f"scenario other must be an OtherVehicle, got {self.other!r}")
+            validate_on_road((self.other.ice_patch,), self.road)
+            s_other = self.other_start_s_m
+            if not self.s0_m < s_other <= self.road.length_m:
+                raise ValueError(
+                    f"scenario other vehicle would start at s = {s_other:g} m, beyond the road "
+                    f"(ego at {self.s0_m:g} m, road length {self.road.length_m:g} m); move "
+                    f"encounter_s_m or s0_m"
+                )
+            if s_other - self.other.ice_s_m < 5.0:
+                raise ValueError(
+                    f"scenario other vehicle would start at s = {s_other:g} m, at or past its ice "
+                    f"(reached at ice_s_m = {self.other.ice_s_m:g} m; it drives toward "
+                    f"decreasing s); move ice_s_m below {s_other - 5.0:g} m or start it earlier"
+                )
+            lo, hi = self.road.right_edge_m, self.road.left_edge_m
+            if not lo < self.other.lane_e_m < hi:
+                raise ValueError(
+                    f"scenario other lane_e_m must lie between the road edges ({lo:g}, {hi:g}) m, "
+                    f"got {self.other.lane_e_m!r}"
+                )
+
+    @property
+    def other_start_s_m(self) -> float:
+        """Start ``s`` of the other car: both cars at their initial speeds would pass each other
+        at ``other.encounter_s_m``."""
+        if self.other is None:
+            raise ValueError("scenario has no other vehicle")
+        t_meet = (self.other.encounter_s_m - self.s0_m) / self.initial_speed_mps
+        return self.other.encounter_s_m + self.other.v0_mps * t_meet
+
+    def _validate(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"scenario kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
         if not isinstance(self.friction, FrictionMap):
@@ -143,6 +272,7 @@ class Scenario:
             "s0_m": self.s0_m,
             "v0_mps": self.v0_mps,
             "max_time_s": self.max_time_s,
+            "other": None if self.other is None else dataclasses.asdict(self.other),
         }
 
     @classmethod
@@ -165,6 +295,9 @@ class Scenario:
         road = data.get("road")
         if isinstance(road, dict):
             data["road"] = Road(**road)
+        other = data.get("other")
+        if isinstance(other, dict):
+            data["other"] = OtherVehicle(**other)
         return cls(**data)
 
 
@@ -174,11 +307,14 @@ def make_scenario(
     patches: tuple[IcePatch, ...] | None = None,
     **overrides: Any,
 ) -> Scenario:
-    """Scenario ``kind`` ("s1" or "s2") with the paper's defaults.
+    """Scenario ``kind`` ("s1", "s2" or "s3") with the paper's defaults.
 
-    ``v_ref_mps``: None = the paper's speed (S1 32 m/s, S2 25 m/s). ``patches``: None = the
-    paper's (S1: none; S2: :func:`paper_s2_patches`); a tuple replaces them (``()``: no ice).
-    ``overrides``: any other :class:`Scenario` field, and ``base_mu`` for the snow friction.
+    ``v_ref_mps``: None = the paper's speed (S1 32 m/s, S2 and S3 25 m/s). ``patches``: None =
+    the paper's (S1, S3: none for the ego; S2: :func:`paper_s2_patches`); a tuple replaces them
+    (``()``: no ice). ``overrides``: any other :class:`Scenario` field, and ``base_mu`` for the
+    snow friction. S3 defaults: ``other = OtherVehicle()``, ``s0_m = S3_EGO_S0_M``,
+    ``distance_m = S3_DISTANCE_M``; ``other`` may also be a dict of :class:`OtherVehicle`
+    fields to change (e.g. ``other={"ice_s_m": 470.0}``).
     """
     if kind not in KINDS:
         raise ValueError(f"scenario kind must be one of {', '.join(KINDS)}, got {kind!r}")
@@ -197,6 +333,18 @@ def make_scenario(
             patches = paper_s2_patches(mu=ICE_MU) if kind == "s2" else ()
         overrides["friction"] = FrictionMap(base_mu=base_mu, patches=tuple(patches))
     v = DEFAULT_V_REF_MPS[kind] if v_ref_mps is None else v_ref_mps
+    if kind == "s3":
+        other = overrides.get("other")
+        if other is None or isinstance(other, dict):
+            try:
+                overrides["other"] = OtherVehicle(**(other or {}))
+            except TypeError:
+                allowed_other = ", ".join(f.name for f in dataclasses.fields(OtherVehicle))
+                raise ValueError(
+                    f"unknown other-vehicle option(s) in {sorted(other)}; allowed: {allowed_other}"
+                ) from None
+        overrides.setdefault("s0_m", S3_EGO_S0_M)
+        overrides.setdefault("distance_m", S3_DISTANCE_M)
     return Scenario(kind=kind, v_ref_mps=v, **overrides)
 
 

@@ -8,6 +8,14 @@ a ramp over the period (first-order hold), clipped to the actuator limits of ``p
 
 A run ends when ``s`` reaches ``scenario.s_end_m`` (paper: 800 m), when ``|e|`` exceeds
 ``scenario.abort_lat_err_m`` (paper: 20 m; metric ``aborted``), or at ``scenario.time_limit_s``.
+With another car (S3, ``scenario.other``) the closed loop integrates it alongside, with the same
+plant and step, on its own friction map, driven by :class:`drifteval.sim.other_vehicle.HumanDriver`
+(evaluated every control period too); the ego controller gets its state and derivative in
+``Measurement.other``. The bodies are checked for overlap at every plant step
+(:func:`drifteval.sim.metrics.rectangles_overlap`); the run stops at the first contact, with
+status ``ok``, metric ``collided`` True and the message saying where (no contact mechanics is
+modelled, so what would follow a crash means nothing).
+
 It never raises for a failure during the run (style.md, status not exceptions):
 
 - ``diverged``: the plant state became non-finite or left any physical range;
@@ -25,7 +33,11 @@ Metrics (:mod:`drifteval.sim.metrics`) use every plant step. The trace keeps eve
 - the input applied at that instant: ``delta_rad, tau_eng_Nm, tau_brake_fl_Nm .. _rr_Nm``;
 - friction under each wheel ``mu_fl .. mu_rr``;
 - the controller's info keys for the decision taken at that instant (which reaches the plant
-  over the following period, so it shows in the inputs of the next control instant).
+  over the following period, so it shows in the inputs of the next control instant);
+- with another car: its pose and motion ``other_X_m, other_Y_m, other_psi_rad, other_s_m,
+  other_e_m, other_theta_rad, other_V_mps, other_beta_rad``, its driver's ``other_panic,
+  other_delta_rad, other_brake_Nm`` (:data:`drifteval.sim.other_vehicle.INFO_KEYS`), and the gap
+  between the two bodies ``clearance_m``.
 """
 
 from __future__ import annotations
@@ -42,10 +54,10 @@ import jax
 import numpy as np
 import pandas as pd
 
-from drifteval.control.base import Controller, Measurement
+from drifteval.control.base import Controller, Measurement, OtherMeasurement
 from drifteval.scenario.scenarios import Scenario
 from drifteval.sim import metrics as run_metrics
-from drifteval.sim import plant
+from drifteval.sim import other_vehicle, plant
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle import single_track
 from drifteval.vehicle.params import LC500, VehicleParams
@@ -87,6 +99,12 @@ def _period(p: VehicleParams, env: plant.Env, x, u_start, u_end, n_steps: int):
 @partial(jax.jit, static_argnames=("p",))
 def _measure(p: VehicleParams, env: plant.Env, x):
     return dt.to_single_track(p, x), plant.wheel_mu(p, env, x)
+
+
+@partial(jax.jit, static_argnames=("p",))
+def _derivative(p: VehicleParams, env: plant.Env, x, u):
+    """Plant state derivative ``(15,)`` at ``x`` under input ``u`` (the sensed accelerations)."""
+    return dt.derivative(p, x, u, plant.kappa_at(env, x[dt.IS]), plant.wheel_mu(p, env, x))
 
 
 def initial_state(scenario: Scenario, params: VehicleParams = LC500) -> np.ndarray:
@@ -159,13 +177,29 @@ def run(
     x_st, mu = (np.asarray(a) for a in _measure(params, env, x))
     cstate = ctrl.init(scenario)
 
+    other = scenario.other is not None
+    history_o: list[np.ndarray] = []
+    if other:  # the oncoming car: same plant, its own friction, a human driver
+        env_o = plant.make_env(scenario.road, scenario.other.friction(scenario.friction.base_mu))
+        driver = other_vehicle.HumanDriver(scenario, params)
+        dstate = driver.init()
+        x_o = other_vehicle.initial_state(scenario, params)
+        u_applied_o = initial_input(scenario.replace(v0_mps=scenario.other.v0_mps), params)
+        mu_o = np.asarray(_measure(params, env_o, x_o)[1])
+        history_o.append(x_o[None, :])
+    info_o: dict[str, float] = {}
+
     history = [x[None, :]]  # plant-rate states, for the metrics
     rows: list[dict[str, float]] = []
     info: dict[str, float] = {}
     status, message = "ok", ""
     t, k = 0.0, 0
     while True:
-        meas = Measurement(t=t, x_st=x_st, x_plant=x, u_applied=u_applied)
+        sensed = None
+        if other:
+            xdot_o = np.asarray(_derivative(params, env_o, x_o, u_applied_o))
+            sensed = OtherMeasurement(x_plant=x_o, xdot=xdot_o)
+        meas = Measurement(t=t, x_st=x_st, x_plant=x, u_applied=u_applied, other=sensed)
         try:
             cmd, cstate, info = ctrl.step(cstate, meas)
             u0 = np.asarray(cmd.u_start, dtype=float).reshape(dt.NU)
@@ -180,31 +214,53 @@ def run(
             message = f"controller returned a non-finite command at {_where(t, x)}: {u1}"
             break
         u0, u1 = np.clip(u0, lo, hi), np.clip(u1, lo, hi)
+        if other:
+            cmd_o, dstate, info_o = driver.step(dstate, t, x_o, mu_o, u_applied_o)
+            uo0, uo1 = np.clip(cmd_o.u_start, lo, hi), np.clip(cmd_o.u_end, lo, hi)
         if trace_every and k % trace_every == 0 or k == 0:
-            rows.append(_row(t, x, x_st, u0, mu, info, scenario))
+            rows.append(_row(t, x, x_st, u0, mu, info, scenario,
+                             *((x_o, info_o, params) if other else ())))  # fmt: skip
 
         X, x_st_next, mu_next = _period(params, env, x, u0, u1, n_sub)
         X = np.asarray(X)
         t_steps = t + plant.DT_PLANT_S * np.arange(1, n_sub + 1)
-        bad = ~np.all(np.isfinite(X), axis=1)
-        bad |= np.hypot(X[:, dt.IVX], X[:, dt.IVY]) > V_DIVERGED_MPS
-        bad |= np.abs(X[:, dt.IR]) > R_DIVERGED_RADPS
+        bad = _diverged(X)
+        if other:
+            X_o, _, mu_o_next = _period(params, env_o, x_o, uo0, uo1, n_sub)
+            X_o = np.asarray(X_o)
+            bad_o = _diverged(X_o)
+            bad |= bad_o
         if bad.any():
             i = int(np.argmax(bad))
             history.append(X[:i])
+            which = "other car's plant" if other and bad_o[i] else "plant"
             status = "diverged"
-            message = (f"plant state diverged at t = {t_steps[i]:.3f} s after {_where(t, x)} "
+            message = (f"{which} state diverged at t = {t_steps[i]:.3f} s after {_where(t, x)} "
                        f"(non-finite or beyond {V_DIVERGED_MPS:g} m/s, {R_DIVERGED_RADPS:g} rad/s)")
+            if other:
+                history_o.append(X_o[:i])
+                x_o = X_o[i - 1] if i > 0 else x_o
             x = X[i - 1] if i > 0 else x
             t = t_steps[i - 1] if i > 0 else t
             break
         done = (X[:, dt.IS] >= s_end) | (np.abs(X[:, dt.IE]) > abort)
-        if done.any():
-            i = int(np.argmax(done))
+        hit = np.zeros(n_sub, dtype=bool)
+        if other:
+            hit = run_metrics.rectangles_overlap(run_metrics.body_rectangle(X, params),
+                                                 run_metrics.body_rectangle(X_o, params))
+        if done.any() or hit.any():
+            i = int(np.argmax(done | hit))
             history.append(X[: i + 1])
             x, t = X[i], float(t_steps[i])
             u_applied = u0 + (i + 1) / n_sub * (u1 - u0)
-            if abs(x[dt.IE]) > abort:
+            if other:
+                history_o.append(X_o[: i + 1])
+                x_o = X_o[i]
+                u_applied_o = uo0 + (i + 1) / n_sub * (uo1 - uo0)
+            if hit[i]:
+                message = (f"collision with the other car at {_where(t, x)}, other car at "
+                           f"s = {x_o[dt.IS]:.1f} m, e = {x_o[dt.IE]:.2f} m")
+            elif abs(x[dt.IE]) > abort:
                 message = f"aborted: |e| = {abs(x[dt.IE]):.2f} m > {abort:g} m at {_where(t, x)}"
             else:
                 message = f"reached s = {s_end:g} m at t = {t:.2f} s"
@@ -212,6 +268,9 @@ def run(
         history.append(X)
         x, t, u_applied = X[-1], float(t_steps[-1]), u1
         x_st, mu = np.asarray(x_st_next), np.asarray(mu_next)
+        if other:
+            history_o.append(X_o)
+            x_o, u_applied_o, mu_o = X_o[-1], uo1, np.asarray(mu_o_next)
         k += 1
         if t >= t_limit - 1e-9:
             message = f"time limit {t_limit:g} s reached at {_where(t, x)}"
@@ -219,8 +278,10 @@ def run(
 
     if not rows or rows[-1]["t_s"] != t:  # the last instant
         x_st, mu = (np.asarray(a) for a in _measure(params, env, x))
-        rows.append(_row(t, x, x_st, u_applied, mu, info, scenario))
+        rows.append(_row(t, x, x_st, u_applied, mu, info, scenario,
+                         *((x_o, info_o, params) if other else ())))  # fmt: skip
     states = np.concatenate(history, axis=0)
+    states_o = np.concatenate(history_o, axis=0) if other else None
     times = plant.DT_PLANT_S * np.arange(states.shape[0])
     result = run_metrics.state_metrics(
         times, states,
@@ -230,6 +291,7 @@ def run(
         left_edge_m=scenario.road.left_edge_m,
         right_edge_m=scenario.road.right_edge_m,
         params=params,
+        X_other=states_o,
     )  # fmt: skip
     try:
         summary = {key: v if isinstance(v, str) else float(v)
@@ -249,7 +311,16 @@ def _where(t: float, x: np.ndarray) -> str:
     return f"t = {t:.2f} s, s = {x[dt.IS]:.1f} m"
 
 
-def _row(t, x, x_st, u, mu, info, scenario: Scenario) -> dict[str, float]:
+def _diverged(X: np.ndarray) -> np.ndarray:
+    """Which plant-rate states ``X: (n, 15)`` are a numerical blow-up, ``(n,)``."""
+    bad = ~np.all(np.isfinite(X), axis=1)
+    bad |= np.hypot(X[:, dt.IVX], X[:, dt.IVY]) > V_DIVERGED_MPS
+    bad |= np.abs(X[:, dt.IR]) > R_DIVERGED_RADPS
+    return bad
+
+
+def _row(t, x, x_st, u, mu, info, scenario: Scenario, x_o=None, info_o=None,
+         params: VehicleParams = LC500) -> dict[str, float]:  # fmt: skip
     row = {
         "t_s": float(t),
         "s_m": float(x[dt.IS]),
@@ -263,6 +334,16 @@ def _row(t, x, x_st, u, mu, info, scenario: Scenario) -> dict[str, float]:
     row.update(zip(INPUT_COLUMNS, map(float, u)))
     row.update(zip(MU_COLUMNS, map(float, mu)))
     row.update({key: float(value) for key, value in info.items()})
+    if x_o is not None:
+        row.update({
+            "other_X_m": float(x_o[dt.IX]), "other_Y_m": float(x_o[dt.IY]),
+            "other_psi_rad": float(x_o[dt.IPSI]), "other_s_m": float(x_o[dt.IS]),
+            "other_e_m": float(x_o[dt.IE]), "other_theta_rad": float(x_o[dt.ITHETA]),
+            "other_V_mps": float(np.hypot(x_o[dt.IVX], x_o[dt.IVY])),
+            "other_beta_rad": float(np.arctan2(x_o[dt.IVY], x_o[dt.IVX])),
+        })  # fmt: skip
+        row.update({key: float(info_o.get(key, np.nan)) for key in other_vehicle.INFO_KEYS})
+        row["clearance_m"] = float(run_metrics.clearance(x[None], x_o[None], params, params)[0])
     return row
 
 

@@ -2,8 +2,15 @@
 
 Inputs: ``t: (N,)`` s and ``X: (N, 15)`` double-track plant states
 (:mod:`drifteval.vehicle.double_track` order) at every plant step of the run, the initial state
-included. Column names are the contract with the campaign tables; units are in the names.
+included; in S3 also the other car's states ``X_other: (N, 15)`` at the same instants. Column
+names are the contract with the campaign tables; units are in the names.
+
+Collisions (S3): each body is its ``body_length_m x body_width_m`` rectangle centred on the CoM
+and aligned with the body heading ``psi``, in the global frame (exact, also off the road). Two
+rectangles overlap unless one of their four edge normals separates them (separating axis
+theorem); the clearance between disjoint rectangles is the smallest vertex-to-edge distance.
 """
+
 
 from __future__ import annotations
 
@@ -19,6 +26,8 @@ METRIC_COLUMNS = (
     "departed",  # max |e - e_ref| > half a lane (1.85 m): Table I's N_depart
     "aborted",  # |e| exceeded the abort bound (20 m): the run stopped early
     "max_off_road_m",  # largest distance of a body corner beyond a road edge; 0 if never
+    "collided",  # the two cars' body rectangles overlapped at some instant (S3; False alone)
+    "min_clearance_m",  # smallest gap between the two bodies, 0 if they touched (nan alone)
     "min_speed_mps",
     "distance_m",  # path length covered, s_end - s_start
     "sim_time_s",
@@ -37,9 +46,13 @@ def state_metrics(
     left_edge_m: float,
     right_edge_m: float,
     params: VehicleParams,
+    X_other: np.ndarray | None = None,
+    params_other: VehicleParams | None = None,
 ) -> dict[str, float | bool]:
     """Every metric of :data:`METRIC_COLUMNS` that follows from the states (not ``wall_time_s``
-    or ``status``). ``t`` need not be uniform; averages are trapezoidal in time."""
+    or ``status``). ``t`` need not be uniform; averages are trapezoidal in time. ``X_other``:
+    the other car's states at the same instants (``params_other``: its parameters, default
+    ``params``); None = no other car (``collided`` False, ``min_clearance_m`` nan)."""
     t = np.asarray(t, dtype=float)
     X = np.asarray(X, dtype=float)
     if X.ndim != 2 or X.shape[1] != dt.NX or X.shape[0] != t.shape[0] or t.size == 0:
@@ -52,6 +65,14 @@ def state_metrics(
         mean_lat = float(lat_err[0])
     max_lat = float(np.max(lat_err))
     beta = np.arctan2(X[:, dt.IVY], X[:, dt.IVX])
+    if X_other is None:
+        collided, min_clearance = False, float("nan")
+    else:
+        X_other = np.asarray(X_other, dtype=float)
+        if X_other.shape != X.shape:
+            raise ValueError(f"X_other must have the shape of X {X.shape}, got {X_other.shape}")
+        gap = clearance(X, X_other, params, params_other or params)
+        collided, min_clearance = bool(np.any(gap <= 0.0)), float(np.min(gap))
     return {
         "mean_abs_lat_err_m": mean_lat,
         "max_abs_lat_err_m": max_lat,
@@ -59,6 +80,8 @@ def state_metrics(
         "departed": bool(max_lat > lane_half_width_m),
         "aborted": bool(np.max(np.abs(X[:, dt.IE])) > abort_lat_err_m),
         "max_off_road_m": max_off_road(X, left_edge_m, right_edge_m, params),
+        "collided": collided,
+        "min_clearance_m": min_clearance,
         "min_speed_mps": float(np.min(np.hypot(X[:, dt.IVX], X[:, dt.IVY]))),
         "distance_m": float(X[-1, dt.IS] - X[0, dt.IS]),
         "sim_time_s": float(duration),
@@ -87,3 +110,61 @@ def max_off_road(
     e_c = corner_offsets(np.asarray(X, dtype=float), params)
     beyond = np.maximum(e_c - left_edge_m, right_edge_m - e_c)
     return float(max(0.0, np.max(beyond)))
+
+
+# -- two bodies -----------------------------------------------------------------------------------
+
+
+def body_rectangle(X: np.ndarray, params: VehicleParams) -> np.ndarray:
+    """Global corners of the body rectangle, ``(N, 4, 2)``, counter-clockwise (front-left,
+    rear-left, rear-right, front-right), from plant states ``X: (N, 15)``."""
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    half_l, half_w = 0.5 * params.body_length_m, 0.5 * params.body_width_m
+    xc = np.array([half_l, -half_l, -half_l, half_l])
+    yc = np.array([half_w, half_w, -half_w, -half_w])
+    c, s = np.cos(X[:, dt.IPSI : dt.IPSI + 1]), np.sin(X[:, dt.IPSI : dt.IPSI + 1])
+    gx = X[:, dt.IX : dt.IX + 1] + xc * c - yc * s
+    gy = X[:, dt.IY : dt.IY + 1] + xc * s + yc * c
+    return np.stack([gx, gy], axis=-1)
+
+
+def rectangles_overlap(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Whether convex quadrilaterals ``A, B: (N, 4, 2)`` overlap (touching counts), ``(N,)``:
+    separating axis theorem over the edge normals of both."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    separated = np.zeros(A.shape[0], dtype=bool)
+    for poly in (A, B):
+        edges = np.roll(poly, -1, axis=1) - poly  # (N, 4, 2)
+        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)
+        pa = np.einsum("nkd,njd->nkj", normals, A)  # (N, 4 axes, 4 vertices)
+        pb = np.einsum("nkd,njd->nkj", normals, B)
+        gap = (pa.min(-1) > pb.max(-1)) | (pb.min(-1) > pa.max(-1))
+        separated |= gap.any(-1)
+    return ~separated
+
+
+def _point_segment_distance(P: np.ndarray, S0: np.ndarray, S1: np.ndarray) -> np.ndarray:
+    """Distance of points ``P: (N, 4, 1, 2)`` to segments ``S0 -> S1: (N, 1, 4, 2)``, (N, 4, 4)."""
+    d = S1 - S0
+    length2 = np.maximum(np.sum(d * d, axis=-1), 1e-12)
+    u = np.clip(np.sum((P - S0) * d, axis=-1) / length2, 0.0, 1.0)
+    closest = S0 + u[..., None] * d
+    return np.linalg.norm(P - closest, axis=-1)
+
+
+def rectangle_clearance(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Smallest distance between convex quadrilaterals ``A, B: (N, 4, 2)``, 0 where they
+    overlap, ``(N,)``. For disjoint convex polygons the nearest pair of points always has a
+    vertex of one of them, so vertex-to-edge distances both ways suffice."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    d_ab = _point_segment_distance(A[:, :, None], B[:, None], np.roll(B, -1, axis=1)[:, None])
+    d_ba = _point_segment_distance(B[:, :, None], A[:, None], np.roll(A, -1, axis=1)[:, None])
+    dist = np.minimum(d_ab.min(axis=(1, 2)), d_ba.min(axis=(1, 2)))
+    return np.where(rectangles_overlap(A, B), 0.0, dist)
+
+
+def clearance(
+    X: np.ndarray, X_other: np.ndarray, params: VehicleParams, params_other: VehicleParams
+) -> np.ndarray:
+    """Gap between the two cars' bodies at every instant, ``(N,)`` [m]; 0 while they overlap."""
+    return rectangle_clearance(body_rectangle(X, params), body_rectangle(X_other, params_other))

@@ -85,6 +85,10 @@ class MPCController:
         P[:, P_VREF] = scenario.v_ref_mps
         P[:, P_EREF] = scenario.e_ref_m
         state = MPCState(solver=SQPSolver(ocp), P=P)
+        if getattr(scenario, "other", None) is not None:  # S3: predict the other car (V-C)
+            from drifteval.control.mpc.obstacle import ObstaclePredictor
+
+            state.obstacle = ObstaclePredictor(road, self.mp.N, self.mp.dt_s)
         self.last_state = state  # for benchmarks and diagnostics after a run
         return state
 

@@ -1,0 +1,189 @@
+"""Snapshots of the two cars on the road (the paper's S3 figure, "fig_avoidado_svse").
+
+Stacked panels, each a stretch of the road in global coordinates, rotated so that the road runs
+left to right (a rigid rotation: distances and headings are true), with both cars drawn as their
+body rectangles at a few instants (later instants darker) and their paths over the whole window.
+A car's rectangle is aligned with its BODY heading and an arrow from its centre points along its
+VELOCITY, so sideslip shows as the angle between the two; the ego's sideslip at each instant is
+written next to it. The other car's ice patch is shaded in its lane. Works headless.
+
+Default instants: a window around the closest approach (from 1.6 s before to 2.4 s after the
+smallest clearance; for a run that ends sooner, e.g. at a collision, the 4 s before its end)
+split into ``n_panels`` panels of ``per_panel`` instants each.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from drifteval.plots.road import FONTSIZE
+
+if TYPE_CHECKING:
+    import pandas as pd
+    from matplotlib.figure import Figure
+
+    from drifteval.scenario.scenarios import Scenario
+
+EGO_COLOUR, OTHER_COLOUR = "tab:blue", "tab:red"
+ICE_COLOUR = "tab:cyan"
+WINDOW_S = (-1.6, 2.4)  # default window around the closest approach
+MARGIN_M = 8.0
+MIN_HALF_SPAN_M = 30.0  # a panel shows at least 60 m of road (a common scale, mostly)
+REQUIRED = ("t_s", "X_m", "Y_m", "psi_rad", "vx_mps", "vy_mps", "beta_rad",
+            "other_X_m", "other_Y_m", "other_psi_rad", "other_beta_rad")  # fmt: skip
+
+
+def default_times(trace: pd.DataFrame, n_panels: int = 3, per_panel: int = 4) -> list[list[float]]:
+    """Snapshot instants, one list per panel, picked from the trace's own instants."""
+    t = trace["t_s"].to_numpy()
+    if "clearance_m" in trace and np.isfinite(trace["clearance_m"]).any():
+        t_c = float(t[int(np.nanargmin(trace["clearance_m"].to_numpy()))])
+    else:
+        t_c = float(t[int(np.argmin(np.hypot(trace["X_m"] - trace["other_X_m"],
+                                             trace["Y_m"] - trace["other_Y_m"])))])
+    # a run that ends early (at a collision) keeps the window's length, shifted back
+    hi = min(t[-1], t_c + WINDOW_S[1])
+    lo = max(t[0], hi - (WINDOW_S[1] - WINDOW_S[0]))
+    wanted = np.linspace(lo, hi, n_panels * per_panel)
+    picked = t[np.abs(t[None, :] - wanted[:, None]).argmin(axis=1)]
+    return [list(map(float, chunk)) for chunk in np.array_split(picked, n_panels)]
+
+
+def plot_snapshots(
+    trace: pd.DataFrame,
+    scenario: Scenario,
+    times: Sequence[Sequence[float]] | Sequence[float] | None = None,
+    n_panels: int = 3,
+    per_panel: int = 4,
+    title: str | None = None,
+) -> Figure:
+    """Draw the snapshots of a :func:`drifteval.sim.closed_loop.run` trace with another car.
+
+    ``times``: instants in s, either one list per panel or a flat list (then split into
+    ``n_panels``); each is drawn at the trace row nearest to it. None: :func:`default_times`.
+    Raises ``ValueError`` for a trace without the other car's columns.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    missing = [c for c in REQUIRED if c not in trace]
+    if missing:
+        raise ValueError(f"trace has no other car (missing columns {', '.join(missing)}); "
+                         f"snapshots need an S3 run")  # fmt: skip
+    if times is None:
+        panels = default_times(trace, n_panels, per_panel)
+    elif len(times) and np.ndim(times[0]) == 0:
+        panels = [list(map(float, c)) for c in np.array_split(np.asarray(times, float), n_panels)]
+    else:
+        panels = [list(map(float, c)) for c in times]
+    panels = [p for p in panels if p]
+    if not panels:
+        raise ValueError("no snapshot instants")
+    t = trace["t_s"].to_numpy()
+    road = scenario.road
+    from drifteval.vehicle.params import LC500
+
+    half_l, half_w = 0.5 * LC500.body_length_m, 0.5 * LC500.body_width_m
+    rc = {"font.size": FONTSIZE, "axes.titlesize": FONTSIZE, "axes.labelsize": FONTSIZE,
+          "legend.fontsize": FONTSIZE - 1, "xtick.labelsize": FONTSIZE,
+          "ytick.labelsize": FONTSIZE}  # fmt: skip
+    with plt.rc_context(rc):
+        fig = plt.figure(figsize=(7.0, 1.9 * len(panels) + 0.6), layout="constrained")
+        axes = np.atleast_1d(fig.subplots(len(panels), 1))
+        spans = []  # the length of road each panel needs
+        for instants in panels:
+            rows = trace.iloc[[int(np.abs(t - ti).argmin()) for ti in instants]]
+            d = np.hypot(np.r_[rows["X_m"], rows["other_X_m"]][:, None]
+                         - np.r_[rows["X_m"], rows["other_X_m"]][None, :],
+                         np.r_[rows["Y_m"], rows["other_Y_m"]][:, None]
+                         - np.r_[rows["Y_m"], rows["other_Y_m"]][None, :])  # fmt: skip
+            spans.append(float(d.max()))
+        for k, (ax, instants) in enumerate(zip(axes, panels)):
+            half_span = max(0.5 * spans[k] + MARGIN_M + half_l, MIN_HALF_SPAN_M)
+            rows = trace.iloc[[int(np.abs(t - ti).argmin()) for ti in instants]]
+            # the view: centred on the cars of this panel, road direction along +x
+            cx = float(np.mean(np.r_[rows["X_m"], rows["other_X_m"]]))
+            cy = float(np.mean(np.r_[rows["Y_m"], rows["other_Y_m"]]))
+            s_mid = float(road.xy_to_frenet(cx, cy)[0])
+            rot = -float(road.heading(s_mid))
+
+            def view(X, Y, cx=cx, cy=cy, rot=rot):
+                X, Y = np.asarray(X) - cx, np.asarray(Y) - cy
+                return X * np.cos(rot) - Y * np.sin(rot), X * np.sin(rot) + Y * np.cos(rot)
+
+            ego_v = view(rows["X_m"], rows["Y_m"])
+            oth_v = view(rows["other_X_m"], rows["other_Y_m"])
+            px_all, py_all = np.r_[ego_v[0], oth_v[0]], np.r_[ego_v[1], oth_v[1]]
+            x_mid = 0.5 * (px_all.min() + px_all.max())
+            x_lo, x_hi = x_mid - half_span, x_mid + half_span
+            # the road edges across this stretch, and the cars, fix the vertical extent
+            s_in = np.linspace(s_mid + x_lo, s_mid + x_hi, 50)
+            edge_y = np.r_[view(*road.frenet_to_xy(s_in, np.full_like(s_in, road.left_edge_m)))[1],
+                           view(*road.frenet_to_xy(s_in, np.full_like(s_in, road.right_edge_m)))[1]]
+            y_lo = min(edge_y.min(), py_all.min() - half_l) - 3.0
+            y_hi = max(edge_y.max(), py_all.max() + half_l) + 1.5
+            s = np.linspace(s_mid + x_lo - 20.0, s_mid + x_hi + 20.0, 400)
+            for e_line, style in ((road.left_edge_m, "-"), (road.right_edge_m, "-"),
+                                  (0.0, (0, (4, 3)))):  # fmt: skip
+                ax.plot(*view(*road.frenet_to_xy(s, np.full_like(s, e_line))), color="k",
+                        linewidth=0.8 if style == "-" else 0.6, linestyle=style)
+            if scenario.other is not None:
+                patch = scenario.other.ice_patch
+                si = np.linspace(patch.start_m, patch.end_m, 30)
+                outer = view(*road.frenet_to_xy(si, np.full_like(si, road.left_edge_m)))
+                inner = view(*road.frenet_to_xy(si, np.zeros_like(si)))
+                ax.add_patch(Polygon(np.c_[np.r_[outer[0], inner[0][::-1]],
+                                           np.r_[outer[1], inner[1][::-1]]],
+                                     color=ICE_COLOUR, alpha=0.35, linewidth=0,
+                                     label="ice (other car)" if k == 0 else None))  # fmt: skip
+            window = (t >= instants[0] - 0.5) & (t <= instants[-1] + 0.5)
+            for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
+                ax.plot(*view(trace[f"{prefix}X_m"][window], trace[f"{prefix}Y_m"][window]),
+                        color=colour, linewidth=0.6, alpha=0.6)
+            for i, (_, row) in enumerate(rows.iterrows()):
+                alpha = 0.25 + 0.75 * (i + 1) / len(rows)
+                for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
+                    X, Y = row[f"{prefix}X_m"], row[f"{prefix}Y_m"]
+                    psi = row[f"{prefix}psi_rad"]
+                    corners_x = np.array([half_l, -half_l, -half_l, half_l])
+                    corners_y = np.array([half_w, half_w, -half_w, -half_w])
+                    gx = X + corners_x * np.cos(psi) - corners_y * np.sin(psi)
+                    gy = Y + corners_x * np.sin(psi) + corners_y * np.cos(psi)
+                    vx, vy = view(gx, gy)
+                    ax.add_patch(Polygon(np.c_[vx, vy], closed=True, facecolor=colour,
+                                         edgecolor="k", linewidth=0.5, alpha=alpha, zorder=4))
+                    chi = psi + row[f"{prefix}beta_rad"]  # velocity direction
+                    px, py = view(X, Y)
+                    ax.annotate("", xy=(px + 4.0 * np.cos(chi + rot), py + 4.0 * np.sin(chi + rot)),
+                                xytext=(px, py), zorder=5,
+                                arrowprops=dict(arrowstyle="->", color="k", linewidth=0.7,
+                                                alpha=alpha))  # fmt: skip
+                px, py = view(row["X_m"], row["Y_m"])
+                ax.text(px, py - 2.6, f"{row['t_s']:.1f} s\n{np.degrees(row['beta_rad']):.0f}°",
+                        ha="center", va="top", fontsize=FONTSIZE - 2, color=EGO_COLOUR,
+                        zorder=6)  # fmt: skip
+            ax.set_xlim(x_lo, x_hi)
+            ax.set_ylim(y_lo, y_hi)
+            ax.set_aspect("equal", adjustable="box")
+            ax.set_ylabel("[m]")
+            ax.set_title(f"t = {instants[0]:.1f}-{instants[-1]:.1f} s, s = {s_mid:.0f} m",
+                         loc="left")
+            ax.grid(True, linewidth=0.3, color="0.9")
+        axes[-1].set_xlabel("[m] along the road (view rotated; ego drives left to right)")
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], color=EGO_COLOUR, linewidth=4, label="ego"),
+                   Line2D([], [], color=OTHER_COLOUR, linewidth=4, label="other car"),
+                   Line2D([], [], color="k", marker=r"$\rightarrow$", linestyle="none",
+                          markersize=8, label="velocity (vs body: sideslip)")]  # fmt: skip
+        if scenario.other is not None:
+            from matplotlib.patches import Patch
+
+            handles.append(Patch(color=ICE_COLOUR, alpha=0.35, label="ice (other car)"))
+        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles),
+                   frameon=False)
+        if title:
+            fig.suptitle(title)
+    return fig
