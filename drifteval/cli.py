@@ -420,6 +420,18 @@ RetryOpt = Annotated[bool, typer.Option(
     "--retry-failed", help="Also rerun finished runs whose status is not ok.")]
 MaxRunsOpt = Annotated[Optional[int], typer.Option(
     "--max-runs", metavar="N", help="Run at most N of the remaining runs, then stop.")]
+BackendOpt = Annotated[str, typer.Option(
+    "--backend", metavar="loky|dask",
+    help="loky: worker processes on this machine; dask: a Dask cluster (extra 'dask', see "
+         "--scheduler), this process still the only writer of the results.")]
+SchedulerOpt = Annotated[Optional[str], typer.Option(
+    "--scheduler", metavar="tcp://HOST:PORT",
+    help="With --backend dask: the Dask scheduler's address; default: a local cluster of --jobs "
+         "worker processes on 127.0.0.1.")]
+JaxCacheOpt = Annotated[Optional[Path], typer.Option(
+    "--jax-cache", metavar="DIR",
+    help="With --backend dask: the workers' JAX compilation cache, e.g. on shared storage; "
+         "default: each worker's DRIFTEVAL_JAX_CACHE or ~/.cache/drifteval/jax.")]
 
 
 def _error(message: str, code: int = 2) -> NoReturn:
@@ -472,29 +484,40 @@ def _check_format(fmt: str, allowed: tuple[str, ...]) -> str:
 
 
 def _launch(campaign, results: Path, jobs: Optional[int], *, extend: bool, retry_failed: bool,
-            max_runs: Optional[int]) -> None:
+            max_runs: Optional[int], backend: str = "loky", scheduler: Optional[str] = None,
+            jax_cache: Optional[Path] = None) -> None:  # fmt: skip
     from drifteval.campaign.aggregate import format_frame, table_title
-    from drifteval.campaign.launch import CampaignError, launch
+    from drifteval.campaign.launch import BACKENDS, CampaignError, launch
     from drifteval.campaign.store import LockError
 
     n_jobs = _check_jobs(jobs)
     if max_runs is not None and max_runs < 0:
         _error(f"--max-runs must be >= 0 (got {max_runs})")
+    if backend not in BACKENDS:
+        _error(f"--backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
+    if backend != "dask" and (scheduler is not None or jax_cache is not None):
+        _error(f"{'--scheduler' if scheduler is not None else '--jax-cache'} needs --backend dask")
+    if scheduler is not None and not _is_scheduler_address(scheduler):
+        _error(f"--scheduler must be an address like tcp://HOST:PORT (got {scheduler!r})")
     try:
         report = launch(campaign, results, jobs=n_jobs, extend=extend,
-                        retry_failed=retry_failed, max_runs=max_runs)  # fmt: skip
+                        retry_failed=retry_failed, max_runs=max_runs, backend=backend,
+                        scheduler=scheduler, jax_cache=jax_cache)  # fmt: skip
     except CampaignError as err:
         _error(str(err))
     except LockError as err:
         _error(str(err), code=1)
     except KeyboardInterrupt:
-        _error("interrupted before any run was stored", code=130)
+        from drifteval.campaign.launch import campaign_folder
+
+        _error(f"interrupted; finished runs are kept, resume with: drifteval resume "
+               f"{campaign_folder(campaign, results)}", code=130)  # fmt: skip
     folder = report.folder
     rate = report.n_ran / report.elapsed_s * 3600.0 if report.elapsed_s > 0 and report.n_ran else 0
     typer.echo(format_frame(report.table, "text", title=table_title(campaign, report.table)))
     typer.echo(f"tables: {folder / 'tables'}/summary.{{parquet,md,csv}}")
     typer.echo(f"this launch: {report.n_ran} run(s) finished ({report.n_failed} failed) in "
-               f"{report.elapsed_s:.1f} s on {n_jobs} worker(s)"
+               f"{report.elapsed_s:.1f} s on {report.n_workers or n_jobs} worker(s)"
                + (f", {rate:.0f} runs/hour" if rate else ""))  # fmt: skip
     if report.interrupted:
         n_done = int(report.table.n_done.sum())
@@ -518,6 +541,9 @@ def run_cmd(
                          "the folder's.")] = False,
     retry_failed: RetryOpt = False,
     max_runs: MaxRunsOpt = None,
+    backend: BackendOpt = "loky",
+    scheduler: SchedulerOpt = None,
+    jax_cache: JaxCacheOpt = None,
 ) -> None:
     """Run a campaign: every (ice set, controller, speed) of the spec on a pool of workers, one
     Parquet row per run under DIR/<name>/runs/, then Table I. Running it again resumes it."""
@@ -525,7 +551,14 @@ def run_cmd(
     if dry_run:
         _dry_run(campaign, results, retry_failed)
         return
-    _launch(campaign, results, jobs, extend=extend, retry_failed=retry_failed, max_runs=max_runs)
+    _launch(campaign, results, jobs, extend=extend, retry_failed=retry_failed, max_runs=max_runs,
+            backend=backend, scheduler=scheduler, jax_cache=jax_cache)  # fmt: skip
+
+
+def _is_scheduler_address(address: str) -> bool:
+    import re
+
+    return re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://\S+", address) is not None
 
 
 def _dry_run(campaign, results: Path, retry_failed: bool) -> None:
@@ -561,11 +594,15 @@ def resume(
     jobs: JobsOpt = None,
     retry_failed: RetryOpt = False,
     max_runs: MaxRunsOpt = None,
+    backend: BackendOpt = "loky",
+    scheduler: SchedulerOpt = None,
+    jax_cache: JaxCacheOpt = None,
 ) -> None:
     """Resume a campaign from its folder (the spec stored in its manifest): run what is left."""
     campaign = _load_folder(folder)
     _launch(campaign, folder.parent, jobs, extend=False, retry_failed=retry_failed,
-            max_runs=max_runs)  # fmt: skip
+            max_runs=max_runs, backend=backend, scheduler=scheduler,
+            jax_cache=jax_cache)  # fmt: skip
 
 
 @app.command()

@@ -114,6 +114,11 @@ def test_extend_accepts_added_runs_and_refuses_other_changes(tmp_path, count_run
     assert len(count_runs) == 6  # set 2 at both speeds
     manifest = json.loads((res / "c" / "manifest.json").read_text())
     assert len(manifest["history"]) == 2 and manifest["spec"]["ice"]["sets"] == 3
+    assert manifest["source_hash"] and manifest["git_commit"] != ""
+
+    spec.write_text(spec.read_text().replace('seed = 1', 'seed = 1\ndescription = "now with a note"'))
+    assert run_cli("run", spec, "--results", res, "--jobs", 1, "--extend").exit_code == 0
+    assert len(count_runs) == 6  # a new description adds no run
 
     write_spec(spec, seed=2, sets=3, speeds=(20, 25))
     result = run_cli("run", spec, "--results", res, "--jobs", 1, "--extend")

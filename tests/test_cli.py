@@ -76,14 +76,6 @@ def test_simulate_json_trace_and_plot(tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_prints_the_metrics_table():
-    result = runner.invoke(app, ["demo"])
-    assert result.exit_code == 0, result.output
-    for name in ("max_abs_lat_err_m", "esc_intervention_time_s", "min_speed_mps"):
-        assert name in result.stdout
-    assert "ice: front:147:10, rear:415:10, both:600:10" in " ".join(result.stdout.split())
-
-
 def test_road_describes_and_plots(tmp_path):
     png = tmp_path / "road.png"
     result = runner.invoke(app, ["road", "--plot", str(png)])

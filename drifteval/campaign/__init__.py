@@ -1,0 +1,16 @@
+"""Campaigns: spec -> runs -> pool -> store -> tables (design.md, "Data flow").
+
+- :mod:`~drifteval.campaign.spec`: ``load_campaign(path) -> Campaign`` (TOML, validated once;
+  :class:`~drifteval.campaign.spec.SpecError` names file, key and allowed values);
+- :mod:`~drifteval.campaign.expand`: ``expand(campaign) -> [RunSpec]``, seeded ice sets, stable
+  run ids;
+- :mod:`~drifteval.campaign.runner`: ``run_one(RunSpec) -> RunResult``, the top-level function
+  the workers run;
+- :mod:`~drifteval.campaign.pool`: ``run_pool(specs, jobs=, on_result=)`` under joblib (loky);
+- :mod:`~drifteval.campaign.store`: ``CampaignStore(folder)``, atomic files, manifest, lock;
+- :mod:`~drifteval.campaign.aggregate`: Table I, status, DuckDB queries, text/md/csv/json;
+- :mod:`~drifteval.campaign.launch`: ``launch(campaign, results, jobs=)``: lock, resume or
+  extend, run what is missing, write the tables.
+
+Nothing here is imported by ``vehicle/``, ``scenario/``, ``control/`` or ``sim/``.
+"""

@@ -21,9 +21,10 @@ from typing import Any, Callable
 import drifteval
 from drifteval.campaign.expand import RunSpec, expand
 from drifteval.campaign.spec import Campaign, parse_campaign
-from drifteval.campaign.store import CampaignStore, LockError, git_commit
+from drifteval.campaign.store import CampaignStore, LockError, git_commit, source_hash
 
 DEFAULT_RESULTS = Path("results")
+BACKENDS = ("loky", "dask")
 
 
 class CampaignError(RuntimeError):
@@ -42,6 +43,7 @@ class LaunchReport:
     elapsed_s: float
     notes: list[str] = field(default_factory=list)
     table: Any = None  # the summary (pandas DataFrame) written to tables/
+    n_workers: int | None = None  # worker processes (dask: the cluster's worker threads)
 
 
 def campaign_folder(campaign: Campaign, results: str | Path = DEFAULT_RESULTS) -> Path:
@@ -75,6 +77,8 @@ def _extension_problems(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     problems = []
     rest_old = {k: v for k, v in old.items() if k not in ("ice", "grid", "controller")}
     rest_new = {k: v for k, v in new.items() if k not in ("ice", "grid", "controller")}
+    for rest in (rest_old, rest_new):  # a new description changes no run
+        rest["campaign"] = {k: v for k, v in rest["campaign"].items() if k != "description"}
     problems += spec_diff(rest_old, rest_new)
     ice_old = {k: v for k, v in old["ice"].items() if k != "sets"}
     ice_new = {k: v for k, v in new["ice"].items() if k != "sets"}
@@ -96,7 +100,8 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def _manifest(campaign: Campaign, n_runs: int, commit: str | None) -> dict[str, Any]:
+def _manifest(campaign: Campaign, n_runs: int, commit: str | None,
+              sources: str | None) -> dict[str, Any]:  # fmt: skip
     return {
         "format": 1,
         "campaign": campaign.name,
@@ -107,6 +112,7 @@ def _manifest(campaign: Campaign, n_runs: int, commit: str | None) -> dict[str, 
         "n_runs": n_runs,
         "drifteval_version": drifteval.__version__,
         "git_commit": commit,
+        "source_hash": sources,
         "created_at": _now(),
         "updated_at": _now(),
         "history": [],
@@ -158,12 +164,21 @@ def launch(
     max_runs: int | None = None,
     progress=None,
     log: Callable[[str], None] | None = None,
+    backend: str = "loky",
+    scheduler: str | None = None,
+    jax_cache: str | Path | None = None,
 ) -> LaunchReport:
     """Run the campaign's missing runs into ``results/<name>/``.
+
+    ``backend``: ``loky`` (``jobs`` worker processes on this machine) or ``dask`` (the Dask
+    cluster at ``scheduler``, or a local one of ``jobs`` processes if None; ``jax_cache``: the
+    workers' compilation cache; :mod:`drifteval.campaign.dask_backend`).
 
     Raises :class:`LockError` if another process uses the folder and :class:`CampaignError` if
     the spec conflicts with the folder's; in both cases nothing was run or written.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
     from drifteval.campaign.aggregate import write_summary
     from drifteval.campaign.pool import run_pool
 
@@ -180,10 +195,10 @@ def launch(
         n_tmp = store.clean_tmp()
         if n_tmp:
             log(f"removed {n_tmp} temporary file(s) left by an interrupted writer")
-        commit = git_commit()
+        commit, sources = git_commit(), source_hash()
         runs, done, failed = plan(campaign, results, retry_failed=retry_failed)
         if not store.exists():
-            store.write_manifest(_manifest(campaign, len(runs), commit))
+            store.write_manifest(_manifest(campaign, len(runs), commit, sources))
         elif extend_note:
             manifest = store.read_manifest()
             manifest["history"].append({"spec_hash": manifest["spec_hash"],
@@ -201,12 +216,18 @@ def launch(
 
         def on_result(result):
             store.write_result(result, by_id[result.run_id], spec_hash=spec_hash,
-                               git_commit=commit)  # fmt: skip
+                               git_commit=commit, source_hash=sources)  # fmt: skip
 
         log(f"{campaign.name}: {len(runs)} runs, {len(done)} done"
             f"{f' ({len(failed)} failed, to retry)' if failed else ''}, {len(todo)} to run "
             f"-> {store.folder}")  # fmt: skip
-        if todo:
+        n_workers = jobs
+        if todo and backend == "dask":
+            from drifteval.campaign.dask_backend import dask_parallel
+
+            with dask_parallel(scheduler, jobs=jobs, jax_cache=jax_cache, log=log) as n_workers:
+                outcome = run_pool(todo, jobs=n_workers, on_result=on_result, progress=progress)
+        elif todo:
             outcome = run_pool(todo, jobs=jobs, on_result=on_result, progress=progress)
         else:
             from drifteval.campaign.pool import PoolOutcome
@@ -218,4 +239,4 @@ def launch(
     return LaunchReport(folder=store.folder, n_expected=len(runs), n_done_before=len(done),
                         n_selected=len(todo), n_ran=outcome.n_done, n_failed=outcome.n_failed,
                         interrupted=outcome.interrupted, elapsed_s=time.perf_counter() - t0,
-                        notes=notes, table=table)  # fmt: skip
+                        notes=notes, table=table, n_workers=n_workers)  # fmt: skip

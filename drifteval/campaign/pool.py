@@ -3,7 +3,9 @@
 - ``joblib.Parallel(n_jobs, backend="loky", return_as="generator_unordered", batch_size=1)``:
   loky spawns fresh interpreters (never a fork of this process, which may have JAX loaded), and
   results come back as they finish. Any joblib backend set by the caller with
-  ``joblib.parallel_config`` (e.g. ``dask``) is used instead of loky, with no code change.
+  ``joblib.parallel_config`` (e.g. ``dask``, :mod:`drifteval.campaign.dask_backend`) is used
+  instead of loky, with no code change; its workers are not pinned here. A run id that arrives
+  twice (a task retried after a worker died) is handed on once.
 - ``n_jobs = 1`` runs in this process (joblib's sequential backend), pinned to one core for the
   duration like a worker.
 - Each worker pins itself to a free core on its first run (:func:`runner.pin_to_free_core`), dies
@@ -67,17 +69,25 @@ def run_pool(
     interrupted = False
     previous_term = _raise_on_sigterm()
     progress.start(len(specs), jobs)
-    worker = jobs > 1
+    local = _default_backend()
+    # Only this pool's own processes are pinned here; a cluster's workers set themselves up
+    # (drifteval.campaign.dask_backend.WorkerSetup).
+    worker = jobs > 1 and local
+    in_parent = jobs == 1 and local
     config = (parallel_config(backend="loky", idle_worker_timeout=IDLE_WORKER_TIMEOUT_S)
-              if _default_backend() else contextlib.nullcontext())  # fmt: skip
+              if local else contextlib.nullcontext())  # fmt: skip
+    seen: set[str] = set()
     try:
-        if not worker:
+        if in_parent:
             pin_to_free_core()
         with config:
             parallel = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1)
             results = parallel(delayed(run_one)(spec, worker=worker) for spec in specs)
             try:
                 for result in results:
+                    if result.run_id in seen:  # a retried task whose first result arrived
+                        continue
+                    seen.add(result.run_id)
                     on_result(result)
                     n_done += 1
                     failed = result.row.get("status") != "ok"
@@ -89,7 +99,7 @@ def run_pool(
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        if not worker:
+        if in_parent:
             release_core()  # the sequential backend ran the runs in this process
         signal.signal(signal.SIGTERM, previous_term)
         progress.close()

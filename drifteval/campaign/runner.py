@@ -19,8 +19,9 @@ Worker set-up, once per process, on the first call with ``worker=True`` (the poo
   killed with SIGKILL leaves no worker behind holding a core.
 
 The parent of a ``--jobs 1`` pool runs :func:`run_one` itself (``worker=False``) and pins itself
-with :func:`pin_to_free_core` / :func:`release_core` around the pool. JAX and the models are
-imported inside :func:`run_one` only, after pinning.
+with :func:`pin_to_free_core` / :func:`release_core` around the pool. The models and controllers
+are imported inside :func:`run_one`, after pinning: importing ``drifteval`` configures JAX but
+does not start XLA, whose CPU backend (and its thread pool) comes up at the first computation.
 """
 
 from __future__ import annotations

@@ -44,6 +44,7 @@ _BOOL_METRICS = {"departed", "aborted", "collided"}
 _STATUS = [("status", pa.string()), ("error", pa.string()), ("message", pa.string())]
 _PROVENANCE = [
     ("drifteval_version", pa.string()), ("spec_hash", pa.string()), ("git_commit", pa.string()),
+    ("source_hash", pa.string()),
     ("host", pa.string()), ("worker_pid", pa.int64()), ("worker_core", pa.int64()),
     ("worker_core_shared", pa.bool_()), ("started_at", pa.timestamp("us", tz="UTC")),
     ("wall_time_s", pa.float64()),
@@ -122,11 +123,13 @@ class CampaignStore:
     def trace_path(self, run_id: str) -> Path:
         return self.traces_dir / f"{run_id}.parquet"
 
-    def write_result(self, result, run_spec, *, spec_hash: str, git_commit: str | None) -> None:
+    def write_result(self, result, run_spec, *, spec_hash: str, git_commit: str | None,
+                     source_hash: str | None = None) -> None:  # fmt: skip
         """Trace first, then the row: the run is done when the row's file appears."""
         row = dict(result.row)
         row["spec_hash"] = spec_hash
         row["git_commit"] = git_commit
+        row["source_hash"] = source_hash
         if result.trace is not None:
             from drifteval.sim.closed_loop import write_trace
 
@@ -146,7 +149,8 @@ class CampaignStore:
     def read_rows(self, run_ids: set[str] | None = None) -> pa.Table:
         """All run rows as one table (columns of every file; missing ones null)."""
         ids = sorted(self.done_ids() if run_ids is None else run_ids & self.done_ids())
-        tables = [pq.read_table(self.run_path(i)) for i in ids]
+        # one-row files: the plain reader without threads is ~4x faster than pq.read_table
+        tables = [pq.ParquetFile(self.run_path(i)).read(use_threads=False) for i in ids]
         if not tables:
             return run_schema(0).empty_table()
         tables = [t.replace_schema_metadata(None) for t in tables]
@@ -268,6 +272,18 @@ def git_commit() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return head + ("+dirty" if dirty else "") if head else None
+
+
+def source_hash() -> str:
+    """First 16 hex of the SHA-256 of drifteval's Python sources (paths and contents): tells
+    apart runs made from different working trees of the same (dirty) commit."""
+    import hashlib
+
+    root = Path(__file__).resolve().parent.parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
 
 
 def _now() -> str:

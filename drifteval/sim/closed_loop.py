@@ -373,6 +373,8 @@ def write_trace(
     table = table.replace_schema_metadata(meta)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     pq.write_table(table, tmp)
+    with open(tmp, "rb") as fh:  # flush to disk before the rename makes the file count
+        os.fsync(fh.fileno())
     os.replace(tmp, path)
     return path
 

@@ -1,0 +1,218 @@
+"""A campaign on a real Dask cluster on loopback (`dask scheduler` and two `dask worker`
+processes) gives the rows of the local pool, bit for bit, also when a worker is killed with
+SIGKILL in the middle of a run: the scheduler reruns its run elsewhere and the parent stores it
+once. Workers are set up by the plugin (compilation cache, float64, core pinning), must run the
+parent's code, and the CLI refuses bad backend options in one line."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+pytest.importorskip("distributed")
+
+from drifteval.campaign.store import CampaignStore  # noqa: E402
+from tests.test_campaign_runs import rows, run_cli, write_spec  # noqa: E402
+
+DRIFTEVAL = [sys.executable, "-m", "drifteval.cli"]
+DASK = [sys.executable, "-m", "dask"]
+# Provenance: where and when a run ran, not what it computed.
+PROVENANCE = ["host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
+              "wall_time_s"]  # fmt: skip
+
+
+def _wait(condition, what: str, timeout_s: float = 60.0, procs=()) -> None:
+    t0 = time.monotonic()
+    while not condition():
+        for proc in procs:
+            assert proc.poll() is None, f"{proc.args} exited while waiting for {what}"
+        assert time.monotonic() - t0 < timeout_s, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def loopback_cluster(tmp_path):
+    """`dask scheduler` and two one-thread `dask worker` processes (no nanny, so a killed
+    worker stays dead) on 127.0.0.1, started as on a cluster's nodes."""
+    from distributed import Client
+
+    work = tmp_path / "cluster"
+    work.mkdir()
+    log = open(work / "cluster.log", "wb")
+    procs: list[subprocess.Popen] = []
+
+    def start(*args) -> subprocess.Popen:
+        proc = subprocess.Popen([*DASK, *map(str, args)], cwd=work, stdout=log,
+                                stderr=subprocess.STDOUT)  # fmt: skip
+        procs.append(proc)
+        return proc
+
+    try:
+        scheduler_file = work / "scheduler.json"
+        start("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+              "--scheduler-file", scheduler_file)  # fmt: skip
+        _wait(lambda: scheduler_file.is_file() and scheduler_file.stat().st_size > 0,
+              "the scheduler", procs=procs)  # fmt: skip
+        address = json.loads(scheduler_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        workers = [start("worker", address, "--nthreads", "1", "--no-nanny", "--host",
+                         "127.0.0.1", "--no-dashboard", "--name", f"w{i}",
+                         "--local-directory", work / f"w{i}") for i in range(2)]  # fmt: skip
+        with Client(address, timeout=30) as client:
+            client.wait_for_workers(2, timeout=90)
+        yield SimpleNamespace(address=address, workers=workers)
+    finally:
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        log.close()
+
+
+def _traces(folder: Path) -> dict[str, pd.DataFrame]:
+    store = CampaignStore(folder)
+    return {i: pq.read_table(store.trace_path(i)).replace_schema_metadata(None).to_pandas()
+            for i in sorted(store.done_ids())}  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_path,
+                                                                          loopback_cluster):
+    from distributed import Client
+
+    from drifteval._jax import cache_dir
+
+    # 6 ESC runs of about a second each
+    spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(20, 25), distance_m=600)
+    on_dask, local = tmp_path / "dask", tmp_path / "local"
+    dask_options = ["--backend", "dask", "--scheduler", loopback_cluster.address,
+                    "--jax-cache", cache_dir()]  # fmt: skip
+
+    # a first launch on the cluster stops after 2 runs; the next one resumes it
+    result = run_cli("run", spec, "--results", on_dask, "--max-runs", 2, *dask_options)
+    assert result.exit_code == 0, result.output
+    store = CampaignStore(on_dask / "c")
+    first_two = store.done_ids()
+    assert len(first_two) == 2
+
+    observer = Client(loopback_cluster.address, timeout=30)
+    proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(on_dask),
+                             *map(str, dask_options)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        _wait(lambda: len(store.done_ids()) > 2, "a run of the resumed launch", timeout_s=120,
+              procs=[proc])  # fmt: skip
+        # SIGKILL a worker in the middle of a run
+        # (a lambda: cloudpickle sends it by value, the workers cannot import this module)
+        states = observer.run(lambda dask_worker: (os.getpid(),
+                                                   dask_worker.state.executing_count))
+        busy = [pid for pid, n in states.values() if n > 0]
+        assert busy, "no worker was running a run"
+        victim = next(w for w in loopback_cluster.workers if w.pid == busy[0])
+        victim.send_signal(signal.SIGKILL)
+        killed_at = pd.Timestamp.now(tz="UTC")
+        n_at_kill = len(store.done_ids())
+        stdout, stderr = proc.communicate(timeout=180)
+    finally:
+        observer.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert victim.wait(timeout=10) == -signal.SIGKILL
+    assert n_at_kill < 6, "the kill came too late: every run had finished"
+    assert "dask: 2 worker(s), 2 thread(s)" in stderr and "4/4 done" in stderr
+
+    result = run_cli("run", spec, "--results", local, "--jobs", 2)
+    assert result.exit_code == 0, result.output
+
+    on_cluster, on_pool = rows(on_dask / "c"), rows(local / "c")
+    assert len(on_cluster) == 6 and (on_cluster.status == "ok").all()
+    assert list(on_cluster.columns) == list(on_pool.columns)
+    pd.testing.assert_frame_equal(on_cluster.drop(columns=PROVENANCE),
+                                  on_pool.drop(columns=PROVENANCE), check_exact=True)  # fmt: skip
+    traces_cluster, traces_pool = _traces(on_dask / "c"), _traces(local / "c")
+    assert traces_cluster.keys() == traces_pool.keys()
+    for run_id, frame in traces_cluster.items():
+        pd.testing.assert_frame_equal(frame, traces_pool[run_id], check_exact=True)
+
+    # the rows came from the two cluster workers; the killed one finished nothing after the kill
+    pids = {w.pid for w in loopback_cluster.workers}
+    assert set(on_cluster.worker_pid) <= pids
+    after_kill = on_cluster[on_cluster.started_at + pd.to_timedelta(on_cluster.wall_time_s,
+                                                                   unit="s") > killed_at]
+    assert victim.pid not in set(after_kill.worker_pid)
+    # one-thread workers were pinned by the set-up plugin, each to its own core
+    pinned = on_cluster[on_cluster.worker_core_shared == False]  # noqa: E712
+    cores = pinned.groupby("worker_pid").worker_core.agg(set)
+    assert all(len(c) == 1 for c in cores) and len(set.union(set(), *cores)) == len(cores)
+    assert on_cluster.worker_core.notna().all()
+
+
+def test_workers_are_set_up_by_the_plugin(tmp_path, loopback_cluster):
+    from distributed import Client
+    from joblib.parallel import get_active_backend
+
+    from drifteval.campaign.dask_backend import dask_parallel, worker_info
+
+    cache = tmp_path / "jax-cache"
+    logs: list[str] = []
+    with dask_parallel(loopback_cluster.address, jobs=1, jax_cache=cache,
+                       log=logs.append) as n_threads:  # fmt: skip
+        assert n_threads == 2
+        assert type(get_active_backend()[0]).__name__ == "DaskDistributedBackend"
+        with Client(loopback_cluster.address, timeout=30) as client:
+            infos = client.run(worker_info)
+    assert type(get_active_backend()[0]).__name__ != "DaskDistributedBackend"
+    assert {info["pid"] for info in infos.values()} == {w.pid for w in loopback_cluster.workers}
+    assert all(info["jax_cache"] == str(cache.resolve()) for info in infos.values())
+    assert cache.is_dir()
+    assert all(info["core"] is not None for info in infos.values())
+    assert any(line.startswith("dask: 2 worker(s), 2 thread(s)") for line in logs)
+
+
+def test_workers_with_other_code_are_refused():
+    from drifteval.campaign.dask_backend import check_workers, environment
+
+    mine = environment()
+    same = {"tcp://127.0.0.1:1": {"host": "a", "environment": dict(mine)}}
+    assert check_workers(same) == []
+    other = {"tcp://127.0.0.1:2": {"host": "b", "environment": {**mine, "jax": "0.0.1"}}}
+    (problem,) = check_workers(other)
+    assert "tcp://127.0.0.1:2 on b" in problem and "jax 0.0.1" in problem
+
+
+def test_bad_backend_options_are_one_line_errors(tmp_path, monkeypatch):
+    import drifteval.campaign.dask_backend as dask_backend
+
+    spec = write_spec(tmp_path / "c.toml", sets=1, speeds=(20,))
+    res = tmp_path / "results"
+    cases = [
+        (["--backend", "spark"], "--backend must be one of loky, dask"),
+        (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler needs --backend dask"),
+        (["--jax-cache", tmp_path], "--jax-cache needs --backend dask"),
+        (["--backend", "dask", "--scheduler", "127.0.0.1:8786"], "like tcp://HOST:PORT"),
+    ]
+    for options, message in cases:
+        result = run_cli("run", spec, "--results", res, *options)
+        assert result.exit_code == 2 and message in result.output, result.output
+        assert not res.exists()
+    monkeypatch.setattr(dask_backend, "CONNECT_TIMEOUT_S", 1.0)
+    result = run_cli("run", spec, "--results", res, "--backend", "dask", "--scheduler",
+                     "tcp://127.0.0.1:9")  # fmt: skip
+    assert result.exit_code == 2, result.output
+    assert "cannot reach a Dask scheduler at tcp://127.0.0.1:9" in result.output
+    assert "Traceback" not in result.output
