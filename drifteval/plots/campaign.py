@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drifteval.plots.compare import RC, colour_of
+from drifteval.plots.road import legend_and_title
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -154,11 +155,7 @@ def plot_boxes_by_speed(runs: pd.DataFrame, title: str | None = None) -> Figure:
         axes[-1].set_xlabel(r"$V_\mathrm{ref}$")
         handles = [Patch(color=colour_of(_label(c), j), alpha=0.55, label=_label(c))
                    for j, c in enumerate(ctrls)]
-        if handles:
-            fig.legend(handles=handles, loc="outside lower center", ncol=len(handles),
-                       frameon=False)
-        if title:
-            fig.suptitle(title)
+        legend_and_title(fig, handles, title)
     return fig
 
 

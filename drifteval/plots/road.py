@@ -90,6 +90,14 @@ def plot_road(
     return fig
 
 
+def legend_and_title(fig, handles, title: str | None = None) -> None:
+    """The shared figure finish: legend centred below the axes, optional title above."""
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), frameon=False)
+    if title:
+        fig.suptitle(title)
+
+
 def save_figure(fig: Figure, path: str | Path) -> Path:
     """Write ``fig`` as PNG (200 dpi) or SVG, chosen by the suffix; creates parent folders."""
     path = Path(path)

@@ -13,7 +13,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drifteval.plots.road import AXLE_ORDER, FONTSIZE, PATCH_COLOURS, PATCH_LABELS
+from drifteval.plots.road import (
+    AXLE_ORDER, FONTSIZE, PATCH_COLOURS, PATCH_LABELS, legend_and_title,
+)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -90,11 +92,7 @@ def plot_trace(trace: pd.DataFrame, scenario: Scenario, title: str | None = None
             ax_tau.set_xlim(float(np.min(s)), float(np.max(s)))
         handles = [Patch(color=PATCH_COLOURS[a], alpha=0.4, label=PATCH_LABELS[a])
                    for a in AXLE_ORDER if a in axles]
-        if handles:
-            fig.legend(handles=handles, loc="outside lower center", ncol=len(handles),
-                       frameon=False)
-        if title:
-            fig.suptitle(title)
+        legend_and_title(fig, handles, title)
     return fig
 
 
