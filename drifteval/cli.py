@@ -499,6 +499,8 @@ def _launch(campaign, results: Path, jobs: Optional[int], *, extend: bool, retry
         _error(f"{'--scheduler' if scheduler is not None else '--jax-cache'} needs --backend dask")
     if scheduler is not None and not _is_scheduler_address(scheduler):
         _error(f"--scheduler must be an address like tcp://HOST:PORT (got {scheduler!r})")
+    same_backend = "" if backend == "loky" else (
+        f" --backend {backend}" + (f" --scheduler {scheduler}" if scheduler else ""))
     try:
         report = launch(campaign, results, jobs=n_jobs, extend=extend,
                         retry_failed=retry_failed, max_runs=max_runs, backend=backend,
@@ -511,7 +513,7 @@ def _launch(campaign, results: Path, jobs: Optional[int], *, extend: bool, retry
         from drifteval.campaign.launch import campaign_folder
 
         _error(f"interrupted; finished runs are kept, resume with: drifteval resume "
-               f"{campaign_folder(campaign, results)}", code=130)  # fmt: skip
+               f"{campaign_folder(campaign, results)}{same_backend}", code=130)  # fmt: skip
     folder = report.folder
     rate = report.n_ran / report.elapsed_s * 3600.0 if report.elapsed_s > 0 and report.n_ran else 0
     typer.echo(format_frame(report.table, "text", title=table_title(campaign, report.table)))
@@ -522,7 +524,7 @@ def _launch(campaign, results: Path, jobs: Optional[int], *, extend: bool, retry
     if report.interrupted:
         n_done = int(report.table.n_done.sum())
         typer.echo(f"interrupted: {n_done} runs done of {report.n_expected}, resume with: "
-                   f"drifteval resume {folder}", err=True)  # fmt: skip
+                   f"drifteval resume {folder}{same_backend}", err=True)  # fmt: skip
         raise typer.Exit(code=130)
 
 

@@ -39,15 +39,14 @@ def _wait(condition, what: str, timeout_s: float = 60.0, procs=()) -> None:
 
 
 @pytest.fixture
-def loopback_cluster(tmp_path):
-    """`dask scheduler` and two one-thread `dask worker` processes (no nanny, so a killed
-    worker stays dead) on 127.0.0.1, started as on a cluster's nodes."""
-    from distributed import Client
-
+def loopback_scheduler(tmp_path):
+    """A `dask scheduler` on 127.0.0.1 and ``add_workers(n)``, which starts one-thread
+    `dask worker` processes (no nanny, so a killed worker stays dead), as on a cluster's nodes."""
     work = tmp_path / "cluster"
     work.mkdir()
     log = open(work / "cluster.log", "wb")
     procs: list[subprocess.Popen] = []
+    cluster = SimpleNamespace(address=None, workers=[])
 
     def start(*args) -> subprocess.Popen:
         proc = subprocess.Popen([*DASK, *map(str, args)], cwd=work, stdout=log,
@@ -55,20 +54,24 @@ def loopback_cluster(tmp_path):
         procs.append(proc)
         return proc
 
+    def add_workers(n: int) -> None:
+        for _ in range(n):
+            i = len(cluster.workers)
+            cluster.workers.append(start(
+                "worker", cluster.address, "--nthreads", "1", "--no-nanny", "--host",
+                "127.0.0.1", "--no-dashboard", "--name", f"w{i}", "--local-directory",
+                work / f"w{i}"))  # fmt: skip
+
+    cluster.add_workers = add_workers
     try:
         scheduler_file = work / "scheduler.json"
         start("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
               "--scheduler-file", scheduler_file)  # fmt: skip
         _wait(lambda: scheduler_file.is_file() and scheduler_file.stat().st_size > 0,
               "the scheduler", procs=procs)  # fmt: skip
-        address = json.loads(scheduler_file.read_text())["address"]
-        assert address.startswith("tcp://127.0.0.1:")
-        workers = [start("worker", address, "--nthreads", "1", "--no-nanny", "--host",
-                         "127.0.0.1", "--no-dashboard", "--name", f"w{i}",
-                         "--local-directory", work / f"w{i}") for i in range(2)]  # fmt: skip
-        with Client(address, timeout=30) as client:
-            client.wait_for_workers(2, timeout=90)
-        yield SimpleNamespace(address=address, workers=workers)
+        cluster.address = json.loads(scheduler_file.read_text())["address"]
+        assert cluster.address.startswith("tcp://127.0.0.1:")
+        yield cluster
     finally:
         for proc in reversed(procs):
             if proc.poll() is None:
@@ -80,6 +83,17 @@ def loopback_cluster(tmp_path):
                 proc.kill()
                 proc.wait()
         log.close()
+
+
+@pytest.fixture
+def loopback_cluster(loopback_scheduler):
+    """The scheduler with two workers, both registered."""
+    from distributed import Client
+
+    loopback_scheduler.add_workers(2)
+    with Client(loopback_scheduler.address, timeout=30) as client:
+        client.wait_for_workers(2, timeout=90)
+    return loopback_scheduler
 
 
 def _traces(folder: Path) -> dict[str, pd.DataFrame]:
@@ -176,11 +190,13 @@ def test_workers_are_set_up_by_the_plugin(tmp_path, loopback_cluster):
         assert type(get_active_backend()[0]).__name__ == "DaskDistributedBackend"
         with Client(loopback_cluster.address, timeout=30) as client:
             infos = client.run(worker_info)
+            profiling = client.run(lambda dask_worker: "profile" in dask_worker.periodic_callbacks)
     assert type(get_active_backend()[0]).__name__ != "DaskDistributedBackend"
     assert {info["pid"] for info in infos.values()} == {w.pid for w in loopback_cluster.workers}
     assert all(info["jax_cache"] == str(cache.resolve()) for info in infos.values())
     assert cache.is_dir()
     assert all(info["core"] is not None for info in infos.values())
+    assert not any(profiling.values())  # the stack sampler would slow the runs down
     assert any(line.startswith("dask: 2 worker(s), 2 thread(s)") for line in logs)
 
 
@@ -216,3 +232,26 @@ def test_bad_backend_options_are_one_line_errors(tmp_path, monkeypatch):
     assert result.exit_code == 2, result.output
     assert "cannot reach a Dask scheduler at tcp://127.0.0.1:9" in result.output
     assert "Traceback" not in result.output
+
+
+@pytest.mark.slow
+def test_workers_that_join_later_take_part(tmp_path, loopback_scheduler):
+    spec = write_spec(tmp_path / "c.toml", sets=5, speeds=(20, 25), distance_m=600)  # 10 runs
+    proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(tmp_path / "r"),
+                             "--backend", "dask", "--scheduler", loopback_scheduler.address],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        head = []  # the launch finds no worker and waits
+        while not head or not head[-1].startswith("dask: waiting up to"):
+            head.append(proc.stderr.readline())
+            assert head[-1], "".join(head)
+        loopback_scheduler.add_workers(2)
+        stdout, stderr = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    frame = rows(tmp_path / "r" / "c")
+    assert len(frame) == 10 and (frame.status == "ok").all()
+    assert set(frame.worker_pid) == {w.pid for w in loopback_scheduler.workers}

@@ -5,21 +5,25 @@ drifteval does not grow its own distributed system: :func:`dask_parallel` connec
 address is given), sets the workers up with :class:`WorkerSetup`, and makes joblib's ``dask``
 backend the active one. :func:`drifteval.campaign.pool.run_pool` then sends the same top-level
 :func:`~drifteval.campaign.runner.run_one` there with ``return_as="generator_unordered"``, so
-results stream back to this process, the only writer of the store, as they finish.
+results stream back to this process, the only writer of the store, as they finish. Every run is
+submitted at once (``pre_dispatch="all"``): the scheduler hands them out as workers free up or
+join, which a batch-queued cluster needs.
 
 - Worker set-up, not forking: every worker (also one that joins or restarts later) runs
   :meth:`WorkerSetup.setup`: the JAX compilation cache (``jax_cache``, e.g. a folder on shared
   storage; else the worker's own ``DRIFTEVAL_JAX_CACHE`` or ``~/.cache/drifteval/jax``), float64
-  (importing drifteval configures JAX), and, for a worker with one thread, the core pinning of
-  the local pool (:func:`pin_worker_process`): a free core of the worker's own machine, claimed
-  with that machine's lock files. The runs themselves are called with ``worker=False``, so a
-  cluster's worker is never tied to its parent's life (its nanny does that) nor pinned per thread.
+  (importing drifteval configures JAX), for a worker with one thread the core pinning of the
+  local pool (:func:`pin_worker_process`: a free core of the worker's own machine, claimed with
+  that machine's lock files), and no statistical profiler (:func:`stop_profiler`). The runs
+  themselves are called with ``worker=False``, so a cluster's worker is never tied to its
+  parent's life (its nanny does that) nor pinned per thread.
 - The cluster's processes are spawned, never forked: the ``LocalCluster`` started here is created
   with ``distributed.worker.multiprocessing-method: spawn`` (distributed's default, forced because
   this process has JAX loaded); ``dask worker`` processes are the user's, started fresh.
 - Same results as on one machine: every worker must run the same drifteval sources
   (:func:`drifteval.campaign.store.source_hash`) and the same numerical packages as this process
-  (:func:`check_workers`), else nothing is run.
+  (:func:`check_workers`), else nothing is run. XLA compiles for the host's instruction set, so
+  workers with different CPU models get a warning (their rows may differ in the last digits).
 - Retries: a run whose worker dies is rescheduled by the scheduler (up to
   ``distributed.scheduler.allowed-failures`` times); runs are deterministic functions of their
   spec, so the retry gives the same row, and the pool stores each run id once.
@@ -31,6 +35,7 @@ import contextlib
 import logging
 import os
 import socket
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -41,7 +46,6 @@ WAIT_FOR_WORKERS_S = 300.0  # an adaptive or batch-queued cluster (dask-jobqueue
 PLUGIN_NAME = "drifteval-setup"
 # Packages whose versions change the numbers (checked against the parent's on every worker).
 NUMERIC_PACKAGES = ("jax", "jaxlib", "numpy", "scipy", "osqp")
-
 
 _WORKER_ENVIRONMENT: dict[str, Any] | None = None  # a worker's, taken at its set-up
 
@@ -63,13 +67,17 @@ class WorkerSetup(_worker_plugin_base()):
 
     ``jax_cache``: the JAX compilation cache folder for the workers (None: their default).
     ``pin``: pin a one-thread worker to a free core of its machine, like a local pool worker.
+    ``profile``: keep the worker's statistical profiler (the dashboard's profile page); it walks
+    the running thread's stack every 10 ms, which made ESC runs up to 8 % slower.
     """
 
     name = PLUGIN_NAME
 
-    def __init__(self, jax_cache: str | None = None, pin: bool = True) -> None:
+    def __init__(self, jax_cache: str | None = None, pin: bool = True,
+                 profile: bool = False) -> None:  # fmt: skip
         self.jax_cache = jax_cache
         self.pin = pin
+        self.profile = profile
 
     def setup(self, worker) -> None:
         if self.jax_cache:
@@ -83,13 +91,16 @@ class WorkerSetup(_worker_plugin_base()):
             use_jax_cache(cache_dir())
         if self.pin and worker.state.nthreads == 1:
             pin_worker_process()
+        if not self.profile:
+            stop_profiler(worker)
         global _WORKER_ENVIRONMENT
         if _WORKER_ENVIRONMENT is None:  # the sources as imported, not as edited since
             _WORKER_ENVIRONMENT = environment()
 
 
 def use_jax_cache(path: Path) -> None:
-    """Make ``path`` JAX's persistent compilation cache (before the first compilation)."""
+    """Make ``path`` JAX's persistent compilation cache. Only before the worker's first
+    compilation: JAX opens its cache then and keeps that folder."""
     import jax
 
     try:
@@ -97,6 +108,15 @@ def use_jax_cache(path: Path) -> None:
     except OSError:
         return  # unwritable: the worker runs without that cache rather than fail
     jax.config.update("jax_compilation_cache_dir", str(path))
+
+
+def stop_profiler(worker) -> None:
+    """Stop the worker's statistical profiler (``distributed.worker.profile``)."""
+    callbacks = getattr(worker, "periodic_callbacks", {})
+    for name in ("profile", "profile-cycle"):
+        callback = callbacks.pop(name, None)
+        if callback is not None:
+            callback.stop()
 
 
 def pin_worker_process() -> int | None:
@@ -137,14 +157,29 @@ def environment() -> dict[str, Any]:
 
 
 def worker_info() -> dict[str, Any]:
-    """Run on each worker by :func:`check_workers`: its environment, host, pid, core, cache."""
+    """Run on each worker by :func:`dask_parallel`: its environment, host, pid, core, cache and
+    CPU model."""
     import jax
 
     from drifteval.campaign.runner import _CORE
 
     return {"environment": _WORKER_ENVIRONMENT or environment(), "host": socket.gethostname(),
-            "pid": os.getpid(), "core": _CORE["core"],
+            "pid": os.getpid(), "core": _CORE["core"], "cpu": cpu_model(),
             "jax_cache": jax.config.jax_compilation_cache_dir}  # fmt: skip
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else :func:`platform.processor`."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def check_workers(infos: dict[str, dict[str, Any]]) -> list[str]:
@@ -157,6 +192,18 @@ def check_workers(infos: dict[str, dict[str, Any]]) -> list[str]:
         if diffs:
             problems.append(f"worker {address} on {info['host']}: {', '.join(diffs)}")
     return problems
+
+
+def _let_workers_arrive(client, quiet_s: float = 3.0, max_s: float = 30.0) -> None:
+    """Wait until no worker has joined for ``quiet_s`` (at most ``max_s``): the workers of one
+    batch job register within seconds of each other, and joblib runs everything in this process
+    if it finds a single worker thread."""
+    t0 = last_change = time.monotonic()
+    n = len(client.ncores())
+    while time.monotonic() - last_change < quiet_s and time.monotonic() - t0 < max_s:
+        time.sleep(0.5)
+        if len(client.ncores()) != n:
+            n, last_change = len(client.ncores()), time.monotonic()
 
 
 @contextlib.contextmanager
@@ -191,11 +238,12 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
             raise DaskBackendError(f"cannot reach a Dask scheduler at {address} ({err})") from None
         if not client.ncores():
             log(f"dask: waiting up to {WAIT_FOR_WORKERS_S:.0f} s for a worker at {address}")
-        try:
-            client.wait_for_workers(1, timeout=WAIT_FOR_WORKERS_S)
-        except TimeoutError:
-            raise DaskBackendError(f"the Dask scheduler at {address} has no worker after "
-                                   f"{WAIT_FOR_WORKERS_S:.0f} s") from None  # fmt: skip
+            try:
+                client.wait_for_workers(1, timeout=WAIT_FOR_WORKERS_S)
+            except TimeoutError:
+                raise DaskBackendError(f"the Dask scheduler at {address} has no worker after "
+                                       f"{WAIT_FOR_WORKERS_S:.0f} s") from None  # fmt: skip
+            _let_workers_arrive(client)
         try:  # a worker's exception in setup (or in unpickling the plugin) is raised here
             client.register_plugin(WorkerSetup(cache, pin=pin), name=PLUGIN_NAME)
         except Exception as err:  # noqa: BLE001 - whatever failed on the worker
@@ -213,6 +261,10 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
             f"{address}" + (f", JAX cache {cache}" if cache else ""))  # fmt: skip
         if n_threads == 1:
             log("dask: one worker thread in the cluster: joblib runs the runs in this process")
+        cpus = sorted({info["cpu"] for info in infos.values()})
+        if len(cpus) > 1:  # XLA compiles for each host's instruction set (FMA, vector width)
+            log(f"dask: warning: the workers have {len(cpus)} CPU models ({'; '.join(cpus)}); "
+                f"rows computed on different ones may differ in the last digits")  # fmt: skip
         stack.enter_context(parallel_config(backend="dask", client=client,
                                             wait_for_workers_timeout=WAIT_FOR_WORKERS_S))
         try:

@@ -81,7 +81,10 @@ def run_pool(
         if in_parent:
             pin_to_free_core()
         with config:
-            parallel = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1)
+            # A cluster gets every run at once: its scheduler hands them to workers as they free
+            # up or join (joblib fixes its in-flight count from the workers present at start).
+            parallel = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1,
+                                pre_dispatch="2 * n_jobs" if local else "all")  # fmt: skip
             results = parallel(delayed(run_one)(spec, worker=worker) for spec in specs)
             try:
                 for result in results:
