@@ -142,7 +142,6 @@ class OCP:
         """Fixed CSC patterns of P (upper triangle) and A, the COO->CSC permutations, and the
         constant parts (identity rows of A, the input-rate part of P)."""
         N = self.mp.N
-        D = np.tile(D_STAGE, N + 1)
         # --- A: defect rows with dense [z_i, z_{i+1}] blocks, then identity rows.
         i, r, c = np.meshgrid(np.arange(N), np.arange(NX), np.arange(2 * NZ), indexing="ij")
         rows = [(NX * i + r).ravel()]
@@ -157,7 +156,6 @@ class OCP:
         cols.append(np.array(ident_cols))
         rows, cols = np.concatenate(rows), np.concatenate(cols)
         A_perm, A_ind, A_ptr = _csc_permutation(rows, cols, (self.n_con, self.n_var))
-        n_dyn = N * NX * 2 * NZ
         # --- P: 13x13 upper-triangular stage blocks, plus the (u_k, u_{k+1}) rate coupling.
         a, b = np.triu_indices(NZ)
         k = np.arange(N + 1)[:, None]
@@ -186,7 +184,7 @@ class OCP:
         for col in range(NZ * (N + 1)):
             const[diag_pos[(col, col)]] += self.mp.sqp_lm_reg
         return dict(
-            D=D, A_perm=A_perm, A_ind=A_ind, A_ptr=A_ptr, n_dyn=n_dyn,
+            A_perm=A_perm, A_ind=A_ind, A_ptr=A_ptr,
             n_ident=len(ident_cols), P_perm=P_perm, P_ind=P_ind, P_ptr=P_ptr,
             P_const=const[P_perm], n_stage=n_stage, n_cross=N * NU,
             triu=(a, b),

@@ -44,7 +44,7 @@ class SQPSolver:
     def __init__(self, ocp: OCP):
         self.ocp = ocp
         mp = ocp.mp
-        S = ocp.structure
+        ocp.structure  # built here, on the host: the jitted linearisation closes over it
         self._D = np.tile(D_STAGE, mp.N + 1)
         self._lin = ocp.jitted_linearise
         self._qp = None  # set up at the first solve, with the first QP's values
@@ -56,7 +56,6 @@ class SQPSolver:
             # TIME, which makes iterates, and so campaign results, depend on machine load
             adaptive_rho_interval=25,
         )  # fmt: skip
-        self._S = S
         self._max_iter = mp.osqp_max_iter
         self._zero = np.zeros(ocp.n_var)
         self._zero_y = np.zeros(ocp.n_con)
@@ -129,8 +128,3 @@ class SQPSolver:
                 break
         info.t_total_s = time.perf_counter() - t_start
         return Z, info
-
-    def reset_warm_start(self):
-        if self._qp is not None:
-            n, m = self.ocp.n_var, self.ocp.n_con
-            self._qp.warm_start(x=np.zeros(n), y=np.zeros(m))
