@@ -1,6 +1,8 @@
 """Closed loop: run ends, statuses that never raise, metrics, the trace, and the paper's
 qualitative ESC results on S2 (Sec. VI)."""
 
+import dataclasses
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -130,8 +132,11 @@ def test_exception_in_a_step_is_an_error_with_its_message():
 
 def test_plant_blow_up_is_diverged():
     # Negative drag: an ever-accelerating car, past any physical speed within a few seconds.
-    params = LC500.replace(drag_quad=-20.0)
-    out = run(make_scenario("s2", 25.0, patches=()), Constant(CRUISE), params=params)
+    # Scenario refuses such a car, so it is planted past the validation: the guard under test
+    # is the closed loop's, for a blow-up that valid parameters could still produce.
+    scenario = make_scenario("s2", 25.0, patches=())
+    object.__setattr__(scenario, "vehicle", dataclasses.replace(LC500, drag_quad=-20.0))
+    out = run(scenario, Constant(CRUISE))
     assert out.status == "diverged" and "diverged" in out.message
     assert out.metrics["status"] == "diverged"
     assert np.all(np.isfinite(out.trace[["s_m", "e_m", "V_mps"]].to_numpy()))

@@ -280,11 +280,14 @@ def _drag(p: VehicleParams, v: float) -> float:
     return -(p.drag_quad * v * v + p.drag_roll * np.tanh(v / 1.0))
 
 
-def make_esc(scenario=None, *, params: VehicleParams = LC500, **gains) -> ESCController:
+def make_esc(scenario=None, *, params: VehicleParams | None = None, **gains) -> ESCController:
     """Registry factory: ``make_controller("esc", scenario, k_lk_radpm=..., ...)``.
 
-    ``gains``: any :class:`ESCGains` field; an unknown name is a ``ValueError``.
+    ``params``: the car the controller is tuned for (None: ``scenario.vehicle``). ``gains``: any
+    :class:`ESCGains` field; an unknown name is a ``ValueError``.
     """
+    if params is None:
+        params = scenario.vehicle if scenario is not None else LC500
     allowed = set(ESCGains.__dataclass_fields__)
     unknown = sorted(set(gains) - allowed)
     if unknown:

@@ -39,6 +39,7 @@ from drifteval.scenario.friction import (
     validate_on_road,
 )
 from drifteval.scenario.road import Road, paper_road
+from drifteval.vehicle.params import LC500, VehicleParams
 
 KINDS = ("s1", "s2", "s3")
 DEFAULT_V_REF_MPS = {"s1": 32.0, "s2": 25.0, "s3": 25.0}  # paper Sec. V-A, V-B, V-C
@@ -141,8 +142,14 @@ class Scenario:
     # None = max(60 s, 4 distance_m / v_ref_mps).
     max_time_s: float | None = None
     other: OtherVehicle | None = None  # the oncoming car (S3); None = alone on the road
+    # The car (tyres included): the plant, the controller's model and every analysis read it
+    # from here. The oncoming car of S3 is the same car.
+    vehicle: VehicleParams = LC500
 
     def __post_init__(self) -> None:
+        if not isinstance(self.vehicle, VehicleParams):
+            raise ValueError(f"scenario vehicle must be a VehicleParams, got {self.vehicle!r}")
+        self.vehicle.validate()
         self._validate()
         if self.kind == "s3" and self.other is None:
             raise ValueError("scenario s3 needs an other vehicle (other=OtherVehicle(...))")
@@ -273,6 +280,7 @@ class Scenario:
             "v0_mps": self.v0_mps,
             "max_time_s": self.max_time_s,
             "other": None if self.other is None else dataclasses.asdict(self.other),
+            "vehicle": self.vehicle.to_dict(),
         }
 
     @classmethod
@@ -298,6 +306,9 @@ class Scenario:
         other = data.get("other")
         if isinstance(other, dict):
             data["other"] = OtherVehicle(**other)
+        vehicle = data.get("vehicle")  # traces written before the car was data: LC500
+        if isinstance(vehicle, dict):
+            data["vehicle"] = VehicleParams.from_dict(vehicle)
         return cls(**data)
 
 

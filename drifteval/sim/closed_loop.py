@@ -60,7 +60,7 @@ from drifteval.sim import metrics as run_metrics
 from drifteval.sim import other_vehicle, plant
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle import single_track
-from drifteval.vehicle.params import LC500, VehicleParams
+from drifteval.vehicle.params import VehicleParams
 
 STATUSES = ("ok", "diverged", "error", "solver_failed")
 # Beyond these the state is a numerical blow-up, not a car (|V| is ~3x the top speed).
@@ -88,7 +88,7 @@ class RunOutcome:
     trace: pd.DataFrame  # down-sampled time history, columns in the module docstring
 
 
-@partial(jax.jit, static_argnames=("p", "n_steps"))
+@partial(jax.jit, static_argnames=("n_steps",))
 def _period(p: VehicleParams, env: plant.Env, x, u_start, u_end, n_steps: int):
     """One control period: plant states after each step ``(n_steps, 15)``, the single-track
     measurement ``(9,)`` and wheel frictions ``(4,)`` at its end. One dispatch per period."""
@@ -96,20 +96,22 @@ def _period(p: VehicleParams, env: plant.Env, x, u_start, u_end, n_steps: int):
     return X, dt.to_single_track(p, X[-1]), plant.wheel_mu(p, env, X[-1])
 
 
-@partial(jax.jit, static_argnames=("p",))
+@jax.jit
 def _measure(p: VehicleParams, env: plant.Env, x):
     return dt.to_single_track(p, x), plant.wheel_mu(p, env, x)
 
 
-@partial(jax.jit, static_argnames=("p",))
+@jax.jit
 def _derivative(p: VehicleParams, env: plant.Env, x, u):
     """Plant state derivative ``(15,)`` at ``x`` under input ``u`` (the sensed accelerations)."""
     return dt.derivative(p, x, u, plant.kappa_at(env, x[dt.IS]), plant.wheel_mu(p, env, x))
 
 
-def initial_state(scenario: Scenario, params: VehicleParams = LC500) -> np.ndarray:
+def initial_state(scenario: Scenario, params: VehicleParams | None = None) -> np.ndarray:
     """Plant state ``(15,)``: centred at ``e_ref_m`` at ``s0_m``, heading along the road at the
-    initial speed, wheels rolling without slip, no load transfer."""
+    initial speed, wheels rolling without slip, no load transfer. ``params``: None = the
+    scenario's car."""
+    params = scenario.vehicle if params is None else params
     road = scenario.road
     v0 = scenario.initial_speed_mps
     x_st = single_track.steady_state(params, v0, e=scenario.e_ref_m, s=scenario.s0_m)
@@ -118,9 +120,10 @@ def initial_state(scenario: Scenario, params: VehicleParams = LC500) -> np.ndarr
     return np.asarray(dt.from_single_track(params, x_st, float(X0), float(Y0), psi0), dtype=float)
 
 
-def initial_input(scenario: Scenario, params: VehicleParams = LC500) -> np.ndarray:
+def initial_input(scenario: Scenario, params: VehicleParams | None = None) -> np.ndarray:
     """Plant input ``(6,)`` applied before the first command: straight wheels, engine torque
     balancing the drag at the initial speed (cruising)."""
+    params = scenario.vehicle if params is None else params
     v0 = scenario.initial_speed_mps
     drag = params.drag_quad * v0**2 + params.drag_roll * np.tanh(v0)
     u = np.zeros(dt.NU)
@@ -142,18 +145,24 @@ def run(
     controller: str | Controller,
     *,
     trace_every: int = 5,
-    params: VehicleParams = LC500,
+    params: VehicleParams | None = None,
     **controller_options: Any,
 ) -> RunOutcome:
-    """Simulate ``controller`` (a registry name or an object) on ``scenario``.
+    """Simulate ``controller`` (a controller reference, see
+    :func:`drifteval.control.registry.make_controller`, or an object) on ``scenario``.
 
-    ``trace_every``: keep every n-th control step in the trace (5 -> 10 Hz at 20 ms); 0 keeps
-    only the first and last instants. ``controller_options`` go to the registry factory (with
-    ``params`` unless given). Bad arguments raise; nothing after the start does.
+    The car is ``scenario.vehicle``; ``params`` (kept for callers of the earlier signature)
+    replaces it, as ``scenario.replace(vehicle=params)`` would. ``trace_every``: keep every n-th
+    control step in the trace (5 -> 10 Hz at 20 ms); 0 keeps only the first and last instants.
+    ``controller_options`` go to the factory (with ``params``, the car, unless given). Bad
+    arguments raise; nothing after the start does.
     """
     wall0 = time.perf_counter()
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    if params is not None and params != scenario.vehicle:
+        scenario = scenario.replace(vehicle=params)
+    params = scenario.vehicle
     if int(trace_every) != trace_every or trace_every < 0:
         raise ValueError(f"trace_every must be an integer >= 0, got {trace_every!r}")
     if isinstance(controller, str):
@@ -320,7 +329,7 @@ def _diverged(X: np.ndarray) -> np.ndarray:
 
 
 def _row(t, x, x_st, u, mu, info, scenario: Scenario, x_o=None, info_o=None,
-         params: VehicleParams = LC500) -> dict[str, float]:  # fmt: skip
+         params: VehicleParams | None = None) -> dict[str, float]:  # fmt: skip
     row = {
         "t_s": float(t),
         "s_m": float(x[dt.IS]),

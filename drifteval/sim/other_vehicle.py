@@ -36,7 +36,7 @@ from drifteval.scenario.friction import FrictionMap
 from drifteval.scenario.road import Road
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle import single_track
-from drifteval.vehicle.params import LC500, VehicleParams
+from drifteval.vehicle.params import VehicleParams
 
 # Yaw-rate threshold that is never reached: the LK-CC without its ESC filter.
 _ESC_OFF_RADPS = 1.0e3
@@ -54,9 +54,10 @@ def reversed_road(road: Road) -> Road:
     )
 
 
-def initial_state(scenario, params: VehicleParams = LC500) -> np.ndarray:
+def initial_state(scenario, params: VehicleParams | None = None) -> np.ndarray:
     """Plant state ``(15,)`` of the other car: at ``scenario.other_start_s_m`` in its lane centre,
     heading against the road direction (``theta = pi``) at ``other.v0_mps``, wheels rolling."""
+    params = scenario.vehicle if params is None else params
     other, road = scenario.other, scenario.road
     s0 = scenario.other_start_s_m
     x_st = single_track.steady_state(params, other.v0_mps, e=other.lane_e_m, s=s0)
@@ -79,7 +80,8 @@ class HumanDriver:
     with the other car's plant state ``x: (15,)``, its wheel frictions ``mu: (4,)`` and its
     applied input ``u_applied: (6,)``."""
 
-    def __init__(self, scenario, params: VehicleParams = LC500) -> None:
+    def __init__(self, scenario, params: VehicleParams | None = None) -> None:
+        params = scenario.vehicle if params is None else params
         if scenario.other is None:
             raise ValueError("scenario has no other vehicle")
         self.other = scenario.other

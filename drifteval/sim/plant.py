@@ -67,7 +67,7 @@ def rhs(p: VehicleParams, env: Env):
     return f
 
 
-@partial(jax.jit, static_argnames=("p", "n_steps"))
+@partial(jax.jit, static_argnames=("n_steps",))
 def advance(p: VehicleParams, env: Env, x, u_start, u_end, n_steps: int, dt_s: float = DT_PLANT_S):
     """Integrate ``n_steps`` plant steps with the input ramped from ``u_start`` to ``u_end``
     (first-order hold). ``x: (15,)``, ``u_*: (6,)``. Returns the final state ``(15,)``."""
@@ -75,7 +75,7 @@ def advance(p: VehicleParams, env: Env, x, u_start, u_end, n_steps: int, dt_s: f
     return x_end
 
 
-@partial(jax.jit, static_argnames=("p", "n_steps"))
+@partial(jax.jit, static_argnames=("n_steps",))
 def advance_trajectory(p, env, x, u_start, u_end, n_steps: int, dt_s: float = DT_PLANT_S):
     """As :func:`advance`, returning every intermediate state ``(n_steps, 15)``."""
     return rk4_foh(rhs(p, env), x, u_start, u_end, dt_s, n_steps, partial(wheel_mu, p, env))[1]

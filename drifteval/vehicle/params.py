@@ -11,10 +11,23 @@ double-track plant gives each wheel half.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import math
+from typing import Any
 
 from drifteval._pytree import pytree_dataclass
 
 G = 9.81  # m/s^2
+VEHICLE_HASH_HEX = 12
+
+
+class VehicleParamError(ValueError):
+    """A vehicle field with a bad value; ``field`` names it, the text says what is allowed."""
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field = field
+        super().__init__(f"vehicle {field} {message}")
 
 
 @pytree_dataclass
@@ -72,7 +85,78 @@ class VehicleParams:
         return self.m / self.L * (self.b / self.C_f - self.a / self.C_r)
 
     def replace(self, **changes) -> "VehicleParams":
+        unknown = sorted(set(changes) - set(FIELDS))
+        if unknown:
+            raise VehicleParamError(unknown[0], f"is not a vehicle field; allowed: {', '.join(FIELDS)}")
         return dataclasses.replace(self, **changes)
+
+    def validate(self) -> "VehicleParams":
+        """Check every field against :data:`BOUNDS` (finite, physically valid); returns self."""
+        for name in FIELDS:
+            check_field(name, getattr(self, name))
+        if not self.body_length_m > self.a + self.b:
+            raise VehicleParamError("body_length_m", f"must exceed the wheelbase a + b = "
+                                    f"{self.a + self.b:g} m, got {self.body_length_m:g}")
+        return self
+
+    def to_dict(self) -> dict[str, float]:
+        return {name: float(getattr(self, name)) for name in FIELDS}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "VehicleParams":
+        unknown = sorted(set(data) - set(FIELDS))
+        if unknown:
+            raise VehicleParamError(unknown[0], f"is not a vehicle field; allowed: {', '.join(FIELDS)}")
+        return cls(**{k: float(v) for k, v in data.items()}).validate()
+
+    def hash(self) -> str:
+        """Short content hash of every field (the row's ``vehicle_hash``)."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:VEHICLE_HASH_HEX]
+
+
+FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(VehicleParams))
+
+# Physical range of each field: (low, high, low_inclusive). Positive quantities (masses,
+# inertias, lengths, stiffnesses, limits) must be > 0; the drag terms may be 0; shares lie in
+# [0, 1] (f_eng = 0 is a rear-wheel drive, 1 a front-wheel drive; both are real cars). Upper
+# bounds only where the model breaks (a steering limit of pi/2 makes tan(delta) infinite).
+_POS = (0.0, math.inf, False)
+BOUNDS: dict[str, tuple[float, float, bool]] = {name: _POS for name in FIELDS}
+BOUNDS.update({
+    "drag_quad": (0.0, math.inf, True), "drag_roll": (0.0, math.inf, True),
+    "f_eng": (0.0, 1.0, True), "roll_share_front": (0.0, 1.0, True),
+    "delta_max": (0.0, 1.5, False),
+})  # fmt: skip
+
+
+def bounds_text(name: str) -> str:
+    low, high, inclusive = BOUNDS[name]
+    left = f">= {low:g}" if inclusive else f"> {low:g}"
+    return left if math.isinf(high) else f"in {'[' if inclusive else '('}{low:g}, {high:g}]"
+
+
+def check_field(name: str, value: Any) -> float:
+    """``value`` as a float if it is a valid ``name``; :class:`VehicleParamError` otherwise."""
+    if name not in BOUNDS:
+        raise VehicleParamError(name, f"is not a vehicle field; allowed: {', '.join(FIELDS)}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise VehicleParamError(name, f"must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise VehicleParamError(name, f"must be finite, got {value!r}")
+    low, high, inclusive = BOUNDS[name]
+    if not ((value >= low if inclusive else value > low) and value <= high):
+        raise VehicleParamError(name, f"must be {bounds_text(name)}, got {value:g}")
+    return float(value)
 
 
 LC500 = VehicleParams()
+# Named parameter sets a spec (``[vehicle] preset``) or the CLI (``--vehicle-preset``) selects.
+PRESETS: dict[str, VehicleParams] = {"lc500": LC500}
+DEFAULT_PRESET = "lc500"
+
+
+def preset(name: str) -> VehicleParams:
+    if name not in PRESETS:
+        raise VehicleParamError("preset", f"must be one of {', '.join(PRESETS)}, got {name!r}")
+    return PRESETS[name]

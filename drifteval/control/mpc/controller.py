@@ -25,9 +25,11 @@ _OCP_CACHE: dict[tuple, OCP] = {}
 
 
 def get_ocp(vp: VehicleParams, mp: MPCParams, knots_s, knots_kappa) -> OCP:
-    """One OCP (and so one compiled linearisation) per process and configuration."""
+    """The OCP of this car, tuning and road (its compiled functions are shared by all)."""
     key = (vp, mp, tuple(knots_s), tuple(knots_kappa))
     if key not in _OCP_CACHE:
+        if len(_OCP_CACHE) > 64:  # a parameter sweep in one worker: bound the memory
+            _OCP_CACHE.clear()
         _OCP_CACHE[key] = OCP(vp, mp, tuple(map(float, knots_s)), tuple(map(float, knots_kappa)))
     return _OCP_CACHE[key]
 
@@ -164,6 +166,9 @@ class MPCController:
 
 
 def make_mpc(scenario=None, **options) -> MPCController:
-    """Registry factory: ``options`` are :class:`MPCParams` fields (weights, solver settings)."""
-    vehicle = options.pop("params", None) or options.pop("vehicle", LC500)
+    """Registry factory: ``options`` are :class:`MPCParams` fields (weights, solver settings);
+    ``params`` is the car the MPC models (None: ``scenario.vehicle``)."""
+    vehicle = options.pop("params", None) or options.pop("vehicle", None)
+    if vehicle is None:
+        vehicle = scenario.vehicle if scenario is not None else LC500
     return MPCController(MPCParams(**options) if options else None, vehicle)

@@ -7,7 +7,8 @@ Everything the MPC is tuned by lives here, with its reason. The cost per stage `
 ``udot = (u^{i+1} - u^i) / dt``; ``J_safety`` is a quadratic penalty on the penetration of the
 car's two circles beyond the road edges (``W_road``) and into another vehicle's circles
 (``W_collision``, well above ``W_road``: a collision is worse than leaving the road). There is
-no cost and no constraint on sideslip or yaw rate: drifting must emerge.
+no cost on sideslip or yaw rate: drifting must emerge. An optional soft bound on sideslip
+(``beta_max_deg``, off by default) makes the drift-forbidding variant.
 """
 
 from __future__ import annotations
@@ -35,6 +36,13 @@ class MPCParams:
     S_tau: float = 1e-8  # s^2/(N m)^2, torque rates
     W_road: float = 100.0  # 1/m^2, circle penetration beyond a road edge
     W_collision: float = 1000.0  # 1/m^2, circle penetration into another vehicle's circles
+    # Optional sideslip bound |beta| <= beta_max_deg, as a soft constraint: a quadratic penalty
+    # W_beta (|beta| - beta_max)^2 on the exceedance (an exact-penalty slack would need extra
+    # QP variables; at 1e5 one degree over costs as much as 0.55 m of lateral error). 180 deg
+    # (the default) never binds: drifting stays free to emerge, as in the paper. A bound of
+    # e.g. 10 deg gives "the same MPC with drifting forbidden" (issue 11).
+    beta_max_deg: float = 180.0  # deg
+    W_beta: float = 1e5  # 1/rad^2
     # The car as two circles (design.md, from the 4.76 m x 1.92 m body).
     circle_radius_m: float = 1.53
     circle_offset_m: float = 1.19
