@@ -85,9 +85,9 @@ BAD = [
      "[grid].v_ref_mps: must be > 0 m/s, got -3"),
     ("speed as km/h", spec(v_ref_mps="v_ref_mps = [90]"), "[grid].v_ref_mps: must be at most 60"),
     ("empty grid", spec(controller="controller = []"),
-     "[grid].controller: must be a non-empty list of controller names, got []"),
+     "[grid].controller: must be a non-empty list of arm or controller names, got []"),
     ("unknown controller", spec(controller='controller = ["pid"]'),
-     "[grid].controller: must list controllers from esc, mpc, got 'pid'"),
+     "[grid].controller: unknown controller 'pid'; available: esc, mpc"),
     ("missing key", spec(seed="#"), "[campaign].seed: is required"),
     ("patch beyond the road", with_patches('[ { axle = "rear", start_m = { uniform = [900, 995] }, '
                                            'length_m = 10 } ]'),
@@ -97,7 +97,7 @@ BAD = [
     ("bad axle", with_patches('[ { axle = "roof", start_m = 5, length_m = 10 } ]'),
      "[ice].patches[0].axle: must be one of front, rear, both, got 'roof'"),
     ("bad distribution", spec(mu="mu = { normal = [0.1, 0.01] }"),
-     "[ice].mu: must be a number or { uniform = [low, high] }, got { normal = [0.1, 0.01] }"),
+     "[ice].mu: must be in (0, 1.5] over its whole support, got { normal = [0.1, 0.01] }"),
     ("reversed uniform", spec(mu="mu = { uniform = [0.2, 0.1] }"),
      "[ice].mu: uniform needs [low, high] with low <= high"),
     ("bad scenario kind", spec(kind='kind = "s9"'), "[scenario].kind: must be one of s1, s2"),
@@ -106,7 +106,7 @@ BAD = [
     ("run beyond the road", spec(distance_m="distance_m = 1200"),
      "[scenario].distance_m: s0_m + distance_m must be <= the road length 1000 m"),
     ("unknown controller option", GOOD + "\n[controller.esc]\nk_nothing = 1\n",
-     "[controller.esc].k_nothing: unknown option; allowed: "),
+     "[controller.esc].k_nothing: unknown option of controller 'esc'; allowed: x_la_m, "),
     ("bad campaign name", spec(name='name = "../x"'), "[campaign].name: must be a folder name"),
 ]
 

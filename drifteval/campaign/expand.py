@@ -1,54 +1,38 @@
-"""Campaign -> runs: one :class:`RunSpec` per (ice set, controller, speed), each with a stable id.
+"""Campaign -> runs: one :class:`RunSpec` per (set, grid point, speed, arm), each with a stable id.
 
-- Ice set ``i`` is drawn from ``numpy.random.default_rng([seed, i, j, f])`` for patch ``j`` and
-  field ``f`` (0 start, 1 length, 2 mu): it depends on the campaign seed and ``i`` alone, so every
-  controller and speed meets the same friction environments (the paper's paired comparison),
-  whatever the number of sets, the run order, the worker count or a resume; adding a patch or
-  turning a constant into a distribution leaves the other patches' draws alone.
-- ``run_id`` is the first 16 hex digits of the SHA-256 of the canonical JSON (sorted keys, no
-  spaces, every number a float) of the run's configuration: the full scenario (road, friction with
-  the drawn patches, run length, ...), the controller with its options, the ice set index and the
-  campaign seed. The campaign's name is not part of it (renaming a campaign re-simulates nothing).
+- Set ``i`` is drawn from ``numpy.random.default_rng`` streams keyed by the campaign seed, ``i``
+  and the quantity alone: patch ``j`` field ``f`` (0 start, 1 length, 2 mu) from
+  ``[seed, i, j, f]``; the oncoming car's k-th field (S3) from ``[seed, i, 100 + k]``; a car
+  field from ``[seed, i, 200, crc32(name)]``; the snow friction ``base_mu`` from
+  ``[seed, i, 300]``. So every arm and speed meets the same friction and the same car in set i
+  (the paper's paired comparison), whatever the number of sets, the run order, the worker count
+  or a resume; adding a patch or a car field, or turning a constant into a distribution, leaves
+  the other draws alone.
+- ``run_id`` is the first 16 hex digits of the SHA-256 of the canonical JSON
+  (:mod:`drifteval.campaign.hashing`) of the run's configuration: the full scenario (road,
+  friction with the drawn patches, run length, the car, ...), the controller reference with its
+  options, the set index and the campaign seed. Neither the campaign's nor the arm's name is in
+  it (renaming re-simulates nothing). A car equal to the LC500 default is left out of the hash,
+  so the runs of specs written before the car was data keep their ids.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
+import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
 from drifteval.campaign.spec import Campaign
 from drifteval.scenario.friction import IcePatch
 from drifteval.scenario.scenarios import Scenario, make_scenario
+from drifteval.vehicle.params import LC500, VehicleParams, preset
 
-RUN_ID_HEX = 16
-# Relative cost of one run per controller, to start the slow ones first (shortest tail on the
-# pool; the order changes no result).
-CONTROLLER_COST = {"mpc": 10.0, "esc": 1.0}
-
-
-def canonical_json(value: Any) -> str:
-    """JSON with sorted keys, no whitespace and every number as a float (``25`` == ``25.0``)."""
-    return json.dumps(_floats(value), sort_keys=True, separators=(",", ":"), allow_nan=False)
-
-
-def canonical_hash(value: Any) -> str:
-    return hashlib.sha256(canonical_json(value).encode()).hexdigest()
-
-
-def _floats(value: Any) -> Any:
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return value
-    if isinstance(value, (int, float, np.integer, np.floating)):
-        return float(value)
-    if isinstance(value, dict):
-        return {str(k): _floats(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_floats(v) for v in value]
-    raise TypeError(f"not JSON data: {value!r}")
+_DEFAULT_CAR = LC500.to_dict()
 
 
 @dataclass(frozen=True)
@@ -68,6 +52,9 @@ class RunSpec:
     scenario_json: str
     controller_options_json: str = "{}"
     trace_every: int = 5
+    arm: str = ""  # the arm's name ("" in runs stored before arms: the controller)
+    vehicle_preset: str = "lc500"
+    vehicle_fields: tuple[str, ...] = ()  # car fields the campaign sets (row columns)
 
     @property
     def scenario(self) -> Scenario:
@@ -85,6 +72,10 @@ class RunSpec:
     def kind(self) -> str:
         return json.loads(self.scenario_json)["kind"]
 
+    @property
+    def arm_name(self) -> str:
+        return self.arm or self.controller
+
     def config(self) -> dict[str, Any]:
         """What ``run_id`` hashes."""
         return run_config(json.loads(self.scenario_json), self.controller,
@@ -96,7 +87,8 @@ class RunSpec:
             "ice_set": self.ice_set, "controller": self.controller, "v_ref_mps": self.v_ref_mps,
             "scenario": json.loads(self.scenario_json),
             "controller_options": json.loads(self.controller_options_json),
-            "trace_every": self.trace_every,
+            "trace_every": self.trace_every, "arm": self.arm_name,
+            "vehicle_preset": self.vehicle_preset, "vehicle_fields": list(self.vehicle_fields),
         }  # fmt: skip
 
     @classmethod
@@ -105,11 +97,14 @@ class RunSpec:
         data["scenario_json"] = json.dumps(data.pop("scenario"), sort_keys=True)
         data["controller_options_json"] = json.dumps(data.pop("controller_options"),
                                                      sort_keys=True)
+        data["vehicle_fields"] = tuple(data.get("vehicle_fields", ()))
         return cls(**data)
 
 
 def run_config(scenario: dict, controller: str, options: dict, ice_set: int,
                seed: int) -> dict[str, Any]:  # fmt: skip
+    if scenario.get("vehicle") == _DEFAULT_CAR:  # ids of specs from before the car was data
+        scenario = {k: v for k, v in scenario.items() if k != "vehicle"}
     return {"scenario": scenario, "controller": controller, "controller_options": options,
             "ice_set": ice_set, "seed": seed}  # fmt: skip
 
@@ -141,30 +136,78 @@ def other_set(campaign: Campaign, i: int) -> dict[str, float]:
     return out
 
 
+def vehicle_set(campaign: Campaign, i: int) -> dict[str, float]:
+    """The [vehicle] distributions and constants of set ``i``: field ``name`` from
+    ``default_rng([seed, i, 200, crc32(name)])``. Grid axes are not included."""
+    out = {}
+    for name, dist in campaign.vehicle:
+        if not isinstance(dist, tuple):
+            key = [campaign.seed, i, 200, zlib.crc32(name.encode())]
+            out[name] = dist.sample(np.random.default_rng(key))
+    return out
+
+
+def base_mu_of_set(campaign: Campaign, i: int) -> float | None:
+    """The snow friction of set ``i`` (``default_rng([seed, i, 300])``); None: the default."""
+    if campaign.base_mu is None:
+        return None
+    return campaign.base_mu.sample(np.random.default_rng([campaign.seed, i, 300]))
+
+
+def arm_cost(campaign: Campaign) -> dict[str, float]:
+    """Relative run time per arm (its controller's ``relative_cost``; 1 if it cannot load)."""
+    from drifteval.control.registry import ControllerError, resolve
+
+    costs = {}
+    for arm in campaign.arms:
+        try:
+            costs[arm.name] = resolve(arm.controller).relative_cost
+        except ControllerError:
+            costs[arm.name] = 1.0
+    return costs
+
+
+def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
+    """Every run of ``campaign``, generated one at a time: the costliest arms first (shortest
+    tail on the pool; the order changes no result), then by set, car grid point, [other] grid
+    point, speed and the grid's arm order."""
+    costs = arm_cost(campaign)
+    by_cost = sorted({-c for c in costs.values()})
+    car0 = preset(campaign.vehicle_preset)
+    fields = campaign.vehicle_fields
+    for neg_cost in by_cost:
+        arms = [a for a in campaign.arms if -costs[a.name] == neg_cost]
+        options = {a.name: campaign.options_for(a.name) for a in arms}
+        options_json = {name: json.dumps(o, sort_keys=True) for name, o in options.items()}
+        for i in range(campaign.sets):
+            patches = ice_set(campaign, i)
+            drawn_other = other_set(campaign, i)
+            drawn_car = vehicle_set(campaign, i)
+            mu = base_mu_of_set(campaign, i)
+            extra_mu = {} if mu is None else {"base_mu": mu}
+            for car_point in campaign.vehicle_grid:
+                car = car0.replace(**drawn_car, **car_point) if fields else car0
+                for point in campaign.other_grid:
+                    extra = {"other": {**drawn_other, **point}} if campaign.other else {}
+                    for v in campaign.v_ref_mps:
+                        scenario = make_scenario(campaign.kind, v, patches=patches, vehicle=car,
+                                                 **extra, **extra_mu,
+                                                 **dict(campaign.scenario_options))  # fmt: skip
+                        scenario_dict = scenario.to_dict()
+                        scenario_json = json.dumps(scenario_dict, sort_keys=True)
+                        for arm in arms:
+                            rid = run_id_of(run_config(scenario_dict, arm.controller,
+                                                       options[arm.name], i, campaign.seed))
+                            yield RunSpec(
+                                run_id=rid, campaign=campaign.name, seed=campaign.seed,
+                                ice_set=i, controller=arm.controller, v_ref_mps=float(v),
+                                scenario_json=scenario_json,
+                                controller_options_json=options_json[arm.name],
+                                trace_every=campaign.trace_every, arm=arm.name,
+                                vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
+                            )  # fmt: skip
+
+
 def expand(campaign: Campaign) -> list[RunSpec]:
-    """All runs of ``campaign``, slowest first (see :data:`CONTROLLER_COST`), then by ice set,
-    speed and the grid's controller order. S3 with [other]: every set crossed with every point
-    of its grid."""
-    runs = []
-    for i in range(campaign.sets):
-        patches = ice_set(campaign, i)
-        drawn = other_set(campaign, i)
-        for v, point in ((v, p) for p in campaign.other_grid for v in campaign.v_ref_mps):
-            extra = {"other": {**drawn, **point}} if campaign.other else {}
-            scenario = make_scenario(campaign.kind, v, patches=patches, **extra,
-                                     **dict(campaign.scenario_options))  # fmt: skip
-            scenario_dict = scenario.to_dict()
-            for controller in campaign.controllers:
-                options = campaign.options_for(controller)
-                rid = run_id_of(run_config(scenario_dict, controller, options, i, campaign.seed))
-                runs.append(RunSpec(
-                    run_id=rid, campaign=campaign.name, seed=campaign.seed, ice_set=i,
-                    controller=controller, v_ref_mps=float(v),
-                    scenario_json=json.dumps(scenario_dict, sort_keys=True),
-                    controller_options_json=json.dumps(options, sort_keys=True),
-                    trace_every=campaign.trace_every,
-                ))  # fmt: skip
-    order = {c: k for k, c in enumerate(campaign.controllers)}
-    runs.sort(key=lambda r: (-CONTROLLER_COST.get(r.controller, 1.0), r.ice_set, r.v_ref_mps,
-                             order[r.controller]))  # fmt: skip
-    return runs
+    """All runs of ``campaign`` as a list, in :func:`iter_runs` order."""
+    return list(iter_runs(campaign))

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from drifteval.campaign.expand import RunSpec
+from drifteval.vehicle.params import LC500, VehicleParams
 
 _CORE: dict[str, Any] = {"core": None, "fd": None, "shared": False, "saved": None}
 
@@ -151,19 +152,27 @@ def run_one(spec: RunSpec, worker: bool = False) -> RunResult:
 
 
 def config_columns(spec: RunSpec) -> dict[str, Any]:
-    """The configuration part of a row: ids, grid point and the drawn patches."""
+    """The configuration part of a row: ids, arm and controller, grid point, the drawn patches,
+    the snow friction, the car (its preset, a short hash of every field, and the value of each
+    field the campaign sets) and, in S3, the oncoming car's parameters."""
+    scenario = json.loads(spec.scenario_json)
     row: dict[str, Any] = {
-        "run_id": spec.run_id, "campaign": spec.campaign, "scenario": spec.kind,
-        "controller": spec.controller, "v_ref_mps": spec.v_ref_mps, "ice_set": spec.ice_set,
-        "seed": spec.seed,
+        "run_id": spec.run_id, "campaign": spec.campaign, "scenario": scenario["kind"],
+        "arm": spec.arm_name, "controller": spec.controller, "v_ref_mps": spec.v_ref_mps,
+        "ice_set": spec.ice_set, "seed": spec.seed,
     }  # fmt: skip
-    for j, p in enumerate(spec.patches):
+    for j, p in enumerate(scenario["friction"]["patches"]):
         row[f"patch{j}_axle"] = p["axle"]
         row[f"patch{j}_start_m"] = p["start_m"]
         row[f"patch{j}_length_m"] = p["length_m"]
         row[f"patch{j}_mu"] = p["mu"]
-    other = json.loads(spec.scenario_json).get("other")  # S3: the oncoming car's parameters
-    for key, value in (other or {}).items():
+    row["base_mu"] = float(scenario["friction"]["base_mu"])
+    car = VehicleParams.from_dict(scenario["vehicle"]) if "vehicle" in scenario else LC500
+    row["vehicle_preset"] = spec.vehicle_preset
+    row["vehicle_hash"] = car.hash()
+    for name in spec.vehicle_fields:
+        row[f"vehicle_{name}"] = float(getattr(car, name))
+    for key, value in (scenario.get("other") or {}).items():  # S3: the oncoming car
         row[f"other_{key}"] = value
     return row
 

@@ -29,14 +29,36 @@ speeds (paper Sec. VI-B: 100 sets of front / rear / both-axle patches with lengt
     ice_s_m = [480, 490, 500]      # a list is a grid axis: every value, crossed with the others
     reaction_delay_s = { uniform = [0.2, 0.3] }   # a distribution is drawn per set (seeded)
 
-A number is a constant; ``{ uniform = [a, b] }`` draws uniformly from ``[a, b]``. Every error is
-a :class:`SpecError` whose text names the file, the key and what is allowed, e.g.
-``campaigns/x.toml: [grid].v_ref_mps: must be > 0 m/s, got -3``.
+    [vehicle]                      # optional: the car (drifteval.vehicle.params.VehicleParams)
+    preset = "lc500"               # a named parameter set (PRESETS); the default
+    C_r = { uniform = [90e3, 130e3] }          # any field: a number, a list (grid axis) or a
+    h_cg = { normal = [0.48, 0.03], clip = [0.4, 0.56] }   # distribution drawn per set
+
+    [arms.mpc-nodrift]             # optional: a named (controller, options) pair
+    controller = "mpc"             # a built-in name, an entry point or "package.module:factory"
+    options = { beta_max_deg = 10 }
+
+    [report]
+    baseline = "esc"               # the arm every other arm is tested against (default: esc)
+
+``[grid] controller`` lists arms: an ``[arms.X]`` name or a bare controller reference (an arm
+of that controller with the options of ``[controller.NAME]``, if any; an ``[arms.X]`` of a
+controller NAME starts from ``[controller.NAME]`` too, its own options winning).
+
+Values: a number is a constant; ``{ uniform = [a, b] }`` draws uniformly from ``[a, b]``;
+``{ normal = [mean, sd], clip = [lo, hi] }`` draws a normal value, clipped. A distribution is
+drawn per set from the campaign seed and the set index alone, so every arm and speed meets the
+same ice, friction and car in set i. ``[scenario] base_mu`` and ``[ice] mu`` take the same
+forms; a list is a grid axis only in ``[vehicle]`` and ``[other]``. Every error is a
+:class:`SpecError` whose text names the file, the key and what is allowed, e.g.
+``campaigns/x.toml: [grid].v_ref_mps: must be > 0 m/s, got -3``; a distribution whose support
+leaves a field's valid range is refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import re
 import tomllib
@@ -45,18 +67,25 @@ from pathlib import Path
 from typing import Any
 
 from drifteval.scenario import friction, scenarios
+from drifteval.vehicle import params as vehicle_params
 
-SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other")
-CAMPAIGN_KEYS = ("name", "seed", "description", "trace_every")
+SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other", "vehicle", "arms",
+            "report")  # fmt: skip
+CAMPAIGN_KEYS = ("name", "seed", "description", "trace_every", "run_timeout_s")
+ARM_KEYS = ("controller", "options", "description")
+REPORT_KEYS = ("baseline",)
+MAX_RUN_TIMEOUT_S = 86_400.0  # a day: beyond it a typo, not a run
+MAX_TIME_S = 3_600.0  # simulated seconds; an 800 m run at 25 m/s lasts 32 s
 ICE_KEYS = ("sets", "mu", "patches")
 PATCH_KEYS = ("axle", "start_m", "length_m", "mu")
 GRID_KEYS = ("controller", "v_ref_mps")
 # make_scenario options a spec may set (the rest of a Scenario comes from the run).
 SCENARIO_KEYS = ("kind", "distance_m", "abort_lat_err_m", "control_period_s", "base_mu",
                  "e_ref_m", "s0_m", "v0_mps", "max_time_s")  # fmt: skip
-DISTRIBUTIONS = ("uniform",)
-DISTRIBUTION_FORMS = "a number or { uniform = [low, high] }"
-NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+DISTRIBUTIONS = ("uniform", "normal")
+DISTRIBUTION_FORMS = ("a number, { uniform = [low, high] } or "
+                      "{ normal = [mean, sd], clip = [low, high] }")  # fmt: skip
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # used with fullmatch
 MAX_SETS = 1_000_000
 
 
@@ -102,7 +131,36 @@ class Uniform:
         return {"uniform": [self.low, self.high]}
 
 
-Distribution = Constant | Uniform
+@dataclass(frozen=True)
+class Normal:
+    """A normal value, clipped to ``[low, high]`` (infinite ends when unclipped)."""
+
+    mean: float
+    sd: float
+    low: float = -math.inf
+    high: float = math.inf
+
+    def sample(self, rng) -> float:
+        return float(min(max(rng.normal(self.mean, self.sd), self.low), self.high))
+
+    def to_json(self) -> dict[str, list[float]]:
+        d: dict[str, list[float]] = {"normal": [self.mean, self.sd]}
+        if math.isfinite(self.low) or math.isfinite(self.high):
+            d["clip"] = [self.low, self.high]
+        return d
+
+
+Distribution = Constant | Uniform | Normal
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A named (controller, options) pair: one arm of the comparison."""
+
+    name: str
+    controller: str  # a controller reference (drifteval.control.registry)
+    options: tuple[tuple[str, Any], ...] = ()  # sorted (name, value) pairs
+    description: str = ""
 
 
 @dataclass(frozen=True)
@@ -126,38 +184,75 @@ class Campaign:
     scenario_options: tuple[tuple[str, float], ...]  # sorted (key, value) pairs of [scenario]
     sets: int
     patches: tuple[PatchSpec, ...]
-    controllers: tuple[str, ...]
+    controllers: tuple[str, ...]  # the arm names of [grid].controller, in grid order
     v_ref_mps: tuple[float, ...]
-    controller_options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]  # per controller
+    controller_options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]  # [controller.X]
     trace_every: int = 5
     description: str = ""
     # [other] (S3): sorted (OtherVehicle field, Distribution or tuple of grid values) pairs
     other: tuple[tuple[str, Any], ...] = ()
+    arms: tuple[Arm, ...] = ()  # one per name in ``controllers``, same order
+    arm_tables: tuple[str, ...] = ()  # the names defined in [arms] (for to_dict)
+    vehicle_preset: str = vehicle_params.DEFAULT_PRESET
+    # [vehicle]: sorted (VehicleParams field, Distribution or tuple of grid values) pairs
+    vehicle: tuple[tuple[str, Any], ...] = ()
+    base_mu: Distribution | None = None  # [scenario] base_mu; None: the scenario's default
+    baseline: str | None = None  # [report] baseline as given
+    run_timeout_s: float | None = None  # [campaign] run_timeout_s; None: derived by the pool
     source: str = dataclasses.field(default="<spec>", compare=False)
     text: str = dataclasses.field(default="", compare=False, repr=False)
 
-    def options_for(self, controller: str) -> dict[str, Any]:
-        return dict(dict(self.controller_options).get(controller, ()))
+    @property
+    def arm_names(self) -> tuple[str, ...]:
+        return self.controllers
+
+    def arm(self, name: str) -> Arm:
+        return next(a for a in self.arms if a.name == name)
+
+    @property
+    def baseline_arm(self) -> str:
+        """The arm the others are compared with: ``[report] baseline``, else ``esc`` if it is
+        an arm, else the last arm of the grid."""
+        if self.baseline is not None:
+            return self.baseline
+        return "esc" if "esc" in self.controllers else self.controllers[-1]
+
+    def options_for(self, arm: str) -> dict[str, Any]:
+        """The options an arm's controller gets: ``[controller.C]`` for its controller ``C``,
+        updated with the arm's own."""
+        a = self.arm(arm) if self.arms else Arm(arm, arm)
+        return {**dict(dict(self.controller_options).get(a.controller, ())), **dict(a.options)}
 
     @property
     def n_runs(self) -> int:
-        return self.sets * len(self.other_grid) * len(self.controllers) * len(self.v_ref_mps)
+        return (self.sets * len(self.other_grid) * len(self.vehicle_grid) * len(self.controllers)
+                * len(self.v_ref_mps))  # fmt: skip
 
     @property
     def other_grid(self) -> list[dict[str, float]]:
         """Every combination of the [other] grid axes (lists), in spec order; ``[{}]`` if none."""
-        import itertools
+        return _grid(self.other)
 
-        axes = [(k, v) for k, v in self.other if isinstance(v, tuple)]
-        return [dict(zip([k for k, _ in axes], combo))
-                for combo in itertools.product(*[v for _, v in axes])]  # fmt: skip
+    @property
+    def vehicle_grid(self) -> list[dict[str, float]]:
+        """Every combination of the [vehicle] grid axes (lists); ``[{}]`` if none."""
+        return _grid(self.vehicle)
+
+    @property
+    def vehicle_fields(self) -> tuple[str, ...]:
+        """The car's fields this campaign sets (the row's ``vehicle_<field>`` columns)."""
+        return tuple(name for name, _ in self.vehicle)
 
     def to_dict(self) -> dict[str, Any]:
-        """The normalised spec as TOML-shaped JSON; equal dicts mean equal campaigns."""
+        """The normalised spec as TOML-shaped JSON; equal dicts mean equal campaigns. Sections
+        a spec does not use are left out, so adding a section type changes no existing hash."""
+        scenario = {"kind": self.kind, **dict(self.scenario_options)}
+        if self.base_mu is not None:
+            scenario["base_mu"] = self.base_mu.to_json()
         d = {
             "campaign": {"name": self.name, "seed": self.seed, "trace_every": self.trace_every,
                          "description": self.description},
-            "scenario": {"kind": self.kind, **dict(self.scenario_options)},
+            "scenario": scenario,
             "ice": {
                 "sets": self.sets,
                 "patches": [
@@ -169,15 +264,34 @@ class Campaign:
             "grid": {"controller": list(self.controllers), "v_ref_mps": list(self.v_ref_mps)},
             "controller": {name: dict(opts) for name, opts in self.controller_options},
         }  # fmt: skip
+        if self.run_timeout_s is not None:
+            d["campaign"]["run_timeout_s"] = self.run_timeout_s
         if self.other:  # only then, so the hash of a campaign without [other] is unchanged
-            d["other"] = {k: list(v) if isinstance(v, tuple) else v.to_json()
-                          for k, v in self.other}  # fmt: skip
+            d["other"] = _section_json(self.other)
+        if self.vehicle or self.vehicle_preset != vehicle_params.DEFAULT_PRESET:
+            d["vehicle"] = {"preset": self.vehicle_preset, **_section_json(self.vehicle)}
+        if self.arm_tables:
+            d["arms"] = {a.name: {"controller": a.controller, "options": dict(a.options),
+                                  "description": a.description}
+                         for a in self.arms if a.name in self.arm_tables}  # fmt: skip
+        if self.baseline is not None:
+            d["report"] = {"baseline": self.baseline}
         return d
 
     def spec_hash(self) -> str:
-        from drifteval.campaign.expand import canonical_hash
+        from drifteval.campaign.hashing import canonical_hash  # noqa: PLC0415
 
         return canonical_hash(self.to_dict())
+
+
+def _grid(section: tuple[tuple[str, Any], ...]) -> list[dict[str, float]]:
+    axes = [(k, v) for k, v in section if isinstance(v, tuple)]
+    return [dict(zip([k for k, _ in axes], combo))
+            for combo in itertools.product(*[v for _, v in axes])]  # fmt: skip
+
+
+def _section_json(section: tuple[tuple[str, Any], ...]) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v.to_json() for k, v in section}
 
 
 # -- loading ----------------------------------------------------------------------------------------
@@ -208,12 +322,19 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
     camp = v.table("[campaign]", data["campaign"])
     v.keys("[campaign]", camp, CAMPAIGN_KEYS, required=("name", "seed"))
     name = v.string("[campaign].name", camp["name"])
-    if not NAME_PATTERN.match(name) or len(name) > 100:
+    if not NAME_PATTERN.fullmatch(name) or len(name) > 100:
         v.fail("[campaign].name", "must be a folder name of letters, digits, '.', '_' and '-' "
                f"(at most 100, not starting with '.', '_' or '-'), got {name!r}")  # fmt: skip
-    seed = v.integer("[campaign].seed", camp["seed"], low=0)
-    trace_every = v.integer("[campaign].trace_every", camp.get("trace_every", 5), low=0)
+    seed = v.integer("[campaign].seed", camp["seed"], low=0, high=2**63 - 1)
+    trace_every = v.integer("[campaign].trace_every", camp.get("trace_every", 5), low=0,
+                            high=1_000_000)  # fmt: skip
     description = v.string("[campaign].description", camp.get("description", ""))
+    run_timeout = None
+    if "run_timeout_s" in camp:
+        run_timeout = v.number("[campaign].run_timeout_s", camp["run_timeout_s"])
+        if not 0.0 < run_timeout <= MAX_RUN_TIMEOUT_S:
+            v.fail("[campaign].run_timeout_s", f"must be in (0, {MAX_RUN_TIMEOUT_S:g}] s, "
+                   f"got {run_timeout:g}")  # fmt: skip
 
     scen = v.table("[scenario]", data["scenario"])
     v.keys("[scenario]", scen, SCENARIO_KEYS, required=("kind",))
@@ -222,18 +343,19 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
         v.fail("[scenario].kind", f"must be one of {', '.join(scenarios.KINDS)}, got {kind!r}")
     options = {}
     for key in SCENARIO_KEYS[1:]:
-        if key in scen:
+        if key in scen and key != "base_mu":
             options[key] = v.number(f"[scenario].{key}", scen[key])
+    if options.get("max_time_s", 0.0) > MAX_TIME_S:
+        v.fail("[scenario].max_time_s", f"must be in (0, {MAX_TIME_S:g}] s of simulated time, "
+               f"got {options['max_time_s']:g}")  # fmt: skip
+    base_mu = None
+    if "base_mu" in scen:
+        base_mu = v.distribution("[scenario].base_mu", scen["base_mu"])
+        v.within("[scenario].base_mu", base_mu, 0.0, friction.MAX_MU, low_open=True)
 
     grid = v.table("[grid]", data["grid"])
     v.keys("[grid]", grid, GRID_KEYS, required=GRID_KEYS)
-    from drifteval.control.registry import CONTROLLERS
-
-    controllers = v.unique_list("[grid].controller", grid["controller"], "controller names")
-    for c in controllers:
-        if not isinstance(c, str) or c not in CONTROLLERS:
-            v.fail("[grid].controller", f"must list controllers from {', '.join(CONTROLLERS)}, "
-                   f"got {c!r}")  # fmt: skip
+    arm_names = v.unique_list("[grid].controller", grid["controller"], "arm or controller names")
     speeds = v.unique_list("[grid].v_ref_mps", grid["v_ref_mps"], "speeds in m/s")
     speeds = [v.number("[grid].v_ref_mps", s) for s in speeds]
     for s in speeds:
@@ -242,8 +364,7 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
         if s > scenarios.MAX_V_REF_MPS:
             v.fail("[grid].v_ref_mps", f"must be at most {scenarios.MAX_V_REF_MPS:g} m/s, "
                    f"got {s:g}")  # fmt: skip
-    if len(set(speeds)) != len(speeds):
-        v.fail("[grid].v_ref_mps", f"must not repeat a speed, got {speeds}")
+    v.no_repeats("[grid].v_ref_mps", speeds)
 
     ice = v.table("[ice]", data.get("ice", {"sets": 1, "patches": []}))
     v.keys("[ice]", ice, ICE_KEYS, required=("sets",))
@@ -267,31 +388,41 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
         start = v.distribution(f"{key}.start_m", raw["start_m"])
         length = v.distribution(f"{key}.length_m", raw["length_m"])
         mu = v.distribution(f"{key}.mu", raw["mu"]) if "mu" in raw else default_mu
-        if length.low <= 0.0:
-            v.fail(f"{key}.length_m", f"must be > 0 m, got {_show(raw['length_m'])}")
-        if not (0.0 < mu.low and mu.high <= friction.MAX_MU):
-            v.fail(f"{key}.mu" if "mu" in raw else "[ice].mu",
-                   f"must be in (0, {friction.MAX_MU:g}], got {_show(mu.to_json())}")
+        v.within(f"{key}.length_m", length, 0.0, math.inf, low_open=True, unit=" m")
+        v.within(f"{key}.mu" if "mu" in raw else "[ice].mu", mu, 0.0, friction.MAX_MU,
+                 low_open=True)  # fmt: skip
         patches.append(PatchSpec(axle, start, length, mu))
 
     other = _parse_other(v, data.get("other"), kind)
+    preset, vehicle = _parse_vehicle(v, data.get("vehicle"))
 
     ctrl_tables = v.table("[controller]", data.get("controller", {}))
-    v.keys("[controller]", ctrl_tables, tuple(CONTROLLERS))
     controller_options = []
     for cname in sorted(ctrl_tables):
         opts = v.table(f"[controller.{cname}]", ctrl_tables[cname])
-        for okey, oval in opts.items():
-            if not isinstance(oval, (bool, int, float, str)):
-                v.fail(f"[controller.{cname}].{okey}", f"must be a number, a boolean or a "
-                       f"string, got {_show(oval)}")  # fmt: skip
         controller_options.append((cname, tuple(sorted(opts.items()))))
+    arm_tables = v.table("[arms]", data.get("arms", {}))
+    arms = _parse_arms(v, arm_tables, arm_names, dict(controller_options))
+    for cname, _ in controller_options:
+        if not any(a.controller == cname for a in arms):
+            v.fail(f"[controller.{cname}]", "sets options of a controller no arm uses; "
+                   f"arms' controllers: {', '.join(sorted({a.controller for a in arms}))}")
+    report = v.table("[report]", data.get("report", {}))
+    v.keys("[report]", report, REPORT_KEYS)
+    baseline = None
+    if "baseline" in report:
+        baseline = v.string("[report].baseline", report["baseline"])
+        if baseline not in arm_names:
+            v.fail("[report].baseline", f"must be one of the arms {', '.join(arm_names)}, "
+                   f"got {baseline!r}")  # fmt: skip
 
     campaign = Campaign(
         name=name, seed=seed, kind=kind, scenario_options=tuple(sorted(options.items())),
-        sets=sets, patches=tuple(patches), controllers=tuple(controllers),
+        sets=sets, patches=tuple(patches), controllers=tuple(arm_names),
         v_ref_mps=tuple(speeds), controller_options=tuple(controller_options),
-        trace_every=trace_every, description=description, other=other, source=source,
+        trace_every=trace_every, description=description, other=other, arms=arms,
+        arm_tables=tuple(sorted(arm_tables)), vehicle_preset=preset, vehicle=vehicle,
+        base_mu=base_mu, baseline=baseline, run_timeout_s=run_timeout, source=source,
         text=text,
     )  # fmt: skip
     _check_scenarios(campaign, v)
@@ -308,45 +439,129 @@ def _parse_other(v: _Validator, raw: Any, kind: str) -> tuple[tuple[str, Any], .
         v.fail("[other]", f"describes the oncoming car of kind s3 only, got kind {kind!r}")
     fields = tuple(f.name for f in dataclasses.fields(scenarios.OtherVehicle))
     v.keys("[other]", raw, fields)
+    return tuple(sorted((key, v.axis_or_distribution(f"[other].{key}", value))
+                        for key, value in raw.items()))  # fmt: skip
+
+
+def _parse_vehicle(v: _Validator, raw: Any) -> tuple[str, tuple[tuple[str, Any], ...]]:
+    """[vehicle]: ``preset`` and any VehicleParams field as a number, a list (a grid axis) or a
+    distribution, each value (a distribution's whole support) inside the field's range."""
+    if raw is None:
+        return vehicle_params.DEFAULT_PRESET, ()
+    raw = v.table("[vehicle]", raw)
+    v.keys("[vehicle]", raw, ("preset", *vehicle_params.FIELDS))
+    preset = v.string("[vehicle].preset", raw.get("preset", vehicle_params.DEFAULT_PRESET))
+    if preset not in vehicle_params.PRESETS:
+        v.fail("[vehicle].preset", f"must be one of {', '.join(vehicle_params.PRESETS)}, "
+               f"got {preset!r}")  # fmt: skip
     out = []
     for key, value in raw.items():
-        if isinstance(value, list):
-            values = [v.number(f"[other].{key}", x) for x in v.unique_list(
-                f"[other].{key}", value, "numbers")]  # fmt: skip
-            if len(set(values)) != len(values):
-                v.fail(f"[other].{key}", f"must not repeat a value, got {_show(value)}")
-            out.append((key, tuple(values)))
+        if key == "preset":
+            continue
+        entry = v.axis_or_distribution(f"[vehicle].{key}", value)
+        ends = entry if isinstance(entry, tuple) else (entry.low, entry.high)
+        for end in ends:
+            try:
+                vehicle_params.check_field(key, end)
+            except vehicle_params.VehicleParamError as err:
+                what = "every value" if isinstance(entry, tuple) else "the whole support"
+                v.fail(f"[vehicle].{key}", f"{what} must be {vehicle_params.bounds_text(key)} "
+                       f"({err}); got {_show(value)}")  # fmt: skip
+        out.append((key, entry))
+    return preset, tuple(sorted(out))
+
+
+def _parse_arms(v: _Validator, tables: dict, names: list, ctrl_opts: dict) -> tuple[Arm, ...]:
+    """One :class:`Arm` per name of the grid: an ``[arms.X]`` table or a bare controller."""
+    from drifteval.control.registry import ControllerError, resolve, valid_name
+
+    for name in tables:
+        if name not in names:
+            v.fail(f"[arms.{name}]", f"is not in [grid].controller ({', '.join(map(str, names))}): "
+                   "list it there or remove it")  # fmt: skip
+    arms = []
+    for name in names:
+        if not isinstance(name, str):
+            v.fail("[grid].controller", f"must list arm or controller names, got {_show(name)}")
+        if name in tables:
+            key = f"[arms.{name}]"
+            if not valid_name(name):
+                v.fail(key, "an arm name is letters, digits, '.', '_' and '-' (at most 64), "
+                       f"got {name!r}")  # fmt: skip
+            table = v.table(key, tables[name])
+            v.keys(key, table, ARM_KEYS, required=("controller",))
+            ref = v.string(f"{key}.controller", table["controller"])
+            opts = v.table(f"{key}.options", table.get("options", {}))
+            arm = Arm(name, ref, tuple(sorted(opts.items())),
+                      v.string(f"{key}.description", table.get("description", "")))  # fmt: skip
         else:
-            out.append((key, v.distribution(f"[other].{key}", value)))
-    return tuple(sorted(out))
+            key, arm = "[grid].controller", Arm(name, name)
+        try:
+            resolve(arm.controller)
+        except ControllerError as err:
+            v.fail(f"{key}.controller" if name in tables else key, str(err))
+        arms.append(arm)
+    seen: dict[tuple, str] = {}
+    for arm in arms:
+        same = (arm.controller, tuple(sorted({**dict(ctrl_opts.get(arm.controller, ())),
+                                             **dict(arm.options)}.items())))  # fmt: skip
+        if same in seen:
+            v.fail("[grid].controller", f"arms {seen[same]!r} and {arm.name!r} are the same "
+                   f"controller {arm.controller!r} with the same options: they would be the "
+                   "same runs")  # fmt: skip
+        seen[same] = arm.name
+    return tuple(arms)
 
 
 def other_extremes(campaign: Campaign) -> list[dict[str, float]]:
-    """The [other] settings at the low and the high end of every entry (for validation)."""
-    lows = {k: (min(x) if isinstance(x, tuple) else x.low) for k, x in campaign.other}
-    highs = {k: (max(x) if isinstance(x, tuple) else x.high) for k, x in campaign.other}
-    return [lows, highs] if campaign.other else [{}]
+    """Every corner of the [other] ranges (each field at its low or high end), so that joint
+    constraints (e.g. S3's ice start and length together) are checked over the whole box."""
+    return _corners(campaign.other)
+
+
+def _corners(section: tuple[tuple[str, Any], ...]) -> list[dict[str, float]]:
+    ends = [(k, sorted({min(x), max(x)}) if isinstance(x, tuple) else sorted({x.low, x.high}))
+            for k, x in section]  # fmt: skip
+    if not ends:
+        return [{}]
+    return [dict(zip([k for k, _ in ends], combo))
+            for combo in itertools.product(*[e for _, e in ends])]  # fmt: skip
 
 
 # -- cross-field checks -----------------------------------------------------------------------------
 
 
 def _check_scenarios(campaign: Campaign, v: _Validator) -> None:
-    """Build one scenario per speed with the patches at their extremes: what Scenario rejects
-    (e.g. ``s0_m + distance_m`` beyond the road) becomes a spec error here, not a failed run."""
+    """Build scenarios at every corner of the varied ranges: what Scenario rejects (e.g.
+    ``s0_m + distance_m`` beyond the road, S3's ice off the road for some start and length, a
+    car whose body is shorter than its wheelbase) becomes a spec error here, not a failed run."""
+    from drifteval.scenario.scenarios import ScenarioError
+
+    base = vehicle_params.preset(campaign.vehicle_preset)
+    mus = (None,) if campaign.base_mu is None else (campaign.base_mu.low, campaign.base_mu.high)
     for speed in campaign.v_ref_mps:
-        try:
-            scen = scenarios.make_scenario(campaign.kind, speed, patches=(),
-                                           **dict(campaign.scenario_options))  # fmt: skip
-        except ValueError as err:
-            key, reason = _scenario_key(str(err))
-            v.fail(key, reason)
+        for mu in mus:
+            extra = {} if mu is None else {"base_mu": mu}
+            try:
+                scen = scenarios.make_scenario(campaign.kind, speed, patches=(), **extra,
+                                               **dict(campaign.scenario_options))  # fmt: skip
+            except ScenarioError as err:
+                text = str(err)
+                text = text.removeprefix(f"scenario {err.field} " if text.startswith(
+                    f"scenario {err.field} ") else "scenario ")  # fmt: skip
+                v.fail(f"[scenario].{err.field}", text)
         for other in other_extremes(campaign) if campaign.other else ():
             try:
                 scenarios.make_scenario(campaign.kind, speed, patches=(), other=other,
                                         **dict(campaign.scenario_options))  # fmt: skip
-            except ValueError as err:
-                v.fail("[other]", f"{err} (with {_show(other)})")
+            except ScenarioError as err:
+                key = f"[{err.field.replace('.', '].')}" if "." in err.field else "[other]"
+                v.fail(key, f"{err} (with {_show(other)})")
+    for corner in _corners(campaign.vehicle):
+        try:
+            base.replace(**corner).validate()
+        except vehicle_params.VehicleParamError as err:
+            v.fail(f"[vehicle].{err.field}", f"{err} (with {_show(corner)})")
     road = scen.road
     for j, p in enumerate(campaign.patches):
         key = f"[ice].patches[{j}]"
@@ -359,51 +574,35 @@ def _check_scenarios(campaign: Campaign, v: _Validator) -> None:
                    f"{road.length_m:g} m): start_m + length_m must be <= {road.length_m:g}")
 
 
-def _scenario_key(message: str) -> tuple[str, str]:
-    """``scenario distance_m must be > 0 m, got -3`` -> (``[scenario].distance_m``, ``must ...``)."""
-    m = re.match(r"scenario (\w+) \+ (\w+) (.*)$", message)  # s0_m + distance_m ...
-    if m:
-        return f"[scenario].{m.group(2)}", f"{m.group(1)} + {m.group(2)} {m.group(3)}"
-    m = re.match(r"scenario (\w+) (.*)$", message)
-    if m and m.group(1) in SCENARIO_KEYS:
-        return f"[scenario].{m.group(1)}", m.group(2)
-    return "[scenario]", message
-
-
 def _check_controllers(campaign: Campaign, v: _Validator) -> None:
-    """Each factory accepts its options (the MPC's only builds an options object here)."""
-    from drifteval.control.registry import make_controller
+    """Each arm's options pass its controller's declaration, and its factory builds a
+    controller from them (the MPC's only builds an options object here)."""
+    from drifteval.control.options import OptionError
+    from drifteval.control.registry import ControllerError, make_controller
 
     scen = scenarios.make_scenario(campaign.kind, campaign.v_ref_mps[0], patches=(),
                                    **dict(campaign.scenario_options))  # fmt: skip
-    for name, opts in campaign.controller_options:
-        if not opts:
-            continue
-        allowed = controller_option_names(name)
-        unknown = sorted(set(dict(opts)) - set(allowed)) if allowed else []
-        if unknown:
-            v.fail(f"[controller.{name}].{unknown[0]}",
-                   f"unknown option; allowed: {', '.join(allowed)}")
+    for arm in campaign.arms:
+        where = (f"[arms.{arm.name}].options" if arm.name in campaign.arm_tables
+                 else f"[controller.{arm.controller}]")  # fmt: skip
         try:
-            make_controller(name, scen, **dict(opts))
+            make_controller(arm.controller, scen, **campaign.options_for(arm.name))
+        except OptionError as err:
+            v.fail(f"{where}.{err.option}", str(err).removeprefix(f"{err.option}: "))
+        except ControllerError as err:
+            v.fail(where if campaign.options_for(arm.name) else f"arm {arm.name!r}", str(err))
         except (TypeError, ValueError) as err:
-            v.fail(f"[controller.{name}]", f"rejected by the {name} factory: {err}")
+            v.fail(where, f"rejected by the {arm.controller} factory: {err}")
 
 
 def controller_option_names(name: str) -> tuple[str, ...]:
-    """Option names of a registered controller's factory, where they are a dataclass's fields."""
+    """Declared option names of a controller (built-in or plugin); () if it cannot load."""
+    from drifteval.control.registry import ControllerError, resolve
+
     try:
-        if name == "esc":
-            from drifteval.control.esc import ESCGains
-
-            return tuple(f.name for f in dataclasses.fields(ESCGains))
-        if name == "mpc":
-            from drifteval.control.mpc.params import MPCParams
-
-            return tuple(f.name for f in dataclasses.fields(MPCParams))
-    except (ImportError, TypeError):
-        pass
-    return ()
+        return tuple(o.name for o in resolve(name).options)
+    except ControllerError:
+        return ()
 
 
 # -- validation helpers -----------------------------------------------------------------------------
@@ -465,25 +664,71 @@ class _Validator:
         return float(value)
 
     def unique_list(self, key: str, value: Any, what: str) -> list:
+        """A non-empty list without repeats (a repeat would duplicate runs)."""
         if not isinstance(value, list) or not value:
             self.fail(key, f"must be a non-empty list of {what}, got {_show(value)}")
+        self.no_repeats(key, value)
         return value
+
+    def no_repeats(self, key: str, values: list) -> None:
+        seen = []
+        for x in values:
+            if any(type(x) is type(y) and x == y or (_is_num(x) and _is_num(y) and x == y)
+                   for y in seen):  # fmt: skip
+                self.fail(key, f"must not repeat a value, got {_show(x)} twice in {_show(values)}")
+            seen.append(x)
+
+    def axis_or_distribution(self, key: str, value: Any):
+        """A list of numbers (a grid axis, returned as a tuple) or a distribution."""
+        if isinstance(value, list):
+            values = [self.number(key, x) for x in self.unique_list(key, value, "numbers")]
+            return tuple(values)
+        return self.distribution(key, value)
+
+    def within(self, key: str, dist: Distribution, low: float, high: float, *,
+               low_open: bool = False, unit: str = "") -> None:  # fmt: skip
+        """The whole support of ``dist`` lies in ``[low, high]`` (``(low, high]``)."""
+        ok_low = dist.low > low if low_open else dist.low >= low
+        if not (ok_low and dist.high <= high):
+            left = "(" if low_open else "["
+            rng = f"> {low:g}{unit}" if math.isinf(high) else f"in {left}{low:g}, {high:g}]{unit}"
+            what = "" if isinstance(dist, Constant) else " over its whole support"
+            self.fail(key, f"must be {rng}{what}, got {_show(dist.to_json())}")
 
     def distribution(self, key: str, value: Any) -> Distribution:
         if isinstance(value, dict):
-            if len(value) != 1 or next(iter(value)) not in DISTRIBUTIONS:
+            kinds = [k for k in value if k in DISTRIBUTIONS]
+            if len(kinds) != 1 or set(value) - {kinds[0], "clip"} or (
+                    "clip" in value and kinds[0] != "normal"):  # fmt: skip
                 self.fail(key, f"must be {DISTRIBUTION_FORMS}, got {_show(value)}")
-            bounds = value["uniform"]
-            ok = isinstance(bounds, list) and len(bounds) == 2 and all(
-                isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b)
-                for b in bounds
-            )
-            if not ok or bounds[0] > bounds[1]:
-                self.fail(key, f"uniform needs [low, high] with low <= high, got {_show(value)}")
-            return Uniform(float(bounds[0]), float(bounds[1]))
+            kind = kinds[0]
+            pair = self._pair(key, value[kind], value)
+            if kind == "uniform":
+                if pair[0] > pair[1]:
+                    self.fail(key, f"uniform needs [low, high] with low <= high, got {_show(value)}")
+                return Uniform(*pair)
+            if pair[1] < 0.0:
+                self.fail(key, f"normal needs [mean, sd] with sd >= 0, got {_show(value)}")
+            lo, hi = -math.inf, math.inf
+            if "clip" in value:
+                lo, hi = self._pair(key, value["clip"], value)
+                if lo > hi:
+                    self.fail(key, f"clip needs [low, high] with low <= high, got {_show(value)}")
+            return Normal(pair[0], pair[1], lo, hi)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             self.fail(key, f"must be {DISTRIBUTION_FORMS}, got {_show(value)}")
         return Constant(self.number(key, value))
+
+    def _pair(self, key: str, pair: Any, whole: Any) -> tuple[float, float]:
+        ok = isinstance(pair, list) and len(pair) == 2 and all(
+            _is_num(b) and math.isfinite(b) for b in pair)  # fmt: skip
+        if not ok:
+            self.fail(key, f"must be {DISTRIBUTION_FORMS} with finite numbers, got {_show(whole)}")
+        return float(pair[0]), float(pair[1])
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def _join(where: str, key: str) -> str:

@@ -1,17 +1,44 @@
-"""What every controller looks like to the closed loop.
+"""The controller protocol: what a controller is to drifteval (the one place it is documented).
 
-A controller is ``init(scenario) -> state`` and ``step(state, meas) -> (command, state, info)``
-(style.md, pure step functions; the MPC's OSQP object is the one side-effecting part, kept
-inside its state at the edge).
+A controller is built by a **factory** ``factory(scenario, **options) -> Controller``
+(:mod:`drifteval.control.registry` says how a factory is named: a built-in name, an
+entry point of the group ``drifteval.controllers``, or ``"package.module:factory"``):
 
-- ``meas`` is a :class:`Measurement`: perfect sensing as in the paper, including, in scenarios
+- ``scenario`` is a :class:`drifteval.scenario.scenarios.Scenario`: the road, the friction the
+  controller may assume (``scenario.friction.base_mu``; the ice is NOT known to it), the
+  reference speed ``v_ref_mps``, the lane ``e_ref_m``, the control period and the car
+  (``scenario.vehicle``, a :class:`drifteval.vehicle.params.VehicleParams`).
+- ``options`` are the controller's options from a spec's ``[arms.X] options`` /
+  ``[controller.NAME]`` table or ``drifteval simulate --option KEY=VALUE``. Declare them as
+  ``factory.options = (Option(...), ...)`` (:mod:`drifteval.control.options`: type, default,
+  range, doc) and drifteval checks every value before a run and lists them in
+  ``drifteval controllers``; without a declaration they come from the factory's keyword
+  parameters. ``factory.relative_cost`` (default 1) orders a campaign, longest runs first.
+- the factory may raise ``ValueError`` for options it refuses; a campaign reports it before
+  any run starts, naming the controller.
+
+The controller object then has three methods (style.md, pure step functions; an MPC's OSQP
+object is the one side-effecting part, kept inside its state at the edge):
+
+- ``init(scenario) -> state``: once per run.
+- ``step(state, meas) -> (command, state, info)``: every ``scenario.control_period_s``.
+  ``meas`` is a :class:`Measurement`: perfect sensing as in the paper, including, in scenarios
   with another car (S3), that car's state and accelerations (:class:`OtherMeasurement`);
-  controllers without obstacle awareness ignore ``meas.other``.
-- ``command`` is a :class:`Command`: the plant input ``(6,)`` = ``[delta, tau_eng, tau_brake_fl,
-  tau_brake_fr, tau_brake_rl, tau_brake_rr]`` at the start and at the end of the coming control
-  period; the plant ramps linearly between them (first-order hold; a zero-order hold when equal).
-- ``info`` is a flat ``dict[str, float]`` of diagnostics for the trace (e.g. ``esc_active``,
-  ``mpc_solve_ms``); keys are stable for a controller.
+  controllers without obstacle awareness ignore ``meas.other``. ``command`` is a
+  :class:`Command`: the plant input ``(6,)`` = ``[delta, tau_eng, tau_brake_fl, tau_brake_fr,
+  tau_brake_rl, tau_brake_rr]`` (rad, N m at the wheels; engine >= 0, brakes <= 0) at the start
+  and at the end of the coming control period; the plant ramps linearly between them
+  (first-order hold; a zero-order hold when equal), clipped to the car's actuator limits.
+  ``info`` is a flat ``dict[str, float]`` of diagnostics: each key becomes a column of the
+  trace (keys must be stable for a controller).
+- ``summary(state) -> dict[str, float | str]``: per-run diagnostics; each key becomes a column
+  of the campaign's result rows (e.g. ``esc_intervention_time_s``).
+
+A ``step`` that raises ends the run with status ``error`` and the exception in the row's
+message (an exception with ``status = "solver_failed"`` ends it as ``solver_failed``); a
+non-finite command is an ``error`` too. The campaign goes on with the other runs.
+
+This protocol is a promise: controllers written against it keep working.
 """
 
 from __future__ import annotations

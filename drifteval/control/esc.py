@@ -44,7 +44,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from drifteval.control import options
 from drifteval.control.base import Command, Measurement
+from drifteval.control.options import OptionError
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle.params import LC500, VehicleParams
 
@@ -92,29 +94,24 @@ class ESCGains:
     ff_max_utilisation: float = 0.98  # cap on |Fy| / (mu Fz) in the inversion
 
     def __post_init__(self) -> None:
-        nonnegative = ("x_la_m", "k_lk_radpm", "k_speed_Npmps", "a_max_mps2",
-                       "yaw_threshold_radps", "k_esc_Nm_per_radps")  # fmt: skip
-        for name in nonnegative:
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0.0):
-                raise ValueError(f"ESC gain {name} must be a finite number >= 0, got {value!r}")
-        if not (np.isfinite(self.a_min_mps2) and self.a_min_mps2 <= 0.0):
-            raise ValueError(f"ESC gain a_min_mps2 must be <= 0, got {self.a_min_mps2!r}")
-        if not 0.0 < self.ff_max_utilisation < 1.0:
-            raise ValueError(
-                f"ESC gain ff_max_utilisation must be in (0, 1), got {self.ff_max_utilisation!r}"
-            )
-        if not self.engine_restore_Nm_per_s > 0.0:
-            raise ValueError(
-                f"ESC gain engine_restore_Nm_per_s must be > 0 (inf: no ramp), "
-                f"got {self.engine_restore_Nm_per_s!r}"
-            )
+        for option in OPTIONS:  # the one declaration of types and ranges (OPTIONS below)
+            object.__setattr__(self, option.name, option.check(getattr(self, option.name)))
         exit_ = self.yaw_exit_threshold_radps
-        if exit_ is not None and not 0.0 <= exit_ <= self.yaw_threshold_radps:
-            raise ValueError(
-                f"ESC gain yaw_exit_threshold_radps must be in [0, yaw_threshold_radps], "
-                f"got {exit_!r}"
-            )
+        if exit_ is not None and not exit_ <= self.yaw_threshold_radps:
+            raise OptionError("yaw_exit_threshold_radps", f"must be in [0, yaw_threshold_radps "
+                              f"= {self.yaw_threshold_radps:g}], got {exit_!r}")
+
+
+_NONNEG = {"low": 0.0}
+OPTIONS = options.from_dataclass(ESCGains, {
+    "x_la_m": {"low": 0.0, "high": 100.0}, "k_lk_radpm": _NONNEG, "k_speed_Npmps": _NONNEG,
+    "a_max_mps2": {"low": 0.0, "high": 20.0}, "a_min_mps2": {"low": -20.0, "high": 0.0},
+    "yaw_threshold_radps": _NONNEG, "k_esc_Nm_per_radps": _NONNEG,
+    "engine_restore_Nm_per_s": {"low": 0.0, "low_open": True, "inf_ok": True},
+    "yaw_exit_threshold_radps": _NONNEG, "brush_feedforward": {}, "sideslip_feedforward": {},
+    "ff_max_utilisation": {"low": 0.0, "high": 1.0, "low_open": True, "high_open": True},
+})  # fmt: skip
+"""The ESC's options (:mod:`drifteval.control.options`), from :class:`ESCGains`."""
 
 
 class ESCState(NamedTuple):
@@ -288,11 +285,9 @@ def make_esc(scenario=None, *, params: VehicleParams | None = None, **gains) -> 
     """
     if params is None:
         params = scenario.vehicle if scenario is not None else LC500
-    allowed = set(ESCGains.__dataclass_fields__)
-    unknown = sorted(set(gains) - allowed)
-    if unknown:
-        raise ValueError(
-            f"unknown ESC option(s) {', '.join(unknown)}; "
-            f"allowed: params, {', '.join(sorted(allowed))}"
-        )
+    options.check_all(OPTIONS, gains, where=" of esc")
     return ESCController(params=params, gains=ESCGains(**gains))
+
+
+make_esc.options = OPTIONS
+make_esc.relative_cost = 1.0  # run time relative to other controllers (longest runs start first)

@@ -42,6 +42,15 @@ from drifteval.scenario.road import Road, paper_road
 from drifteval.vehicle.params import LC500, VehicleParams
 
 KINDS = ("s1", "s2", "s3")
+
+
+class ScenarioError(ValueError):
+    """A bad scenario value; ``field`` names it (``"other.ice_s_m"`` for the oncoming car's),
+    so callers never parse the message."""
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field = field
+        super().__init__(message)
 DEFAULT_V_REF_MPS = {"s1": 32.0, "s2": 25.0, "s3": 25.0}  # paper Sec. V-A, V-B, V-C
 # S3's ego run: start at 200 m (end of the right-hand curve), so that the other car starts at
 # 570 m, 70 m before the latest ice a campaign sweeps; the encounter comes 7.4 s into the run;
@@ -91,19 +100,24 @@ class OtherVehicle:
         for name in ("encounter_s_m", "lane_e_m", "ice_s_m"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise ValueError(f"scenario other {name} must be a finite number, got {value!r}")
+                raise ScenarioError(
+                    f"other.{name}", f"scenario other {name} must be a finite number, got {value!r}"
+                )
         if not (math.isfinite(self.reaction_delay_s) and 0.0 <= self.reaction_delay_s <= 5.0):
-            raise ValueError(
+            raise ScenarioError(
+                "other.reaction_delay_s",
                 f"scenario other reaction_delay_s must be in [0, 5] s, "
                 f"got {self.reaction_delay_s!r}"
             )
         if not (math.isfinite(self.brake_level) and 0.0 <= self.brake_level <= 1.0):
-            raise ValueError(
+            raise ScenarioError(
+                "other.brake_level",
                 f"scenario other brake_level must be in [0, 1] (fraction of the brake limits), "
                 f"got {self.brake_level!r}"
             )
         if not (math.isfinite(self.steer_gain_radpm) and 0.0 <= self.steer_gain_radpm <= 10.0):
-            raise ValueError(
+            raise ScenarioError(
+                "other.steer_gain_radpm",
                 f"scenario other steer_gain_radpm must be in [0, 10] rad/m, "
                 f"got {self.steer_gain_radpm!r}"
             )
@@ -148,31 +162,37 @@ class Scenario:
 
     def __post_init__(self) -> None:
         if not isinstance(self.vehicle, VehicleParams):
-            raise ValueError(f"scenario vehicle must be a VehicleParams, got {self.vehicle!r}")
+            raise ScenarioError("vehicle", f"scenario vehicle must be a VehicleParams, got {self.vehicle!r}")
         self.vehicle.validate()
         self._validate()
         if self.kind == "s3" and self.other is None:
-            raise ValueError("scenario s3 needs an other vehicle (other=OtherVehicle(...))")
+            raise ScenarioError("other", "scenario s3 needs an other vehicle (other=OtherVehicle(...))")
         if self.other is not None:
             if not isinstance(self.other, OtherVehicle):
-                raise ValueError(f"scenario other must be an OtherVehicle, got {self.other!r}")
-            validate_on_road((self.other.ice_patch,), self.road)
+                raise ScenarioError("other", f"scenario other must be an OtherVehicle, got {self.other!r}")
+            try:
+                validate_on_road((self.other.ice_patch,), self.road)
+            except ValueError as err:
+                raise ScenarioError("other.ice_s_m", f"scenario other car's ice: {err}") from None
             s_other = self.other_start_s_m
             if not self.s0_m < s_other <= self.road.length_m:
-                raise ValueError(
+                raise ScenarioError(
+                    "other.encounter_s_m",
                     f"scenario other vehicle would start at s = {s_other:g} m, beyond the road "
                     f"(ego at {self.s0_m:g} m, road length {self.road.length_m:g} m); move "
                     f"encounter_s_m or s0_m"
                 )
             if s_other - self.other.ice_s_m < 5.0:
-                raise ValueError(
+                raise ScenarioError(
+                    "other.ice_s_m",
                     f"scenario other vehicle would start at s = {s_other:g} m, at or past its ice "
                     f"(reached at ice_s_m = {self.other.ice_s_m:g} m; it drives toward "
                     f"decreasing s); move ice_s_m below {s_other - 5.0:g} m or start it earlier"
                 )
             lo, hi = self.road.right_edge_m, self.road.left_edge_m
             if not lo < self.other.lane_e_m < hi:
-                raise ValueError(
+                raise ScenarioError(
+                    "other.lane_e_m",
                     f"scenario other lane_e_m must lie between the road edges ({lo:g}, {hi:g}) m, "
                     f"got {self.other.lane_e_m!r}"
                 )
@@ -188,11 +208,11 @@ class Scenario:
 
     def _validate(self) -> None:
         if self.kind not in KINDS:
-            raise ValueError(f"scenario kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+            raise ScenarioError("kind", f"scenario kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
         if not isinstance(self.friction, FrictionMap):
-            raise ValueError(f"scenario friction must be a FrictionMap, got {self.friction!r}")
+            raise ScenarioError("friction", f"scenario friction must be a FrictionMap, got {self.friction!r}")
         if not isinstance(self.road, Road):
-            raise ValueError(f"scenario road must be a Road, got {self.road!r}")
+            raise ScenarioError("road", f"scenario road must be a Road, got {self.road!r}")
         _positive("v_ref_mps", self.v_ref_mps, MAX_V_REF_MPS, "m/s")
         if self.v0_mps is not None:
             _positive("v0_mps", self.v0_mps, MAX_V_REF_MPS, "m/s")
@@ -203,24 +223,30 @@ class Scenario:
         _positive("control_period_s", self.control_period_s, 1.0, "s")
         steps = self.control_period_s / PLANT_DT_S
         if abs(steps - round(steps)) > 1e-9:
-            raise ValueError(
+            raise ScenarioError(
+                "control_period_s",
                 f"scenario control_period_s must be a whole number of {PLANT_DT_S * 1e3:g} ms "
                 f"plant steps, got {self.control_period_s!r}"
             )
         if not (math.isfinite(self.s0_m) and self.s0_m >= 0.0):
-            raise ValueError(f"scenario s0_m must be >= 0 m, got {self.s0_m!r}")
+            raise ScenarioError("s0_m", f"scenario s0_m must be >= 0 m, got {self.s0_m!r}")
         if self.s0_m + self.distance_m > self.road.length_m:
-            raise ValueError(
+            raise ScenarioError(
+                "distance_m",
                 f"scenario s0_m + distance_m must be <= the road length {self.road.length_m:g} m, "
                 f"got {self.s0_m:g} + {self.distance_m:g}"
             )
         lo, hi = self.road.right_edge_m, self.road.left_edge_m
         if not (math.isfinite(self.e_ref_m) and lo < self.e_ref_m < hi):
-            raise ValueError(
+            raise ScenarioError(
+                "e_ref_m",
                 f"scenario e_ref_m must lie between the road edges ({lo:g}, {hi:g}) m, "
                 f"got {self.e_ref_m!r}"
             )
-        self.friction.validate_on_road(self.road)
+        try:
+            self.friction.validate_on_road(self.road)
+        except ValueError as err:
+            raise ScenarioError("friction", str(err)) from None
         for name in ("v_ref_mps", "distance_m", "abort_lat_err_m", "control_period_s",
                      "e_ref_m", "s0_m"):  # fmt: skip
             object.__setattr__(self, name, float(getattr(self, name)))
@@ -328,7 +354,7 @@ def make_scenario(
     fields to change (e.g. ``other={"ice_s_m": 470.0}``).
     """
     if kind not in KINDS:
-        raise ValueError(f"scenario kind must be one of {', '.join(KINDS)}, got {kind!r}")
+        raise ScenarioError("kind", f"scenario kind must be one of {', '.join(KINDS)}, got {kind!r}")
     allowed = {f.name for f in dataclasses.fields(Scenario)} - {"kind", "v_ref_mps"} | {"base_mu"}
     unknown = sorted(set(overrides) - allowed)
     if unknown:
@@ -364,4 +390,4 @@ def _positive(name: str, value: Any, upper: float | None, unit: str) -> None:
     ok = ok and value > 0.0 and (upper is None or value <= upper)
     if not ok:
         bound = f"> 0 {unit}" if upper is None else f"in (0, {upper:g}] {unit}"
-        raise ValueError(f"scenario {name} must be {bound}, got {value!r}")
+        raise ScenarioError(name.replace("other ", "other."), f"scenario {name} must be {bound}, got {value!r}")

@@ -168,8 +168,7 @@ def run(
     if isinstance(controller, str):
         from drifteval.control.registry import make_controller
 
-        controller_options.setdefault("params", params)
-        ctrl = make_controller(controller, scenario, **controller_options)
+        ctrl = make_controller(controller, scenario, **controller_options)  # reads the car
     else:
         if controller_options:
             raise TypeError("controller options are only accepted with a controller name")

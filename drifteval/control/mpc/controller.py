@@ -17,7 +17,8 @@ import numpy as np
 
 from drifteval.control.base import Command, Measurement
 from drifteval.control.mpc.ocp import NP, NX, NZ, OCP, P_EREF, P_VREF
-from drifteval.control.mpc.params import MPCParams
+from drifteval.control.mpc.params import OPTIONS, MPCParams
+from drifteval.control.options import check_all
 from drifteval.control.mpc.sqp import STATUS_OK, SQPSolver
 from drifteval.vehicle.params import LC500, VehicleParams
 
@@ -171,4 +172,9 @@ def make_mpc(scenario=None, **options) -> MPCController:
     vehicle = options.pop("params", None) or options.pop("vehicle", None)
     if vehicle is None:
         vehicle = scenario.vehicle if scenario is not None else LC500
-    return MPCController(MPCParams(**options) if options else None, vehicle)
+    values = check_all(OPTIONS, options, where=" of mpc")
+    return MPCController(MPCParams(**values).validated() if values else None, vehicle)
+
+
+make_mpc.options = OPTIONS
+make_mpc.relative_cost = 10.0  # run time relative to the ESC's (longest runs start first)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 
 from drifteval._pytree import pytree_dataclass, static_field
+from drifteval.control import options
 
 
 @pytree_dataclass
@@ -41,11 +42,11 @@ class MPCParams:
     # QP variables; at 1e5 one degree over costs as much as 0.55 m of lateral error). 180 deg
     # (the default) never binds: drifting stays free to emerge, as in the paper. A bound of
     # e.g. 10 deg gives "the same MPC with drifting forbidden" (issue 11).
-    beta_max_deg: float = 180.0  # deg
-    W_beta: float = 1e5  # 1/rad^2
+    beta_max_deg: float = 180.0  # deg, soft bound on |beta| (180 = off)
+    W_beta: float = 1e5  # 1/rad^2, penalty on |beta| beyond beta_max_deg
     # The car as two circles (design.md, from the 4.76 m x 1.92 m body).
     circle_radius_m: float = 1.53
-    circle_offset_m: float = 1.19
+    circle_offset_m: float = 1.19  # m, circle centres ahead of and behind the CoM
     # Solver.
     # One SQP iteration per replan (real-time iteration, as acados SQP-RTI): on S2 at 25 m/s the
     # closed-loop metrics with 1, 2, 3 iterations and a tight solve (eps 1e-6, 8 iterations)
@@ -56,9 +57,34 @@ class MPCParams:
     sqp_step_tol: float = static_field(1e-3)  # stop when the scaled step's inf-norm is below
     osqp_eps: float = static_field(1e-3)  # OSQP eps_abs = eps_rel
     osqp_warm_duals: bool = static_field(True)  # warm-start OSQP's multipliers (primal: 0)
-    osqp_max_iter: int = static_field(200)
+    osqp_max_iter: int = static_field(200)  # OSQP iteration cap per QP (x10 at a cold start)
     osqp_scaling: int = static_field(10)  # OSQP's Ruiz scaling on top of ocp.D_STAGE (halves iterations)
     osqp_rho: float = static_field(3.0)  # initial ADMM rho; 1-10 best on S2 QPs (bench)
 
     def replace(self, **changes) -> "MPCParams":
         return dataclasses.replace(self, **changes)
+
+    def validated(self) -> "MPCParams":
+        """Every field checked against :data:`OPTIONS` (type, finite, range); returns self.
+        Not in ``__post_init__``: JAX rebuilds this class with tracers as its leaves."""
+        for option in OPTIONS:
+            option.check(getattr(self, option.name))
+        return self
+
+
+_W = {"low": 0.0}  # a weight: finite, >= 0
+OPTIONS = options.from_dataclass(MPCParams, {
+    "N": {"low": 2, "high": 200}, "dt_s": {"low": 0.0, "high": 1.0, "low_open": True},
+    "mu_plan": {"low": 0.0, "high": 1.5, "low_open": True},
+    "W_e": _W, "W_V": _W, "W_dphi": _W, "R_delta": _W, "R_tau": _W, "S_delta": _W, "S_tau": _W,
+    "W_road": _W, "W_collision": _W, "W_beta": _W,
+    "beta_max_deg": {"low": 0.0, "high": 180.0, "low_open": True},
+    "circle_radius_m": {"low": 0.0, "high": 5.0, "low_open": True},
+    "circle_offset_m": {"low": 0.0, "high": 5.0},
+    "sqp_iters": {"low": 1, "high": 50}, "sqp_iters_cold": {"low": 1, "high": 200},
+    "sqp_lm_reg": _W, "sqp_step_tol": {"low": 0.0, "low_open": True},
+    "osqp_eps": {"low": 0.0, "high": 1.0, "low_open": True}, "osqp_warm_duals": {},
+    "osqp_max_iter": {"low": 1, "high": 100_000}, "osqp_scaling": {"low": 0, "high": 100},
+    "osqp_rho": {"low": 0.0, "low_open": True},
+})  # fmt: skip
+"""The MPC's options (:mod:`drifteval.control.options`), from :class:`MPCParams`."""
