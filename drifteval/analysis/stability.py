@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 
 from drifteval.vehicle import single_track as st
-from drifteval.vehicle.params import LC500, VehicleParams
+from drifteval.vehicle.params import VehicleParams
 
 if TYPE_CHECKING:
     from drifteval.scenario.scenarios import Scenario
@@ -108,9 +108,11 @@ def max_real_eig(A: np.ndarray, states: tuple[int, ...] | None = None) -> np.nda
 
 
 def stability_table(trace: pd.DataFrame, scenario: Scenario,
-                    params: VehicleParams = LC500) -> pd.DataFrame:  # fmt: skip
+                    params: VehicleParams | None = None) -> pd.DataFrame:  # fmt: skip
     """One row per trace row: the local-stability and steering-authority metrics (module
-    docstring)."""
+    docstring), for the car of the run (``scenario.vehicle``, as stored in the trace; ``params``
+    overrides it, e.g. to ask how another car would have fared in the same states)."""
+    params = scenario.vehicle if params is None else params
     X, U, kappa, mu_f, mu_r = single_track_arrays(trace, scenario)
     A, B = linearise(params, X, U, kappa, mu_f, mu_r)
     lam = max_real_eig(A, VEHICLE_STATES)

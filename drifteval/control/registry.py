@@ -33,6 +33,10 @@ BUILTIN: dict[str, str] = {
     "mpc": "drifteval.control.mpc:make_mpc",
 }
 CONTROLLERS = BUILTIN  # the name of this table before plugins existed
+_BUILTIN_DOCS = {
+    "esc": "Baseline (paper Sec. VI): lane keeping and cruise control with an ESC yaw-rate filter.",
+    "mpc": "Drift-capable nonlinear MPC (paper Sec. III): real-time SQP over OSQP, JAX derivatives.",
+}
 ENTRY_POINT_GROUP = "drifteval.controllers"
 _IMPORT_PATH = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*")
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
@@ -73,6 +77,8 @@ class ControllerInfo:
 
     @property
     def doc(self) -> str:
+        if self.source == "built-in":
+            return _BUILTIN_DOCS[self.ref]
         text = (getattr(self.factory, "__doc__", None) or "").strip()
         return text.splitlines()[0] if text else ""
 

@@ -83,9 +83,8 @@ def plot_snapshots(
         raise ValueError("no snapshot instants")
     t = trace["t_s"].to_numpy()
     road = scenario.road
-    from drifteval.vehicle.params import LC500
-
-    half_l, half_w = 0.5 * LC500.body_length_m, 0.5 * LC500.body_width_m
+    car = scenario.vehicle  # the run's own car (both cars of S3 are the same car)
+    half_l, half_w = 0.5 * car.body_length_m, 0.5 * car.body_width_m
     rc = {"font.size": FONTSIZE, "axes.titlesize": FONTSIZE, "axes.labelsize": FONTSIZE,
           "legend.fontsize": FONTSIZE - 1, "xtick.labelsize": FONTSIZE,
           "ytick.labelsize": FONTSIZE}  # fmt: skip
