@@ -55,6 +55,7 @@ class RunSpec:
     arm: str = ""  # the arm's name ("" in runs stored before arms: the controller)
     vehicle_preset: str = "lc500"
     vehicle_fields: tuple[str, ...] = ()  # car fields the campaign sets (row columns)
+    design_json: str = ""  # a [sensitivity] design point, {parameter: value}; "" if none
 
     @property
     def scenario(self) -> Scenario:
@@ -89,6 +90,7 @@ class RunSpec:
             "controller_options": json.loads(self.controller_options_json),
             "trace_every": self.trace_every, "arm": self.arm_name,
             "vehicle_preset": self.vehicle_preset, "vehicle_fields": list(self.vehicle_fields),
+            "design_json": self.design_json,
         }  # fmt: skip
 
     @classmethod
@@ -154,6 +156,61 @@ def base_mu_of_set(campaign: Campaign, i: int) -> float | None:
     return campaign.base_mu.sample(np.random.default_rng([campaign.seed, i, 300]))
 
 
+_DESIGNS: dict[str, np.ndarray] = {}
+
+
+def design(campaign: Campaign) -> np.ndarray:
+    """The [sensitivity] design, ``(n_points, k)``: SALib's Morris trajectories (r of them,
+    ``levels`` grid levels) seeded by the campaign seed, so a resume or another worker gets the
+    same points. Computed once per process and spec."""
+    from SALib.sample import morris
+
+    sens = campaign.sensitivity
+    key = campaign.spec_hash()
+    if key not in _DESIGNS:
+        problem = {"num_vars": len(sens.parameters), "names": [n for n, _, _ in sens.parameters],
+                   "bounds": [[lo, hi] for _, lo, hi in sens.parameters]}  # fmt: skip
+        _DESIGNS[key] = morris.sample(problem, N=sens.trajectories, num_levels=sens.levels,
+                                      seed=campaign.seed % 2**32)  # fmt: skip
+    return _DESIGNS[key]
+
+
+def design_point(campaign: Campaign, i: int) -> dict[str, float]:
+    """Parameter values of set ``i`` of a [sensitivity] campaign ({} without one)."""
+    if campaign.sensitivity is None:
+        return {}
+    row = design(campaign)[i]
+    return {name: float(x) for (name, _, _), x in zip(campaign.sensitivity.parameters, row)}
+
+
+def _apply_design(point: dict[str, float], patches: tuple[IcePatch, ...], arms, options):
+    """Split a design point into car fields, base_mu, patches, other-car fields and per-arm
+    options (integer options rounded)."""
+    import dataclasses
+    import re
+
+    from drifteval.control.registry import resolve
+
+    car, other, base_mu, patches, options = {}, {}, None, list(patches), {
+        k: dict(v) for k, v in options.items()}  # fmt: skip
+    for name, value in point.items():
+        head, _, tail = name.partition(".")
+        if head == "vehicle":
+            car[tail] = value
+        elif head == "other":
+            other[tail] = value
+        elif head == "scenario":
+            base_mu = value
+        elif head == "ice":
+            j, field = re.fullmatch(r"ice\.patches\[(\d+)\]\.(\w+)", name).groups()
+            patches[int(j)] = dataclasses.replace(patches[int(j)], **{field: value})
+        elif head in options:  # an option of an arm of this cost group
+            kinds = {o.name: o.kind for o in resolve(next(a.controller for a in arms
+                                                           if a.name == head)).options}
+            options[head][tail] = int(round(value)) if kinds.get(tail) == "int" else value
+    return car, other, base_mu, tuple(patches), options
+
+
 def arm_cost(campaign: Campaign) -> dict[str, float]:
     """Relative run time per arm (its controller's ``relative_cost``; 1 if it cannot load)."""
     from drifteval.control.registry import ControllerError, resolve
@@ -174,21 +231,27 @@ def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
     costs = arm_cost(campaign)
     by_cost = sorted({-c for c in costs.values()})
     car0 = preset(campaign.vehicle_preset)
-    fields = campaign.vehicle_fields
+    design_fields = tuple(n.partition(".")[2] for n, _, _ in (
+        campaign.sensitivity.parameters if campaign.sensitivity else ()) if n.startswith("vehicle."))
+    fields = tuple(sorted({*campaign.vehicle_fields, *design_fields}))
     for neg_cost in by_cost:
         arms = [a for a in campaign.arms if -costs[a.name] == neg_cost]
-        options = {a.name: campaign.options_for(a.name) for a in arms}
-        options_json = {name: json.dumps(o, sort_keys=True) for name, o in options.items()}
+        arm_options = {a.name: campaign.options_for(a.name) for a in arms}
         for i in range(campaign.sets):
-            patches = ice_set(campaign, i)
-            drawn_other = other_set(campaign, i)
-            drawn_car = vehicle_set(campaign, i)
-            mu = base_mu_of_set(campaign, i)
+            dpoint = design_point(campaign, i)
+            design_json = json.dumps(dpoint, sort_keys=True) if dpoint else ""
+            d_car, d_other, d_mu, patches, options = _apply_design(
+                dpoint, ice_set(campaign, i), campaign.arms, arm_options)  # fmt: skip
+            options_json = {name: json.dumps(o, sort_keys=True) for name, o in options.items()}
+            drawn_other = {**other_set(campaign, i), **d_other}
+            drawn_car = {**vehicle_set(campaign, i), **d_car}
+            mu = base_mu_of_set(campaign, i) if d_mu is None else d_mu
             extra_mu = {} if mu is None else {"base_mu": mu}
             for car_point in campaign.vehicle_grid:
                 car = car0.replace(**drawn_car, **car_point) if fields else car0
                 for point in campaign.other_grid:
-                    extra = {"other": {**drawn_other, **point}} if campaign.other else {}
+                    extra = ({"other": {**drawn_other, **point}} if campaign.other or drawn_other
+                             else {})  # fmt: skip
                     for v in campaign.v_ref_mps:
                         scenario = make_scenario(campaign.kind, v, patches=patches, vehicle=car,
                                                  **extra, **extra_mu,
@@ -205,6 +268,7 @@ def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
                                 controller_options_json=options_json[arm.name],
                                 trace_every=campaign.trace_every, arm=arm.name,
                                 vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
+                                design_json=design_json,
                             )  # fmt: skip
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import tempfile
 import time
@@ -174,7 +175,16 @@ def config_columns(spec: RunSpec) -> dict[str, Any]:
         row[f"vehicle_{name}"] = float(getattr(car, name))
     for key, value in (scenario.get("other") or {}).items():  # S3: the oncoming car
         row[f"other_{key}"] = value
+    if spec.design_json:  # a [sensitivity] design point: its parameters as columns
+        for name, value in json.loads(spec.design_json).items():
+            row[design_column(name)] = value
     return row
+
+
+def design_column(parameter: str) -> str:
+    """Row column of a [sensitivity] parameter: ``vehicle.C_r`` -> ``design_vehicle_C_r``,
+    ``ice.patches[1].length_m`` -> ``design_ice_patches_1_length_m``."""
+    return "design_" + re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_]", "_", parameter)).strip("_")
 
 
 def _describe(exc: BaseException) -> str:

@@ -41,6 +41,13 @@ speeds (paper Sec. VI-B: 100 sets of front / rear / both-axle patches with lengt
     [report]
     baseline = "esc"               # the arm every other arm is tested against (default: esc)
 
+    [sensitivity]                  # optional: a screening design instead of random sets
+    method = "morris"              # Morris elementary effects (SALib), seeded by [campaign].seed
+    trajectories = 10              # r; the design has r (k + 1) points, one set each
+    levels = 4
+    parameters = { "vehicle.C_r" = [80e3, 140e3], "mpc.W_e" = [1, 20],
+                   "scenario.base_mu" = [0.3, 0.5], "ice.patches[1].length_m" = [5, 25] }
+
 ``[grid] controller`` lists arms: an ``[arms.X]`` name or a bare controller reference (an arm
 of that controller with the options of ``[controller.NAME]``, if any; an ``[arms.X]`` of a
 controller NAME starts from ``[controller.NAME]`` too, its own options winning).
@@ -70,7 +77,12 @@ from drifteval.scenario import friction, scenarios
 from drifteval.vehicle import params as vehicle_params
 
 SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other", "vehicle", "arms",
-            "report")  # fmt: skip
+            "report", "sensitivity")  # fmt: skip
+SENSITIVITY_KEYS = ("method", "trajectories", "levels", "parameters")
+SENSITIVITY_METHODS = ("morris",)
+# what a [sensitivity.parameters] name may address: "vehicle.<field>", "<arm>.<option>",
+# "scenario.base_mu", "ice.patches[<j>].<start_m|length_m|mu>", "other.<field>" (S3)
+_PATCH_PARAM = re.compile(r"ice\.patches\[(\d+)\]\.(start_m|length_m|mu)")
 CAMPAIGN_KEYS = ("name", "seed", "description", "trace_every", "run_timeout_s")
 ARM_KEYS = ("controller", "options", "description")
 REPORT_KEYS = ("baseline",)
@@ -164,6 +176,25 @@ class Arm:
 
 
 @dataclass(frozen=True)
+class Sensitivity:
+    """A screening design: set ``i`` of the campaign is design point ``i``
+    (:func:`drifteval.campaign.expand.design_point`), every parameter inside its range."""
+
+    method: str
+    trajectories: int
+    levels: int
+    parameters: tuple[tuple[str, float, float], ...]  # (name, low, high) in spec order
+
+    @property
+    def n_points(self) -> int:
+        return self.trajectories * (len(self.parameters) + 1)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"method": self.method, "trajectories": self.trajectories, "levels": self.levels,
+                "parameters": {n: [lo, hi] for n, lo, hi in self.parameters}}  # fmt: skip
+
+
+@dataclass(frozen=True)
 class PatchSpec:
     """One ice patch of every set; ``start_m``, ``length_m`` and ``mu`` may be random."""
 
@@ -199,6 +230,7 @@ class Campaign:
     base_mu: Distribution | None = None  # [scenario] base_mu; None: the scenario's default
     baseline: str | None = None  # [report] baseline as given
     run_timeout_s: float | None = None  # [campaign] run_timeout_s; None: derived by the pool
+    sensitivity: Sensitivity | None = None  # [sensitivity]: sets are its design points
     source: str = dataclasses.field(default="<spec>", compare=False)
     text: str = dataclasses.field(default="", compare=False, repr=False)
 
@@ -276,6 +308,8 @@ class Campaign:
                          for a in self.arms if a.name in self.arm_tables}  # fmt: skip
         if self.baseline is not None:
             d["report"] = {"baseline": self.baseline}
+        if self.sensitivity is not None:
+            d["sensitivity"] = self.sensitivity.to_json()
         return d
 
     def spec_hash(self) -> str:
@@ -367,8 +401,11 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
     v.no_repeats("[grid].v_ref_mps", speeds)
 
     ice = v.table("[ice]", data.get("ice", {"sets": 1, "patches": []}))
-    v.keys("[ice]", ice, ICE_KEYS, required=("sets",))
-    sets = v.integer("[ice].sets", ice["sets"], low=1, high=MAX_SETS)
+    screening = "sensitivity" in data
+    v.keys("[ice]", ice, ICE_KEYS, required=() if screening else ("sets",))
+    if screening and "sets" in ice:
+        v.fail("[ice].sets", "is the number of design points of [sensitivity]: remove it")
+    sets = 1 if screening else v.integer("[ice].sets", ice["sets"], low=1, high=MAX_SETS)
     default_mu = v.distribution("[ice].mu", ice.get("mu", friction.ICE_MU))
     raw_patches = ice.get("patches", [])
     if not isinstance(raw_patches, list):
@@ -416,14 +453,19 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
             v.fail("[report].baseline", f"must be one of the arms {', '.join(arm_names)}, "
                    f"got {baseline!r}")  # fmt: skip
 
+    sensitivity = _parse_sensitivity(v, data.get("sensitivity"), arms, len(patches), kind)
+    if sensitivity is not None:
+        sets = sensitivity.n_points
+        if sets > MAX_SETS:
+            v.fail("[sensitivity]", f"makes {sets} design points, more than {MAX_SETS}")
     campaign = Campaign(
         name=name, seed=seed, kind=kind, scenario_options=tuple(sorted(options.items())),
         sets=sets, patches=tuple(patches), controllers=tuple(arm_names),
         v_ref_mps=tuple(speeds), controller_options=tuple(controller_options),
         trace_every=trace_every, description=description, other=other, arms=arms,
         arm_tables=tuple(sorted(arm_tables)), vehicle_preset=preset, vehicle=vehicle,
-        base_mu=base_mu, baseline=baseline, run_timeout_s=run_timeout, source=source,
-        text=text,
+        base_mu=base_mu, baseline=baseline, run_timeout_s=run_timeout, sensitivity=sensitivity,
+        source=source, text=text,
     )  # fmt: skip
     _check_scenarios(campaign, v)
     _check_controllers(campaign, v)
@@ -513,6 +555,71 @@ def _parse_arms(v: _Validator, tables: dict, names: list, ctrl_opts: dict) -> tu
     return tuple(arms)
 
 
+def _parse_sensitivity(v: _Validator, raw: Any, arms: tuple[Arm, ...], n_patches: int,
+                       kind: str) -> Sensitivity | None:  # fmt: skip
+    """[sensitivity]: a method, its sizes, and named parameter ranges, each range inside what
+    the parameter allows (a car field's bounds, an option's declaration, a friction's)."""
+    from drifteval.control.options import OptionError
+    from drifteval.control.registry import resolve
+
+    if raw is None:
+        return None
+    raw = v.table("[sensitivity]", raw)
+    v.keys("[sensitivity]", raw, SENSITIVITY_KEYS, required=("parameters",))
+    method = v.string("[sensitivity].method", raw.get("method", "morris"))
+    if method not in SENSITIVITY_METHODS:
+        v.fail("[sensitivity].method", f"must be one of {', '.join(SENSITIVITY_METHODS)}, "
+               f"got {method!r}")  # fmt: skip
+    r = v.integer("[sensitivity].trajectories", raw.get("trajectories", 10), low=2, high=10_000)
+    levels = v.integer("[sensitivity].levels", raw.get("levels", 4), low=2, high=100)
+    params = v.table("[sensitivity].parameters", raw["parameters"])
+    if not params:
+        v.fail("[sensitivity].parameters", "must name at least one parameter")
+    arm_by_name = {a.name: a for a in arms}
+    out = []
+    for name, bounds in params.items():
+        key = f"[sensitivity].parameters.{name!r}" if "." in name else f"[sensitivity].parameters.{name}"
+        lo, hi = v._pair(key, bounds, bounds)
+        if not lo < hi:
+            v.fail(key, f"must be [low, high] with low < high, got {_show(bounds)}")
+        head, _, tail = name.partition(".")
+        try:
+            if head == "vehicle":
+                for end in (lo, hi):
+                    vehicle_params.check_field(tail, end)
+            elif head == "scenario" and tail == "base_mu":
+                v.within(key, Uniform(lo, hi), 0.0, friction.MAX_MU, low_open=True)
+            elif head == "ice":
+                m = _PATCH_PARAM.fullmatch(name)
+                if not m or int(m.group(1)) >= n_patches:
+                    v.fail(key, f"must be ice.patches[j].start_m|length_m|mu with j < {n_patches}")
+                if m.group(2) == "mu":
+                    v.within(key, Uniform(lo, hi), 0.0, friction.MAX_MU, low_open=True)
+                elif lo < 0.0 or (m.group(2) == "length_m" and lo <= 0.0):
+                    v.fail(key, f"must be >= 0 m (length > 0), got {_show(bounds)}")
+            elif head == "other":
+                if kind != "s3":
+                    v.fail(key, "other.* parameters need kind s3")
+                fields = [f.name for f in dataclasses.fields(scenarios.OtherVehicle)]
+                if tail not in fields:
+                    v.fail(key, f"unknown oncoming-car field; allowed: {', '.join(fields)}")
+            elif head in arm_by_name:
+                declared = {o.name: o for o in resolve(arm_by_name[head].controller).options}
+                if tail not in declared or declared[tail].kind not in ("float", "int"):
+                    numeric = [n for n, o in declared.items() if o.kind in ("float", "int")]
+                    v.fail(key, f"unknown numeric option of arm {head!r}; allowed: "
+                           f"{', '.join(numeric)}")  # fmt: skip
+                for end in (lo, hi):
+                    declared[tail].check(float(end) if declared[tail].kind == "float" else end)
+            else:
+                v.fail(key, "must be vehicle.<field>, <arm>.<option>, scenario.base_mu, "
+                       f"ice.patches[j].<field> or other.<field>; arms: {', '.join(arm_by_name)}")
+        except (vehicle_params.VehicleParamError, OptionError) as err:
+            v.fail(key, f"range {_show(bounds)} leaves what is allowed: {err}")
+        out.append((name, lo, hi))
+    return Sensitivity(method, r, levels, tuple(out))
+
+
 def other_extremes(campaign: Campaign) -> list[dict[str, float]]:
     """Every corner of the [other] ranges (each field at its low or high end), so that joint
     constraints (e.g. S3's ice start and length together) are checked over the whole box."""
@@ -563,8 +670,13 @@ def _check_scenarios(campaign: Campaign, v: _Validator) -> None:
         except vehicle_params.VehicleParamError as err:
             v.fail(f"[vehicle].{err.field}", f"{err} (with {_show(corner)})")
     road = scen.road
+    design = {n: (lo, hi) for n, lo, hi in (campaign.sensitivity.parameters
+                                            if campaign.sensitivity else ())}  # fmt: skip
     for j, p in enumerate(campaign.patches):
         key = f"[ice].patches[{j}]"
+        for field in ("start_m", "length_m"):  # a design range replaces the patch's own
+            if f"ice.patches[{j}].{field}" in design:
+                p = dataclasses.replace(p, **{field: Uniform(*design[f"ice.patches[{j}].{field}"])})
         if p.start_m.low < 0.0:
             v.fail(f"{key}.start_m", f"must be >= 0 m (the road runs from 0 to "
                    f"{road.length_m:g} m), got {_show(p.start_m.to_json())}")  # fmt: skip
