@@ -436,7 +436,7 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
     ctrl_tables = v.table("[controller]", data.get("controller", {}))
     controller_options = []
     for cname in sorted(ctrl_tables):
-        opts = v.table(f"[controller.{cname}]", ctrl_tables[cname])
+        opts = v.options(f"[controller.{cname}]", ctrl_tables[cname])
         controller_options.append((cname, tuple(sorted(opts.items()))))
     arm_tables = v.table("[arms]", data.get("arms", {}))
     arms = _parse_arms(v, arm_tables, arm_names, dict(controller_options))
@@ -533,7 +533,7 @@ def _parse_arms(v: _Validator, tables: dict, names: list, ctrl_opts: dict) -> tu
             table = v.table(key, tables[name])
             v.keys(key, table, ARM_KEYS, required=("controller",))
             ref = v.string(f"{key}.controller", table["controller"])
-            opts = v.table(f"{key}.options", table.get("options", {}))
+            opts = v.options(f"{key}.options", table.get("options", {}))
             arm = Arm(name, ref, tuple(sorted(opts.items())),
                       v.string(f"{key}.description", table.get("description", "")))  # fmt: skip
         else:
@@ -749,6 +749,15 @@ class _Validator:
         for key in required:
             if key not in table:
                 self.fail(_join(where, key), "is required")
+
+    def options(self, key: str, value: Any) -> dict:
+        """A table of controller options: each a number, a boolean or a string (checked
+        against the controller's declaration later)."""
+        table = self.table(key, value)
+        for name, x in table.items():
+            if not isinstance(x, (bool, int, float, str)):
+                self.fail(f"{key}.{name}", f"must be a number, a boolean or a string, got {_show(x)}")
+        return table
 
     def table(self, key: str, value: Any) -> dict:
         if not isinstance(value, dict):
