@@ -169,7 +169,7 @@ def test_paired_tests_pair_by_ice_set_not_by_row_order():
     out = stats.paired_tests(runs).set_index("metric")
     assert out.loc["max_abs_lat_err_m", "median_diff"] == pytest.approx(-0.2)
     assert out.loc["mean_abs_lat_err_m", "n_pairs"] == 12
-    assert out.loc["max_abs_lat_err_m", "n_a_lower"] == 12
+    assert out.loc["max_abs_lat_err_m", "n_arm_lower"] == 12
     assert (out["p_value"] < 0.01).all()
 
 

@@ -68,7 +68,10 @@ def metrics_of(spec):
         max_err = 20.0
     return {"mean_abs_lat_err_m": mean_err, "max_abs_lat_err_m": max_err,
             "max_abs_beta_deg": (12.0 if spec.controller == "mpc" else 6.0) + spec.ice_set,
-            "departed": max_err > 1.85, "aborted": max_err >= 20.0, "status": "ok",
+            "departed": max_err > 1.85, "aborted": max_err >= 20.0, "max_off_road_m": 0.0,
+            "collided": False, "min_clearance_m": float("nan"),
+            "min_speed_mps": spec.v_ref_mps - 1.0, "distance_m": 800.0,
+            "sim_time_s": 800.0 / spec.v_ref_mps, "status": "ok",
             "message": "reached s = 800 m", "error": None, "host": "testhost",
             "git_commit": "abc123", "drifteval_version": "0.1.0", "spec_hash": "feedbeef",
             "wall_time_s": 1.5, "started_at": pd.Timestamp("2025-01-01T00:00:00Z")}  # fmt: skip
@@ -129,13 +132,13 @@ def test_report_is_one_html_file_with_table_one_and_embedded_figures(store, tmp_
 def test_ci_and_paired_tables_match_the_rows(store):
     runs = stats.load_runs(store["folder"])
     ci = stats.median_ci_table(runs)
-    sel = ci[(ci.v_ref_mps == 15.0) & (ci.controller == "esc") & (ci.metric == "max_abs_lat_err_m")]
+    sel = ci[(ci.v_ref_mps == 15.0) & (ci.arm == "esc") & (ci.metric == "max_abs_lat_err_m")]
     expected = np.median([0.2 * (i + 1) for i in range(7)])
     assert sel["median"].item() == pytest.approx(expected)
     assert sel["ci_low"].item() <= expected <= sel["ci_high"].item()
     paired = stats.paired_tests(runs).set_index(["v_ref_mps", "metric"])
     at15 = paired.loc[(15.0, "mean_abs_lat_err_m")]
-    assert at15["n_pairs"] == 7 and at15["n_a_lower"] == 7 and at15["p_value"] < 0.05
+    assert at15["n_pairs"] == 7 and at15["n_arm_lower"] == 7 and at15["p_value"] < 0.05
     assert paired.loc[(25.0, "max_abs_lat_err_m"), "n_pairs"] == 6
 
 
@@ -143,7 +146,7 @@ def test_plot_campaign_writes_every_figure(store, tmp_path):
     result = runner.invoke(app, ["plot", "campaign", str(store["folder"]), "-o", str(tmp_path)])
     assert result.exit_code == 0, result.output
     names = {p.name for p in tmp_path.iterdir()}
-    for stem in ("boxes_15mps", "boxes_25mps", "boxes_by_speed", "paired_max_lat_err",
+    for stem in ("boxes_15mps", "boxes_25mps", "boxes_by_speed", "paired_max_lat_err_mpc_vs_esc",
                  "max_lat_err_vs_front_patch", "max_lat_err_vs_rear_patch"):  # fmt: skip
         assert {f"{stem}.png", f"{stem}.svg"} <= names
 

@@ -1,21 +1,34 @@
-"""Statistics of a campaign beyond the paper's Table I: confidence intervals and paired tests.
+"""Statistics of a campaign beyond the paper's Table I: arms, confidence intervals, paired tests.
 
-Input is the table of run rows of a campaign folder (:func:`load_runs`: one row per finished
-run, columns of :func:`drifteval.campaign.store.run_schema`: ``run_id, controller, v_ref_mps,
-ice_set, patch<j>_*``, the metrics ``mean_abs_lat_err_m, max_abs_lat_err_m, max_abs_beta_deg,
-departed, ...``, ``status``). As in Table I (:mod:`drifteval.campaign.aggregate`), every
-statistic is over the runs with status ``ok``; failed runs are counted, never averaged.
+Notation, used by the report and the campaign figures as well:
+
+- an **arm** is a named (controller, options) pair of the campaign grid (``mpc``,
+  ``mpc-nodrift``, ``esc``, a plugin ``mylk``); every run row names its arm in ``arm`` and its
+  controller reference in ``controller``. Rows written before arms existed have no ``arm``:
+  there the controller is the arm (:func:`with_arm`, applied by every function here). Arms are
+  listed in the spec's grid order (:func:`arm_order`);
+- the **baseline** is the arm the others are compared with (:func:`baseline_arm`);
+- a **unit** is one random environment driven by every arm at a speed: the ice set (with its
+  car, ``vehicle_hash``) and, in S3, the oncoming car's grid point (the ``other_*`` columns
+  that vary, :func:`pair_keys`). Paired statistics compare arms unit by unit.
+
+Input is the table of run rows of a campaign folder (:func:`load_runs`, columns of
+:func:`drifteval.campaign.store.run_schema`). As in Table I (:mod:`drifteval.campaign.aggregate`)
+every statistic is over the runs with status ``ok``; failed runs are counted, never averaged.
 
 - :func:`median_ci`: the sample median with a percentile-bootstrap confidence interval
   (:func:`scipy.stats.bootstrap`, fixed seed, 2000 resamples by default). The percentile
   interval is used rather than BCa because the jackknife acceleration of BCa is unreliable for
   the median of small samples with ties (many runs share a saturated metric).
-- :func:`paired_tests`: MPC vs ESC on the SAME ice sets (the campaign gives every controller the
-  same random friction environments), per speed: Wilcoxon signed-rank test on the paired
-  differences ``MPC - ESC`` (two-sided; zero differences dropped, ``zero_method="wilcox"``;
-  :func:`scipy.stats.wilcoxon` chooses the exact or the normal distribution). With fewer than
-  :data:`MIN_PAIRS` non-zero differences the smallest attainable two-sided p-value is above
-  0.05 (n = 5: 2/32 = 0.0625), so the test is not run and the row says ``n too small``.
+- :func:`count_ci`: the exact (Clopper-Pearson) binomial interval of a count of runs (N with
+  ``|beta| > 10 deg``, N departed, N collided) out of the ok runs, as counts.
+- :func:`paired_tests`: every arm against the baseline on the same units, per speed: Wilcoxon
+  signed-rank test on the paired differences ``arm - baseline`` (two-sided; zero differences
+  dropped, ``zero_method="wilcox"``; :func:`scipy.stats.wilcoxon` chooses the exact or the
+  normal distribution). With fewer than :data:`MIN_PAIRS` non-zero differences the smallest
+  attainable two-sided p-value is above 0.05 (n = 5: 2/32 = 0.0625), so the test is not run and
+  the row says ``n too small``. The p-values of the whole table (arms x speeds x metrics) are
+  one family, corrected by Holm-Bonferroni (:func:`holm`).
 """
 
 from __future__ import annotations
@@ -23,20 +36,42 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
+from drifteval.campaign.spec import resolve_baseline
+
+# Metric columns of the figures and confidence-interval tables, per campaign kind; the text is
+# the plain-text label (the report and the figures format their own).
 BOX_METRICS = {
     "mean_abs_lat_err_m": "mean |e - e_ref| [m]",
     "max_abs_lat_err_m": "max |e - e_ref| [m]",
     "max_abs_beta_deg": "max |beta| [deg]",
 }
+S3_BOX_METRICS = {
+    "min_clearance_m": "min clearance to the oncoming car [m]",
+    "max_off_road_m": "max off road [m]",
+    "max_abs_beta_deg": "max |beta| [deg]",
+}
 PAIRED_METRICS = ("mean_abs_lat_err_m", "max_abs_lat_err_m")
+S3_PAIRED_METRICS = ("min_clearance_m", "max_off_road_m")
+KIND_BOX_METRICS = {"s1": BOX_METRICS, "s2": BOX_METRICS, "s3": S3_BOX_METRICS}
+KIND_PAIRED_METRICS = {"s1": PAIRED_METRICS, "s2": PAIRED_METRICS, "s3": S3_PAIRED_METRICS}
+# The outliers of a kind: (metric, largest first?); S3's worst runs came closest to the other car.
+OUTLIER_METRIC = {"s1": ("max_abs_lat_err_m", True), "s2": ("max_abs_lat_err_m", True),
+                  "s3": ("min_clearance_m", False)}  # fmt: skip
+# Count columns of the summary tables (aggregate.SUMMARY_SCHEMA, S3_SUMMARY_SCHEMA), out of n_ok.
+COUNT_COLUMNS = ("n_beta_over_10deg", "n_departed", "n_collided")
 MIN_PAIRS = 6
+ALPHA = 0.05
 N_RESAMPLES = 2000
 SEED = 20250101
+CONFIDENCE = 0.95
+PAIRED_COLUMNS = ["v_ref_mps", "arm", "baseline", "metric", "n_pairs", "n_nonzero",
+                  "median_diff", "n_arm_lower", "W", "p_value", "note", "p_holm",
+                  f"reject_holm_{ALPHA:g}"]  # fmt: skip
 
 
 # -- loading (one function each, so the source can be swapped) ----------------------------------
@@ -44,10 +79,10 @@ SEED = 20250101
 
 def load_runs(folder: str | Path) -> pd.DataFrame:
     """Every finished run row of the campaign folder ``folder`` (``runs/*.parquet``), one
-    DataFrame; empty (no columns guaranteed) if none has finished."""
+    DataFrame with an ``arm`` column (:func:`with_arm`); no rows if none has finished."""
     from drifteval.campaign.store import CampaignStore
 
-    return CampaignStore(folder).read_rows().to_pandas()
+    return with_arm(CampaignStore(folder).read_rows().to_pandas())
 
 
 def load_manifest(folder: str | Path) -> dict[str, Any]:
@@ -56,13 +91,13 @@ def load_manifest(folder: str | Path) -> dict[str, Any]:
 
 
 def table_one(folder: str | Path) -> pd.DataFrame:
-    """The campaign's Table I (:func:`drifteval.campaign.aggregate.summary_table`): medians and
-    counts per speed and controller, with ``n_ok, n_failed, n_done, n_expected``."""
+    """The campaign's summary table (:func:`drifteval.campaign.aggregate.summary_table`: Table I,
+    or the S3 collision table) per speed and arm, with ``n_ok, n_failed, n_done, n_expected``."""
     from drifteval.campaign.aggregate import summary_table
     from drifteval.campaign.launch import load_folder_campaign
     from drifteval.campaign.store import CampaignStore
 
-    return summary_table(load_folder_campaign(folder), CampaignStore(folder))
+    return with_arm(summary_table(load_folder_campaign(folder), CampaignStore(folder)))
 
 
 def ok_runs(runs: pd.DataFrame) -> pd.DataFrame:
@@ -71,10 +106,89 @@ def ok_runs(runs: pd.DataFrame) -> pd.DataFrame:
     return runs[runs["status"] == "ok"]
 
 
-# -- confidence intervals of medians -------------------------------------------------------------
+# -- arms, baseline, campaign kind -------------------------------------------------------------
 
 
-def median_ci(values, confidence: float = 0.95, n_resamples: int = N_RESAMPLES,
+def with_arm(frame: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` (run rows or a summary table) with an ``arm`` column: as stored, else (rows of a
+    store older than arms) the ``controller``."""
+    if "arm" in frame and frame["arm"].notna().all():
+        return frame
+    if "controller" not in frame:
+        if not len(frame):
+            return frame.assign(arm=pd.Series([], dtype=object))
+        raise ValueError(f"run rows need an 'arm' or a 'controller' column, got columns "
+                         f"{', '.join(map(str, frame.columns))}")  # fmt: skip
+    if "arm" in frame:  # a folder holding rows from before and after arms
+        return frame.assign(arm=frame["arm"].fillna(frame["controller"]))
+    return frame.assign(arm=frame["controller"])
+
+
+def _spec(manifest_or_spec: Mapping[str, Any] | None) -> Mapping[str, Any]:
+    if not manifest_or_spec:
+        return {}
+    if "spec" in manifest_or_spec:
+        return manifest_or_spec.get("spec") or {}
+    return manifest_or_spec
+
+
+def arm_order(manifest_or_spec: Mapping[str, Any] | None,
+              runs: pd.DataFrame | None = None) -> list[str]:  # fmt: skip
+    """The arms of the spec's grid in grid order (``[grid].controller``), then any other arm of
+    ``runs`` sorted; without a spec, the arms of ``runs`` sorted."""
+    grid = [str(a) for a in (_spec(manifest_or_spec).get("grid") or {}).get("controller") or []]
+    seen = set(with_arm(runs)["arm"].dropna().astype(str)) if runs is not None else set()
+    return grid + sorted(seen - set(grid))
+
+
+def baseline_arm(manifest_or_spec: Mapping[str, Any] | None, arms: Sequence[str]) -> str:
+    """The arm the others are compared with: the spec's ``[report] baseline``, else
+    ``esc`` if it is an arm, else the last of ``arms`` (grid order;
+    :func:`drifteval.campaign.spec.resolve_baseline`)."""
+    given = (_spec(manifest_or_spec).get("report") or {}).get("baseline")
+    if given:
+        if arms and given not in arms:
+            raise ValueError(f"[report].baseline must be one of the arms {', '.join(arms)}, "
+                             f"got {given!r}")  # fmt: skip
+        return str(given)
+    if not arms:
+        raise ValueError("no arms to choose a baseline from: the spec's grid and the runs name "
+                         "none")  # fmt: skip
+    return str(resolve_baseline(None, list(arms)))
+
+
+def campaign_kind(manifest_or_spec: Mapping[str, Any] | None,
+                  runs: pd.DataFrame | None = None) -> str:  # fmt: skip
+    """The scenario kind (``s1``, ``s2``, ``s3``): the spec's ``[scenario] kind``, else the runs'
+    ``scenario`` column, else ``s2``."""
+    kind = (_spec(manifest_or_spec).get("scenario") or {}).get("kind")
+    if not kind and runs is not None and "scenario" in runs and runs["scenario"].notna().any():
+        kind = str(runs["scenario"].dropna().iloc[0])
+    kind = kind or "s2"
+    if kind not in KIND_BOX_METRICS:
+        raise ValueError(f"campaign kind must be one of {', '.join(KIND_BOX_METRICS)}, "
+                         f"got {kind!r}")  # fmt: skip
+    return kind
+
+
+def other_columns(runs: pd.DataFrame) -> list[str]:
+    """The ``other_*`` columns (S3: the oncoming car) whose value differs between runs: its grid
+    axes and per-set draws. Constant ones say nothing about pairing."""
+    return sorted(c for c in runs.columns
+                  if c.startswith("other_") and runs[c].dropna().nunique() > 1)  # fmt: skip
+
+
+def pair_keys(runs: pd.DataFrame) -> list[str]:
+    """Columns that name a unit within one speed: ``ice_set``, ``vehicle_hash`` (when stored;
+    the same car for every arm of a set) and :func:`other_columns`."""
+    return (["ice_set"] + (["vehicle_hash"] if "vehicle_hash" in runs else [])
+            + other_columns(runs))  # fmt: skip
+
+
+# -- confidence intervals ------------------------------------------------------------------------
+
+
+def median_ci(values, confidence: float = CONFIDENCE, n_resamples: int = N_RESAMPLES,
               seed: int = SEED) -> tuple[float, float, float]:  # fmt: skip
     """``(median, low, high)`` of the finite ``values``: the sample median and its percentile
     bootstrap interval. NaNs for an empty sample; ``low = high = median`` for one value."""
@@ -93,20 +207,52 @@ def median_ci(values, confidence: float = 0.95, n_resamples: int = N_RESAMPLES,
     return (med, float(ci.low), float(ci.high))
 
 
-def median_ci_table(runs: pd.DataFrame, metrics=tuple(BOX_METRICS), **kw) -> pd.DataFrame:
-    """Per (speed, controller, metric) over the ok runs: ``n``, ``median``, ``ci_low``,
-    ``ci_high`` (95% percentile bootstrap by default; ``kw`` go to :func:`median_ci`)."""
-    ok = ok_runs(runs)
+def median_ci_table(runs: pd.DataFrame, metrics=tuple(BOX_METRICS),
+                    arms: Sequence[str] | None = None, **kw) -> pd.DataFrame:  # fmt: skip
+    """Per (speed, arm, metric) over the ok runs, arms in the order ``arms`` (default sorted):
+    ``n``, ``median``, ``ci_low``, ``ci_high`` (95% percentile bootstrap by default; ``kw`` go to
+    :func:`median_ci`)."""
+    ok = with_arm(ok_runs(runs))
+    arms = list(arms) if arms is not None else arm_order(None, ok)
     out = []
-    if len(ok):
-        for (v, c), group in ok.groupby(["v_ref_mps", "controller"], sort=True):
+    for v in sorted(ok["v_ref_mps"].unique()) if len(ok) else []:
+        at_v = ok[ok["v_ref_mps"] == v]
+        for arm in arms:
+            group = at_v[at_v["arm"] == arm]
+            if not len(group):
+                continue
             for m in metrics:
                 med, lo, hi = median_ci(group[m], **kw)
-                out.append({"v_ref_mps": float(v), "controller": c, "metric": m,
+                out.append({"v_ref_mps": float(v), "arm": arm, "metric": m,
                             "n": int(np.isfinite(group[m].to_numpy(float)).sum()),
                             "median": med, "ci_low": lo, "ci_high": hi})  # fmt: skip
-    return pd.DataFrame(out, columns=["v_ref_mps", "controller", "metric", "n", "median",
-                                      "ci_low", "ci_high"])  # fmt: skip
+    return pd.DataFrame(out, columns=["v_ref_mps", "arm", "metric", "n", "median", "ci_low",
+                                      "ci_high"])  # fmt: skip
+
+
+def count_ci(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) binomial interval of ``k`` runs out of ``n``, as counts
+    ``(low * n, high * n)``; NaNs for ``n = 0``."""
+    from scipy import stats
+
+    k, n = int(k), int(n)
+    if not 0 <= k <= n:
+        raise ValueError(f"a count must be in [0, n] = [0, {n}], got {k}")
+    if n == 0:
+        return (math.nan, math.nan)
+    ci = stats.binomtest(k, n).proportion_ci(confidence_level=confidence, method="exact")
+    return (float(ci.low) * n, float(ci.high) * n)
+
+
+def with_count_cis(summary: pd.DataFrame, confidence: float = CONFIDENCE) -> pd.DataFrame:
+    """``summary`` (a Table I) with ``<count>_ci_low`` and ``<count>_ci_high`` beside each of its
+    :data:`COUNT_COLUMNS`: :func:`count_ci` of the count out of ``n_ok``."""
+    out = summary.copy()
+    for col in (c for c in COUNT_COLUMNS if c in summary):
+        cis = [count_ci(k, n, confidence) for k, n in zip(summary[col], summary["n_ok"])]
+        out[f"{col}_ci_low"] = [lo for lo, _ in cis]
+        out[f"{col}_ci_high"] = [hi for _, hi in cis]
+    return out
 
 
 # -- paired tests ----------------------------------------------------------------------------------
@@ -139,26 +285,56 @@ def wilcoxon_paired(a, b, min_pairs: int = MIN_PAIRS) -> dict[str, Any]:
     return out
 
 
-def paired_tests(runs: pd.DataFrame, metrics=PAIRED_METRICS, a: str = "mpc", b: str = "esc",
+def holm(p_values) -> np.ndarray:
+    """Holm-Bonferroni adjusted p-values of one family of tests. With the ``m`` finite p-values
+    sorted, ``p_(1) <= ... <= p_(m)``, the adjusted ``p_(i)`` is ``max_{j <= i} (m - j + 1)
+    p_(j)``, at most 1; rejecting where it is ``<= alpha`` keeps the family-wise error rate at
+    ``alpha``. NaN (a test not run) stays NaN and does not count in ``m``."""
+    p = np.asarray(p_values, dtype=float)
+    out = np.full(p.shape, np.nan)
+    tested = np.flatnonzero(np.isfinite(p))
+    order = tested[np.argsort(p[tested], kind="stable")]
+    m = order.size
+    out[order] = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    return out
+
+
+def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED_METRICS,
+                 arms: Sequence[str] | None = None,
                  min_pairs: int = MIN_PAIRS) -> pd.DataFrame:  # fmt: skip
-    """Per speed and metric: controller ``a`` vs ``b`` paired by ``ice_set`` over the ice sets
-    where both runs are ok (:func:`wilcoxon_paired`; differences are ``a - b``)."""
-    ok = ok_runs(runs)
+    """Every arm of ``arms`` (default: the arms of ``runs``, sorted) other than ``baseline``
+    (default :func:`baseline_arm` of ``arms``) against the baseline, per speed and metric,
+    paired by unit (:func:`pair_keys`) over the units where both runs are ok
+    (:func:`wilcoxon_paired`; differences are ``arm - baseline``, ``n_arm_lower`` counts the
+    units where the arm's value is lower). ``p_holm``: Holm-adjusted over every test of the
+    table; ``reject_holm_0.05``: ``p_holm <= 0.05``."""
+    ok = with_arm(ok_runs(runs))
+    arms = list(arms) if arms is not None else arm_order(None, ok)
+    baseline = baseline if baseline is not None else baseline_arm(None, arms)
+    keys = pair_keys(ok)
     out = []
-    speeds = sorted(ok["v_ref_mps"].unique()) if len(ok) else []
-    for v in speeds:
+    for v in sorted(ok["v_ref_mps"].unique()) if len(ok) else []:
         at_v = ok[ok["v_ref_mps"] == v]
-        ra = at_v[at_v["controller"] == a].drop_duplicates("ice_set").set_index("ice_set")
-        rb = at_v[at_v["controller"] == b].drop_duplicates("ice_set").set_index("ice_set")
-        common = ra.index.intersection(rb.index).sort_values()
-        for m in metrics:
-            res = wilcoxon_paired(ra.loc[common, m], rb.loc[common, m], min_pairs)
-            out.append({"v_ref_mps": float(v), "metric": m, **res})
-    return pd.DataFrame(out, columns=["v_ref_mps", "metric", "n_pairs", "n_nonzero",
-                                      "median_diff", "n_a_lower", "W", "p_value", "note"])
+
+        def units(arm: str) -> pd.DataFrame:
+            return at_v[at_v["arm"] == arm].drop_duplicates(keys).set_index(keys)
+
+        base = units(baseline)
+        for arm in (a for a in arms if a != baseline):
+            rows = units(arm)
+            common = rows.index.intersection(base.index).sort_values()
+            for m in metrics:
+                res = wilcoxon_paired(rows.loc[common, m], base.loc[common, m], min_pairs)
+                res["n_arm_lower"] = res.pop("n_a_lower")
+                out.append({"v_ref_mps": float(v), "arm": arm, "baseline": baseline,
+                            "metric": m, **res})  # fmt: skip
+    table = pd.DataFrame(out, columns=PAIRED_COLUMNS[:-2])
+    table["p_holm"] = holm(table["p_value"])
+    table[f"reject_holm_{ALPHA:g}"] = table["p_holm"] <= ALPHA
+    return table
 
 
-# -- outliers ------------------------------------------------------------------------------------
+# -- ice patches, S3 grid points, outliers ---------------------------------------------------------
 
 
 def patch_columns(runs: pd.DataFrame) -> list[int]:
@@ -179,6 +355,13 @@ def patch_summary(row) -> str:
     return ", ".join(parts)
 
 
+def other_summary(row, columns: Sequence[str]) -> str:
+    """``ice_s_m 500, reaction_delay_s 0.25`` of a run row: its values of ``columns``
+    (:func:`other_columns`), without the ``other_`` prefix."""
+    return ", ".join(f"{c.removeprefix('other_')} {row.get(c):g}" for c in columns
+                     if row.get(c) is not None and np.isfinite(row.get(c)))  # fmt: skip
+
+
 def patch_length(runs: pd.DataFrame, axle: str) -> pd.Series:
     """Length of each run's (first) patch on ``axle`` (front, rear, both), NaN if it has none."""
     out = pd.Series(np.nan, index=runs.index)
@@ -195,8 +378,11 @@ def patch_axles(runs: pd.DataFrame) -> list[str]:
     return [a for a in ("front", "rear", "both") if a in present]
 
 
-def outliers(runs: pd.DataFrame, n: int = 10, metric: str = "max_abs_lat_err_m") -> pd.DataFrame:
-    """The ``n`` runs with the largest ``metric`` (any status), largest first."""
+def outliers(runs: pd.DataFrame, n: int = 10, metric: str = "max_abs_lat_err_m",
+             largest: bool = True) -> pd.DataFrame:  # fmt: skip
+    """The ``n`` runs (any status) with the largest ``metric`` (the smallest if not
+    ``largest``, e.g. S3's ``min_clearance_m``), most extreme first."""
     if not len(runs):
         return runs
-    return runs.sort_values(metric, ascending=False, na_position="last").head(n)
+    return runs.sort_values(metric, ascending=not largest, na_position="last").head(n)
+

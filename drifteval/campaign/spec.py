@@ -243,11 +243,7 @@ class Campaign:
 
     @property
     def baseline_arm(self) -> str:
-        """The arm the others are compared with: ``[report] baseline``, else ``esc`` if it is
-        an arm, else the last arm of the grid."""
-        if self.baseline is not None:
-            return self.baseline
-        return "esc" if "esc" in self.controllers else self.controllers[-1]
+        return resolve_baseline(self.baseline, self.controllers)
 
     def options_for(self, arm: str) -> dict[str, Any]:
         """The options an arm's controller gets: ``[controller.C]`` for its controller ``C``,
@@ -316,6 +312,17 @@ class Campaign:
         from drifteval.campaign.hashing import canonical_hash  # noqa: PLC0415
 
         return canonical_hash(self.to_dict())
+
+
+DEFAULT_BASELINE = "esc"
+
+
+def resolve_baseline(given: str | None, arms: tuple[str, ...] | list[str]) -> str:
+    """The arm the others are compared with: ``[report] baseline`` if given, else
+    :data:`DEFAULT_BASELINE` if it is an arm, else the last arm of the grid."""
+    if given:
+        return given
+    return DEFAULT_BASELINE if DEFAULT_BASELINE in arms else arms[-1]
 
 
 def _grid(section: tuple[tuple[str, Any], ...]) -> list[dict[str, float]]:
