@@ -122,14 +122,12 @@ def _print_table(row: dict[str, Any], title: str, message: str) -> None:
     console.print(message, highlight=False)
 
 
-def _simulate(scenario_obj, controller: str, trace_path: Path | None, as_json: bool,
-              trace_every: int) -> None:
-    from drifteval.control.registry import CONTROLLERS
+def _simulate(scenario_obj, controller: str, options: dict[str, Any], trace_path: Path | None,
+              as_json: bool, trace_every: int) -> str:  # fmt: skip
+    """Run, print, write the trace; the run's status."""
     from drifteval.sim.closed_loop import run, write_trace
 
-    if controller not in CONTROLLERS:
-        fail("--controller", f"must be one of {', '.join(CONTROLLERS)} (got {controller!r})")
-    outcome = run(scenario_obj, controller, trace_every=trace_every)
+    outcome = run(scenario_obj, controller, trace_every=trace_every, **options)
     row = _metrics_row(outcome, scenario_obj, controller)
     if trace_path is not None:
         write_trace(trace_path, outcome.trace, scenario_obj, metrics=row, controller=controller)
@@ -137,7 +135,7 @@ def _simulate(scenario_obj, controller: str, trace_path: Path | None, as_json: b
         typer.echo(json.dumps(row, allow_nan=False))
     else:
         patches = ", ".join(f"{p.axle}:{p.start_m:g}:{p.length_m:g}" for p in scenario_obj.patches)
-        title = (f"{controller.upper()} on {scenario_obj.kind.upper()} at "
+        title = (f"{controller} on {scenario_obj.kind.upper()} at "
                  f"{scenario_obj.v_ref_mps:g} m/s, ice: {patches or 'none'}")
         if scenario_obj.other is not None:
             o = scenario_obj.other
@@ -148,6 +146,89 @@ def _simulate(scenario_obj, controller: str, trace_path: Path | None, as_json: b
         if trace_path is not None:
             message += f"\ntrace: {trace_path}"
         _print_table(row, title, message)
+    return outcome.status
+
+
+def _key_values(option: str, items: list[str] | None) -> dict[str, str]:
+    """``KEY=VALUE`` strings (repeatable options) as a dict, refusing repeats."""
+    out: dict[str, str] = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key or not value:
+            fail(option, f"must be KEY=VALUE (got {item!r})")
+        if key in out:
+            fail(option, f"gives {key} twice")
+        out[key] = value
+    return out
+
+
+def _controller_options(controller: str, items: list[str] | None) -> dict[str, Any]:
+    """``--option KEY=VALUE`` parsed by the controller's own option declaration."""
+    from drifteval.control.options import OptionError
+    from drifteval.control.registry import ControllerError, resolve
+
+    raw = _key_values("--option", items)
+    try:
+        info = resolve(controller)
+        declared = {o.name: o for o in info.options}
+        open_ended = info.open_ended
+    except ControllerError as err:
+        fail("--controller", str(err))
+    out: dict[str, Any] = {}
+    for key, text in raw.items():
+        if key not in declared:
+            if open_ended:
+                out[key] = _number_or_text(text)
+                continue
+            fail("--option", f"{key}: unknown option of {controller!r}; allowed: "
+                 f"{', '.join(declared) or 'none'} (see 'drifteval controllers')")  # fmt: skip
+        try:
+            out[key] = declared[key].parse(text)
+        except OptionError as err:
+            fail("--option", str(err))
+    return out
+
+
+def _number_or_text(text: str) -> Any:
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def _with_car_and_friction(scenario_obj, preset: str | None, fields: list[str] | None,
+                           base_mu: float | None, ice_mu: float | None):  # fmt: skip
+    """The scenario with ``--vehicle-preset``, ``--vehicle F=V``, ``--base-mu``, ``--ice-mu``."""
+    import dataclasses
+
+    from drifteval.scenario.friction import MAX_MU, FrictionMap
+    from drifteval.vehicle import params as vp
+
+    car = scenario_obj.vehicle
+    if preset is not None:
+        try:
+            car = vp.preset(preset)
+        except vp.VehicleParamError as err:
+            fail("--vehicle-preset", str(err).removeprefix("vehicle preset "))
+    changes = {}
+    for name, text in _key_values("--vehicle", fields).items():
+        try:
+            changes[name] = vp.check_field(name, _number_or_text(text))
+        except vp.VehicleParamError as err:
+            fail("--vehicle", str(err).removeprefix("vehicle "))
+    try:
+        car = car.replace(**changes).validate()
+    except vp.VehicleParamError as err:
+        fail("--vehicle", str(err).removeprefix("vehicle "))
+    for option, value in (("--base-mu", base_mu), ("--ice-mu", ice_mu)):
+        if value is not None and not (math.isfinite(value) and 0.0 < value <= MAX_MU):
+            fail(option, f"must be in (0, {MAX_MU:g}] (got {value:g})")
+    fric = scenario_obj.friction
+    patches = fric.patches if ice_mu is None else tuple(
+        dataclasses.replace(p, mu=ice_mu) for p in fric.patches)  # fmt: skip
+    friction = FrictionMap(base_mu=fric.base_mu if base_mu is None else base_mu, patches=patches)
+    return scenario_obj.replace(vehicle=car, friction=friction)
 
 
 # -- commands -------------------------------------------------------------------------------------
@@ -190,8 +271,26 @@ def simulate(
              "V_ref 25 m/s) or s3 (an oncoming car slides on ice into the ego lane, V_ref "
              "25 m/s, 380 m from s = 200 m).")] = "s2",
     controller: Annotated[str, typer.Option(
-        metavar="NAME", help="Controller: esc (lane keeping + cruise control with ESC) or mpc "
-                             "(the drift-capable nonlinear MPC).")] = "esc",
+        metavar="REF", help="Controller: esc (lane keeping + cruise control with ESC), mpc (the "
+                            "drift-capable nonlinear MPC), an installed plugin's name or an "
+                            "import path package.module:factory ('drifteval controllers' lists "
+                            "them).")] = "esc",
+    option: Annotated[Optional[list[str]], typer.Option(
+        "--option", metavar="KEY=VALUE",
+        help="A controller option (repeatable), e.g. --option beta_max_deg=10 for the MPC; "
+             "'drifteval controllers' lists each controller's options.")] = None,
+    vehicle: Annotated[Optional[list[str]], typer.Option(
+        "--vehicle", metavar="FIELD=VALUE",
+        help="Change one field of the car (repeatable), e.g. --vehicle C_r=95000; any "
+             "VehicleParams field, SI units.")] = None,
+    vehicle_preset: Annotated[Optional[str], typer.Option(
+        "--vehicle-preset", metavar="NAME", help="Start from this parameter set (default "
+                                                 "lc500).")] = None,
+    base_mu: Annotated[Optional[float], typer.Option(
+        "--base-mu", metavar="MU", help="Friction of the snow everywhere off the ice (default "
+                                        "0.4).")] = None,
+    ice_mu: Annotated[Optional[float], typer.Option(
+        "--ice-mu", metavar="MU", help="Friction of every ice patch (default 0.1).")] = None,
     speed: Annotated[Optional[str], typer.Option(
         metavar="M/S",
         help="Reference speed V_ref in m/s; default: the scenario's (S1 32, S2 25).")] = None,
@@ -231,8 +330,10 @@ def simulate(
         help="S3: panic steering back toward its lane, rad per m of lateral offset "
              "(default 0.3).")] = None,
 ) -> None:
-    """Simulate one closed-loop run (S1/S2: 800 m; S3: 380 m; stop at |e| > 20 m or, in S3, at
-    a collision) and print its metrics.
+    """Simulate one closed-loop run and print its metrics. Exit code 0 when the run's status is
+    ok, 3 when it is not (diverged, error, solver_failed), 2 for bad input.
+
+    S1/S2 run 800 m, S3 380 m; a run stops at |e| > 20 m or, in S3, at a collision.
 
     Lateral errors are |e - e_ref| of the centre of mass from the centre of the right lane; 'departed' means it exceeded half a lane (1.85 m); 'max_off_road_m' is the farthest a body corner got beyond a road edge; in S3 'collided' means the two body rectangles overlapped and 'min_clearance_m' is the smallest gap between them. Metrics use every 1 ms plant step.
     """
@@ -247,7 +348,69 @@ def simulate(
         fail("--trace-every", f"must be >= 1 (got {trace_every})")
     if trace is not None and trace.suffix.lower() != ".parquet":
         fail("--trace", f"must end in .parquet (got {str(trace)!r})")
-    _simulate(scenario_obj, controller, trace, as_json, trace_every)
+    scenario_obj = _with_car_and_friction(scenario_obj, vehicle_preset, vehicle, base_mu, ice_mu)
+    options = _controller_options(controller, option)
+    _check_controller_builds(controller, scenario_obj, options)
+    status = _simulate(scenario_obj, controller, options, trace, as_json, trace_every)
+    if status != "ok":
+        raise typer.Exit(code=3)
+
+
+def _check_controller_builds(controller: str, scenario_obj, options: dict[str, Any]) -> None:
+    from drifteval.control.options import OptionError
+    from drifteval.control.registry import ControllerError, make_controller
+
+    try:
+        make_controller(controller, scenario_obj, **options)
+    except OptionError as err:
+        fail("--option", str(err))
+    except (ControllerError, ValueError, TypeError) as err:
+        fail("--controller", str(err))
+
+
+@app.command("controllers")
+def controllers_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
+) -> None:
+    """List the controllers available here (built-in and installed plugins) with their options,
+    types, ranges and defaults. Any 'package.module:factory' import path works too."""
+    from drifteval.control.registry import ControllerError, available
+
+    listing = []
+    for info in available():
+        try:
+            opts = [{"name": o.name, "type": o.kind, "default": o.default, "allowed": o.allowed(),
+                     "doc": o.doc} for o in info.options]  # fmt: skip
+            entry = {"name": info.ref, "source": info.source, "factory": info.target,
+                     "doc": info.doc, "options": opts}  # fmt: skip
+        except ControllerError as err:
+            entry = {"name": info.ref, "source": info.source, "factory": info.target,
+                     "error": str(err), "options": []}  # fmt: skip
+        listing.append(entry)
+    if as_json:
+        typer.echo(json.dumps(listing, default=str))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=max(Console().width, 130))
+    for entry in listing:
+        console.print(f"{entry['name']}  ({entry['source']}: {entry['factory']})", style="bold",
+                      highlight=False)  # fmt: skip
+        if "error" in entry:
+            console.print(f"  cannot load: {entry['error']}", highlight=False)
+            continue
+        if entry["doc"]:
+            console.print(f"  {entry['doc']}", highlight=False)
+        table = Table(show_header=True, header_style="bold", box=None, pad_edge=False)
+        for col in ("option", "type", "default", "allowed", "about"):
+            table.add_column(col, overflow="fold")
+        for o in entry["options"]:
+            about = o["doc"].split("; ")[0]
+            about = about if len(about) <= 60 else about[:57] + "..."
+            table.add_row(o["name"], o["type"], str(o["default"]), o["allowed"], about)
+        console.print(table)
+        console.print()
 
 
 @app.command()
@@ -408,6 +571,23 @@ def bench_mpc_cmd(
     typer.echo(json.dumps(d, indent=2) if as_json else format_mpc_bench(d))
 
 
+@bench_app.command("store")
+def bench_store_cmd(
+    n_runs: Annotated[int, typer.Argument(metavar="N", help="Fake runs to write.", min=1)] = 100_000,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
+    dry_run_runs: Annotated[int, typer.Option(
+        "--dry-run-runs", metavar="M", min=0,
+        help="Also time 'run --dry-run' of a spec of M runs (0: skip).")] = 1_000_000,
+    folder: Annotated[Optional[Path], typer.Option(
+        "--dir", metavar="DIR", help="Work folder (kept); default: a temporary one.")] = None,
+) -> None:
+    """The campaign store at scale: N fake rows written through the real store code, then table, status, a resume check and a dry run timed."""  # noqa: E501
+    from drifteval.bench.store import format_store_bench, run_store_bench
+
+    d = run_store_bench(n_runs, folder=folder, dry_run_runs=dry_run_runs)
+    typer.echo(json.dumps(d, indent=2) if as_json else format_store_bench(d))
+
+
 # -- campaigns --------------------------------------------------------------------------------------
 
 TABLE_FORMAT_HELP = "Output format: text, md, csv or json."
@@ -432,6 +612,15 @@ JaxCacheOpt = Annotated[Optional[Path], typer.Option(
     "--jax-cache", metavar="DIR",
     help="With --backend dask: the workers' JAX compilation cache, e.g. on shared storage; "
          "default: each worker's DRIFTEVAL_JAX_CACHE or ~/.cache/drifteval/jax.")]
+RunTimeoutOpt = Annotated[Optional[float], typer.Option(
+    "--run-timeout", metavar="SECONDS",
+    help="Wall-clock limit of one run: a run past it has its worker killed and ends as "
+         "'timeout'; default: [campaign] run_timeout_s, else 20x the run's simulated-time limit "
+         "plus 120 s (local workers; not enforced on a Dask cluster).")]
+AllowCodeChangeOpt = Annotated[bool, typer.Option(
+    "--allow-code-change",
+    help="Resume or extend a folder run with other drifteval sources or package versions; the "
+         "manifest keeps both and the tables say 'mixed provenance'.")]
 
 
 def _error(message: str, code: int = 2) -> NoReturn:
@@ -456,13 +645,14 @@ def _load_spec(path: Path):
 def _load_folder(folder: Path):
     from drifteval.campaign.launch import CampaignError, load_folder_campaign
     from drifteval.campaign.spec import SpecError
+    from drifteval.campaign.store import StoreError
 
     if not folder.is_dir():
         _error(f"FOLDER is not a directory (got {str(folder)!r})")
     try:
         return load_folder_campaign(folder)
-    except (CampaignError, SpecError) as err:
-        _error(str(err))
+    except (CampaignError, SpecError, StoreError) as err:
+        _error(" ".join(str(err).split()))
     except (OSError, ValueError, KeyError) as err:
         _error(f"FOLDER {folder} has an unreadable manifest.json ({err})")
 
@@ -485,14 +675,19 @@ def _check_format(fmt: str, allowed: tuple[str, ...]) -> str:
 
 def _launch(campaign, results: Path, jobs: Optional[int], *, extend: bool, retry_failed: bool,
             max_runs: Optional[int], backend: str = "loky", scheduler: Optional[str] = None,
-            jax_cache: Optional[Path] = None) -> None:  # fmt: skip
+            jax_cache: Optional[Path] = None, run_timeout: Optional[float] = None,
+            allow_code_change: bool = False) -> None:  # fmt: skip
     from drifteval.campaign.aggregate import format_frame, table_title
     from drifteval.campaign.launch import BACKENDS, CampaignError, launch
-    from drifteval.campaign.store import LockError
+    from drifteval.campaign.store import LockError, StoreError
 
     n_jobs = _check_jobs(jobs)
     if max_runs is not None and max_runs < 0:
         _error(f"--max-runs must be >= 0 (got {max_runs})")
+    if run_timeout is not None and not (math.isfinite(run_timeout) and run_timeout > 0):
+        _error(f"--run-timeout must be a number of seconds > 0 (got {run_timeout:g})")
+    if results.exists() and not results.is_dir():
+        _error(f"--results must be a folder (got the file {str(results)!r})")
     if backend not in BACKENDS:
         _error(f"--backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
     if backend != "dask" and (scheduler is not None or jax_cache is not None):
@@ -504,9 +699,13 @@ def _launch(campaign, results: Path, jobs: Optional[int], *, extend: bool, retry
     try:
         report = launch(campaign, results, jobs=n_jobs, extend=extend,
                         retry_failed=retry_failed, max_runs=max_runs, backend=backend,
-                        scheduler=scheduler, jax_cache=jax_cache)  # fmt: skip
-    except CampaignError as err:
-        _error(str(err))
+                        scheduler=scheduler, jax_cache=jax_cache, run_timeout_s=run_timeout,
+                        allow_code_change=allow_code_change)  # fmt: skip
+    except (CampaignError, StoreError) as err:
+        _error(" ".join(str(err).split()))
+    except OSError as err:  # e.g. a full disk outside the store's own writes
+        _error(f"{err.strerror or err}{f' ({err.filename})' if err.filename else ''}; the runs "
+               f"stored so far are kept")  # fmt: skip
     except LockError as err:
         _error(str(err), code=1)
     except KeyboardInterrupt:
@@ -546,6 +745,8 @@ def run_cmd(
     backend: BackendOpt = "loky",
     scheduler: SchedulerOpt = None,
     jax_cache: JaxCacheOpt = None,
+    run_timeout: RunTimeoutOpt = None,
+    allow_code_change: AllowCodeChangeOpt = False,
 ) -> None:
     """Run a campaign: every (ice set, controller, speed) of the spec on a pool of workers, one
     Parquet row per run under DIR/<name>/runs/, then Table I. Running it again resumes it."""
@@ -554,7 +755,8 @@ def run_cmd(
         _dry_run(campaign, results, retry_failed)
         return
     _launch(campaign, results, jobs, extend=extend, retry_failed=retry_failed, max_runs=max_runs,
-            backend=backend, scheduler=scheduler, jax_cache=jax_cache)  # fmt: skip
+            backend=backend, scheduler=scheduler, jax_cache=jax_cache, run_timeout=run_timeout,
+            allow_code_change=allow_code_change)  # fmt: skip
 
 
 def _is_scheduler_address(address: str) -> bool:
@@ -564,28 +766,41 @@ def _is_scheduler_address(address: str) -> bool:
 
 
 def _dry_run(campaign, results: Path, retry_failed: bool) -> None:
-    from drifteval.campaign.launch import campaign_folder, check_against_folder, plan
-    from drifteval.campaign.launch import CampaignError
-    from drifteval.campaign.store import CampaignStore
+    """One line per run, streamed (nothing is written): a spec of 10^6 runs prints 10^6 lines."""
+    from drifteval.campaign.launch import CampaignError, campaign_folder, check_against_folder
+    from drifteval.campaign.launch import run_source
+    from drifteval.campaign.store import CampaignStore, StoreError
 
     folder = campaign_folder(campaign, results)
+    store = CampaignStore(folder)
     try:
-        note = check_against_folder(campaign, CampaignStore(folder), extend=True)
-    except CampaignError as err:
-        note = f"warning: {err}"
-    runs, done, failed = plan(campaign, results, retry_failed=retry_failed)
-    typer.echo(f"{'run_id':16}  {'controller':10}  {'v_ref_mps':>9}  {'ice_set':>7}  "
-               f"{'state':6}  patches (axle:start_m+length_m@mu)")  # fmt: skip
-    for r in runs:
+        note = check_against_folder(campaign, store, extend=True)
+    except (CampaignError, StoreError) as err:
+        note = f"warning: {' '.join(str(err).split())}"
+    # one streamed pass over the runs: the folder's ids, not the expected table, say what is done
+    done = store.done_ids()
+    failed: set[str] = set()
+    if retry_failed and done:
+        rows = store.read_rows(done, columns=["run_id", "status"])
+        failed = {i for i, s in zip(rows["run_id"].to_pylist(), rows["status"].to_pylist())
+                  if s != "ok"}  # fmt: skip
+    n_expected = n_done = n_todo = 0
+    out = sys.stdout
+    out.write(f"{'run_id':16}  {'controller':10}  {'v_ref_mps':>9}  {'ice_set':>7}  "
+              f"{'state':6}  patches (axle:start_m+length_m@mu)\n")  # fmt: skip
+    for r in run_source(campaign)():
         state = "failed" if r.run_id in failed else "done" if r.run_id in done else "todo"
+        n_expected += 1
+        n_done += state != "todo"
+        n_todo += state != "done"
         patches = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
                            for p in r.patches)  # fmt: skip
-        typer.echo(f"{r.run_id:16}  {r.controller:10}  {r.v_ref_mps:9g}  {r.ice_set:7d}  "
-                   f"{state:6}  {patches or '-'}")  # fmt: skip
-    todo = sum(r.run_id not in done or r.run_id in failed for r in runs)
-    typer.echo(f"{campaign.name}: {len(runs)} runs ({campaign.sets} ice sets x "
-               f"{len(campaign.v_ref_mps)} speeds x {len(campaign.controllers)} controllers), "
-               f"{len(done)} done, {todo} to run -> {folder}")  # fmt: skip
+        out.write(f"{r.run_id:16}  {getattr(r, 'arm', None) or r.controller:10}  "
+                  f"{r.v_ref_mps:9g}  {r.ice_set:7d}  {state:6}  {patches or '-'}\n")
+    n_arms = len(getattr(campaign, "arm_names", campaign.controllers))
+    typer.echo(f"{campaign.name}: {n_expected} runs ({campaign.sets} ice sets x "
+               f"{len(campaign.v_ref_mps)} speeds x {n_arms} controllers), "
+               f"{n_done} done, {n_todo} to run -> {folder}")  # fmt: skip
     if note:
         typer.echo(note)
 
@@ -599,44 +814,69 @@ def resume(
     backend: BackendOpt = "loky",
     scheduler: SchedulerOpt = None,
     jax_cache: JaxCacheOpt = None,
+    run_timeout: RunTimeoutOpt = None,
+    allow_code_change: AllowCodeChangeOpt = False,
 ) -> None:
     """Resume a campaign from its folder (the spec stored in its manifest): run what is left."""
     campaign = _load_folder(folder)
     _launch(campaign, folder.parent, jobs, extend=False, retry_failed=retry_failed,
             max_runs=max_runs, backend=backend, scheduler=scheduler,
-            jax_cache=jax_cache)  # fmt: skip
+            jax_cache=jax_cache, run_timeout=run_timeout,
+            allow_code_change=allow_code_change)  # fmt: skip
 
 
 @app.command()
 def status(folder: FolderArg) -> None:
-    """Runs done by status, controller and speed, and what is left."""
-    from drifteval.campaign.aggregate import format_frame, status_table
+    """Runs done by status, arm and speed, what is left, damaged and quarantined run files."""
+    from drifteval.campaign.aggregate import expected_runs, format_frame, status_table
     from drifteval.campaign.store import CampaignStore
 
     campaign = _load_folder(folder)
     store = CampaignStore(folder)
-    frame = status_table(campaign, store)
+    expected = expected_runs(campaign, store)
+    frame = _read_or_fail(folder, lambda: status_table(campaign, store, expected=expected))
     holder = store.lock_holder()
     state = (f"running (pid {holder.get('pid')} on {holder.get('host')} since "
              f"{holder.get('started_at')})" if holder else "not running")  # fmt: skip
-    expected, left = int(frame.n_expected.sum()), int(frame.left.sum())
-    statuses = [c for c in frame.columns if c not in ("controller", "v_ref_mps", "n_expected",
-                                                      "left")]  # fmt: skip
+    expected_n, left = int(frame.n_expected.sum()), int(frame.left.sum())
+    statuses = [c for c in frame.columns if c not in ("arm", "controller", "v_ref_mps",
+                                                      "n_expected", "left")]  # fmt: skip
     by_status = ", ".join(f"{s} {int(frame[s].sum())}" for s in statuses)
-    typer.echo(f"{campaign.name}: {expected - left} of {expected} runs done ({by_status}), "
+    typer.echo(f"{campaign.name}: {expected_n - left} of {expected_n} runs done ({by_status}), "
                f"{left} left; {state}")  # fmt: skip
     typer.echo(format_frame(frame, "text"))
-    stray = len(store.done_ids() - set(_expected_ids(campaign)))
+    scan = store.scan()
+    if scan.damaged:
+        typer.echo(f"{len(scan.damaged)} damaged run file(s) counted as not done (the next "
+                   f"launch moves them to {store.quarantine_dir} and reruns them): "
+                   + ", ".join(p.name for p, _ in scan.damaged[:5])
+                   + (" ..." if len(scan.damaged) > 5 else ""))  # fmt: skip
+    if scan.quarantined:
+        typer.echo(f"{scan.quarantined} damaged file(s) set aside in {store.quarantine_dir}")
+    stray = len(store.done_ids() - set(expected["run_id"].to_pylist()))
     if stray:
         typer.echo(f"{stray} run file(s) in {store.runs_dir} are not runs of this spec")
     if left:
         typer.echo(f"resume with: drifteval resume {folder}")
 
 
-def _expected_ids(campaign) -> list[str]:
-    from drifteval.campaign.expand import expand
+def _read_or_fail(folder: Path, read):
+    """``read()``; a store that does not read (a damaged part, a vanished file) is one line."""
+    import duckdb
+    import pyarrow as pa
 
-    return [r.run_id for r in expand(campaign)]
+    from drifteval.campaign.store import StoreError
+
+    try:
+        return read()
+    except (OSError, pa.ArrowException, duckdb.Error, StoreError) as err:
+        _error(f"FOLDER {folder} does not read ({' '.join(str(err).split())[:200]})")
+
+
+def _expected_ids(campaign) -> list[str]:
+    from drifteval.campaign.aggregate import expected_runs
+
+    return expected_runs(campaign)["run_id"].to_pylist()
 
 
 @app.command()
@@ -653,7 +893,7 @@ def table(
 
     _check_format(fmt, TABLE_FORMATS)
     campaign = _load_folder(folder)
-    frame = summary_table(campaign, CampaignStore(folder))
+    frame = _read_or_fail(folder, lambda: summary_table(campaign, CampaignStore(folder)))
     title = table_title(campaign, frame) if fmt in ("text", "md") else None
     typer.echo(format_frame(frame, fmt, title=title))
 
@@ -670,7 +910,7 @@ def query(
     """Query the run rows with SQL, e.g. "SELECT controller, median(max_abs_lat_err_m) FROM runs
     WHERE v_ref_mps = 25 GROUP BY controller"."""
     from drifteval.campaign.aggregate import QUERY_FORMATS, format_frame
-    from drifteval.campaign.aggregate import query as run_query
+    from drifteval.campaign.query import QueryRefused, run_query
     from drifteval.campaign.store import CampaignStore
 
     _check_format(fmt, QUERY_FORMATS)
@@ -680,6 +920,8 @@ def query(
 
     try:
         frame = run_query(CampaignStore(folder), sql)
+    except QueryRefused as err:
+        _error(str(err))
     except duckdb.Error as err:
         _error(f"SQL {' '.join(str(err).split())}")
     typer.echo(format_frame(frame, fmt, digits=None))
@@ -845,22 +1087,23 @@ def plot_campaign_cmd(
     formats: Annotated[str, typer.Option(
         "--format", metavar="png,svg", help="Comma-separated figure formats.")] = "png,svg",
 ) -> None:
-    """All campaign figures: box plots of mean and max |e - e_ref| and max |beta| per controller
-    at each speed (the paper's Monte Carlo figure) and across speeds, MPC against ESC per ice
-    set, max |e - e_ref| against the rear patch length."""
+    """All campaign figures: box plots of mean and max |e - e_ref| and max |beta| per arm at each
+    speed (the paper's Monte Carlo figure) and across speeds, each arm against the baseline on
+    the same ice sets, max |e - e_ref| against the rear patch length (S3: clearance and
+    off-road against the oncoming car's parameters)."""
     fmts = tuple(f.strip().lower() for f in formats.split(",") if f.strip())
     if not fmts or any(f not in ("png", "svg") for f in fmts):
         fail("--format", f"must be png, svg or png,svg (got {formats!r})")
     if output.exists() and not output.is_dir():
         fail("--output", f"must be a folder (got the file {str(output)!r})")
     _campaign_folder_or_fail(folder)
-    from drifteval.analysis.stats import load_runs, ok_runs
+    from drifteval.analysis.stats import load_manifest, load_runs, ok_runs
     from drifteval.plots.campaign import write_campaign_figures
 
     runs = load_runs(folder)
     if not len(ok_runs(runs)):
         fail("FOLDER", f"{folder} has no finished ok runs yet")
-    for path in write_campaign_figures(runs, output, fmts):
+    for path in write_campaign_figures(runs, output, fmts, spec=load_manifest(folder)):
         typer.echo(f"figure: {path}")
 
 
@@ -876,9 +1119,10 @@ def report_cmd(
     trace_figures: Annotated[bool, typer.Option(
         help="Draw the outliers' trace figures (needs the stored traces).")] = True,
 ) -> None:
-    """One self-contained HTML page of a campaign: spec, provenance, Table I, box plots,
-    bootstrap 95% CIs of the medians, Wilcoxon signed-rank tests MPC vs ESC paired by ice set,
-    the outlier runs with links to their trace figures, the failed runs."""
+    """One self-contained HTML page of a campaign: spec, provenance, Table I (S3: collisions),
+    box plots, bootstrap 95% CIs of the medians, binomial CIs of the counts, Wilcoxon
+    signed-rank tests of every arm against the baseline on the same ice sets (Holm-corrected),
+    the outlier runs with their trace figures, the failed runs."""
     if output.suffix.lower() not in (".html", ".htm"):
         fail("--output", f"must end in .html (got {str(output)!r})")
     if outliers < 0:

@@ -214,8 +214,9 @@ def test_metrics_are_bit_identical_for_jobs_1_jobs_2_and_kill_and_resume(tmp_pat
     proc.wait()
     n_before = len(CampaignStore(killed / "c").done_ids())
     assert (killed / "c" / "lock").exists()  # left behind by the killed process
-    resumed = subprocess.run([*DRIFTEVAL, "resume", str(killed / "c"), "--jobs", "2"],
-                             capture_output=True, text=True, timeout=600)
+    # --allow-code-change: the sources may be edited between the two processes (not under test)
+    resumed = subprocess.run([*DRIFTEVAL, "resume", str(killed / "c"), "--jobs", "2",
+                              "--allow-code-change"], capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
     assert "took over a stale lock of pid" in resumed.stderr
     assert 1 <= n_before < 12, "the kill came too late to test a resume"
@@ -295,7 +296,7 @@ def test_table_formats(partial):
     assert md[0].startswith("**c: Table I, 5 of 8 runs") and md[2].startswith("| v_ref_mps |")
     assert set(md[3]) <= set("|-: ") and len(md) == 6
     csv = run_cli("table", partial, "--format", "csv").stdout
-    assert list(pd.read_csv(__import__("io").StringIO(csv)).columns[:2]) == ["v_ref_mps",
+    assert list(pd.read_csv(__import__("io").StringIO(csv)).columns[:3]) == ["v_ref_mps", "arm",
                                                                             "controller"]
     assert (partial / "tables" / "summary.md").read_text().startswith("**c: Table I")
     bad = run_cli("table", partial, "--format", "xml")

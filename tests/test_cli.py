@@ -27,7 +27,7 @@ runner = CliRunner()
         (["simulate", "--ice", "roof:415:10"], "Error: --ice bad ice patch 'roof:415:10': axle"),
         (["simulate", "--ice", "rear:abc:10"], "Error: --ice bad ice patch 'rear:abc:10'"),
         (["simulate", "--ice", "rear:415:-2"], "Error: --ice bad ice patch 'rear:415:-2'"),
-        (["simulate", "--controller", "pid"], "Error: --controller must be one of esc"),
+        (["simulate", "--controller", "pid"], "Error: --controller unknown controller 'pid'; available: esc, mpc"),
         (["simulate", "--no-ice", "--ice", "rear:415:10"], "Error: --no-ice cannot be combined"),
         (["simulate", "--trace", "run.csv"], "Error: --trace must end in .parquet"),
         (["simulate", "--trace-every", "0"], "Error: --trace-every must be >= 1"),

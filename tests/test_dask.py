@@ -123,8 +123,9 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
     assert len(first_two) == 2
 
     observer = Client(loopback_cluster.address, timeout=30)
+    # --allow-code-change: the sources may be edited between the two launches (not under test)
     proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(on_dask),
-                             *map(str, dask_options)], stdout=subprocess.PIPE,
+                             *map(str, dask_options), "--allow-code-change"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         _wait(lambda: len(store.done_ids()) > 2, "a run of the resumed launch", timeout_s=120,
@@ -255,3 +256,39 @@ def test_workers_that_join_later_take_part(tmp_path, loopback_scheduler):
     frame = rows(tmp_path / "r" / "c")
     assert len(frame) == 10 and (frame.status == "ok").all()
     assert set(frame.worker_pid) == {w.pid for w in loopback_scheduler.workers}
+
+
+@pytest.mark.slow
+def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(tmp_path,
+                                                                               monkeypatch):
+    """The end state of a killed worker is the local pool's: the scheduler may retry the run
+    (``allowed-failures``); once it gives up (KilledWorker), the run is a ``worker_died`` row, the
+    campaign goes on, and --retry-failed reruns it."""
+    import dask
+
+    from drifteval.control.registry import CONTROLLERS
+    from tests.fault_plugins import DIE_ONCE_MARKER
+
+    monkeypatch.setitem(CONTROLLERS, "esc_die_once", "tests.fault_plugins:make_esc_die_once")
+    marker = tmp_path / "died"
+    monkeypatch.setenv(DIE_ONCE_MARKER, str(marker))
+    spec = write_spec(tmp_path / "c.toml", sets=2, controllers=("esc_die_once",))  # 4 runs
+    res = tmp_path / "r"
+    # the LocalCluster's scheduler runs in this process: no retry of a task whose worker died
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        result = run_cli("run", spec, "--results", res, "--backend", "dask", "--jobs", 2)
+    assert result.exit_code == 0, result.output
+    frame = rows(res / "c")
+    died = frame[frame.status != "ok"]
+    assert len(frame) == 4 and list(died.status) == ["worker_died"]
+    assert "KilledWorker" in died.message.iloc[0] and marker.exists()
+    result = run_cli("run", spec, "--results", res, "--backend", "dask", "--jobs", 2,
+                     "--retry-failed")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    clean = run_cli("run", spec, "--results", tmp_path / "clean", "--jobs", 1)
+    assert clean.exit_code == 0, clean.output
+    assert run_cli("table", res / "c", "--format", "json").stdout == \
+        run_cli("table", tmp_path / "clean" / "c", "--format", "json").stdout
+    pd.testing.assert_frame_equal(rows(res / "c").drop(columns=PROVENANCE),
+                                  rows(tmp_path / "clean" / "c").drop(columns=PROVENANCE),
+                                  check_exact=True)  # fmt: skip

@@ -1,30 +1,37 @@
-"""Tables from ``runs/*.parquet``: the paper's Table I, campaign status, SQL queries.
+"""Tables from the run rows: the paper's Table I, campaign status, SQL queries.
 
-Table I (paper Sec. VI-B) per ``(v_ref_mps, controller)``: the median over runs of
+Table I (paper Sec. VI-B) per ``(v_ref_mps, arm)`` (an arm is a named controller with its
+options; a spec or rows from before arms: the controller): the median over runs of
 ``mean_abs_lat_err_m`` and of ``max_abs_lat_err_m``, the number of runs with
 ``max_abs_beta_deg > 10`` and with ``departed`` (``max |e - e_ref| > 1.85 m``). Medians and counts
 are over the runs with status ``ok`` (a run stopped at 20 m lateral error is ``ok`` and
-``departed``); ``n_failed`` runs (``diverged``, ``solver_failed``, ``error``) are left out and
-counted, and ``n_done`` of ``n_expected`` says how complete the campaign is, so a partial
-campaign never passes for a complete one. Tables are derived data: always rebuilt from ``runs/``.
+``departed``); ``n_failed`` runs (``diverged``, ``solver_failed``, ``error``, ``worker_died``,
+``timeout``) are left out and counted, and ``n_done`` of ``n_expected`` says how complete the
+campaign is, so a partial campaign never passes for a complete one. A table over rows of more
+than one code version (``--allow-code-change``) says "mixed provenance" in its title. Tables are
+derived data: always rebuilt from the rows.
 
-S3 campaigns (an oncoming car, paper Sec. V-C) get their own summary per ``(v_ref_mps,
-controller)``: the number of runs that ``collided``, the median ``min_clearance_m`` (0 for a
-collision) and ``max_off_road_m``, and the runs with ``max_abs_beta_deg > 10``, with the same
-``n_ok``, ``n_failed``, ``n_done``, ``n_expected``.
+S3 campaigns (an oncoming car, paper Sec. V-C) get their own summary per ``(v_ref_mps, arm)``:
+the number of runs that ``collided``, the median ``min_clearance_m`` (0 for a collision) and
+``max_off_road_m``, and the runs with ``max_abs_beta_deg > 10``, with the same ``n_ok``,
+``n_failed``, ``n_done``, ``n_expected``.
+
+The counting is DuckDB SQL over the columns it needs (read from the compacted parts and the loose
+run files, :meth:`CampaignStore.read_rows`) joined with the expected runs
+(:func:`expected_runs`: the spec's run ids with their grid point, cached in the folder as
+``expected.parquet`` by each launch, so ``table`` and ``status`` need not expand the spec).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from typing import Any
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from drifteval.campaign.expand import expand
 from drifteval.campaign.spec import Campaign
 from drifteval.campaign.store import CampaignStore, atomic_write_bytes, atomic_write_parquet
 
@@ -32,7 +39,7 @@ BETA_THRESHOLD_DEG = 10.0  # Table I: N_{|beta|max > 10 deg}
 TABLE_FORMATS = ("text", "md", "csv", "json")
 QUERY_FORMATS = ("text", "csv", "json")
 SUMMARY_SCHEMA = pa.schema([
-    ("v_ref_mps", pa.float64()), ("controller", pa.string()),
+    ("v_ref_mps", pa.float64()), ("arm", pa.string()), ("controller", pa.string()),
     ("median_mean_abs_lat_err_m", pa.float64()), ("median_max_abs_lat_err_m", pa.float64()),
     ("n_beta_over_10deg", pa.int64()), ("n_departed", pa.int64()),
     ("n_ok", pa.int64()), ("n_failed", pa.int64()), ("n_done", pa.int64()),
@@ -41,64 +48,151 @@ SUMMARY_SCHEMA = pa.schema([
 
 
 S3_SUMMARY_SCHEMA = pa.schema([
-    ("v_ref_mps", pa.float64()), ("controller", pa.string()),
+    ("v_ref_mps", pa.float64()), ("arm", pa.string()), ("controller", pa.string()),
     ("n_collided", pa.int64()), ("median_min_clearance_m", pa.float64()),
     ("median_max_off_road_m", pa.float64()), ("n_beta_over_10deg", pa.int64()),
     ("n_ok", pa.int64()), ("n_failed", pa.int64()), ("n_done", pa.int64()),
     ("n_expected", pa.int64()),
 ])  # fmt: skip
+EXPECTED_SCHEMA = pa.schema([("run_id", pa.string()), ("arm", pa.string()),
+                             ("controller", pa.string()), ("v_ref_mps", pa.float64()),
+                             ("ice_set", pa.int64())])  # fmt: skip
+_ROW_COLUMNS = ["run_id", "status", "mean_abs_lat_err_m", "max_abs_lat_err_m", "max_abs_beta_deg",
+                "departed", "collided", "min_clearance_m", "max_off_road_m"]  # fmt: skip
 
 
 def summary_schema(campaign: Campaign) -> pa.Schema:
     return S3_SUMMARY_SCHEMA if campaign.kind == "s3" else SUMMARY_SCHEMA
 
 
-def expected_runs(campaign: Campaign) -> pd.DataFrame:
-    runs = expand(campaign)
-    return pd.DataFrame({"run_id": [r.run_id for r in runs],
-                         "controller": [r.controller for r in runs],
-                         "v_ref_mps": [r.v_ref_mps for r in runs]})  # fmt: skip
+def arm_names(campaign: Campaign) -> tuple[str, ...]:
+    return tuple(getattr(campaign, "arm_names", campaign.controllers))
 
 
-def summary_table(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
-    """Table I of the campaign's finished runs, one row per (speed, controller) of its grid."""
-    expected = expected_runs(campaign)
-    rows = store.read_rows(set(expected["run_id"])).to_pandas()
-    out = []
-    for v in sorted(campaign.v_ref_mps):
-        for c in campaign.controllers:
-            n_expected = int(((expected.v_ref_mps == v) & (expected.controller == c)).sum())
-            sel = rows[(rows.v_ref_mps == v) & (rows.controller == c)] if len(rows) else rows
-            ok = sel[sel.status == "ok"] if len(sel) else sel
-            if campaign.kind == "s3":
-                out.append({
-                    "v_ref_mps": v, "controller": c,
-                    "n_collided": int(ok["collided"].astype(bool).sum()) if len(ok) else 0,
-                    "median_min_clearance_m": _median(ok, "min_clearance_m"),
-                    "median_max_off_road_m": _median(ok, "max_off_road_m"),
-                    "n_beta_over_10deg": int((ok["max_abs_beta_deg"] > BETA_THRESHOLD_DEG).sum())
-                    if len(ok) else 0,
-                    "n_ok": len(ok), "n_failed": len(sel) - len(ok), "n_done": len(sel),
-                    "n_expected": n_expected,
-                })  # fmt: skip
-                continue
-            out.append({
-                "v_ref_mps": v, "controller": c,
-                "median_mean_abs_lat_err_m": _median(ok, "mean_abs_lat_err_m"),
-                "median_max_abs_lat_err_m": _median(ok, "max_abs_lat_err_m"),
-                "n_beta_over_10deg": int((ok["max_abs_beta_deg"] > BETA_THRESHOLD_DEG).sum())
-                if len(ok) else 0,
-                "n_departed": int(ok["departed"].astype(bool).sum()) if len(ok) else 0,
-                "n_ok": len(ok), "n_failed": len(sel) - len(ok), "n_done": len(sel),
-                "n_expected": n_expected,
-            })  # fmt: skip
-    return pd.DataFrame(out, columns=summary_schema(campaign).names)
+# -- expected runs -----------------------------------------------------------------------------
 
 
-def _median(frame: pd.DataFrame, column: str) -> float:
-    values = frame[column].to_numpy(dtype=float) if len(frame) else np.array([])
-    values = values[np.isfinite(values)]
-    return float(np.median(values)) if values.size else float("nan")
+def _expected_key(campaign: Campaign) -> dict[str, Any]:
+    from drifteval.campaign.provenance import source_hash
+
+    return {"spec_hash": campaign.spec_hash(), "source_hash": source_hash()}
+
+
+def expected_runs(campaign: Campaign, store: CampaignStore | None = None, *,
+                  runs: Callable[[], Iterator[Any]] | None = None) -> pa.Table:  # fmt: skip
+    """The campaign's runs as a table (:data:`EXPECTED_SCHEMA`, run order): ``store``'s cached
+    ``expected.parquet`` if it was made for this spec and these sources, else from ``runs()``
+    (default: the expansion)."""
+    if store is not None:
+        cached = store.read_expected(_expected_key(campaign))
+        if cached is not None and cached.schema.names == EXPECTED_SCHEMA.names:
+            return cached
+    if runs is None:
+        from drifteval.campaign.launch import run_source
+
+        runs = run_source(campaign)
+    cols: dict[str, list] = {name: [] for name in EXPECTED_SCHEMA.names}
+    for r in runs():
+        cols["run_id"].append(r.run_id)
+        cols["arm"].append(getattr(r, "arm", None) or r.controller)
+        cols["controller"].append(r.controller)
+        cols["v_ref_mps"].append(r.v_ref_mps)
+        cols["ice_set"].append(r.ice_set)
+    return pa.table(cols, schema=EXPECTED_SCHEMA)
+
+
+def write_expected(campaign: Campaign, store: CampaignStore, table: pa.Table) -> None:
+    """Cache ``table`` (:func:`expected_runs`) in the folder unless it is there already."""
+    key = _expected_key(campaign)
+    if store.read_expected(key) is None:
+        store.write_expected(table, key)
+
+
+# -- summary and status ------------------------------------------------------------------------
+
+
+def _rows_for_sql(store: CampaignStore, extra: list[str] = ()) -> pa.Table:
+    from drifteval.campaign.provenance import COMPARED
+
+    wanted = _ROW_COLUMNS + list(COMPARED) + list(extra)
+    rows = store.read_rows(columns=wanted)
+    for name in wanted:  # columns no file has (rows from before they existed)
+        if name not in rows.column_names:
+            rows = rows.append_column(name, pa.nulls(rows.num_rows, pa.string()))
+    return rows
+
+
+def _connect(**tables: pa.Table):
+    import duckdb
+
+    con = duckdb.connect(database=":memory:")
+    for name, table in tables.items():
+        con.register(name, table)
+    return con
+
+
+def _ordered(frame: pd.DataFrame, campaign: Campaign, first: str) -> pd.DataFrame:
+    """Rows in grid order: ``first`` (``v_ref_mps`` or ``arm``) then the other."""
+    arms = {a: k for k, a in enumerate(arm_names(campaign))}
+    arm_key = frame["arm"].map(lambda a: arms.get(a, len(arms)))
+    keys = [frame["v_ref_mps"], arm_key] if first == "v_ref_mps" else [arm_key, frame["v_ref_mps"]]
+    order = np.lexsort(tuple(reversed([np.asarray(k) for k in keys])))
+    return frame.iloc[order].reset_index(drop=True)
+
+
+def _n_provenances(con) -> int:
+    from drifteval.campaign.provenance import COMPARED
+
+    cols = ", ".join(COMPARED)
+    return con.execute(f"SELECT count(*) FROM (SELECT DISTINCT {cols} FROM rows r JOIN expected e "
+                       f"USING (run_id))").fetchone()[0]  # fmt: skip
+
+
+def summary_table(campaign: Campaign, store: CampaignStore, *,
+                  expected: pa.Table | None = None) -> pd.DataFrame:  # fmt: skip
+    """Table I of the campaign's finished runs, one row per (speed, arm) of its grid.
+    ``frame.attrs["n_provenances"]``: the number of code versions its rows come from."""
+    expected = expected if expected is not None else expected_runs(campaign, store)
+    rows = _rows_for_sql(store)
+    con = _connect(expected=expected, rows=rows)
+    ok = "r.status = 'ok'"
+
+    def median(column: str) -> str:
+        return f"median(r.{column}) FILTER (WHERE {ok} AND isfinite(r.{column}))"
+
+    if campaign.kind == "s3":
+        metrics = (f"count(*) FILTER (WHERE {ok} AND r.collided) AS n_collided, "
+                   f"{median('min_clearance_m')} AS median_min_clearance_m, "
+                   f"{median('max_off_road_m')} AS median_max_off_road_m, ")  # fmt: skip
+    else:
+        metrics = (f"{median('mean_abs_lat_err_m')} AS median_mean_abs_lat_err_m, "
+                   f"{median('max_abs_lat_err_m')} AS median_max_abs_lat_err_m, ")
+    sql = f"""
+        SELECT e.v_ref_mps, e.arm, first(e.controller) AS controller, {metrics}
+          count(*) FILTER (WHERE {ok} AND r.max_abs_beta_deg > {BETA_THRESHOLD_DEG})
+              AS n_beta_over_10deg,
+          {"" if campaign.kind == "s3" else f"count(*) FILTER (WHERE {ok} AND r.departed) AS n_departed,"}
+          count(*) FILTER (WHERE {ok}) AS n_ok,
+          count(r.run_id) - count(*) FILTER (WHERE {ok}) AS n_failed,
+          count(r.run_id) AS n_done,
+          count(*) AS n_expected
+        FROM expected e LEFT JOIN rows r USING (run_id)
+        GROUP BY e.v_ref_mps, e.arm"""
+    try:
+        frame = con.execute(sql).df()
+        n_prov = _n_provenances(con)
+    finally:
+        con.close()
+    frame = _ordered(frame, campaign, "v_ref_mps")
+    schema = summary_schema(campaign)
+    frame = frame[schema.names]
+    for field in schema:
+        if pa.types.is_integer(field.type):
+            frame[field.name] = frame[field.name].astype("int64")
+        elif pa.types.is_floating(field.type):
+            frame[field.name] = frame[field.name].astype("float64")
+    frame.attrs["n_provenances"] = int(n_prov)
+    return frame
 
 
 def write_summary(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
@@ -118,48 +212,46 @@ def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
     state = "complete" if done == expected else "PARTIAL"
     failed = int(table.n_failed.sum())
     what = "S3 collisions" if campaign.kind == "s3" else "Table I"
+    n_prov = int(table.attrs.get("n_provenances", 1))
+    mixed = (f"; MIXED PROVENANCE: rows of {n_prov} code versions (manifest.json "
+             f"provenance_history)" if n_prov > 1 else "")  # fmt: skip
     return (f"{campaign.name}: {what}, {done} of {expected} runs ({state}); medians and counts "
-            f"over ok runs{f', {failed} failed runs left out' if failed else ''}")
+            f"over ok runs{f', {failed} failed runs left out' if failed else ''}{mixed}")
 
 
-def status_table(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
-    """Per (controller, speed): expected, done by status, left to run."""
-    expected = expected_runs(campaign)
-    rows = store.read_rows(set(expected["run_id"])).to_pandas()
-    statuses = sorted(set(rows.status)) if len(rows) else []
-    statuses = ["ok"] + [s for s in statuses if s != "ok"]
-    out = []
-    for c in campaign.controllers:
-        for v in sorted(campaign.v_ref_mps):
-            n_expected = int(((expected.v_ref_mps == v) & (expected.controller == c)).sum())
-            sel = rows[(rows.v_ref_mps == v) & (rows.controller == c)] if len(rows) else rows
-            rec: dict[str, Any] = {"controller": c, "v_ref_mps": v, "n_expected": n_expected}
-            for s in statuses:
-                rec[s] = int((sel.status == s).sum()) if len(sel) else 0
-            rec["left"] = n_expected - len(sel)
-            out.append(rec)
-    return pd.DataFrame(out)
+def status_table(campaign: Campaign, store: CampaignStore, *,
+                 expected: pa.Table | None = None) -> pd.DataFrame:  # fmt: skip
+    """Per (arm, speed): expected, done by status, left to run."""
+    expected = expected if expected is not None else expected_runs(campaign, store)
+    rows = store.read_rows(columns=["run_id", "status"])
+    con = _connect(expected=expected, rows=rows)
+    try:
+        statuses = [s for (s,) in con.execute(
+            "SELECT DISTINCT r.status FROM rows r JOIN expected e USING (run_id) "
+            "WHERE r.status IS NOT NULL ORDER BY 1").fetchall()]  # fmt: skip
+        statuses = ["ok"] + [s for s in statuses if s != "ok"]
+        counts = ", ".join(f"count(*) FILTER (WHERE r.status = '{s.replace(chr(39), chr(39) * 2)}')"
+                           f" AS \"{s}\"" for s in statuses)  # fmt: skip
+        frame = con.execute(f"""
+            SELECT e.arm, first(e.controller) AS controller, e.v_ref_mps,
+                   count(*) AS n_expected, {counts}, count(*) - count(r.run_id) AS "left"
+            FROM expected e LEFT JOIN rows r USING (run_id)
+            GROUP BY e.arm, e.v_ref_mps""").df()
+    finally:
+        con.close()
+    frame = _ordered(frame, campaign, "arm")
+    for column in frame.columns:
+        if column not in ("arm", "controller", "v_ref_mps"):
+            frame[column] = frame[column].astype("int64")
+    return frame
 
 
 def query(store: CampaignStore, sql: str) -> pd.DataFrame:
-    """Run DuckDB ``sql`` over the view ``runs`` (every run row of the folder) and, if traces
-    were stored, ``traces`` (every trace row, with its ``run_id``)."""
-    import duckdb
+    """Read-only DuckDB ``sql`` over the views ``runs`` and ``traces``
+    (:func:`drifteval.campaign.query.run_query`)."""
+    from drifteval.campaign.query import run_query
 
-    con = duckdb.connect(database=":memory:")
-    rows = store.read_rows()
-    con.register("runs", rows)
-    if any(store.traces_dir.glob("*.parquet")) if store.traces_dir.is_dir() else False:
-        pattern = str(store.traces_dir / "*.parquet").replace("'", "''")
-        con.execute(
-            "CREATE VIEW traces AS SELECT regexp_extract(filename, '([0-9a-f]{16})\\.parquet$', 1)"
-            f" AS run_id, * EXCLUDE (filename) FROM read_parquet('{pattern}', "
-            "union_by_name = true, filename = true)"
-        )  # fmt: skip
-    try:
-        return con.execute(sql).df()
-    finally:
-        con.close()
+    return run_query(store, sql)
 
 
 # -- formats -----------------------------------------------------------------------------------

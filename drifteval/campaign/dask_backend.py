@@ -3,11 +3,11 @@
 drifteval does not grow its own distributed system: :func:`dask_parallel` connects a
 ``distributed.Client`` to an existing scheduler (or starts a ``LocalCluster`` on loopback when no
 address is given), sets the workers up with :class:`WorkerSetup`, and makes joblib's ``dask``
-backend the active one. :func:`drifteval.campaign.pool.run_pool` then sends the same top-level
-:func:`~drifteval.campaign.runner.run_one` there with ``return_as="generator_unordered"``, so
-results stream back to this process, the only writer of the store, as they finish. Every run is
-submitted at once (``pre_dispatch="all"``): the scheduler hands them out as workers free up or
-join, which a batch-queued cluster needs.
+backend the active one. :func:`drifteval.campaign.pool.run_pool` finds that backend's client and
+submits every run at once as its own future (:func:`drifteval.campaign.pool.run_on_dask_worker`,
+the same top-level :func:`~drifteval.campaign.runner.run_one`), so results stream back to this
+process, the only writer of the store, as they finish, and one run's failure is that run's alone;
+the scheduler hands the runs out as workers free up or join, which a batch-queued cluster needs.
 
 - Worker set-up, not forking: every worker (also one that joins or restarts later) runs
   :meth:`WorkerSetup.setup`: the JAX compilation cache (``jax_cache``, e.g. a folder on shared
@@ -26,7 +26,10 @@ join, which a batch-queued cluster needs.
   workers with different CPU models get a warning (their rows may differ in the last digits).
 - Retries: a run whose worker dies is rescheduled by the scheduler (up to
   ``distributed.scheduler.allowed-failures`` times); runs are deterministic functions of their
-  spec, so the retry gives the same row, and the pool stores each run id once.
+  spec, so the retry gives the same row, and the pool stores each run id once. A run the
+  scheduler gives up on (``KilledWorker``) is stored as ``worker_died``, as on the local pool,
+  and the campaign goes on; ``--retry-failed`` reruns it. The per-run time limit is not enforced
+  on a cluster (a task's thread cannot be stopped).
 """
 
 from __future__ import annotations

@@ -1,12 +1,22 @@
 """Launch or resume a campaign: spec -> runs -> pool -> store -> tables.
 
-:func:`launch` takes the folder's lock, checks the spec against the folder's manifest, runs what
-is missing (and, with ``retry_failed``, what did not end ``ok``), writes each result as it
-arrives, and rebuilds ``tables/summary.*`` at the end, also after an interruption.
+:func:`launch` takes the folder's lock, checks the spec and the code against the folder's
+manifest, sets damaged run files aside, runs what is missing (and, with ``retry_failed``, what did
+not end ``ok``), writes each result as it arrives, compacts the run files once there are many,
+and rebuilds ``tables/summary.*`` at the end, also after an interruption.
 
 Resume is the same call with the same spec: finished runs are skipped. A changed spec is refused
 with the list of differences, unless ``extend`` and the change only adds runs: more ice sets, more
-speeds, more controllers (with options for the new controllers only).
+speeds, more controllers (with options for the new controllers only). Other code (drifteval's
+sources, or a version of python, jax, jaxlib, numpy, scipy, osqp, pyarrow or duckdb) is refused
+with what changed, unless ``allow_code_change``: the manifest then keeps the earlier provenance
+in its ``provenance_history`` and the tables say "mixed provenance".
+
+Each run has a wall-clock limit (:func:`run_timeout`): ``run_timeout_s``, else the spec's
+``[campaign] run_timeout_s``, else one derived from the spec.
+
+Nothing stored is changed by a launch that fails before it runs anything (a damaged manifest, a
+folder that is not writable, a full disk): :class:`~drifteval.campaign.store.StoreError`.
 """
 
 from __future__ import annotations
@@ -16,12 +26,12 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
-import drifteval
-from drifteval.campaign.expand import RunSpec, expand
+from drifteval.campaign import provenance
+from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.spec import Campaign, parse_campaign
-from drifteval.campaign.store import CampaignStore, LockError, git_commit, source_hash
+from drifteval.campaign.store import CampaignStore, LockError, StoreError  # noqa: F401
 
 DEFAULT_RESULTS = Path("results")
 BACKENDS = ("loky", "dask")
@@ -44,6 +54,8 @@ class LaunchReport:
     notes: list[str] = field(default_factory=list)
     table: Any = None  # the summary (pandas DataFrame) written to tables/
     n_workers: int | None = None  # worker processes (dask: the cluster's worker threads)
+    run_timeout_s: float | None = None
+    n_quarantined: int = 0  # damaged run files set aside by this launch
 
 
 def campaign_folder(campaign: Campaign, results: str | Path = DEFAULT_RESULTS) -> Path:
@@ -56,6 +68,8 @@ def load_folder_campaign(folder: str | Path) -> Campaign:
     if not store.exists():
         raise CampaignError(f"{folder} is not a campaign folder (no manifest.json)")
     manifest = store.read_manifest()
+    if not isinstance(manifest.get("spec_text"), str):
+        raise StoreError(f"{store.manifest_path} is damaged (no spec_text); nothing was changed")
     return parse_campaign(manifest["spec_text"], source=f"{store.manifest_path} (spec_text)")
 
 
@@ -100,8 +114,7 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def _manifest(campaign: Campaign, n_runs: int, commit: str | None,
-              sources: str | None) -> dict[str, Any]:  # fmt: skip
+def _manifest(campaign: Campaign, n_runs: int, prov: dict[str, Any]) -> dict[str, Any]:
     return {
         "format": 1,
         "campaign": campaign.name,
@@ -110,21 +123,73 @@ def _manifest(campaign: Campaign, n_runs: int, commit: str | None,
         "spec": campaign.to_dict(),
         "spec_hash": campaign.spec_hash(),
         "n_runs": n_runs,
-        "drifteval_version": drifteval.__version__,
-        "git_commit": commit,
-        "source_hash": sources,
+        "drifteval_version": prov["drifteval_version"],
+        "git_commit": prov["git_commit"],
+        "source_hash": prov["source_hash"],
+        "provenance": prov,
+        "provenance_history": [],
         "created_at": _now(),
         "updated_at": _now(),
         "history": [],
     }
 
 
-def check_against_folder(campaign: Campaign, store: CampaignStore, *, extend: bool) -> str | None:
+def check_provenance(manifest: dict[str, Any], prov: dict[str, Any], *, folder: Path,
+                     allow_code_change: bool) -> str | None:  # fmt: skip
+    """Raise :class:`CampaignError` if ``prov`` (this process) differs from the provenance the
+    folder was run with, unless ``allow_code_change``; then a note saying what changed."""
+    changed = provenance.changes(provenance.of_manifest(manifest), prov)
+    if not changed:
+        return None
+    if not allow_code_change:
+        raise CampaignError(f"{folder} was run with other code: {'; '.join(changed)}; resuming "
+                            f"would mix rows of two code versions: run it with the code it was "
+                            f"started with, use another --results folder, or pass "
+                            f"--allow-code-change to mix them (the tables will say so)")
+    return f"mixing provenance in {folder} (--allow-code-change): {'; '.join(changed)}"
+
+
+def run_timeout(campaign: Campaign, run_timeout_s: float | None = None) -> float:
+    """The wall-clock limit of one run: ``run_timeout_s``, else ``[campaign] run_timeout_s``,
+    else :data:`TIMEOUT_FACTOR` times the expected wall time of the longest run plus
+    :data:`TIMEOUT_START_S`.
+
+    The expected wall time is the run's simulated-time limit (``max_time_s``, by default
+    ``max(60 s, 4 distance_m / v_ref_mps)``: a run never simulates longer) divided by
+    :data:`REAL_TIME_FACTOR`, a conservative speed of the slowest built-in controller (the MPC's
+    closed loop ran about 2-4x faster than real time on this machine's 2 cores, one SQP iteration
+    of ~1.5 ms per 20 ms step plus the 1 ms plant; ESC about 20x). ``TIMEOUT_START_S`` covers the
+    first run of a worker, which compiles (about 8 s cold, design.md)."""
+    if run_timeout_s is not None:
+        return float(run_timeout_s)
+    from_spec = getattr(campaign, "run_timeout_s", None)
+    if from_spec is not None:
+        return float(from_spec)
+    from drifteval.scenario.scenarios import make_scenario
+
+    longest = 0.0
+    for v in campaign.v_ref_mps:
+        try:
+            scen = make_scenario(campaign.kind, v, patches=(), **dict(campaign.scenario_options))
+            longest = max(longest, float(scen.time_limit_s))
+        except (TypeError, ValueError):
+            longest = max(longest, 60.0)
+    return TIMEOUT_FACTOR * longest / REAL_TIME_FACTOR + TIMEOUT_START_S
+
+
+REAL_TIME_FACTOR = 1.0  # simulated s per wall s assumed for the slowest run (conservative)
+TIMEOUT_FACTOR = 20.0
+TIMEOUT_START_S = 120.0
+
+
+def check_against_folder(campaign: Campaign, store: CampaignStore, *, extend: bool,
+                         manifest: dict[str, Any] | None = None) -> str | None:  # fmt: skip
     """Raise :class:`CampaignError` if the folder holds another spec that ``extend`` does not
     allow; a note if the spec will be extended."""
-    if not store.exists():
-        return None
-    manifest = store.read_manifest()
+    if manifest is None:
+        if not store.exists():
+            return None
+        manifest = store.read_manifest()
     old, new = manifest["spec"], campaign.to_dict()
     if old == new:
         return None
@@ -141,17 +206,53 @@ def check_against_folder(campaign: Campaign, store: CampaignStore, *, extend: bo
     return f"extending {store.folder}: {'; '.join(diffs)}"
 
 
-def plan(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
-         retry_failed: bool = False) -> tuple[list[RunSpec], set[str], set[str]]:  # fmt: skip
-    """(all runs, ids done, ids failed) for ``campaign`` in its folder under ``results``."""
-    runs = expand(campaign)
-    store = CampaignStore(campaign_folder(campaign, results))
-    done = store.done_ids() & {r.run_id for r in runs}
+@dataclass
+class Plan:
+    """What a launch of ``campaign`` on its folder would do."""
+
+    n_expected: int
+    done: set[str]  # expected runs with a row
+    failed: set[str]  # of which not ok, when retrying failures (else empty)
+    runs: Callable[[], Iterator[RunSpec]]  # the campaign's runs, in run order, afresh each call
+    expected: Any = None  # pyarrow Table: run_id, controller, arm, v_ref_mps, ice_set
+
+    def todo(self) -> Iterator[RunSpec]:
+        return (r for r in self.runs() if r.run_id not in self.done or r.run_id in self.failed)
+
+    @property
+    def n_todo(self) -> int:
+        return self.n_expected - len(self.done) + len(self.failed)
+
+
+def run_source(campaign: Campaign) -> Callable[[], Iterator[RunSpec]]:
+    """A function that yields the campaign's runs afresh: streamed by ``expand.iter_runs`` where
+    it exists, else the list of :func:`expand.expand`, made once and kept."""
+    from drifteval.campaign import expand as expand_module
+
+    iter_runs = getattr(expand_module, "iter_runs", None)
+    if iter_runs is not None:
+        return lambda: iter_runs(campaign)
+    runs = expand_module.expand(campaign)
+    return lambda: iter(runs)
+
+
+def plan(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *, retry_failed: bool = False,
+         store: CampaignStore | None = None, runs=None) -> Plan:  # fmt: skip
+    """The expected runs, those done and (``retry_failed``) those failed, of ``campaign`` in its
+    folder under ``results``."""
+    from drifteval.campaign.aggregate import expected_runs
+
+    store = store or CampaignStore(campaign_folder(campaign, results))
+    runs = runs or run_source(campaign)
+    expected = expected_runs(campaign, store, runs=runs)
+    ids = set(expected["run_id"].to_pylist())
+    done = store.done_ids() & ids
     failed: set[str] = set()
     if retry_failed and done:
-        rows = store.read_rows(done).select(["run_id", "status"]).to_pylist()
-        failed = {r["run_id"] for r in rows if r["status"] != "ok"}
-    return runs, done, failed
+        rows = store.read_rows(done, columns=["run_id", "status"])
+        failed = {i for i, s in zip(rows["run_id"].to_pylist(), rows["status"].to_pylist())
+                  if s != "ok"}  # fmt: skip
+    return Plan(n_expected=len(ids), done=done, failed=failed, runs=runs, expected=expected)
 
 
 def launch(
@@ -167,76 +268,127 @@ def launch(
     backend: str = "loky",
     scheduler: str | None = None,
     jax_cache: str | Path | None = None,
+    run_timeout_s: float | None = None,
+    allow_code_change: bool = False,
 ) -> LaunchReport:
     """Run the campaign's missing runs into ``results/<name>/``.
 
     ``backend``: ``loky`` (``jobs`` worker processes on this machine) or ``dask`` (the Dask
     cluster at ``scheduler``, or a local one of ``jobs`` processes if None; ``jax_cache``: the
-    workers' compilation cache; :mod:`drifteval.campaign.dask_backend`).
+    workers' compilation cache; :mod:`drifteval.campaign.dask_backend`). ``run_timeout_s``: the
+    wall-clock limit of one run (default: :func:`run_timeout`).
 
-    Raises :class:`LockError` if another process uses the folder and :class:`CampaignError` if
-    the spec conflicts with the folder's; in both cases nothing was run or written.
+    Raises :class:`LockError` if another process uses the folder, :class:`CampaignError` if the
+    spec or the code conflicts with the folder's and :class:`StoreError` if the folder cannot be
+    read or written; in these cases nothing was run, and nothing stored was changed.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
-    from drifteval.campaign.aggregate import write_summary
-    from drifteval.campaign.pool import run_pool
+    from itertools import islice
+
+    from drifteval.campaign.aggregate import write_expected, write_summary
+    from drifteval.campaign.pool import PoolOutcome, run_pool
 
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     store = CampaignStore(campaign_folder(campaign, results))
+    created = not store.folder.exists()
     notes: list[str] = []
-    stale_note = store.acquire_lock()
     try:
-        extend_note = check_against_folder(campaign, store, extend=extend)
-        notes += [n for n in (stale_note, extend_note) if n]
+        stale_note = store.acquire_lock()
+    except StoreError:
+        if created:
+            _remove_if_empty(store.folder)
+        raise
+    ok = False
+    try:
+        manifest = store.read_manifest() if store.exists() else None
+        prov = provenance.current()
+        extend_note = check_against_folder(campaign, store, extend=extend, manifest=manifest)
+        prov_note = (check_provenance(manifest, prov, folder=store.folder,
+                                      allow_code_change=allow_code_change)
+                     if manifest is not None else None)  # fmt: skip
+        notes += [n for n in (stale_note, extend_note, prov_note) if n]
         for note in notes:
             log(note)
         n_tmp = store.clean_tmp()
         if n_tmp:
             log(f"removed {n_tmp} temporary file(s) left by an interrupted writer")
-        commit, sources = git_commit(), source_hash()
-        runs, done, failed = plan(campaign, results, retry_failed=retry_failed)
-        if not store.exists():
-            store.write_manifest(_manifest(campaign, len(runs), commit, sources))
-        elif extend_note:
-            manifest = store.read_manifest()
-            manifest["history"].append({"spec_hash": manifest["spec_hash"],
-                                        "spec_text": manifest["spec_text"],
-                                        "replaced_at": _now()})  # fmt: skip
-            manifest.update(spec_source=campaign.source, spec_text=campaign.text,
-                            spec=campaign.to_dict(), spec_hash=campaign.spec_hash(),
-                            n_runs=len(runs), updated_at=_now())  # fmt: skip
+        n_before = len(store.quarantined_files())
+        store.compact(log=log)  # also sets damaged run files aside
+        n_quarantined = len(store.quarantined_files()) - n_before
+        runs = run_source(campaign)
+        the_plan = plan(campaign, results, retry_failed=retry_failed, store=store, runs=runs)
+        if manifest is None:
+            store.write_manifest(_manifest(campaign, the_plan.n_expected, prov))
+        elif extend_note or prov_note:
+            if extend_note:
+                manifest["history"].append({"spec_hash": manifest["spec_hash"],
+                                            "spec_text": manifest["spec_text"],
+                                            "replaced_at": _now()})  # fmt: skip
+                manifest.update(spec_source=campaign.source, spec_text=campaign.text,
+                                spec=campaign.to_dict(), spec_hash=campaign.spec_hash(),
+                                n_runs=the_plan.n_expected)  # fmt: skip
+            if prov_note:
+                manifest.setdefault("provenance_history", []).append(
+                    {**provenance.of_manifest(manifest), "replaced_at": _now()})
+                manifest.update(provenance=prov, mixed_provenance=True,
+                                drifteval_version=prov["drifteval_version"],
+                                git_commit=prov["git_commit"], source_hash=prov["source_hash"])
+            manifest["updated_at"] = _now()
             store.write_manifest(manifest)
-        todo = [r for r in runs if r.run_id not in done or r.run_id in failed]
-        if max_runs is not None:
-            todo = todo[:max_runs]
+        write_expected(campaign, store, the_plan.expected)
+        n_todo = the_plan.n_todo if max_runs is None else min(max_runs, the_plan.n_todo)
+        todo = the_plan.todo() if max_runs is None else islice(the_plan.todo(), max_runs)
         spec_hash = campaign.spec_hash()
-        by_id = {r.run_id: r for r in runs}
+        limit = run_timeout(campaign, run_timeout_s)
 
-        def on_result(result):
-            store.write_result(result, by_id[result.run_id], spec_hash=spec_hash,
-                               git_commit=commit, source_hash=sources)  # fmt: skip
+        def on_result(result, spec):
+            store.write_result(result, spec, spec_hash=spec_hash, provenance=prov)
 
-        log(f"{campaign.name}: {len(runs)} runs, {len(done)} done"
-            f"{f' ({len(failed)} failed, to retry)' if failed else ''}, {len(todo)} to run "
+        failed = the_plan.failed
+        log(f"{campaign.name}: {the_plan.n_expected} runs, {len(the_plan.done)} done"
+            f"{f' ({len(failed)} failed, to retry)' if failed else ''}, {n_todo} to run "
             f"-> {store.folder}")  # fmt: skip
         n_workers = jobs
-        if todo and backend == "dask":
-            from drifteval.campaign.dask_backend import dask_parallel
+        outcome = PoolOutcome(0, 0, False, 0.0)
+        try:
+            if n_todo and backend == "dask":
+                from drifteval.campaign.dask_backend import dask_parallel
 
-            with dask_parallel(scheduler, jobs=jobs, jax_cache=jax_cache, log=log) as n_workers:
-                outcome = run_pool(todo, jobs=n_workers, on_result=on_result, progress=progress)
-        elif todo:
-            outcome = run_pool(todo, jobs=jobs, on_result=on_result, progress=progress)
-        else:
-            from drifteval.campaign.pool import PoolOutcome
-
-            outcome = PoolOutcome(0, 0, False, 0.0)
+                with dask_parallel(scheduler, jobs=jobs, jax_cache=jax_cache,
+                                   log=log) as n_workers:  # fmt: skip
+                    outcome = run_pool(todo, jobs=n_workers, on_result=on_result,
+                                       progress=progress, total=n_todo,
+                                       run_timeout_s=limit)  # fmt: skip
+            elif n_todo:
+                outcome = run_pool(todo, jobs=jobs, on_result=on_result, progress=progress,
+                                   total=n_todo, run_timeout_s=limit)  # fmt: skip
+        finally:
+            try:
+                store.compact(log=log)
+            except StoreError as err:  # the loose files stay: the next launch compacts them
+                log(f"warning: {err}")
         table = write_summary(campaign, store)
+        ok = True
     finally:
         store.release_lock()
-    return LaunchReport(folder=store.folder, n_expected=len(runs), n_done_before=len(done),
-                        n_selected=len(todo), n_ran=outcome.n_done, n_failed=outcome.n_failed,
+        if not ok and created:
+            _remove_if_empty(store.folder)
+    return LaunchReport(folder=store.folder, n_expected=the_plan.n_expected,
+                        n_done_before=len(the_plan.done), n_selected=n_todo,
+                        n_ran=outcome.n_done, n_failed=outcome.n_failed,
                         interrupted=outcome.interrupted, elapsed_s=time.perf_counter() - t0,
-                        notes=notes, table=table, n_workers=n_workers)  # fmt: skip
+                        notes=notes, table=table, n_workers=n_workers, run_timeout_s=limit,
+                        n_quarantined=n_quarantined)  # fmt: skip
+
+
+def _remove_if_empty(folder: Path) -> None:
+    """A launch that failed on a new folder leaves nothing behind."""
+    try:
+        for sub in ("runs/parts", "runs", "traces", "tables", "quarantine", ""):
+            path = folder / sub if sub else folder
+            if path.is_dir() and not any(path.iterdir()):
+                path.rmdir()
+    except OSError:
+        pass

@@ -2,17 +2,34 @@
 
 ::
 
-    manifest.json            the spec as given and normalised, its hash, versions, dates
-    runs/<run_id>.parquet    one summary row per finished run (schema: run_schema)
-    traces/<run_id>.parquet  the run's down-sampled trace (drifteval.sim.closed_loop.write_trace)
+    manifest.json              the spec as given and normalised, its hash, provenance, dates
+    runs/<run_id>.parquet      one summary row per run finished since the last compaction
+    runs/parts/part-<n>.parquet  compacted rows: many finished runs per file (sorted by run_id)
+    traces/<run_id>.parquet    the run's down-sampled trace (drifteval.sim.closed_loop.write_trace)
     tables/summary.{parquet,md,csv}
-    lock                     pid, host and start time of the process using the folder
+    expected.parquet           the spec's run ids and grid points (a cache; rebuilt from the spec)
+    quarantine/                damaged files set aside (they count as not done)
+    lock                       pid, host and start time of the process using the folder
 
-Every file is written to a hidden temporary name in its folder, flushed, fsynced and renamed
-(``os.replace``): a run is done exactly when ``runs/<run_id>.parquet`` exists, and its trace is
-written before it. The lock is an ``flock`` on ``lock``: a second launch is refused with the
-holder's pid, host and start time; the kernel drops the lock of a killed process, so its file is
-recognised as stale (``os.kill(pid, 0)`` says whether the pid still runs) and taken over.
+Every file is written to a hidden temporary name in its folder, flushed, fsynced, renamed
+(``os.replace``) and its folder fsynced: a run is done exactly when ``runs/<run_id>.parquet``
+exists or a part holds its row, and its trace is written before it. A failed write (a full disk)
+removes its temporary file and raises :class:`StoreError`: what was stored stays as it was.
+
+Compaction (:meth:`CampaignStore.compact`, with the lock held) writes the loose run files into a
+new part, makes it durable, and only then removes them; a killed compaction leaves rows that are
+both loose and in a part, which is harmless: a row's live copy is the loose file if there is one,
+else the one in the part with the highest number (a rerun with ``--retry-failed`` writes a loose
+file that shadows the part's row until the next compaction). Parts are merged when there are more
+than :data:`MAX_PARTS`. Readers never need the lock.
+
+A run file that does not read, or lacks the :data:`REQUIRED_COLUMNS`, or whose ``run_id`` is not
+its name, is damaged: readers skip it (it counts as not done) and the next launch moves it to
+``quarantine/`` (:meth:`CampaignStore.scan`), so it is run again.
+
+The lock is an ``flock`` on ``lock``: a second launch is refused with the holder's pid, host and
+start time; the kernel drops the lock of a killed process, so its file is recognised as stale
+(``os.kill(pid, 0)`` says whether the pid still runs) and taken over.
 """
 
 from __future__ import annotations
@@ -21,34 +38,45 @@ import json
 import os
 import re
 import socket
-import subprocess
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from drifteval.campaign.provenance import PACKAGES, git_commit, source_hash  # noqa: F401
 from drifteval.sim.metrics import METRIC_COLUMNS
 
 MANIFEST_FORMAT = 1
 RUN_SPEC_META_KEY = b"drifteval.run_spec"
-RUN_ID_RE = re.compile(r"^[0-9a-f]{16}$")
+EXPECTED_META_KEY = b"drifteval.expected"
+RUN_ID_RE = re.compile(r"[0-9a-f]{16}")
+PART_RE = re.compile(r"part-([0-9]{8})\.parquet")
+# Compact once this many loose run files have piled up (a launch compacts at its start and end):
+# a small campaign keeps one file per run, which is easy to look at; 10^5 files are not.
+# ``DRIFTEVAL_COMPACT_MIN_FILES`` overrides it (tests use 1).
+COMPACT_MIN_FILES = 256
+MAX_PARTS = 8
 
 _CONFIG = [
     ("run_id", pa.string()), ("campaign", pa.string()), ("scenario", pa.string()),
-    ("controller", pa.string()), ("v_ref_mps", pa.float64()), ("ice_set", pa.int64()),
-    ("seed", pa.int64()),
+    ("arm", pa.string()), ("controller", pa.string()), ("v_ref_mps", pa.float64()),
+    ("ice_set", pa.int64()), ("seed", pa.int64()),
 ]  # fmt: skip
 _BOOL_METRICS = {"departed", "aborted", "collided"}
 _STATUS = [("status", pa.string()), ("error", pa.string()), ("message", pa.string())]
 _PROVENANCE = [
     ("drifteval_version", pa.string()), ("spec_hash", pa.string()), ("git_commit", pa.string()),
-    ("source_hash", pa.string()),
+    ("source_hash", pa.string()), ("python_version", pa.string()),
+    *((f"{name}_version", pa.string()) for name in PACKAGES),
     ("host", pa.string()), ("worker_pid", pa.int64()), ("worker_core", pa.int64()),
     ("worker_core_shared", pa.bool_()), ("started_at", pa.timestamp("us", tz="UTC")),
     ("wall_time_s", pa.float64()),
 ]  # fmt: skip
+# Statuses a run can end with besides the closed loop's own (ok, diverged, solver_failed, error).
+WORKER_DIED, TIMEOUT = "worker_died", "timeout"
 
 
 def metric_fields() -> list[tuple[str, pa.DataType]]:
@@ -57,9 +85,15 @@ def metric_fields() -> list[tuple[str, pa.DataType]]:
             for name in METRIC_COLUMNS if name not in ("status", "wall_time_s")]  # fmt: skip
 
 
+# What a run file must have to count (provenance columns grew over time and may be missing).
+REQUIRED_COLUMNS = tuple(name for name, _ in _CONFIG + metric_fields() + _STATUS
+                         if name != "arm")  # fmt: skip
+
+
 def run_schema(n_patches: int, extra: dict[str, Any] | None = None) -> pa.Schema:
     """Schema of a run row: configuration, ``patch<j>_{axle,start_m,length_m,mu}``, metrics,
-    status, provenance, then the controller's own summary keys (``extra``, sorted by name)."""
+    status, provenance, then the other keys of the row (the controller's own summary keys, the
+    arm and vehicle columns; ``extra``, sorted by name)."""
     fields = list(_CONFIG)
     for j in range(n_patches):
         fields += [(f"patch{j}_axle", pa.string()), (f"patch{j}_start_m", pa.float64()),
@@ -80,6 +114,22 @@ def _extra_type(value: Any) -> pa.DataType:
     return pa.string()
 
 
+class StoreError(RuntimeError):
+    """The folder cannot be read or written (damaged manifest, full disk, not a writable
+    folder); one line, and nothing stored was changed."""
+
+
+@dataclass
+class Scan:
+    """The run files of a folder: ``loose`` readable run files, ``damaged`` (path, reason)
+    pairs, ``parts`` in ascending order, ``quarantined`` files set aside so far."""
+
+    loose: list[Path] = field(default_factory=list)
+    damaged: list[tuple[Path, str]] = field(default_factory=list)
+    parts: list[Path] = field(default_factory=list)
+    quarantined: int = 0
+
+
 class LockError(RuntimeError):
     """The folder is in use by another live process."""
 
@@ -91,8 +141,11 @@ class CampaignStore:
         self.folder = Path(folder)
         self.manifest_path = self.folder / "manifest.json"
         self.runs_dir = self.folder / "runs"
+        self.parts_dir = self.runs_dir / "parts"
         self.traces_dir = self.folder / "traces"
         self.tables_dir = self.folder / "tables"
+        self.quarantine_dir = self.folder / "quarantine"
+        self.expected_path = self.folder / "expected.parquet"
         self.lock_path = self.folder / "lock"
         self._lock_fd: int | None = None
 
@@ -102,7 +155,18 @@ class CampaignStore:
         return self.manifest_path.is_file()
 
     def read_manifest(self) -> dict[str, Any]:
-        return json.loads(self.manifest_path.read_text(encoding="utf-8"))
+        """The manifest; :class:`StoreError` if it does not read as a JSON object."""
+        try:
+            manifest = json.loads(self.manifest_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as err:
+            raise StoreError(f"{self.manifest_path} is damaged ({_reason(err)}); nothing was "
+                             f"changed: restore it, or move the folder away to start "
+                             f"afresh") from None  # fmt: skip
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("spec"), dict):
+            raise StoreError(f"{self.manifest_path} is damaged (not a drifteval manifest); "
+                             f"nothing was changed: restore it, or move the folder away to "
+                             f"start afresh")  # fmt: skip
+        return manifest
 
     def write_manifest(self, manifest: dict[str, Any]) -> None:
         atomic_write_bytes(self.manifest_path,
@@ -110,56 +174,229 @@ class CampaignStore:
 
     # -- runs ----------------------------------------------------------------------------------
 
-    def done_ids(self) -> set[str]:
-        """Ids with a run file; temporary files (hidden, ``.tmp``) never count."""
-        if not self.runs_dir.is_dir():
-            return set()
-        return {p.stem for p in self.runs_dir.glob("*.parquet")
-                if not p.name.startswith(".") and RUN_ID_RE.match(p.stem)}  # fmt: skip
-
     def run_path(self, run_id: str) -> Path:
         return self.runs_dir / f"{run_id}.parquet"
 
     def trace_path(self, run_id: str) -> Path:
         return self.traces_dir / f"{run_id}.parquet"
 
-    def write_result(self, result, run_spec, *, spec_hash: str, git_commit: str | None,
-                     source_hash: str | None = None) -> None:  # fmt: skip
-        """Trace first, then the row: the run is done when the row's file appears."""
+    def loose_files(self) -> list[Path]:
+        """``runs/<run_id>.parquet`` files (temporary files, hidden, never count)."""
+        if not self.runs_dir.is_dir():
+            return []
+        return [p for p in self.runs_dir.glob("*.parquet") if RUN_ID_RE.fullmatch(p.stem)]
+
+    def part_files(self) -> list[Path]:
+        """Compacted parts, oldest first."""
+        if not self.parts_dir.is_dir():
+            return []
+        return sorted(p for p in self.parts_dir.glob("part-*.parquet") if PART_RE.fullmatch(p.name))
+
+    def done_ids(self) -> set[str]:
+        """Ids with a row: a loose run file or a row in a part (run :meth:`scan` first to set
+        damaged files aside; readers such as :meth:`read_rows` skip them)."""
+        ids = {p.stem for p in self.loose_files()}
+        for part in self.part_files():
+            ids.update(_read_part_ids(part))
+        return ids
+
+    def scan(self, *, quarantine: bool = False, full: bool = False,
+             log=None) -> Scan:  # fmt: skip
+        """Check every loose run file (its footer and columns; ``full``: read it all) and, with
+        ``quarantine`` (lock held), move the damaged ones to ``quarantine/`` with a one-line
+        ``log`` each."""
+        out = Scan()
+        for part in self.part_files():
+            reason = check_part_file(part)
+            if reason is None:
+                out.parts.append(part)
+                continue
+            out.damaged.append((part, reason))
+            if quarantine:
+                target = self.quarantine(part)
+                if log is not None:
+                    log(f"warning: {part} is damaged ({reason}): moved to {target}; its runs "
+                        f"count as not done and will run again")  # fmt: skip
+        for path in sorted(self.loose_files()):
+            reason = check_run_file(path, full=full)
+            if reason is None:
+                out.loose.append(path)
+                continue
+            out.damaged.append((path, reason))
+            if quarantine:
+                target = self.quarantine(path)
+                if log is not None:
+                    log(f"warning: {path} is damaged ({reason}): moved to {target}; the run "
+                        f"counts as not done and will run again")  # fmt: skip
+        out.quarantined = len(self.quarantined_files())
+        if quarantine:
+            out.damaged = []
+        return out
+
+    def quarantine(self, path: Path) -> Path:
+        """Move ``path`` into ``quarantine/`` (a new name if one is taken); the new path."""
+        self.quarantine_dir.mkdir(parents=True, exist_ok=True)
+        target = self.quarantine_dir / path.name
+        k = 1
+        while target.exists():
+            target = self.quarantine_dir / f"{path.name}.{k}"
+            k += 1
+        os.replace(path, target)
+        _fsync_dir(path.parent)
+        _fsync_dir(self.quarantine_dir)
+        return target
+
+    def quarantined_files(self) -> list[Path]:
+        if not self.quarantine_dir.is_dir():
+            return []
+        return sorted(p for p in self.quarantine_dir.iterdir() if not p.name.startswith("."))
+
+    def write_result(self, result, run_spec, *, spec_hash: str, git_commit: str | None = None,
+                     source_hash: str | None = None,
+                     provenance: dict[str, Any] | None = None) -> None:  # fmt: skip
+        """Trace first, then the row: the run is done when the row's file appears.
+        ``provenance`` (:func:`drifteval.campaign.provenance.current`) fills the row's
+        provenance columns; ``git_commit`` and ``source_hash`` alone are the older form."""
         row = dict(result.row)
         row["spec_hash"] = spec_hash
-        row["git_commit"] = git_commit
-        row["source_hash"] = source_hash
+        if provenance is not None:
+            row.update(provenance)
+        else:
+            row["git_commit"] = git_commit
+            row["source_hash"] = source_hash
         if result.trace is not None:
             from drifteval.sim.closed_loop import write_trace
 
-            write_trace(self.trace_path(result.run_id), result.trace, run_spec.scenario,
-                        metrics=_jsonable_row(row), controller=run_spec.controller)  # fmt: skip
+            path = self.trace_path(result.run_id)
+            _guard(path, lambda: write_trace(path, result.trace, run_spec.scenario,
+                                             metrics=_jsonable_row(row),
+                                             controller=run_spec.controller))  # fmt: skip
         elif self.trace_path(result.run_id).exists():  # a retried run that now failed early
             self.trace_path(result.run_id).unlink()
-        n_patches = len(run_spec.patches)
-        base = {name for name in run_schema(n_patches).names}
-        schema = run_schema(n_patches, {k: v for k, v in row.items() if k not in base})
-        table = pa.Table.from_pylist([{name: row.get(name) for name in schema.names}],
-                                     schema=schema)  # fmt: skip
         meta = {RUN_SPEC_META_KEY: json.dumps(run_spec.to_dict(), sort_keys=True).encode()}
-        table = table.replace_schema_metadata(meta)
+        table = _row_table(row, run_spec).replace_schema_metadata(meta)
         atomic_write_parquet(self.run_path(result.run_id), table)
 
-    def read_rows(self, run_ids: set[str] | None = None) -> pa.Table:
-        """All run rows as one table (columns of every file; missing ones null)."""
-        ids = sorted(self.done_ids() if run_ids is None else run_ids & self.done_ids())
-        # one-row files: the plain reader without threads is ~4x faster than pq.read_table
-        tables = [pq.ParquetFile(self.run_path(i)).read(use_threads=False) for i in ids]
+    def row_table(self, result, run_spec, *, spec_hash: str,
+                  provenance: dict[str, Any]) -> pa.Table:  # fmt: skip
+        """The one-row table :meth:`write_result` would store (without its metadata)."""
+        return _row_table({**result.row, "spec_hash": spec_hash, **provenance}, run_spec)
+
+    def read_rows(self, run_ids: Iterable[str] | None = None,
+                  columns: list[str] | None = None) -> pa.Table:  # fmt: skip
+        """The live row of every run (or of ``run_ids``), sorted by run id; all columns of every
+        file (missing ones null), or those of ``columns`` that exist. Damaged loose files are
+        skipped."""
+        if columns is not None and "run_id" not in columns:
+            columns = ["run_id", *columns]
+        tables = []
+        for part in self.part_files():
+            tables.append(_read_part(part, columns))
+        for path in sorted(self.loose_files()):
+            table = _read_loose(path)
+            if table is not None and columns is not None:
+                table = table.select([c for c in columns if c in table.column_names])
+            tables.append(table)
+        tables = [t.replace_schema_metadata(None) for t in tables if t is not None]
         if not tables:
-            return run_schema(0).empty_table()
-        tables = [t.replace_schema_metadata(None) for t in tables]
-        return pa.concat_tables(tables, promote_options="permissive")
+            empty = run_schema(0).empty_table()
+            return empty if columns is None else empty.select(
+                [c for c in columns if c in empty.column_names])
+        table = _live_rows(_unify(tables))
+        if run_ids is not None:
+            import pyarrow.compute as pc
+
+            wanted = pa.array(sorted(set(run_ids)), pa.string())
+            table = table.filter(pc.is_in(table["run_id"], value_set=wanted))
+        return table
+
+    def row_files(self) -> tuple[list[Path], list[Path], list[tuple[Path, str]]]:
+        """(parts, readable loose files, damaged loose files): what a reader reads."""
+        scan = self.scan()
+        return scan.parts, scan.loose, scan.damaged
+
+    # -- compaction ----------------------------------------------------------------------------
+
+    def compact(self, *, min_files: int | None = None, log=None) -> int:
+        """Move the loose run files into a new part (lock held): write it durably, then remove
+        them; merge the parts if there are more than :data:`MAX_PARTS`. Returns the number of
+        rows compacted (0: fewer than ``min_files`` loose files, nothing done). Damaged files
+        are quarantined first. A row type conflict between files leaves them as they are."""
+        if min_files is None:
+            min_files = int(os.environ.get("DRIFTEVAL_COMPACT_MIN_FILES", COMPACT_MIN_FILES))
+        scan = self.scan(quarantine=True, log=log)  # parts, and loose files by their footer
+        parts = scan.parts
+        n = 0
+        if scan.loose and len(scan.loose) >= max(1, min_files):
+            tables, read = [], []
+            for p in scan.loose:  # read each once, fully: what the footer check cannot see
+                table, reason = load_run_file(p)
+                if table is None:
+                    target = self.quarantine(p)
+                    if log is not None:
+                        log(f"warning: {p} is damaged ({reason}): moved to {target}; the run "
+                            f"counts as not done and will run again")  # fmt: skip
+                    continue
+                tables.append(table.replace_schema_metadata(None))
+                read.append(p)
+            if not tables:
+                return 0
+            try:
+                table = _live_rows(_unify(tables))
+            except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as err:
+                if log is not None:
+                    log(f"warning: compaction skipped, the run files do not share one schema "
+                        f"({_reason(err)})")  # fmt: skip
+                return 0
+            path = self.add_part(table)
+            for p in read:  # only now: the part is durable
+                p.unlink(missing_ok=True)
+            _fsync_dir(self.runs_dir)
+            parts = parts + [path]
+            n = table.num_rows
+        if len(parts) > MAX_PARTS:
+            self._merge(parts)
+        return n
+
+    def add_part(self, table: pa.Table) -> Path:
+        """Write ``table`` (rows of runs) as the next part, durably (lock held); its path."""
+        path = self._next_part(self.part_files())
+        atomic_write_parquet(path, _live_rows(table), page_checksum=True, durable=True)
+        return path
+
+    def _next_part(self, parts: list[Path]) -> Path:
+        last = int(PART_RE.fullmatch(parts[-1].name).group(1)) if parts else 0
+        return self.parts_dir / f"part-{last + 1:08d}.parquet"
+
+    def _merge(self, parts: list[Path]) -> None:
+        """All parts into one (the newest row of each run wins), then remove the old ones."""
+        table = _live_rows(_unify([pq.read_table(p).replace_schema_metadata(None) for p in parts]))
+        path = self._next_part(parts)
+        atomic_write_parquet(path, table, page_checksum=True, durable=True)
+        for p in parts:
+            p.unlink(missing_ok=True)
+        _fsync_dir(self.parts_dir)
+
+    # -- expected runs (a cache of the expansion) ----------------------------------------------
+
+    def read_expected(self, key: dict[str, Any]) -> pa.Table | None:
+        """The cached expected-runs table if it was made for ``key`` (spec and source hash)."""
+        try:
+            table = pq.read_table(self.expected_path)
+            meta = json.loads((table.schema.metadata or {}).get(EXPECTED_META_KEY, b"null"))
+        except (OSError, ValueError, pa.ArrowException):
+            return None
+        return table.replace_schema_metadata(None) if meta == key else None
+
+    def write_expected(self, table: pa.Table, key: dict[str, Any]) -> None:
+        table = table.replace_schema_metadata({EXPECTED_META_KEY: json.dumps(key).encode()})
+        atomic_write_parquet(self.expected_path, table)
 
     def clean_tmp(self) -> int:
         """Remove temporary files left by a killed writer (call with the lock held)."""
         n = 0
-        for folder in (self.folder, self.runs_dir, self.traces_dir, self.tables_dir):
+        for folder in (self.folder, self.runs_dir, self.parts_dir, self.traces_dir,
+                       self.tables_dir, self.quarantine_dir):  # fmt: skip
             if folder.is_dir():
                 for p in folder.glob(".*.tmp"):
                     p.unlink(missing_ok=True)
@@ -173,7 +410,15 @@ class CampaignStore:
         live process holds it."""
         import fcntl
 
-        self.folder.mkdir(parents=True, exist_ok=True)
+        existed = self.lock_path.exists()
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            probe = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            os.close(probe)
+        except OSError as err:
+            raise StoreError(f"cannot use {self.folder} as a campaign folder: "
+                             f"{err.strerror or _reason(err)}"
+                             f"{f' ({err.filename})' if err.filename else ''}") from None
         while True:
             fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
@@ -198,9 +443,17 @@ class CampaignStore:
             state = "still running but not holding it" if alive else "no longer running"
             note = f"took over a stale lock of {_describe_holder(previous)} ({state})"
         info = {"pid": os.getpid(), "host": socket.gethostname(), "started_at": _now()}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(info).encode(), 0)
-        os.fsync(fd)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(info).encode(), 0)
+            os.fsync(fd)
+        except OSError as err:
+            if not existed:
+                self.lock_path.unlink(missing_ok=True)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            raise StoreError(f"cannot write {self.lock_path}: {err.strerror or _reason(err)}; "
+                             f"nothing was changed") from None  # fmt: skip
         self._lock_fd = fd
         return note
 
@@ -241,49 +494,175 @@ class CampaignStore:
 # -- helpers ---------------------------------------------------------------------------------------
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def _row_table(row: dict[str, Any], run_spec) -> pa.Table:
+    n_patches = len(run_spec.patches)
+    base = set(run_schema(n_patches).names)
+    schema = run_schema(n_patches, {k: v for k, v in row.items() if k not in base})
+    return pa.Table.from_pylist([{name: row.get(name) for name in schema.names}], schema=schema)
 
 
-def atomic_write_parquet(path: Path, table: pa.Table) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        pq.write_table(table, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def git_commit() -> str | None:
-    """``HEAD`` of the checkout drifteval runs from, ``+dirty`` if it has local changes."""
-    here = Path(__file__).resolve().parent
+def check_run_file(path: Path, *, full: bool = False) -> str | None:
+    """Why the run file ``path`` does not count (None: it does): it does not read, lacks a
+    :data:`REQUIRED_COLUMNS` column, or holds another run than its name says."""
     try:
-        head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True,
-                              text=True, timeout=5, check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
+        f = pq.ParquetFile(path)
+        names = set(f.schema_arrow.names)
+        missing = [c for c in REQUIRED_COLUMNS if c not in names]
+        if missing:
+            return f"no column {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"
+        if f.metadata.num_rows != 1:
+            return f"{f.metadata.num_rows} rows, not 1"
+        ids = (f.read(use_threads=False) if full else f.read(columns=["run_id"],
+                                                              use_threads=False))["run_id"]
+        if ids[0].as_py() != path.stem:
+            return f"holds run {ids[0].as_py()!r}"
+    except FileNotFoundError:
+        return None if not path.exists() else "vanished"
+    except (OSError, pa.ArrowException, ValueError, IndexError) as err:
+        return _reason(err)
+    return None
+
+
+def check_part_file(path: Path) -> str | None:
+    """Why the compacted part ``path`` does not count (None: it does)."""
+    try:
+        f = pq.ParquetFile(path)
+        names = set(f.schema_arrow.names)
+        missing = [c for c in REQUIRED_COLUMNS if c not in names]
+        if missing:
+            return f"no column {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"
+        f.read(columns=["run_id", "status"], use_threads=False)
+    except FileNotFoundError:
+        return None if not path.exists() else "vanished"
+    except (OSError, pa.ArrowException, ValueError) as err:
+        return _reason(err)
+    return None
+
+
+def _reason(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def load_run_file(path: Path) -> tuple[pa.Table | None, str | None]:
+    """(table, None) for a good run file, (None, why) for a damaged one (read once, fully)."""
+    try:
+        table = pq.ParquetFile(path).read(use_threads=False)
+    except FileNotFoundError:
+        return None, "vanished"
+    except (OSError, pa.ArrowException, ValueError) as err:
+        return None, _reason(err)
+    names = set(table.column_names)
+    missing = [c for c in REQUIRED_COLUMNS if c not in names]
+    if missing:
+        return None, f"no column {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"
+    if table.num_rows != 1:
+        return None, f"{table.num_rows} rows, not 1"
+    if table["run_id"][0].as_py() != path.stem:
+        return None, f"holds run {table['run_id'][0].as_py()!r}"
+    return table, None
+
+
+def _read_loose(path: Path) -> pa.Table | None:
+    """A loose run file's table, None if it is damaged or gone."""
+    return load_run_file(path)[0]
+
+
+def _read_columns(path: Path, columns: list[str] | None) -> pa.Table:
+    if columns is None:
+        return pq.read_table(path)
+    names = set(pq.read_schema(path).names)
+    return pq.read_table(path, columns=[c for c in columns if c in names])
+
+
+def _read_part_ids(part: Path) -> list[str]:
+    table = _read_part(part, ["run_id"])
+    return [] if table is None else table["run_id"].to_pylist()
+
+
+def _read_part(part: Path, columns: list[str] | None) -> pa.Table | None:
+    """A part's table (``columns`` of them that exist), None if it is damaged or gone."""
+    try:
+        return _read_columns(part, columns)
+    except (OSError, pa.ArrowException, ValueError):
         return None
-    return head + ("+dirty" if dirty else "") if head else None
 
 
-def source_hash() -> str:
-    """First 16 hex of the SHA-256 of drifteval's Python sources (paths and contents): tells
-    apart runs made from different working trees of the same (dirty) commit."""
-    import hashlib
+def _unify(tables: list[pa.Table]) -> pa.Table:
+    return tables[0] if len(tables) == 1 else pa.concat_tables(tables, promote_options="permissive")
 
-    root = Path(__file__).resolve().parent.parent
-    digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()[:16]
+
+def _live_rows(table: pa.Table) -> pa.Table:
+    """One row per run id, the last one in ``table`` (later files shadow earlier ones), sorted
+    by run id."""
+    import numpy as np
+
+    ids = np.asarray(table["run_id"].to_pylist(), dtype=object)
+    if ids.size == 0:
+        return table
+    reversed_ids = ids[::-1]
+    _, first = np.unique(reversed_ids.astype(str), return_index=True)  # sorted by id
+    keep = ids.size - 1 - first
+    if keep.size == ids.size and np.all(np.diff(keep) > 0):
+        return table
+    return table.take(pa.array(keep))
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _guard(path: Path, write) -> None:
+    """Run ``write`` (which writes ``path`` atomically); an OSError becomes a :class:`StoreError`
+    and any temporary file of ``path`` is removed."""
+    try:
+        write()
+    except OSError as err:
+        for tmp in path.parent.glob(f".{path.name}.*.tmp") if path.parent.is_dir() else ():
+            tmp.unlink(missing_ok=True)
+        raise StoreError(f"cannot write {path}: {err.strerror or _reason(err)}; what was stored "
+                         f"before is unchanged") from None  # fmt: skip
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    def write():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+
+    _guard(path, write)
+
+
+def atomic_write_parquet(path: Path, table: pa.Table, *, page_checksum: bool = False,
+                         durable: bool = False) -> None:  # fmt: skip
+    """``durable``: also fsync the folder, so the rename survives a power cut (a compacted part,
+    before the files it replaces are removed); a killed process never needs it."""
+    def write():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            pq.write_table(table, f, write_page_checksum=page_checksum)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        if durable:
+            _fsync_dir(path.parent)
+
+    _guard(path, write)
 
 
 def _now() -> str:

@@ -1,0 +1,198 @@
+"""Store benchmark: the campaign store at scale, with fake rows written through the real code.
+
+``drifteval bench store N`` makes a campaign of N runs (S2, ESC and MPC at two speeds: N/4 ice
+sets) and writes a fake row for every run through the store: the first ``per_run_files`` with
+:meth:`CampaignStore.write_result` (one file per run, as the pool's parent does; each is fsynced,
+a few ms on this disk) and then compacted as a launch does, the rest straight into parts of
+``chunk`` rows (:meth:`CampaignStore.add_part`, what compaction writes; the same rows as
+:meth:`CampaignStore.row_table`), so that 10^5 rows take minutes, not an hour. Then it times, each in a fresh ``drifteval`` process as a user runs them (interpreter start-up and
+imports included), and in this process:
+
+- ``table``: Table I of all N runs (DuckDB over the compacted parts);
+- ``status``: the status table;
+- ``resume check``: ``drifteval resume`` of the complete campaign: lock, manifest and provenance
+  checks, compaction check, expected and done runs, nothing to run, the tables rewritten;
+- ``run --dry-run`` of a spec of ``dry_run_runs`` runs (default 10^6, S2 with 4 runs per set):
+  wall time and peak memory (max RSS) of the process, which streams the expansion.
+
+Also reported: the expansion of the N runs (``expected``: done once per spec and cached in the
+folder), the writing and the compaction. ``run_store_bench(n_runs) -> dict``,
+``format_store_bench(d) -> str``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+SPEC = """\
+[campaign]
+name = "{name}"
+seed = 7
+[scenario]
+kind = "s2"
+distance_m = 800
+[ice]
+sets = {sets}
+patches = [
+  {{ axle = "front", start_m = 147, length_m = {{ uniform = [5, 15] }} }},
+  {{ axle = "rear", start_m = 415, length_m = {{ uniform = [5, 15] }} }},
+  {{ axle = "both", start_m = 600, length_m = {{ uniform = [5, 15] }} }},
+]
+[grid]
+controller = ["mpc", "esc"]
+v_ref_mps = [15, 25]
+"""
+RUNS_PER_SET = 4
+
+
+def _fake_result(spec, rng):
+    from drifteval.campaign.runner import RunResult, config_columns
+
+    row = config_columns(spec)
+    failed = rng.random() < 0.01
+    lat = float(rng.gamma(2.0, 0.2))
+    row.update(mean_abs_lat_err_m=None if failed else lat,
+               max_abs_lat_err_m=None if failed else 4.0 * lat,
+               max_abs_beta_deg=None if failed else float(rng.uniform(0.0, 20.0)),
+               departed=None if failed else bool(4.0 * lat > 1.85), aborted=False,
+               max_off_road_m=0.0, collided=False, min_clearance_m=float("nan"),
+               min_speed_mps=spec.v_ref_mps - 1.0, distance_m=800.0, sim_time_s=40.0,
+               status="error" if failed else "ok", message="fake",
+               error="fake failure" if failed else None, host="bench", worker_pid=1,
+               worker_core=0, worker_core_shared=False,
+               started_at=datetime.now(timezone.utc), wall_time_s=1.0)  # fmt: skip
+    return RunResult(run_id=spec.run_id, row=row, trace=None)
+
+
+def _timed_process(args: list[str]) -> dict[str, float]:
+    """Wall time and peak memory (max RSS) of ``drifteval ARGS`` in a fresh process (its
+    output discarded)."""
+    with tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "drifteval.cli", *args],
+                                stdout=subprocess.DEVNULL, stderr=err)  # fmt: skip
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"drifteval {' '.join(args)} failed: {err.read().decode()[-500:]}")
+    return {"wall_s": wall, "max_rss_mib": usage.ru_maxrss / 1024.0}
+
+
+def run_store_bench(n_runs: int = 100_000, *, folder: str | Path | None = None,
+                    chunk: int = 10_000, per_run_files: int = 2_000,
+                    dry_run_runs: int = 1_000_000, keep: bool = False) -> dict[str, Any]:  # fmt: skip
+    import numpy as np
+    import pyarrow as pa
+
+    from drifteval.campaign import provenance
+    from drifteval.campaign.aggregate import (expected_runs, status_table, summary_table,
+                                              write_expected)  # fmt: skip
+    from drifteval.campaign.launch import _manifest, plan, run_source
+    from drifteval.campaign.spec import parse_campaign
+    from drifteval.campaign.store import CampaignStore
+
+    work = Path(folder) if folder else Path(tempfile.mkdtemp(prefix="drifteval-bench-store-"))
+    work.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Any] = {"n_runs": n_runs, "folder": str(work)}
+    try:
+        sets = max(1, math.ceil(n_runs / RUNS_PER_SET))
+        spec_path = work / "bench.toml"
+        spec_path.write_text(SPEC.format(name="bench", sets=sets))
+        campaign = parse_campaign(spec_path.read_text(), str(spec_path))
+        out["n_runs"] = campaign.n_runs
+        store = CampaignStore(work / "results" / "bench")
+        prov = provenance.current()
+        runs = run_source(campaign)
+
+        t0 = time.perf_counter()
+        expected = expected_runs(campaign, runs=runs)
+        out["expand_s"] = time.perf_counter() - t0
+        store.acquire_lock()
+        try:
+            store.write_manifest(_manifest(campaign, expected.num_rows, prov))
+            write_expected(campaign, store, expected)
+            rng = np.random.default_rng(1)
+            spec_hash = campaign.spec_hash()
+            source = runs()
+            # the first rows one file each, as the pool's parent writes them, then compacted
+            n_files = min(per_run_files, campaign.n_runs)
+            t0 = time.perf_counter()
+            for spec in itertools.islice(source, n_files):
+                store.write_result(_fake_result(spec, rng), spec, spec_hash=spec_hash,
+                                   provenance=prov)  # fmt: skip
+            t1 = time.perf_counter()
+            store.compact(min_files=1)
+            t2 = time.perf_counter()
+            out["n_written_as_files"] = n_files
+            out["write_ms_per_run"] = 1e3 * (t1 - t0) / n_files
+            out["compact_ms_per_run"] = 1e3 * (t2 - t1) / n_files
+            # the rest in bulk, ``chunk`` rows per part (what compaction writes): same rows
+            t0 = time.perf_counter()
+            while True:
+                batch = list(itertools.islice(source, chunk))
+                if not batch:
+                    break
+                rows = [store.row_table(_fake_result(s, rng), s, spec_hash=spec_hash,
+                                        provenance=prov) for s in batch]  # fmt: skip
+                store.add_part(pa.concat_tables(rows, promote_options="permissive"))
+            out["bulk_write_s"] = time.perf_counter() - t0
+        finally:
+            store.release_lock()
+        out["n_parts"] = len(store.part_files())
+        out["parts_mib"] = sum(p.stat().st_size for p in store.part_files()) / 2**20
+
+        # in this process (imports done)
+        for name, call in (("table", lambda: summary_table(campaign, store)),
+                           ("status", lambda: status_table(campaign, store)),
+                           ("resume_check", lambda: plan(campaign, store=store, runs=runs))):
+            t0 = time.perf_counter()
+            call()
+            out[f"{name}_in_process_s"] = time.perf_counter() - t0
+        # as a user runs them
+        out["table_cli"] = _timed_process(["table", str(store.folder)])
+        out["status_cli"] = _timed_process(["status", str(store.folder)])
+        out["resume_check_cli"] = _timed_process(["resume", str(store.folder), "--jobs", "1",
+                                                  "--allow-code-change"])  # edits meanwhile
+
+        if dry_run_runs:
+            dry = work / "dry.toml"
+            dry_sets = max(1, math.ceil(dry_run_runs / RUNS_PER_SET))
+            dry.write_text(SPEC.format(name="dry", sets=dry_sets))
+            out["dry_run_runs"] = dry_sets * RUNS_PER_SET
+            out["dry_run_cli"] = _timed_process(["run", str(dry), "--dry-run", "--results",
+                                                 str(work / "results")])  # fmt: skip
+    finally:
+        if not keep and folder is None:
+            shutil.rmtree(work, ignore_errors=True)
+    return out
+
+
+def format_store_bench(d: dict[str, Any]) -> str:
+    lines = [f"store benchmark: {d['n_runs']} fake runs (S2, ESC and MPC at 2 speeds)",
+             f"  expansion of the runs (once per spec, cached): {d['expand_s']:.1f} s",
+             f"  one file per run (first {d['n_written_as_files']} runs): "
+             f"{d['write_ms_per_run']:.2f} ms per run written, {d['compact_ms_per_run']:.2f} ms "
+             f"per run compacted; the rest in parts: {d['bulk_write_s']:.1f} s -> "
+             f"{d['n_parts']} part(s), {d['parts_mib']:.1f} MiB"]  # fmt: skip
+    for name, label in (("table", "table"), ("status", "status"),
+                        ("resume_check", "resume check (resume, nothing left)")):
+        cli = d[f"{name}_cli"]["wall_s"]
+        lines.append(f"  {label}: {cli:.2f} s as a command, {d[f'{name}_in_process_s']:.2f} s "
+                     f"in-process")  # fmt: skip
+    if "dry_run_cli" in d:
+        lines.append(f"  run --dry-run of {d['dry_run_runs']} runs: "
+                     f"{d['dry_run_cli']['wall_s']:.1f} s, peak memory "
+                     f"{d['dry_run_cli']['max_rss_mib']:.0f} MiB")  # fmt: skip
+    return "\n".join(lines)

@@ -1,0 +1,73 @@
+"""``drifteval query``: read-only DuckDB SQL over one campaign folder.
+
+The views: ``runs`` (the live row of every run, :meth:`CampaignStore.read_rows`) and, if traces
+were stored, ``traces`` (every trace row, with its ``run_id``). A query can read these and any
+file inside the campaign folder, and nothing else; it writes nothing. Three locks, each tested
+on its own (tests/test_faults.py):
+
+1. a statement check: every statement of ``sql`` must be a ``SELECT`` (so no ``COPY``,
+   ``ATTACH``, ``CREATE``, ``INSTALL``, ``LOAD``, ``SET``, ``PRAGMA``, ``EXPORT``, ``CALL``...);
+2. DuckDB's own sandbox once the views exist: ``allowed_directories`` = the campaign folder,
+   ``enable_external_access = false`` (no file outside it, no extension installs or loads, no
+   network), no automatic extension install or load, no spilling to a temporary folder;
+3. ``lock_configuration = true``: a query cannot turn any of that back on.
+
+A refused query raises :class:`QueryRefused` (one line); SQL errors are ``duckdb.Error``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from drifteval.campaign.store import CampaignStore
+
+
+class QueryRefused(ValueError):
+    """A statement other than a read."""
+
+
+def _statement_kinds(con, sql: str) -> list[str]:
+    import duckdb
+
+    kinds = []
+    for statement in con.extract_statements(sql):
+        kind = statement.type
+        if kind != duckdb.StatementType.SELECT:
+            kinds.append(kind.name)
+    return kinds
+
+
+def run_query(store: CampaignStore, sql: str) -> pd.DataFrame:
+    """The result of the last statement of ``sql`` (all must be ``SELECT``)."""
+    import duckdb
+
+    folder = Path(store.folder).resolve()
+    con = duckdb.connect(database=":memory:", config={"autoinstall_known_extensions": False,
+                                                      "autoload_known_extensions": False})
+    try:
+        refused = _statement_kinds(con, sql)
+        if refused:
+            raise QueryRefused(f"queries are read-only: only SELECT statements are allowed, got "
+                               f"{', '.join(dict.fromkeys(refused))}")  # fmt: skip
+        con.register("runs", store.read_rows())
+        traces = folder / "traces"
+        if traces.is_dir() and any(traces.glob("*.parquet")):
+            pattern = str(traces / "*.parquet").replace("'", "''")
+            con.execute(
+                "CREATE VIEW traces AS SELECT regexp_extract(filename, '([0-9a-f]{16})\\.parquet$',"
+                f" 1) AS run_id, * EXCLUDE (filename) FROM read_parquet('{pattern}', "
+                "union_by_name = true, filename = true)"
+            )  # fmt: skip
+        allowed = str(folder).replace("'", "''") + "/"
+        con.execute(f"SET allowed_directories = ['{allowed}']")
+        con.execute("SET temp_directory = ''")
+        con.execute("SET enable_external_access = false")
+        con.execute("SET lock_configuration = true")
+        result = None
+        for statement in con.extract_statements(sql):
+            result = con.execute(statement)
+        return result.df() if result is not None else pd.DataFrame()
+    finally:
+        con.close()
