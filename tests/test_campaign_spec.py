@@ -216,3 +216,24 @@ def test_dry_run_lists_every_run_and_writes_nothing(tmp_path):
     listed = {line.split()[0] for line in result.stdout.splitlines()[1:-1]}
     assert listed == ids and "20 runs (5 ice sets x 2 speeds x 2 controllers)" in result.stdout
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("name", ["paper-table1", "s3-oncoming", "smoke", "docs"])
+def test_fast_expansion_equals_the_plain_path(name):
+    """iter_runs assembles each scenario's JSON and each id's canonical JSON from pieces: they
+    are what Scenario.to_dict and run_config's hash give, run by run."""
+    from drifteval.campaign.expand import run_config, run_id_of
+    from drifteval.scenario.scenarios import Scenario
+
+    if name == "docs":  # [vehicle] grid and distributions, base_mu, arms, [controller.mpc]
+        doc = (REPO / "docs" / "interfaces.md").read_text()
+        campaign = parse_campaign(doc.split("```toml\n")[1].split("```")[0])
+    else:
+        campaign = load_campaign(REPO / "campaigns" / f"{name}.toml")
+    for r in expand(campaign)[:: 7 if name in ("paper-table1", "docs") else 1]:
+        scenario = json.loads(r.scenario_json)
+        assert Scenario.from_dict(scenario).to_dict() == scenario
+        assert r.scenario_json == json.dumps(scenario, sort_keys=True)
+        config = run_config(scenario, r.controller, json.loads(r.controller_options_json),
+                            r.ice_set, r.seed)  # fmt: skip
+        assert run_id_of(config) == r.run_id

@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 
 from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
-from drifteval.campaign.spec import Campaign
+from drifteval.campaign.spec import Campaign, Constant
 from drifteval.scenario.friction import IcePatch
 from drifteval.scenario.scenarios import Scenario, make_scenario
-from drifteval.vehicle.params import LC500, VehicleParams, preset
+from drifteval.vehicle.params import LC500, preset
 
 _DEFAULT_CAR = LC500.to_dict()
 
@@ -115,16 +115,30 @@ def run_id_of(config: dict[str, Any]) -> str:
     return canonical_hash(config)[:RUN_ID_HEX]
 
 
+def _draw(dist, key: list[int]) -> float:
+    """``dist`` sampled from ``default_rng(key)``; a constant needs no generator (the draws of
+    every distribution are unchanged: a constant never consumed one)."""
+    if isinstance(dist, Constant):
+        return dist.value
+    return dist.sample(np.random.default_rng(key))
+
+
+def _patch_dicts(campaign: Campaign, i: int) -> list[dict[str, Any]]:
+    """The patches of set ``i`` as the scenario's dicts (``IcePatch`` fields)."""
+    return [
+        {"axle": p.axle,
+         "start_m": float(_draw(p.start_m, [campaign.seed, i, j, 0])),
+         "length_m": float(_draw(p.length_m, [campaign.seed, i, j, 1])),
+         "mu": float(_draw(p.mu, [campaign.seed, i, j, 2]))}
+        for j, p in enumerate(campaign.patches)
+    ]  # fmt: skip
+
+
 def ice_set(campaign: Campaign, i: int) -> tuple[IcePatch, ...]:
     """The patches of ice set ``i`` (0-based): a function of the seed, ``i`` and the patch specs."""
     if i < 0:
         raise ValueError(f"ice set index must be >= 0, got {i}")
-    patches = []
-    for j, p in enumerate(campaign.patches):
-        start, length, mu = (dist.sample(np.random.default_rng([campaign.seed, i, j, f]))
-                             for f, dist in enumerate((p.start_m, p.length_m, p.mu)))  # fmt: skip
-        patches.append(IcePatch(axle=p.axle, start_m=start, length_m=length, mu=mu))
-    return tuple(patches)
+    return tuple(IcePatch(**d) for d in _patch_dicts(campaign, i))
 
 
 def other_set(campaign: Campaign, i: int) -> dict[str, float]:
@@ -134,7 +148,7 @@ def other_set(campaign: Campaign, i: int) -> dict[str, float]:
     out = {}
     for k, (name, dist) in enumerate(campaign.other):
         if not isinstance(dist, tuple):
-            out[name] = dist.sample(np.random.default_rng([campaign.seed, i, 100 + k]))
+            out[name] = _draw(dist, [campaign.seed, i, 100 + k])
     return out
 
 
@@ -144,8 +158,7 @@ def vehicle_set(campaign: Campaign, i: int) -> dict[str, float]:
     out = {}
     for name, dist in campaign.vehicle:
         if not isinstance(dist, tuple):
-            key = [campaign.seed, i, 200, zlib.crc32(name.encode())]
-            out[name] = dist.sample(np.random.default_rng(key))
+            out[name] = _draw(dist, [campaign.seed, i, 200, zlib.crc32(name.encode())])
     return out
 
 
@@ -153,7 +166,7 @@ def base_mu_of_set(campaign: Campaign, i: int) -> float | None:
     """The snow friction of set ``i`` (``default_rng([seed, i, 300])``); None: the default."""
     if campaign.base_mu is None:
         return None
-    return campaign.base_mu.sample(np.random.default_rng([campaign.seed, i, 300]))
+    return _draw(campaign.base_mu, [campaign.seed, i, 300])
 
 
 _DESIGNS: dict[str, np.ndarray] = {}
@@ -183,15 +196,14 @@ def design_point(campaign: Campaign, i: int) -> dict[str, float]:
     return {name: float(x) for (name, _, _), x in zip(campaign.sensitivity.parameters, row)}
 
 
-def _apply_design(point: dict[str, float], patches: tuple[IcePatch, ...], arms, options):
+def _apply_design(point: dict[str, float], patches: list[dict[str, Any]], arms, options):
     """Split a design point into car fields, base_mu, patches, other-car fields and per-arm
     options (integer options rounded)."""
-    import dataclasses
     import re
 
     from drifteval.control.registry import resolve
 
-    car, other, base_mu, patches, options = {}, {}, None, list(patches), {
+    car, other, base_mu, patches, options = {}, {}, None, [dict(p) for p in patches], {
         k: dict(v) for k, v in options.items()}  # fmt: skip
     for name, value in point.items():
         head, _, tail = name.partition(".")
@@ -203,7 +215,7 @@ def _apply_design(point: dict[str, float], patches: tuple[IcePatch, ...], arms, 
             base_mu = value
         elif head == "ice":
             j, field = re.fullmatch(r"ice\.patches\[(\d+)\]\.(\w+)", name).groups()
-            patches[int(j)] = dataclasses.replace(patches[int(j)], **{field: value})
+            patches[int(j)][field] = float(value)
         elif head in options:  # an option of an arm of this cost group
             kinds = {o.name: o.kind for o in resolve(next(a.controller for a in arms
                                                            if a.name == head)).options}
@@ -224,52 +236,114 @@ def arm_cost(campaign: Campaign) -> dict[str, float]:
     return costs
 
 
+class _Template:
+    """The JSON of one speed's scenario with its per-set parts left open, so a run's scenario
+    JSON and its id's canonical JSON are a join of fixed pieces and three small dumps instead of
+    a Scenario, a dict and a whole canonical encoding per run (10^6 runs must expand in
+    seconds). ``run_id`` stays the hash of :func:`run_config`'s canonical JSON: this is the same
+    string, assembled (checked against the plain path in tests/test_campaign_spec.py)."""
+
+    OPEN = ("friction", "vehicle", "other")
+
+    def __init__(self, scenario: dict[str, Any]) -> None:
+        marks = {key: f"\x00{key}\x00" for key in self.OPEN}
+        filled = {**scenario, **marks}
+        self.plain = self._split(json.dumps(filled, sort_keys=True), marks)
+        self.canon = self._split(canonical_json(filled), marks)
+        no_car = {k: v for k, v in filled.items() if k != "vehicle"}
+        self.canon_no_car = self._split(canonical_json(no_car), marks)
+
+    @staticmethod
+    def _split(text: str, marks: dict[str, str]) -> list[str | None]:
+        """``text`` cut at the quoted marks: fixed pieces and the open keys' names between."""
+        pieces: list[str | None] = [text]
+        for key, mark in marks.items():
+            quoted = json.dumps(mark)
+            out: list[str | None] = []
+            for piece in pieces:
+                if piece is None or piece in marks or quoted not in piece:
+                    out.append(piece)
+                    continue
+                head, tail = piece.split(quoted)
+                out += [head, key, tail]
+            pieces = out
+        return pieces
+
+    @staticmethod
+    def join(pieces: list[str | None], values: dict[str, str]) -> str:
+        return "".join(values[p] if p in values else p for p in pieces)
+
+
+def _config_json(controller: str, options_canon: str, i: int, scenario_canon: str,
+                 seed: int) -> str:  # fmt: skip
+    """:func:`canonical_json` of :func:`run_config`, from its canonical parts (sorted keys)."""
+    return (f'{{"controller":{json.dumps(controller)},"controller_options":{options_canon},'
+            f'"ice_set":{float(i)!r},"scenario":{scenario_canon},"seed":{float(seed)!r}}}')
+
+
 def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
-    """Every run of ``campaign``, generated one at a time: the costliest arms first (shortest
-    tail on the pool; the order changes no result), then by set, car grid point, [other] grid
-    point, speed and the grid's arm order."""
+    """Every run of ``campaign``, generated one at a time: by set, car grid point, [other] grid
+    point and speed, and within them the costliest arms first (the order changes no result;
+    ending on cheap runs keeps the pool's tail short)."""
+    import hashlib
+
     costs = arm_cost(campaign)
-    by_cost = sorted({-c for c in costs.values()})
-    car0 = preset(campaign.vehicle_preset)
+    arms = sorted(campaign.arms, key=lambda a: -costs[a.name])  # stable: grid order within
+    car0 = preset(campaign.vehicle_preset).to_dict()
     design_fields = tuple(n.partition(".")[2] for n, _, _ in (
         campaign.sensitivity.parameters if campaign.sensitivity else ()) if n.startswith("vehicle."))
     fields = tuple(sorted({*campaign.vehicle_fields, *design_fields}))
-    for neg_cost in by_cost:
-        arms = [a for a in campaign.arms if -costs[a.name] == neg_cost]
-        arm_options = {a.name: campaign.options_for(a.name) for a in arms}
-        for i in range(campaign.sets):
-            dpoint = design_point(campaign, i)
-            design_json = json.dumps(dpoint, sort_keys=True) if dpoint else ""
-            d_car, d_other, d_mu, patches, options = _apply_design(
-                dpoint, ice_set(campaign, i), campaign.arms, arm_options)  # fmt: skip
-            options_json = {name: json.dumps(o, sort_keys=True) for name, o in options.items()}
-            drawn_other = {**other_set(campaign, i), **d_other}
-            drawn_car = {**vehicle_set(campaign, i), **d_car}
-            mu = base_mu_of_set(campaign, i) if d_mu is None else d_mu
-            extra_mu = {} if mu is None else {"base_mu": mu}
-            for car_point in campaign.vehicle_grid:
-                car = car0.replace(**drawn_car, **car_point) if fields else car0
-                for point in campaign.other_grid:
-                    extra = ({"other": {**drawn_other, **point}} if campaign.other or drawn_other
-                             else {})  # fmt: skip
-                    for v in campaign.v_ref_mps:
-                        scenario = make_scenario(campaign.kind, v, patches=patches, vehicle=car,
-                                                 **extra, **extra_mu,
-                                                 **dict(campaign.scenario_options))  # fmt: skip
-                        scenario_dict = scenario.to_dict()
-                        scenario_json = json.dumps(scenario_dict, sort_keys=True)
-                        for arm in arms:
-                            rid = run_id_of(run_config(scenario_dict, arm.controller,
-                                                       options[arm.name], i, campaign.seed))
-                            yield RunSpec(
-                                run_id=rid, campaign=campaign.name, seed=campaign.seed,
-                                ice_set=i, controller=arm.controller, v_ref_mps=float(v),
-                                scenario_json=scenario_json,
-                                controller_options_json=options_json[arm.name],
-                                trace_every=campaign.trace_every, arm=arm.name,
-                                vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
-                                design_json=design_json,
-                            )  # fmt: skip
+    base_options = {a.name: campaign.options_for(a.name) for a in arms}
+    scen_opts = dict(campaign.scenario_options)
+    templates, other0, base_mu0 = {}, None, None
+    for v in campaign.v_ref_mps:  # validated (spec), then opened
+        scenario = make_scenario(campaign.kind, v, patches=(), **scen_opts).to_dict()
+        templates[v] = _Template(scenario)
+        other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
+    dumps = json.dumps
+    for i in range(campaign.sets):
+        dpoint = design_point(campaign, i)
+        design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
+        d_car, d_other, d_mu, patches, options = _apply_design(
+            dpoint, _patch_dicts(campaign, i), campaign.arms, base_options)  # fmt: skip
+        options_plain = {name: dumps(o, sort_keys=True) for name, o in options.items()}
+        options_canon = {name: canonical_json(o) for name, o in options.items()}
+        drawn_other = {**other_set(campaign, i), **d_other}
+        drawn_car = {**vehicle_set(campaign, i), **d_car}
+        mu = base_mu_of_set(campaign, i) if d_mu is None else d_mu
+        friction = {"base_mu": float(base_mu0 if mu is None else mu), "patches": patches}
+        open_plain = {"friction": dumps(friction, sort_keys=True)}
+        open_canon = {"friction": canonical_json(friction)}
+        for car_point in campaign.vehicle_grid:
+            car = {**car0, **{k: float(x) for k, x in {**drawn_car, **car_point}.items()}}
+            default_car = car == _DEFAULT_CAR
+            open_plain["vehicle"] = dumps(car, sort_keys=True)
+            open_canon["vehicle"] = canonical_json(car)
+            for point in campaign.other_grid:
+                if other0 is not None:
+                    other = {**other0, **{k: float(x) for k, x in {**drawn_other, **point}.items()}}
+                    open_plain["other"] = dumps(other, sort_keys=True)
+                    open_canon["other"] = canonical_json(other)
+                else:
+                    open_plain["other"] = open_canon["other"] = "null"
+                for v in campaign.v_ref_mps:
+                    tmpl = templates[v]
+                    scenario_json = tmpl.join(tmpl.plain, open_plain)
+                    canon = tmpl.join(tmpl.canon_no_car if default_car else tmpl.canon,
+                                      open_canon)  # fmt: skip
+                    for arm in arms:
+                        config = _config_json(arm.controller, options_canon[arm.name], i, canon,
+                                              campaign.seed)  # fmt: skip
+                        rid = hashlib.sha256(config.encode()).hexdigest()[:RUN_ID_HEX]
+                        yield RunSpec(
+                            run_id=rid, campaign=campaign.name, seed=campaign.seed,
+                            ice_set=i, controller=arm.controller, v_ref_mps=float(v),
+                            scenario_json=scenario_json,
+                            controller_options_json=options_plain[arm.name],
+                            trace_every=campaign.trace_every, arm=arm.name,
+                            vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
+                            design_json=design_json,
+                        )  # fmt: skip
 
 
 def expand(campaign: Campaign) -> list[RunSpec]:
