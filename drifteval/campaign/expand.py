@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import json
+import math
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -274,6 +275,19 @@ class _Template:
         return "".join(values[p] if p in values else p for p in pieces)
 
 
+def _friction_json(base_mu: float, patches: list[dict[str, Any]]) -> tuple[dict, dict]:
+    """The friction's JSON, as ``json.dumps(sort_keys=True)`` and as :func:`canonical_json`
+    would write it (keys sorted: axle, length_m, mu, start_m; floats by ``repr``)."""
+    if not all(math.isfinite(x) for p in patches for x in (p["start_m"], p["length_m"], p["mu"])):
+        raise ValueError("a drawn ice patch is not finite")  # validation makes this impossible
+    plain = ", ".join(f'{{"axle": "{p["axle"]}", "length_m": {p["length_m"]!r}, "mu": '
+                      f'{p["mu"]!r}, "start_m": {p["start_m"]!r}}}' for p in patches)
+    canon = ",".join(f'{{"axle":"{p["axle"]}","length_m":{p["length_m"]!r},"mu":{p["mu"]!r},'
+                     f'"start_m":{p["start_m"]!r}}}' for p in patches)
+    return ({"friction": f'{{"base_mu": {base_mu!r}, "patches": [{plain}]}}'},
+            {"friction": f'{{"base_mu":{base_mu!r},"patches":[{canon}]}}'})
+
+
 def _config_json(controller: str, options_canon: str, i: int, scenario_canon: str,
                  seed: int) -> str:  # fmt: skip
     """:func:`canonical_json` of :func:`run_config`, from its canonical parts (sorted keys)."""
@@ -301,6 +315,7 @@ def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
         templates[v] = _Template(scenario)
         other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
     dumps = json.dumps
+    car_json: dict[tuple, tuple[str, str, bool]] = {}
     for i in range(campaign.sets):
         dpoint = design_point(campaign, i)
         design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
@@ -311,14 +326,16 @@ def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
         drawn_other = {**other_set(campaign, i), **d_other}
         drawn_car = {**vehicle_set(campaign, i), **d_car}
         mu = base_mu_of_set(campaign, i) if d_mu is None else d_mu
-        friction = {"base_mu": float(base_mu0 if mu is None else mu), "patches": patches}
-        open_plain = {"friction": dumps(friction, sort_keys=True)}
-        open_canon = {"friction": canonical_json(friction)}
+        open_plain, open_canon = _friction_json(float(base_mu0 if mu is None else mu), patches)
         for car_point in campaign.vehicle_grid:
-            car = {**car0, **{k: float(x) for k, x in {**drawn_car, **car_point}.items()}}
-            default_car = car == _DEFAULT_CAR
-            open_plain["vehicle"] = dumps(car, sort_keys=True)
-            open_canon["vehicle"] = canonical_json(car)
+            changes = tuple(sorted((k, float(x)) for k, x in {**drawn_car, **car_point}.items()))
+            if changes not in car_json:  # one car for every set unless the spec varies it
+                if len(car_json) > 64:
+                    car_json.clear()
+                car = {**car0, **dict(changes)}
+                car_json[changes] = (dumps(car, sort_keys=True), canonical_json(car),
+                                     car == _DEFAULT_CAR)  # fmt: skip
+            open_plain["vehicle"], open_canon["vehicle"], default_car = car_json[changes]
             for point in campaign.other_grid:
                 if other0 is not None:
                     other = {**other0, **{k: float(x) for k, x in {**drawn_other, **point}.items()}}
