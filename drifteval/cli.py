@@ -786,20 +786,34 @@ def _dry_run(campaign, results: Path, retry_failed: bool) -> None:
                   if s != "ok"}  # fmt: skip
     n_expected = n_done = n_todo = 0
     out = sys.stdout
-    out.write(f"{'run_id':16}  {'controller':10}  {'v_ref_mps':>9}  {'ice_set':>7}  "
-              f"{'state':6}  patches (axle:start_m+length_m@mu)\n")  # fmt: skip
+    car_fields = tuple(f for f in campaign.vehicle_fields)
+    if campaign.sensitivity is not None:
+        car_fields += tuple(n.split(".", 1)[1] for n, _, _ in campaign.sensitivity.parameters
+                            if n.startswith("vehicle.") and n.split(".", 1)[1] not in car_fields)
+    show_mu = campaign.base_mu is not None
+    extra = " ".join([*(["base_mu"] if show_mu else []), *car_fields])
+    out.write(f"{'run_id':16}  {'arm':14}  {'v_ref_mps':>9}  {'ice_set':>7}  "
+              f"{'state':6}  patches (axle:start_m+length_m@mu){'  ' + extra if extra else ''}\n")
+    last_json, described = None, ""
     for r in run_source(campaign)():
         state = "failed" if r.run_id in failed else "done" if r.run_id in done else "todo"
         n_expected += 1
         n_done += state != "todo"
         n_todo += state != "done"
-        patches = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
-                           for p in r.patches)  # fmt: skip
-        out.write(f"{r.run_id:16}  {getattr(r, 'arm', None) or r.controller:10}  "
-                  f"{r.v_ref_mps:9g}  {r.ice_set:7d}  {state:6}  {patches or '-'}\n")
-    n_arms = len(getattr(campaign, "arm_names", campaign.controllers))
-    typer.echo(f"{campaign.name}: {n_expected} runs ({campaign.sets} ice sets x "
-               f"{len(campaign.v_ref_mps)} speeds x {n_arms} controllers), "
+        if r.scenario_json is not last_json:  # the arms of a set share one scenario string
+            last_json, scen = r.scenario_json, json.loads(r.scenario_json)
+            fric, car = scen["friction"], scen.get("vehicle", {})
+            described = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
+                                 for p in fric["patches"]) or "-"  # fmt: skip
+            values = ([f"{fric['base_mu']:.4g}"] if show_mu else []) + [
+                f"{name}={car[name]:.6g}" for name in car_fields]  # fmt: skip
+            described += ("  " + " ".join(values)) if values else ""
+        out.write(f"{r.run_id:16}  {r.arm_name:14}  {r.v_ref_mps:9g}  {r.ice_set:7d}  "
+                  f"{state:6}  {described}\n")
+    points = len(campaign.vehicle_grid) * len(campaign.other_grid)
+    grid = f" x {points} grid points" if points > 1 else ""
+    typer.echo(f"{campaign.name}: {n_expected} runs ({campaign.sets} sets x "
+               f"{len(campaign.v_ref_mps)} speeds x {len(campaign.arm_names)} arms{grid}), "
                f"{n_done} done, {n_todo} to run -> {folder}")  # fmt: skip
     if note:
         typer.echo(note)

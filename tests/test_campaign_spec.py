@@ -214,7 +214,7 @@ def test_dry_run_lists_every_run_and_writes_nothing(tmp_path):
     assert result.exit_code == 0, result.output
     ids = {r.run_id for r in expand(parse_campaign(GOOD))}
     listed = {line.split()[0] for line in result.stdout.splitlines()[1:-1]}
-    assert listed == ids and "20 runs (5 ice sets x 2 speeds x 2 controllers)" in result.stdout
+    assert listed == ids and "20 runs (5 sets x 2 speeds x 2 arms)" in result.stdout
     assert not (tmp_path / "r").exists()
 
 
