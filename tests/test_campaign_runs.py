@@ -58,20 +58,6 @@ def rows(folder: Path) -> pd.DataFrame:
     return CampaignStore(folder).read_rows().to_pandas().sort_values("run_id").reset_index(drop=True)
 
 
-@pytest.fixture
-def count_runs(monkeypatch):
-    """Count run_one calls of in-process (--jobs 1) pools."""
-    import drifteval.campaign.pool as pool
-
-    calls = []
-    original = pool.run_one
-
-    def counting(spec, worker=False):
-        calls.append(spec.run_id)
-        return original(spec, worker=worker)
-
-    monkeypatch.setattr(pool, "run_one", counting)
-    return calls
 
 
 # -- resume, extend, retry ------------------------------------------------------------------------

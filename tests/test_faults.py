@@ -208,19 +208,6 @@ def test_a_source_or_version_change_is_refused_on_resume(tmp_path, monkeypatch, 
     assert run_cli("resume", res / "c", "--jobs", 1).exit_code == 0
 
 
-@pytest.fixture
-def count_runs(monkeypatch):
-    import drifteval.campaign.pool as pool
-
-    calls = []
-    original = pool.run_one
-
-    def counting(spec, worker=False):
-        calls.append(spec.run_id)
-        return original(spec, worker=worker)
-
-    monkeypatch.setattr(pool, "run_one", counting)
-    return calls
 
 
 # -- 5. query escapes ----------------------------------------------------------------------------

@@ -206,28 +206,23 @@ class CampaignStore:
         ``quarantine`` (lock held), move the damaged ones to ``quarantine/`` with a one-line
         ``log`` each."""
         out = Scan()
-        for part in self.part_files():
-            reason = check_part_file(part)
-            if reason is None:
-                out.parts.append(part)
-                continue
-            out.damaged.append((part, reason))
-            if quarantine:
-                target = self.quarantine(part)
-                if log is not None:
-                    log(f"warning: {part} is damaged ({reason}): moved to {target}; its runs "
-                        f"count as not done and will run again")  # fmt: skip
-        for path in sorted(self.loose_files()):
-            reason = check_run_file(path, full=full)
-            if reason is None:
-                out.loose.append(path)
-                continue
-            out.damaged.append((path, reason))
-            if quarantine:
-                target = self.quarantine(path)
-                if log is not None:
-                    log(f"warning: {path} is damaged ({reason}): moved to {target}; the run "
-                        f"counts as not done and will run again")  # fmt: skip
+        kinds = (  # (files, check, where the good ones go, what a damaged one costs)
+            (self.part_files(), check_part_file, out.parts, "its runs count"),
+            (sorted(self.loose_files()), lambda p: check_run_file(p, full=full), out.loose,
+             "the run counts"),
+        )  # fmt: skip
+        for files, check, good, cost in kinds:
+            for path in files:
+                reason = check(path)
+                if reason is None:
+                    good.append(path)
+                    continue
+                out.damaged.append((path, reason))
+                if quarantine:
+                    target = self.quarantine(path)
+                    if log is not None:
+                        log(f"warning: {path} is damaged ({reason}): moved to {target}; {cost} "
+                            f"as not done and will run again")  # fmt: skip
         out.quarantined = len(self.quarantined_files())
         if quarantine:
             out.damaged = []
