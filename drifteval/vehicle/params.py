@@ -151,8 +151,17 @@ def check_field(name: str, value: Any) -> float:
 
 
 LC500 = VehicleParams()
+# The car of the calibration against the paper's single runs (issue 13;
+# campaigns/calibration-lc500-paper.toml, optuna TPE, 40 trials, best trial 38; the S2 patch
+# lengths, ESC gains and MPC weights of that trial are campaign data, in
+# campaigns/paper-table1-lc500-paper.toml). Every other field is LC500's.
+LC500_PAPER = LC500.replace(
+    C_f=124_300.0,  # N/rad; calibration, chosen in 60-130 kN/rad (c1 = 11.7 1/rad at 10.67 kN)
+    C_r=118_200.0,  # N/rad; calibration, chosen in 80-160 kN/rad (c1 = 12.5 1/rad at 9.43 kN)
+    I_wf=5.39,  # kg m^2 per front axle; calibration, chosen in 1.5-6 kg m^2
+)
 # Named parameter sets a spec (``[vehicle] preset``) or the CLI (``--vehicle-preset``) selects.
-PRESETS: dict[str, VehicleParams] = {"lc500": LC500}
+PRESETS: dict[str, VehicleParams] = {"lc500": LC500, "lc500-paper": LC500_PAPER}
 DEFAULT_PRESET = "lc500"
 
 
