@@ -219,8 +219,8 @@ def test_bad_backend_options_are_one_line_errors(tmp_path, monkeypatch):
     res = tmp_path / "results"
     cases = [
         (["--backend", "spark"], "--backend must be one of loky, dask"),
-        (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler needs --backend dask"),
-        (["--jax-cache", tmp_path], "--jax-cache needs --backend dask"),
+        (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler needs the backend dask"),
+        (["--jax-cache", tmp_path], "--jax-cache needs the backend dask"),
         (["--backend", "dask", "--scheduler", "127.0.0.1:8786"], "like tcp://HOST:PORT"),
     ]
     for options, message in cases:

@@ -329,7 +329,7 @@ def test_cli_simulate_s3_and_plot_snapshots(tmp_path):
 def test_cli_rejects_other_car_options_outside_s3_and_bad_values(tmp_path):
     result = runner.invoke(app, ["simulate", "--scenario", "s2", "--other-delay", "0.3"])
     assert result.exit_code == 2
-    assert result.stderr.startswith("Error: --other-delay needs --scenario s3")
+    assert result.stderr.startswith("Error: --other-delay needs scenario s3")
     result = runner.invoke(app, ["simulate", "--scenario", "s3", "--other-brake", "2"])
     assert result.exit_code == 2 and "brake_level" in result.stderr
     assert "Traceback" not in result.output

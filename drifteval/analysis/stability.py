@@ -287,3 +287,22 @@ def default_window(scenario: Scenario, s_min: float, s_max: float) -> tuple[floa
         return (s_min, s_max)
     start = min(p.start_m for p in rear)
     return (start, start + S2_REAR_WINDOW_M[1] - S2_REAR_WINDOW_M[0])
+
+
+def analyse_runs(runs: dict[str, tuple[pd.DataFrame, Scenario]],
+                 s_window: tuple[float, float] | None = None,
+                 ) -> tuple[dict[str, pd.DataFrame], dict]:  # fmt: skip
+    """The :func:`stability_table` of each run (label -> (trace, scenario)) and their
+    :func:`summarise` over ``s_window`` (None: :func:`default_window` of the first run's
+    scenario over the ``s`` the runs cover)."""
+    tables = {label: stability_table(trace, sc) for label, (trace, sc) in runs.items()}
+    if s_window is None:
+        s_all = pd.concat([t["s_m"] for t in tables.values()])
+        first = next(iter(runs.values()))[1]
+        s_window = default_window(first, float(s_all.min()), float(s_all.max()))
+    return tables, summarise(tables, s_window)
+
+
+def per_step_table(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """All runs' tables in one, with the run's label in a column ``label``."""
+    return pd.concat([t.assign(label=label) for label, t in tables.items()], ignore_index=True)

@@ -32,12 +32,11 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from drifteval.campaign.choices import QUERY_FORMATS, TABLE_FORMATS  # noqa: F401
 from drifteval.campaign.spec import Campaign
 from drifteval.campaign.store import CampaignStore, atomic_write_bytes, atomic_write_parquet
 
 BETA_THRESHOLD_DEG = 10.0  # Table I: N_{|beta|max > 10 deg}
-TABLE_FORMATS = ("text", "md", "csv", "json")
-QUERY_FORMATS = ("text", "csv", "json")
 SUMMARY_SCHEMA = pa.schema([
     ("v_ref_mps", pa.float64()), ("arm", pa.string()), ("controller", pa.string()),
     ("median_mean_abs_lat_err_m", pa.float64()), ("median_max_abs_lat_err_m", pa.float64()),
@@ -246,6 +245,37 @@ def status_table(campaign: Campaign, store: CampaignStore, *,
     return frame
 
 
+def status_lines(campaign: Campaign, store: CampaignStore) -> list[str]:
+    """What ``drifteval status`` prints: runs done of expected by status, whether a launch is
+    running, the :func:`status_table`, damaged, quarantined and stray run files, and how to
+    resume."""
+    expected = expected_runs(campaign, store)
+    frame = status_table(campaign, store, expected=expected)
+    holder = store.lock_holder()
+    state = (f"running (pid {holder.get('pid')} on {holder.get('host')} since "
+             f"{holder.get('started_at')})" if holder else "not running")  # fmt: skip
+    n_expected, left = int(frame.n_expected.sum()), int(frame.left.sum())
+    statuses = [c for c in frame.columns
+                if c not in ("arm", "controller", "v_ref_mps", "n_expected", "left")]
+    by_status = ", ".join(f"{s} {int(frame[s].sum())}" for s in statuses)
+    lines = [f"{campaign.name}: {n_expected - left} of {n_expected} runs done ({by_status}), "
+             f"{left} left; {state}", format_frame(frame, "text")]  # fmt: skip
+    scan = store.scan()
+    if scan.damaged:
+        lines.append(f"{len(scan.damaged)} damaged run file(s) counted as not done (the next "
+                     f"launch moves them to {store.quarantine_dir} and reruns them): "
+                     + ", ".join(p.name for p, _ in scan.damaged[:5])
+                     + (" ..." if len(scan.damaged) > 5 else ""))  # fmt: skip
+    if scan.quarantined:
+        lines.append(f"{scan.quarantined} damaged file(s) set aside in {store.quarantine_dir}")
+    stray = len(store.done_ids() - set(expected["run_id"].to_pylist()))
+    if stray:
+        lines.append(f"{stray} run file(s) in {store.runs_dir} are not runs of this spec")
+    if left:
+        lines.append(f"resume with: drifteval resume {store.folder}")
+    return lines
+
+
 def query(store: CampaignStore, sql: str) -> pd.DataFrame:
     """Read-only DuckDB ``sql`` over the views ``runs`` and ``traces``
     (:func:`drifteval.campaign.query.run_query`)."""
@@ -265,7 +295,7 @@ def format_frame(frame: pd.DataFrame, fmt: str, *, title: str | None = None,
     if fmt == "csv":
         return frame.to_csv(index=False)
     if fmt == "json":
-        records = [{k: _json_value(v) for k, v in rec.items()}
+        records = [{k: json_value(v) for k, v in rec.items()}
                    for rec in frame.to_dict(orient="records")]  # fmt: skip
         return json.dumps(records, indent=1, allow_nan=False)
     if fmt not in ("text", "md"):
@@ -312,7 +342,8 @@ def _cell(value: Any, digits: int | None) -> str:
     return str(value)
 
 
-def _json_value(value: Any) -> Any:
+def json_value(value: Any) -> Any:
+    """``value`` as JSON has it: numpy scalars unwrapped, NaN and inf as None, times as ISO."""
     if isinstance(value, (np.bool_, bool)):
         return bool(value)
     if isinstance(value, (np.integer,)):

@@ -21,6 +21,9 @@ folder that is not writable, a full disk): :class:`~drifteval.campaign.store.Sto
 
 from __future__ import annotations
 
+import json
+import math
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -29,16 +32,46 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from drifteval.campaign import provenance
+from drifteval.campaign.choices import BACKENDS
 from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.spec import Campaign, parse_campaign
 from drifteval.campaign.store import CampaignStore, LockError, StoreError  # noqa: F401
 
 DEFAULT_RESULTS = Path("results")
-BACKENDS = ("loky", "dask")
+# A Dask scheduler's address: protocol://host:port (distributed's comm protocols).
+_SCHEDULER_ADDRESS = re.compile(r"(tcp|tls|inproc|ucx|ws|wss)://\S+")
 
 
 class CampaignError(RuntimeError):
     """The campaign cannot go ahead (spec changed, folder not a campaign); nothing was run."""
+
+
+class LaunchArgumentError(ValueError):
+    """An argument of :func:`launch` that does not fit; ``argument`` names it."""
+
+    def __init__(self, argument: str, message: str) -> None:
+        self.argument = argument
+        super().__init__(message)
+
+
+def check_launch_arguments(backend: str = "loky", scheduler: str | None = None,
+                           jax_cache: str | Path | None = None,
+                           run_timeout_s: float | None = None) -> None:  # fmt: skip
+    """:class:`LaunchArgumentError` unless ``backend`` is one of :data:`BACKENDS`,
+    ``scheduler`` and ``jax_cache`` come only with ``dask``, ``scheduler`` is an address like
+    ``tcp://HOST:PORT`` and ``run_timeout_s`` is a number of seconds > 0."""
+    if backend not in BACKENDS:
+        raise LaunchArgumentError("backend", f"must be one of {', '.join(BACKENDS)} "
+                                             f"(got {backend!r})")  # fmt: skip
+    for argument, value in (("scheduler", scheduler), ("jax_cache", jax_cache)):
+        if value is not None and backend != "dask":
+            raise LaunchArgumentError(argument, "needs the backend dask")
+    if scheduler is not None and _SCHEDULER_ADDRESS.fullmatch(scheduler) is None:
+        raise LaunchArgumentError("scheduler", f"must be an address like tcp://HOST:PORT "
+                                               f"(got {scheduler!r})")  # fmt: skip
+    if run_timeout_s is not None and not (math.isfinite(run_timeout_s) and run_timeout_s > 0):
+        raise LaunchArgumentError("run_timeout_s", f"must be a number of seconds > 0 "
+                                                   f"(got {run_timeout_s:g})")  # fmt: skip
 
 
 @dataclass
@@ -247,12 +280,66 @@ def plan(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *, retry_fai
     expected = expected_runs(campaign, store, runs=runs)
     ids = set(expected["run_id"].to_pylist())
     done = store.done_ids() & ids
-    failed: set[str] = set()
-    if retry_failed and done:
-        rows = store.read_rows(done, columns=["run_id", "status"])
-        failed = {i for i, s in zip(rows["run_id"].to_pylist(), rows["status"].to_pylist())
-                  if s != "ok"}  # fmt: skip
+    failed = _failed(store, done) if retry_failed else set()
     return Plan(n_expected=len(ids), done=done, failed=failed, runs=runs, expected=expected)
+
+
+def _failed(store: CampaignStore, ids: set[str]) -> set[str]:
+    """Those of the stored runs ``ids`` whose status is not ``ok``."""
+    if not ids:
+        return set()
+    rows = store.read_rows(ids, columns=["run_id", "status"])
+    return {i for i, s in zip(rows["run_id"].to_pylist(), rows["status"].to_pylist())
+            if s != "ok"}  # fmt: skip
+
+
+def dry_run_lines(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
+                  retry_failed: bool = False) -> Iterator[str]:  # fmt: skip
+    """What a launch would run, as text lines, streamed and writing nothing (a spec of 10^6
+    runs gives 10^6 lines): a header; per run its id, arm, speed, ice set, state (``done``,
+    ``todo``, ``failed`` with ``retry_failed``), patches and the car fields the spec varies;
+    a count of the runs; a warning where the folder holds a spec that differs."""
+    folder = campaign_folder(campaign, results)
+    store = CampaignStore(folder)
+    try:
+        note = check_against_folder(campaign, store, extend=True)
+    except (CampaignError, StoreError) as err:
+        note = f"warning: {' '.join(str(err).split())}"
+    # the folder's run ids, not the expected table, say what is done: one pass over the runs
+    done = store.done_ids()
+    failed = _failed(store, done) if retry_failed else set()
+    car_fields = tuple(campaign.vehicle_fields)
+    if campaign.sensitivity is not None:
+        car_fields += tuple(n.split(".", 1)[1] for n, _, _ in campaign.sensitivity.parameters
+                            if n.startswith("vehicle.") and n.split(".", 1)[1] not in car_fields)
+    show_mu = campaign.base_mu is not None
+    extra = " ".join([*(["base_mu"] if show_mu else []), *car_fields])
+    yield (f"{'run_id':16}  {'arm':14}  {'v_ref_mps':>9}  {'ice_set':>7}  {'state':6}  "
+           f"patches (axle:start_m+length_m@mu){'  ' + extra if extra else ''}")  # fmt: skip
+    n_expected = n_done = n_todo = 0
+    last_json, described = None, ""
+    for r in run_source(campaign)():
+        state = "failed" if r.run_id in failed else "done" if r.run_id in done else "todo"
+        n_expected += 1
+        n_done += state != "todo"
+        n_todo += state != "done"
+        if r.scenario_json is not last_json:  # the arms of a set share one scenario string
+            last_json, scen = r.scenario_json, json.loads(r.scenario_json)
+            fric, car = scen["friction"], scen.get("vehicle", {})
+            described = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
+                                 for p in fric["patches"]) or "-"  # fmt: skip
+            values = ([f"{fric['base_mu']:.4g}"] if show_mu else []) + [
+                f"{name}={car[name]:.6g}" for name in car_fields]  # fmt: skip
+            described += ("  " + " ".join(values)) if values else ""
+        yield (f"{r.run_id:16}  {r.arm_name:14}  {r.v_ref_mps:9g}  {r.ice_set:7d}  {state:6}  "
+               f"{described}")  # fmt: skip
+    points = len(campaign.vehicle_grid) * len(campaign.other_grid)
+    grid = f" x {points} grid points" if points > 1 else ""
+    yield (f"{campaign.name}: {n_expected} runs ({campaign.sets} sets x "
+           f"{len(campaign.v_ref_mps)} speeds x {len(campaign.arm_names)} arms{grid}), "
+           f"{n_done} done, {n_todo} to run -> {folder}")  # fmt: skip
+    if note:
+        yield note
 
 
 def launch(
@@ -278,12 +365,13 @@ def launch(
     workers' compilation cache; :mod:`drifteval.campaign.dask_backend`). ``run_timeout_s``: the
     wall-clock limit of one run (default: :func:`run_timeout`).
 
-    Raises :class:`LockError` if another process uses the folder, :class:`CampaignError` if the
+    Raises :class:`LaunchArgumentError` for arguments that do not fit
+    (:func:`check_launch_arguments`),
+    :class:`LockError` if another process uses the folder, :class:`CampaignError` if the
     spec or the code conflicts with the folder's and :class:`StoreError` if the folder cannot be
     read or written; in these cases nothing was run, and nothing stored was changed.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
+    check_launch_arguments(backend, scheduler, jax_cache, run_timeout_s)
     from itertools import islice
 
     from drifteval.campaign.aggregate import write_expected, write_summary

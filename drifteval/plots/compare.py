@@ -44,6 +44,20 @@ def colour_of(label: str, i: int) -> str:
     return CONTROLLER_COLOURS.get(key, _OTHER_COLOURS[i % len(_OTHER_COLOURS)])
 
 
+def run_labels(controllers: list[str | None], names: list[str]) -> list[str]:
+    """The legend label of each run: its controller in upper case (``names[i]``, the file
+    name, without one), followed by the file name where two runs share a label."""
+    first = [str(c or n).upper() for c, n in zip(controllers, names)]
+    return [f if first.count(f) == 1 else f"{f} ({n})" for f, n in zip(first, names)]
+
+
+def around(s_window: tuple[float, float], margin: float = 0.1) -> tuple[float, float]:
+    """``s_window`` widened by ``margin`` of its length on each side, to show what led in and
+    out of it."""
+    pad = margin * (s_window[1] - s_window[0])
+    return (s_window[0] - pad, s_window[1] + pad)
+
+
 def _shade(ax, scenario: Scenario, s_range) -> None:
     for patch in scenario.patches:
         if s_range is None or (patch.end_m >= s_range[0] and patch.start_m <= s_range[1]):

@@ -23,6 +23,7 @@ PATCH_COLOURS = {"front": "tab:blue", "rear": "tab:red", "both": "tab:green"}
 PATCH_LABELS = {"front": "ice, front axle", "rear": "ice, rear axle", "both": "ice, both axles"}
 FIGSIZE_IN = (3.5, 4.0)
 FONTSIZE = 8
+FIGURE_SUFFIXES = (".png", ".svg")  # what save_figure writes
 
 
 def plot_road(
@@ -102,8 +103,8 @@ def save_figure(fig: Figure, path: str | Path) -> Path:
     """Write ``fig`` as PNG (200 dpi) or SVG, chosen by the suffix; creates parent folders."""
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in (".png", ".svg"):
-        raise ValueError(f"figure path {str(path)!r} must end in .png or .svg")
+    if suffix not in FIGURE_SUFFIXES:
+        raise ValueError(f"figure path {str(path)!r} must end in {' or '.join(FIGURE_SUFFIXES)}")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=200 if suffix == ".png" else None, format=suffix[1:])
     return path

@@ -32,6 +32,20 @@ BRAKE_STYLES = (
 )
 
 
+def run_title(trace: pd.DataFrame, scenario: Scenario) -> str:
+    """``"MPC, S2, 25 m/s"``: the controller stored with the trace, the scenario, the speed; in
+    S3 also the outcome (collision, clearance, off road, sideslip) if the metrics are stored."""
+    controller = str(trace.attrs.get("controller") or "run").upper()
+    title = f"{controller}, {scenario.kind.upper()}, {scenario.v_ref_mps:g} m/s"
+    m = trace.attrs.get("metrics") or {}
+    if scenario.other is not None and "collided" in m:
+        title += (f": collided {'yes' if m['collided'] else 'no'}, min clearance "
+                  f"{m.get('min_clearance_m') or 0.0:.2f} m, off road "
+                  f"{m.get('max_off_road_m') or 0.0:.2f} m, max |beta| "
+                  f"{m.get('max_abs_beta_deg') or 0.0:.0f} deg")  # fmt: skip
+    return title
+
+
 def plot_trace(trace: pd.DataFrame, scenario: Scenario, title: str | None = None) -> Figure:
     """Draw ``trace`` (a :func:`drifteval.sim.closed_loop.run` trace) into a new figure."""
     import matplotlib.pyplot as plt

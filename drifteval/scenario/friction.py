@@ -191,10 +191,14 @@ def parse_patch_spec(spec: str, mu: float = ICE_MU) -> IcePatch:
 
 
 def from_spec_strings(specs: Iterable[str] | str, mu: float = ICE_MU) -> tuple[IcePatch, ...]:
-    """Parse CLI patches ``["front:147:10", "rear:415:12:0.15", ...]`` (see ``SPEC_FORMAT``)."""
+    """Parse CLI patches ``["front:147:10", "rear:415:12:0.15", ...]`` (see ``SPEC_FORMAT``),
+    at most :data:`MAX_PATCHES` (the size the jitted models are compiled for)."""
     if isinstance(specs, str):
         specs = [specs]
-    return tuple(parse_patch_spec(spec, mu=mu) for spec in specs)
+    patches = tuple(parse_patch_spec(spec, mu=mu) for spec in specs)
+    if len(patches) > MAX_PATCHES:
+        raise ValueError(f"takes at most {MAX_PATCHES} ice patches (got {len(patches)})")
+    return patches
 
 
 def paper_s2_patches(

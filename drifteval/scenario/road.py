@@ -68,6 +68,22 @@ class RoadTable(NamedTuple):
     Y: np.ndarray
 
 
+class Arc(NamedTuple):
+    """A stretch of constant, non-zero curvature between two knots."""
+
+    start_m: float
+    end_m: float
+    kappa_1pm: float  # > 0: a left-hand curve
+
+    @property
+    def radius_m(self) -> float:
+        return 1.0 / abs(self.kappa_1pm)
+
+    @property
+    def side(self) -> str:
+        return "left" if self.kappa_1pm > 0.0 else "right"
+
+
 class RoadOutline(NamedTuple):
     """Centreline and edges in global coordinates, each ``(n, 2)`` with columns ``X, Y``."""
 
@@ -153,6 +169,12 @@ class Road:
     def min_radius_m(self) -> float:
         kappa_max = max(abs(k) for k in self.knots_kappa)
         return float("inf") if kappa_max == 0.0 else 1.0 / kappa_max
+
+    def arcs(self) -> list[Arc]:
+        """The circular arcs of the centreline (the stretches between clothoids and straights)."""
+        knots = list(zip(self.knots_s, self.knots_kappa))
+        return [Arc(s0, s1, k0) for (s0, k0), (s1, k1) in zip(knots[:-1], knots[1:])
+                if k0 == k1 and k0 != 0.0]  # fmt: skip
 
     # -- curvature ------------------------------------------------------------------------------
 

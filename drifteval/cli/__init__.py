@@ -1,0 +1,53 @@
+"""The ``drifteval`` command: a thin face over the layers, one module per command group.
+
+==============  ====================================================  =====================
+module          commands                                              calls
+==============  ====================================================  =====================
+simulate        ``simulate``, ``road``, ``demo``                      ``sim``, ``scenario``
+campaign        ``run``, ``resume``, ``status``, ``table``, ``query``  ``campaign``
+controllers     ``controllers``                                       ``control.registry``
+analyze         ``analyze stability``, ``report``                     ``analysis``
+plot            ``plot trace | snapshots | compare | campaign``       ``plots``
+bench           ``bench plant | mpc | store``                         ``bench``
+==============  ====================================================  =====================
+
+Each command parses its options (typer checks choices, numbers and paths), calls one domain
+function and prints what it returns; bad input is one line on stderr, exit code 2
+(:mod:`drifteval.cli._common`). Heavy imports (JAX models, pandas, matplotlib) happen inside the
+commands. A new command group is a module with an ``app = App(...)``, added below.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from drifteval.cli import analyze, bench, campaign, controllers, plot, simulate
+from drifteval.cli._common import App
+
+app = App(name="drifteval", help="Monte Carlo evaluation of drift-capable vehicle control in winter driving "
+               "(Weiss et al., TRI): single closed-loop runs, seeded campaigns of thousands of "
+               "runs on local workers or a Dask cluster, controllers from plugins, Table I, "
+               "figures, statistics and an HTML report.")
+app.add_typer(simulate.app)
+app.add_typer(controllers.app)
+app.add_typer(campaign.app)
+app.add_typer(analyze.report_app)
+app.add_typer(plot.app, name="plot")
+app.add_typer(analyze.app, name="analyze")
+app.add_typer(bench.app, name="bench")
+
+
+def main() -> None:
+    """Console-script entry point ``drifteval``."""
+    try:
+        app(prog_name="drifteval")
+    except SystemExit as exc:
+        if exc.code == 130:
+            # Interrupted campaign: every result is already stored and the lock released. Skip
+            # the interpreter's teardown, where loky can deadlock on a lock that the
+            # KeyboardInterrupt left held.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        raise

@@ -1,0 +1,143 @@
+"""Argument types and parsers that several commands share, and the loaders of stored inputs
+(a results folder, trace files) whose failures are bad input.
+
+A parser raises ``ValueError`` with the text that follows the option's name in the error line
+(``must end in .parquet (got 'x.csv')``); typer calls it while parsing.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any, Callable, NamedTuple
+
+import typer
+
+from drifteval.cli._common import bad_input, fail, one_line
+
+
+class KeyValue(NamedTuple):
+    key: str
+    value: str
+
+
+def key_value(text: str) -> KeyValue:
+    key, sep, value = (part.strip() for part in text.partition("="))
+    if not (sep and key and value):
+        raise ValueError(f"must be KEY=VALUE (got {text!r})")
+    return KeyValue(key, value)
+
+
+def as_dict(option: str, pairs: list[KeyValue] | None) -> dict[str, str]:
+    """Repeated ``KEY=VALUE`` options as a dict; a key given twice is bad input."""
+    out: dict[str, str] = {}
+    for key, value in pairs or ():
+        if key in out:
+            fail(option, f"gives {key} twice")
+        out[key] = value
+    return out
+
+
+def number_or_text(text: str) -> Any:
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def ending_in(*suffixes: str) -> Callable[[str], Path]:
+    """A parser of a path that must end in one of ``suffixes``."""
+    def parse(text: str) -> Path:
+        if Path(text).suffix.lower() not in suffixes:
+            raise ValueError(f"must end in {' or '.join(suffixes)} (got {text!r})")
+        return Path(text)
+
+    return parse
+
+
+def figure_path(text: str) -> Path:
+    from drifteval.plots.road import FIGURE_SUFFIXES
+
+    return ending_in(*FIGURE_SUFFIXES)(text)
+
+
+def trace_file(text: str) -> Path:
+    if Path(text).suffix.lower() != ".parquet" or not Path(text).is_file():
+        raise ValueError(f"is not a .parquet file (got {text!r})")
+    return Path(text)
+
+
+def folder(text: str) -> Path:
+    if not Path(text).is_dir():
+        raise ValueError(f"is not a directory (got {text!r})")
+    return Path(text)
+
+
+def not_a_file(text: str) -> Path:
+    if Path(text).exists() and not Path(text).is_dir():
+        raise ValueError(f"must be a folder (got the file {text!r})")
+    return Path(text)
+
+
+class SRange(NamedTuple):
+    start_m: float
+    end_m: float
+
+
+def s_range(text: str) -> SRange:
+    """``S0:S1`` in metres of s, S0 < S1."""
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"must be S_START:S_END in m, e.g. 415:520 (got {text!r})") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"must have S_START < S_END (got {text!r})")
+    return SRange(lo, hi)
+
+
+FolderArg = Annotated[Path, typer.Argument(
+    metavar="FOLDER", parser=folder, help="A campaign results folder, e.g. results/paper-table1.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")]
+
+
+def load_folder(path: Path):
+    """The campaign of a results folder (the spec in its manifest); bad input otherwise."""
+    from drifteval.campaign.launch import CampaignError, load_folder_campaign
+    from drifteval.campaign.spec import SpecError
+    from drifteval.campaign.store import StoreError
+
+    with bad_input("FOLDER", CampaignError, SpecError, StoreError):
+        return load_folder_campaign(path)
+
+
+def read_store(path: Path, read: Callable[[], Any]) -> Any:
+    """``read()``; a store that does not read (a damaged part, a vanished file) is bad input."""
+    import duckdb
+    import pyarrow as pa
+
+    from drifteval.campaign.store import StoreError
+
+    try:
+        return read()
+    except (OSError, pa.ArrowException, duckdb.Error, StoreError) as err:
+        fail("FOLDER", f"{path} does not read ({one_line(err)[:200]})")
+
+
+def read_runs(paths: list[Path]) -> dict[str, tuple[Any, Any]]:
+    """label -> (trace, scenario) of each trace file (labels: :func:`plots.compare.run_labels`);
+    bad input unless every file is a trace and all share the road and the ice."""
+    from drifteval.plots.compare import run_labels
+    from drifteval.sim.closed_loop import read_trace
+
+    loaded = []
+    for path in paths:
+        try:
+            loaded.append(read_trace(path))
+        except Exception as err:  # noqa: BLE001 - any unreadable file is bad input here
+            fail("TRACE", f"{str(path)!r} is not a drifteval trace ({one_line(err)})")
+    for path, (_, sc) in zip(paths[1:], loaded[1:]):
+        if (sc.friction, sc.road) != (loaded[0][1].friction, loaded[0][1].road):
+            fail("TRACE", f"{str(path)!r} has other ice patches or another road than "
+                          f"{str(paths[0])!r}; compare runs of the same scenario")  # fmt: skip
+    labels = run_labels([t.attrs.get("controller") for t, _ in loaded], [p.stem for p in paths])
+    return dict(zip(labels, loaded))

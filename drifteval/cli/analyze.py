@@ -1,0 +1,86 @@
+"""``drifteval analyze stability`` and ``drifteval report``: analyses of stored runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from drifteval.cli._common import App
+from drifteval.cli._inputs import (FolderArg, JsonOpt, SRange, ending_in, figure_path, load_folder,
+                                   read_runs, s_range, trace_file)  # fmt: skip
+
+app = App(help="Analyses of stored runs.")
+report_app = App()  # 'drifteval report', a command of its own
+
+
+@app.command("stability")
+def analyze_stability_cmd(
+    traces: Annotated[list[Path], typer.Argument(
+        metavar="TRACE...", parser=trace_file, help="Traces of the same scenario ('simulate "
+        "--trace --trace-every 1' for every control step), e.g. an MPC and an ESC run.")],
+    output: Annotated[Optional[Path], typer.Option(
+        "--output", "-o", metavar="FILE", parser=ending_in(".parquet"), help="Write the per-step table (all "
+        "traces, column 'label') to this .parquet file.")] = None,
+    plot: Annotated[Optional[Path], typer.Option(
+        metavar="FILE", parser=figure_path, help="Figure of max Re(eig), d rdot/d delta and d betadot/d delta "
+        "against s (.png or .svg).")] = None,
+    window: Annotated[Optional[SRange], typer.Option(
+        metavar="S0:S1", parser=s_range, help="Stretch of s to summarise and plot; default: "
+        "from the first rear-axle patch to 105 m after it (S2: 415:520), else the whole "
+        "run.")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Local stability and steering authority along runs (paper Sec. VI-A).
+
+    The single-track model linearised at every logged state and input, with the friction under
+    each axle: the largest Re(eig) of A over [r, beta, V, dFz, omega_f, omega_r] (> 0: locally
+    unstable), d rdot/d delta and d betadot/d delta. Prints how long each run is unstable and
+    which has the larger steering authority where."""
+    import pyarrow as pa
+
+    from drifteval.analysis import stability
+    from drifteval.campaign.store import atomic_write_parquet
+
+    loaded = read_runs(traces)
+    tables, summary = stability.analyse_runs(loaded, tuple(window) if window else None)
+    if output is not None:
+        atomic_write_parquet(output, pa.Table.from_pandas(stability.per_step_table(tables),
+                                                          preserve_index=False))  # fmt: skip
+    if plot is not None:
+        from drifteval.plots.compare import around, plot_stability
+        from drifteval.plots.road import save_figure
+
+        scenario_obj = next(iter(loaded.values()))[1]
+        save_figure(plot_stability(tables, scenario_obj, around(summary["s_window_m"])), plot)
+    typer.echo(json.dumps(summary, indent=1) if as_json else stability.format_summary(summary))
+    for what, path in (("table", output), ("figure", plot)):
+        if path is not None and not as_json:
+            typer.echo(f"{what}: {path}")
+
+
+@report_app.command("report")
+def report_cmd(
+    folder: FolderArg,
+    output: Annotated[Path, typer.Option(
+        "--output", "-o", metavar="FILE", parser=ending_in(".html", ".htm"), help="The HTML page; outlier "
+        "trace figures go to <stem>_files/ next to it.")] = Path("report.html"),
+    outliers: Annotated[int, typer.Option(
+        metavar="N", min=0, help="How many outlier runs (largest max |e - e_ref|) to "
+        "list.")] = 10,
+    trace_figures: Annotated[bool, typer.Option(
+        help="Draw the outliers' trace figures (needs the stored traces).")] = True,
+) -> None:
+    """One self-contained HTML page of a campaign, with its statistics.
+
+    Spec, provenance, Table I (S3: collisions), box plots, bootstrap 95% CIs of the medians,
+    binomial CIs of the counts, Wilcoxon signed-rank tests of every arm against the baseline on
+    the same ice sets (Holm-corrected), the outlier runs with their trace figures, the failed
+    runs."""
+    from drifteval.analysis.report import build_report
+
+    load_folder(folder)
+    path = build_report(folder, output, n_outliers=outliers, trace_figures=trace_figures)
+    typer.echo(f"report: {path}")

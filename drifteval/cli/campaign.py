@@ -1,0 +1,217 @@
+"""``drifteval run``, ``resume``, ``status``, ``table``, ``query``: campaigns and their tables.
+
+:func:`drifteval.campaign.launch.launch` checks its own arguments
+(:class:`~drifteval.campaign.launch.LaunchArgumentError`, mapped to the option by
+:data:`LAUNCH_OPTIONS`), the spec, the folder and the code; this module prints what it reports.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import typer
+
+from drifteval.campaign.choices import BACKENDS, QUERY_FORMATS, TABLE_FORMATS
+from drifteval.cli._common import App, bad_input, fail, one_line
+from drifteval.cli._inputs import FolderArg, load_folder, not_a_file, read_store
+
+app = App()
+
+LAUNCH_OPTIONS = {"backend": "--backend", "scheduler": "--scheduler", "jax_cache": "--jax-cache",
+                  "run_timeout_s": "--run-timeout"}  # fmt: skip
+JobsOpt = Annotated[Optional[int], typer.Option(
+    "--jobs", "-j", metavar="N", min=1, help="Worker processes (one per core, each pinned to "
+    "its own core); default: the number of cores.")]
+RetryOpt = Annotated[bool, typer.Option(
+    "--retry-failed", help="Also rerun finished runs whose status is not ok.")]
+MaxRunsOpt = Annotated[Optional[int], typer.Option(
+    "--max-runs", metavar="N", min=0, help="Run at most N of the remaining runs, then stop.")]
+BackendOpt = Annotated[Literal[BACKENDS], typer.Option(
+    "--backend", help="loky: worker processes on this machine; dask: a Dask cluster (extra "
+    "'dask', see --scheduler), this process still the only writer of the results.")]
+SchedulerOpt = Annotated[Optional[str], typer.Option(
+    "--scheduler", metavar="tcp://HOST:PORT", help="With --backend dask: the Dask scheduler's "
+    "address; default: a local cluster of --jobs worker processes on 127.0.0.1.")]
+JaxCacheOpt = Annotated[Optional[Path], typer.Option(
+    "--jax-cache", metavar="DIR", parser=not_a_file, help="With --backend dask: the workers' "
+    "JAX compilation cache, e.g. on shared storage; default: each worker's "
+    "DRIFTEVAL_JAX_CACHE or ~/.cache/drifteval/jax.")]
+RunTimeoutOpt = Annotated[Optional[float], typer.Option(
+    "--run-timeout", metavar="SECONDS", help="Wall-clock limit of one run: a run past it has "
+    "its worker killed and ends as 'timeout'; default: the spec's [campaign] run_timeout_s, "
+    "else 20x the run's simulated-time limit plus 120 s (local workers; not enforced on a Dask "
+    "cluster).")]
+AllowCodeChangeOpt = Annotated[bool, typer.Option(
+    "--allow-code-change", help="Resume or extend a folder run with other drifteval sources "
+    "or package versions; the manifest keeps both and the tables say 'mixed provenance'.")]
+ResultsOpt = Annotated[Path, typer.Option(
+    metavar="DIR", parser=not_a_file, help="Results folder; the campaign goes to "
+    "DIR/<name>/.")]
+
+
+def load_spec(path: Path):
+    from drifteval.campaign.spec import SpecError, load_campaign
+
+    with bad_input(None, SpecError):
+        return load_campaign(path)
+
+
+def launch_and_report(campaign, results: Path, *, jobs: int | None = None, extend: bool = False,
+                      retry_failed: bool = False, max_runs: int | None = None,
+                      backend: str = "loky", scheduler: str | None = None,
+                      jax_cache: Path | None = None, run_timeout: float | None = None,
+                      allow_code_change: bool = False) -> None:  # fmt: skip
+    """Launch (:func:`drifteval.campaign.launch.launch`), then print Table I and the rate."""
+    from drifteval.campaign.aggregate import format_frame, table_title
+    from drifteval.campaign.launch import (CampaignError, LaunchArgumentError, campaign_folder,
+                                           launch)  # fmt: skip
+    from drifteval.campaign.pool import default_jobs
+    from drifteval.campaign.store import LockError, StoreError
+
+    n_jobs = jobs or default_jobs()
+    again = "" if backend == "loky" else (
+        f" --backend {backend}" + (f" --scheduler {scheduler}" if scheduler else ""))
+    try:
+        report = launch(campaign, results, jobs=n_jobs, extend=extend,
+                        retry_failed=retry_failed, max_runs=max_runs, backend=backend,
+                        scheduler=scheduler, jax_cache=jax_cache, run_timeout_s=run_timeout,
+                        allow_code_change=allow_code_change)  # fmt: skip
+    except LaunchArgumentError as err:
+        fail(LAUNCH_OPTIONS[err.argument], str(err))
+    except (CampaignError, StoreError) as err:
+        fail(None, one_line(err))
+    except OSError as err:  # e.g. a full disk outside the store's own writes
+        fail(None, f"{err.strerror or err}{f' ({err.filename})' if err.filename else ''}; the "
+                   f"runs stored so far are kept")  # fmt: skip
+    except LockError as err:
+        fail(None, str(err), code=1)
+    except KeyboardInterrupt:
+        fail(None, f"interrupted; finished runs are kept, resume with: drifteval resume "
+                   f"{campaign_folder(campaign, results)}{again}", code=130)  # fmt: skip
+    rate = report.n_ran / report.elapsed_s * 3600.0 if report.elapsed_s > 0 and report.n_ran else 0
+    typer.echo(format_frame(report.table, "text", title=table_title(campaign, report.table)))
+    typer.echo(f"tables: {report.folder / 'tables'}/summary.{{parquet,md,csv}}")
+    typer.echo(f"this launch: {report.n_ran} run(s) finished ({report.n_failed} failed) in "
+               f"{report.elapsed_s:.1f} s on {report.n_workers or n_jobs} worker(s)"
+               + (f", {rate:.0f} runs/hour" if rate else ""))  # fmt: skip
+    if report.interrupted:
+        typer.echo(f"interrupted: {int(report.table.n_done.sum())} runs done of "
+                   f"{report.n_expected}, resume with: drifteval resume {report.folder}{again}",
+                   err=True)  # fmt: skip
+        raise typer.Exit(code=130)
+
+
+def _launch_options(ctx: typer.Context) -> dict:
+    """The options 'run' and 'resume' share, as given."""
+    return {name: ctx.params[name] for name in ("jobs", "retry_failed", "max_runs", "backend",
+                                                "scheduler", "jax_cache", "run_timeout",
+                                                "allow_code_change")}  # fmt: skip
+
+
+@app.command("run")
+def run_cmd(
+    ctx: typer.Context,
+    spec: Annotated[Path, typer.Argument(
+        metavar="SPEC", help="Campaign spec (TOML), e.g. campaigns/paper-table1.toml.")],
+    results: ResultsOpt = Path("results"),
+    jobs: JobsOpt = None,
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="List the runs (id, arm, speed, ice set, done or not, ice patches, "
+        "varied car fields); run nothing, write nothing.")] = False,
+    extend: Annotated[bool, typer.Option(
+        "--extend", help="Accept a spec that only adds runs (ice sets, speeds, controllers) to "
+        "the folder's.")] = False,
+    retry_failed: RetryOpt = False,
+    max_runs: MaxRunsOpt = None,
+    backend: BackendOpt = "loky",
+    scheduler: SchedulerOpt = None,
+    jax_cache: JaxCacheOpt = None,
+    run_timeout: RunTimeoutOpt = None,
+    allow_code_change: AllowCodeChangeOpt = False,
+) -> None:
+    """Run a campaign, then print its Table I.
+
+    Every (ice set, arm, speed) of the spec on a pool of workers, one Parquet row per run under
+    DIR/<name>/runs/. Running it again resumes it."""
+    campaign = load_spec(spec)
+    if dry_run:
+        from drifteval.campaign.launch import dry_run_lines
+
+        for line in dry_run_lines(campaign, results, retry_failed=retry_failed):
+            sys.stdout.write(line + "\n")  # streamed: a spec of 10^6 runs prints 10^6 lines
+        return
+    launch_and_report(campaign, results, extend=extend, **_launch_options(ctx))
+
+
+@app.command()
+def resume(
+    ctx: typer.Context,
+    folder: FolderArg,
+    jobs: JobsOpt = None,
+    retry_failed: RetryOpt = False,
+    max_runs: MaxRunsOpt = None,
+    backend: BackendOpt = "loky",
+    scheduler: SchedulerOpt = None,
+    jax_cache: JaxCacheOpt = None,
+    run_timeout: RunTimeoutOpt = None,
+    allow_code_change: AllowCodeChangeOpt = False,
+) -> None:
+    """Resume a campaign from its folder (the spec stored in its manifest): run what is left."""
+    launch_and_report(load_folder(folder), folder.parent, **_launch_options(ctx))
+
+
+@app.command()
+def status(folder: FolderArg) -> None:
+    """Runs done by status, arm and speed, what is left, damaged and quarantined run files."""
+    from drifteval.campaign.aggregate import status_lines
+    from drifteval.campaign.store import CampaignStore
+
+    campaign = load_folder(folder)
+    lines = read_store(folder, lambda: status_lines(campaign, CampaignStore(folder)))
+    typer.echo("\n".join(lines))
+
+
+@app.command()
+def table(
+    folder: FolderArg,
+    fmt: Annotated[Literal[TABLE_FORMATS], typer.Option("--format", help="Output format.")] = "text",
+) -> None:
+    """The paper's Table I per (speed, arm).
+
+    Median mean and max |e - e_ref|, runs with max |beta| > 10 deg, runs that left the lane,
+    runs done of runs expected (S3: collisions, clearance, off road)."""
+    from drifteval.campaign.aggregate import format_frame, summary_table, table_title
+    from drifteval.campaign.store import CampaignStore
+
+    campaign = load_folder(folder)
+    frame = read_store(folder, lambda: summary_table(campaign, CampaignStore(folder)))
+    title = table_title(campaign, frame) if fmt in ("text", "md") else None
+    typer.echo(format_frame(frame, fmt, title=title))
+
+
+@app.command()
+def query(
+    folder: FolderArg,
+    sql: Annotated[str, typer.Argument(
+        metavar="SQL", help="DuckDB SQL over the views 'runs' (one row per run) and 'traces' "
+        "(every trace row, with run_id).")],
+    fmt: Annotated[Literal[QUERY_FORMATS], typer.Option("--format", help="Output format.")] = "text",
+) -> None:
+    """Query the run rows with read-only SQL.
+
+    For example: drifteval query results/smoke "SELECT arm, median(max_abs_lat_err_m) FROM runs
+    WHERE v_ref_mps = 25 GROUP BY arm"."""
+    import duckdb
+
+    from drifteval.campaign.aggregate import format_frame
+    from drifteval.campaign.query import QueryRefused, run_query
+    from drifteval.campaign.store import CampaignStore
+
+    store = CampaignStore(folder)
+    if not store.exists():  # no manifest is needed to query, but a folder of no campaign is bad
+        load_folder(folder)
+    with bad_input(None, QueryRefused), bad_input("SQL", duckdb.Error):
+        frame = run_query(store, sql)
+    typer.echo(format_frame(frame, fmt, digits=None))
