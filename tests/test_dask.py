@@ -280,7 +280,9 @@ def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(
     assert result.exit_code == 0, result.output
     frame = rows(res / "c")
     died = frame[frame.status != "ok"]
-    assert len(frame) == 4 and list(died.status) == ["worker_died"]
+    # the scheduler queues a task on a worker ahead of time; with no retries allowed, the one
+    # queued behind the dying run fails with it (KilledWorker names both): 1 or 2 such rows
+    assert len(frame) == 4 and set(died.status) == {"worker_died"} and 1 <= len(died) <= 2
     assert "KilledWorker" in died.message.iloc[0] and marker.exists()
     result = run_cli("run", spec, "--results", res, "--backend", "dask", "--jobs", 2,
                      "--retry-failed")  # fmt: skip

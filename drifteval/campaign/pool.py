@@ -424,24 +424,27 @@ def _run_dask(client, specs: Iterable[RunSpec], deliver) -> None:
         by_key[future.key] = spec
         futures.append(future)
     running = len(futures)
-    try:
-        for future in as_completed(futures):
-            spec = by_key.pop(future.key)
-            running -= 1
-            if future.status == "finished":
-                result = future.result()
-            else:
-                err = future.exception()
-                if not isinstance(err, KilledWorker):
-                    raise err
-                result = failed_result(spec, WORKER_DIED, "the Dask workers running it died "
-                                       f"(KilledWorker: {' '.join(str(err).split())})")
-            future.release()
-            deliver(result, spec, min(running, len(client.ncores()) or 1))
-    finally:
-        for future in futures:
-            if future.key in by_key:
-                future.cancel()
+    # the backend's client is not the process default (dask_backend opens it with
+    # set_as_default=False, so a user's own client is left alone): make it current here
+    with client.as_current():
+        try:
+            for future in as_completed(futures):
+                spec = by_key.pop(future.key)
+                running -= 1
+                if future.status == "finished":
+                    result = future.result()
+                else:
+                    err = future.exception()
+                    if not isinstance(err, KilledWorker):
+                        raise err
+                    result = failed_result(spec, WORKER_DIED, "the Dask workers running it died "
+                                           f"(KilledWorker: {' '.join(str(err).split())})")
+                future.release()
+                deliver(result, spec, min(running, len(client.ncores()) or 1))
+        finally:
+            for future in futures:
+                if future.key in by_key:
+                    future.cancel()
 
 
 def _run_joblib(specs: Iterable[RunSpec], jobs: int, deliver) -> None:
