@@ -1,5 +1,7 @@
 """The MPC's QP is the problem it claims to be, and SQP makes progress on it."""
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -153,3 +155,81 @@ def test_shift_plan_interpolates_in_time_and_holds_the_end():
     S = shift_plan(Z, 0.25)
     np.testing.assert_allclose(S[:4, 0], np.arange(4) + 0.25)
     assert S[-1, 0] == 4.0
+
+
+def _dense_reference(ocp, Z, P):
+    """The QP's matrices built the straightforward way: dense model and residual Jacobians
+    (``jax.jacfwd``), the reverse-mode gradient of the cost, in scaled units."""
+    import jax
+    import jax.numpy as jnp
+
+    from drifteval.control.mpc import ocp as ocp_mod
+
+    mp, N, dt = ocp.mp, ocp.mp.N, ocp.mp.dt_s
+    D = np.tile(D_STAGE, N + 1)
+    J = np.asarray(jax.jit(jax.vmap(jax.jacfwd(lambda z: ocp.f(z[:NX], z[NX:]))))(jnp.asarray(Z)))
+    A = np.zeros((N * NX, ocp.n_var))
+    E = np.eye(NX, NZ)
+    for i in range(N):
+        A[NX * i : NX * (i + 1), NZ * i : NZ * (i + 1)] = -E - 0.5 * dt * J[i]
+        A[NX * i : NX * (i + 1), NZ * (i + 1) : NZ * (i + 2)] = E - 0.5 * dt * J[i + 1]
+    A = A * D[None, :] / np.tile(D_STAGE[:NX], N)[:, None]
+    Jr = np.asarray(jax.jit(jax.vmap(jax.jacfwd(lambda z, p: ocp_mod.stage_residual(mp, z, p))))(
+        jnp.asarray(Z), jnp.asarray(P)))  # fmt: skip
+    H = np.zeros((ocp.n_var, ocp.n_var))
+    for k in range(N + 1):
+        Jk = Jr[k] * D_STAGE[None, :]
+        H[NZ * k : NZ * (k + 1), NZ * k : NZ * (k + 1)] = 2.0 * Jk.T @ Jk
+    grad = jax.jit(jax.grad(lambda Z: ocp_mod.cost(mp, Z, P)))(jnp.asarray(Z))
+    grad = np.asarray(grad).reshape(-1)
+    return A, H, grad * D
+
+
+def test_sparse_one_pass_linearisation_equals_the_dense_reference(ocp):
+    """The QP from one has_aux jacfwd pass per function, stored in the structural pattern,
+    is the QP of dense Jacobians and the reverse-mode cost gradient."""
+    Z, P = _trajectory(ocp, seed=4)
+    P[:, 2:6] = [1.0, 140.0, 1.85, np.pi]  # an oncoming car: the collision residuals too
+    Px, q, Ax, l, u, cost, _ = ocp.jitted_linearise(Z, P, Z[0, :NX], Z[0, NX:])
+    A_ref, H_ref, q_ref = _dense_reference(ocp, Z, P)
+    n_dyn = ocp.mp.N * NX
+    A = ocp.csc("A", Ax).toarray()
+    np.testing.assert_allclose(A[:n_dyn], A_ref, rtol=1e-12, atol=1e-12 * np.abs(A_ref).max())
+    Pm = ocp.csc("P", Px).toarray()
+    S = ocp.structure
+    rate_and_lm = ocp.csc("P", S["P_lm"] + np.asarray(
+        2.0 * np.asarray([ocp.mp.S_delta, *[ocp.mp.S_tau] * 3]) / ocp.mp.dt_s**2
+        * D_STAGE[NX:] ** 2) @ S["P_rate_unit"]).toarray()  # fmt: skip
+    H = np.triu(Pm - rate_and_lm)
+    np.testing.assert_allclose(H, np.triu(H_ref), rtol=1e-10, atol=1e-10 * np.abs(H_ref).max())
+    np.testing.assert_allclose(q, q_ref, rtol=1e-9, atol=1e-9 * np.abs(q_ref).max())
+    assert float(cost) == pytest.approx(float(ocp.jitted_cost(Z, P)), rel=1e-12)
+
+
+def test_structural_pattern_holds_every_nonzero_of_the_jacobians():
+    """At points the pattern was not taken from, special ones included (dphi = beta = 0, at
+    standstill, wheels locked, on the edge of saturation), every nonzero of the model and
+    cost Jacobians lies in the stored pattern (design.md: never a pattern of one QP)."""
+    import jax
+    import jax.numpy as jnp
+
+    from drifteval.control.mpc import ocp as ocp_mod
+
+    model, residual = ocp_mod.model_patterns()
+    rng = np.random.default_rng(99)
+    pts = ocp_mod._pattern_points(400, ROAD.length_m)[rng.permutation(400)]
+    pts[:50, [st.IBETA, st.IDPHI, st.IR]] = 0.0
+    pts[50:80, st.IV] = 0.0
+    pts[80:110, [st.IWF, st.IWR]] = 0.0
+    pts[110:140, NX:] = 0.0
+    mp = MPCParams(beta_max_deg=3.0)
+    knots = (jnp.asarray(ROAD.knots_s), jnp.asarray(ROAD.knots_kappa))
+    f = partial(ocp_mod.dynamics, LC500, mp, knots)
+    Jf = jax.jit(jax.vmap(jax.jacfwd(lambda z: f(z[:NX], z[NX:]))))(pts)
+    assert not np.any((np.asarray(Jf) != 0.0) & ~model[None])
+    jac_r = jax.jit(jax.vmap(jax.jacfwd(partial(ocp_mod.stage_residual, mp)), in_axes=(0, None)))
+    for s_obs in (100.0, 400.0):
+        p = jnp.asarray([25.0, -1.85, 1.0, s_obs, 1.85, np.pi])
+        assert not np.any((np.asarray(jac_r(pts, p)) != 0.0) & ~residual[None])
+    # and the pattern is sparse where the model is: d(r_dot)/d(s, dphi, e) are not stored
+    assert not model[st.IR, [st.IS, st.IDPHI, st.IE]].any() and model.sum() < 0.6 * model.size

@@ -448,3 +448,27 @@ def test_plant_drag_acts_along_the_velocity():
         V_dot = (vx * xd[dtk.IVX] + vy * xd[dtk.IVY]) / V
         drag = float(st.drag_force(p, V)) / p.m
         assert V_dot == pytest.approx(drag, rel=1e-3)
+
+
+def test_plant_tyre_arrangement_equals_the_tyre_model():
+    """The plant's tyre (reciprocals and products, for fewer kernels per RK4 step) is
+    eqs. (2)-(4) of drifteval.vehicle.tire to round-off, in and beyond saturation and at rest."""
+    from drifteval.vehicle import tire
+
+    rng = np.random.default_rng(5)
+    n = 4000
+    v_wx, v_wy = rng.uniform(-40, 40, n), rng.normal(0, 5, n)
+    v_wx[:200] = rng.uniform(-1, 1, 200)  # under the slip floor
+    omega, R = rng.uniform(-10, 120, n), 0.368
+    mu, Fz, C = rng.uniform(0.05, 1.0, n), rng.uniform(-100, 8000, n), rng.uniform(2e4, 7e4, n)
+    lam, tan_a = dtk._slips(v_wx, v_wy, omega, R, 2.0)
+    lam_ref, tan_ref = tire.slips(v_wx, v_wy, omega, R, 2.0)
+    np.testing.assert_allclose(lam, lam_ref, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(tan_a, tan_ref, rtol=1e-13, atol=1e-15)
+    lam, tan_a = lam_ref, tan_ref
+    lam = np.where(rng.random(n) < 0.05, 0.0, lam)  # zero slip
+    Fx, Fy = dtk._forces(lam, tan_a, mu, Fz, C, 1e-6)
+    Fx_ref, Fy_ref = tire.forces(lam, tan_a, mu, Fz, C, 1e-6)
+    scale = np.abs(mu * np.maximum(Fz, 1.0))
+    np.testing.assert_allclose(Fx, Fx_ref, rtol=1e-12, atol=1e-12 * scale.max())
+    np.testing.assert_allclose(Fy, Fy_ref, rtol=1e-12, atol=1e-12 * scale.max())

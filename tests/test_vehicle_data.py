@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from drifteval.control.base import Measurement
+from drifteval.control.esc import ESCController
 from drifteval.control.mpc import ocp as ocp_mod
 from drifteval.control.mpc.controller import make_mpc
 from drifteval.scenario.scenarios import Scenario, make_scenario
@@ -53,15 +54,25 @@ def test_presets_validate():
 
 
 def _compile_counts():
+    """Compilations of the closed loop's period (host-side controllers), of its whole-run loop
+    (device controllers: the ESC) and of the MPC linearisation."""
     lin = ocp_mod._compiled(32, 3.0)["linearise"]
-    return closed_loop._period._cache_size(), lin._cache_size()
+    return (closed_loop._period._cache_size(), closed_loop._device_run._cache_size(),
+            lin._cache_size())  # fmt: skip
+
+
+class HostESC(ESCController):
+    """The ESC through the per-period host path (no device policy)."""
+
+    device_policy = None
 
 
 def test_one_compilation_serves_a_five_car_sweep():
-    """A sweep over 5 values of C_r in one process compiles the plant period and the MPC
-    linearisation once (issue 11): the car is traced data, not a static argument."""
+    """A sweep over 5 values of C_r in one process compiles the plant period, the device run
+    and the MPC linearisation once (issue 11): the car is traced data, not a static argument."""
     base = make_scenario("s2", 25.0, patches=(), distance_m=30.0)
     closed_loop.run(base, "esc")  # warm: compiles whatever this process has not yet
+    closed_loop.run(base, HostESC(base.vehicle))
     ctl = make_mpc(base)
     x = closed_loop.initial_state(base)
     u = closed_loop.initial_input(base)
@@ -73,10 +84,11 @@ def test_one_compilation_serves_a_five_car_sweep():
             scen = base.replace(vehicle=LC500.replace(C_r=c_r))
             out = closed_loop.run(scen, "esc")
             assert out.status == "ok"
+            assert closed_loop.run(scen, HostESC(scen.vehicle)).status == "ok"
             ctl = make_mpc(scen)
             assert ctl.vp.C_r == c_r
             state = ctl.init(scen)
             meas = Measurement(0.0, np.asarray(dt.to_single_track(scen.vehicle, x)), x, u)
             ctl.step(state, meas)
     assert _compile_counts() == before
-    assert before[0] >= 1 and before[1] >= 1
+    assert min(before) >= 1

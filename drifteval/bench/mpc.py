@@ -4,9 +4,18 @@ Runs S2 at 25 m/s with the paper's ice patches (front, rear and both-axle patche
 hardest S2 run) and reports, over all replanning steps after the first (cold) one: solve time
 median / p90 / p99 / max, SQP and OSQP iterations, the split into linearisation (the JAX call),
 QP update (OSQP's refactorisation) and OSQP iterations, and the closed-loop quality (RMS and max
-lateral error). The same controller then runs once with a tight QP tolerance and more SQP
-iterations, so the two can be compared. Fresh-process compile time is measured in subprocesses
-with an empty and with a filled persistent cache (never by forking).
+lateral error), and the closed loop's time per 20 ms period split into the solver, the rest of
+the controller step, the jitted plant period, the trace, the metrics and the loop itself. The
+same controller then runs once with a tight QP tolerance and more SQP iterations, so the two
+can be compared, and once on S1 at 32 m/s (the slowest replans of Table I's scenarios).
+
+A single S2 run's metrics move by a few percent under ANY round-off-level change (measured on
+the code before issue 14: moving the start by 1 nm moved the RMS lateral error by 1.4% and the
+peak sideslip by 0.7 deg; by 1 um, 1 mm: 1.0%, 4.5%; the tight solve spreads as much, its peak
+sideslip 17-24 deg), because the MPC on ice amplifies round-off. So default and tight are
+compared by their medians over five starts a round-off apart (``START_OFFSETS_M``), each
+start's values listed. Fresh-process compile time is measured in subprocesses with an empty and
+with a filled persistent cache (never by forking).
 
 The process is pinned to one core while measuring (design.md: XLA's thread pool on 2 cores
 doubles the JAX call), and the affinity restored afterwards.
@@ -20,10 +29,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
 TIGHT = dict(osqp_eps=1e-6, sqp_iters=8, sqp_step_tol=1e-6, osqp_max_iter=20000)
+S1_SPEED_MPS = 32.0
+START_OFFSETS_M = (0.0, 1e-9, 1e-6, 1e-3, 2e-3)  # default vs tight: starts a round-off apart
 
 _COMPILE_SNIPPET = r"""
 import time, json
@@ -69,15 +81,63 @@ def _pct(a, p) -> float:
     return float(np.percentile(np.asarray(a, dtype=float), p))
 
 
-def _closed_loop(scenario, **mpc_options) -> dict:
+class _Timers:
+    """Wall time spent in the closed loop's stages during one run (module functions wrapped for
+    the run's duration): the controller step (the solver and its bookkeeping), the jitted plant
+    period with its transfer, the trace rows and frame, the metrics; the rest is the loop."""
+
+    def __init__(self) -> None:
+        self.s = {"controller": 0.0, "plant_period": 0.0, "trace": 0.0, "metrics": 0.0}
+        self._undo: list = []
+
+    def wrap(self, obj, name: str, key: str) -> None:
+        original = getattr(obj, name)
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                out = original(*args, **kwargs)
+                if key == "plant_period":
+                    out = np.asarray(out)  # the transfer belongs to the period
+                return out
+            finally:
+                self.s[key] += time.perf_counter() - t0
+
+        setattr(obj, name, timed)
+        self._undo.append((obj, name, original))
+
+    def restore(self) -> None:
+        for obj, name, original in reversed(self._undo):
+            setattr(obj, name, original)
+
+
+def _closed_loop(scenario, trace_every: int = 1, **mpc_options) -> dict:
     from drifteval.control.mpc import MPCController, MPCParams
+    from drifteval.control.mpc.controller import replan_log
+    from drifteval.sim import closed_loop
     from drifteval.sim.closed_loop import run
 
-    ctl = MPCController(MPCParams(**mpc_options))
-    out = run(scenario, ctl, trace_every=1)
-    st = ctl.last_state
+    ctl = MPCController(MPCParams(**mpc_options), scenario.vehicle)
+    run(scenario.replace(distance_m=20.0), ctl)  # compile outside the clock
+    timers = _Timers()
+    timers.wrap(ctl, "step", "controller")
+    timers.wrap(closed_loop, "_period", "plant_period")
+    timers.wrap(closed_loop._Rows, "add", "trace")
+    timers.wrap(closed_loop, "_trace_frame", "trace")
+    timers.wrap(closed_loop.run_metrics, "from_accumulators", "metrics")
+    try:
+        out = run(scenario, ctl, trace_every=trace_every)
+    finally:
+        timers.restore()
+    st = SimpleNamespace(**replan_log(out.final_state), fallbacks=out.final_state.fallbacks)
     ms = np.asarray(st.solve_ms)
     lat = (out.trace["e_m"] - scenario.e_ref_m).to_numpy()
+    n_periods = len(ms) + 1
+    split = {key: 1e3 * v / n_periods for key, v in timers.s.items()}
+    split["solver"] = float(ms.sum()) / n_periods  # inside the controller step
+    split["loop"] = 1e3 * out.metrics["wall_time_s"] / n_periods - sum(
+        split[k] for k in ("controller", "plant_period", "trace", "metrics"))
+    split["all"] = 1e3 * out.metrics["wall_time_s"] / n_periods
     return {
         "status": out.status,
         "replans": int(len(ms)),
@@ -107,10 +167,38 @@ def _closed_loop(scenario, **mpc_options) -> dict:
         "min_speed_mps": out.metrics["min_speed_mps"],
         "sim_time_s": out.metrics["sim_time_s"],
         "wall_time_s": out.metrics["wall_time_s"],
+        "periods": n_periods,
+        "period_split_ms": split,
     }  # fmt: skip
 
 
-def run_mpc_bench(speed_mps: float = 25.0, tight: bool = True, compile_times: bool = True) -> dict:
+def _quality_spread(scenario) -> dict:
+    """Default against tight over starts a round-off apart (``START_OFFSETS_M``): on ice the
+    closed loop amplifies round-off into percent-level changes of one run's errors (module
+    docstring), so the comparison is of the medians over the starts, each start's values kept."""
+    from drifteval.control.mpc import MPCController, MPCParams
+    from drifteval.sim.closed_loop import run
+
+    per: dict[str, dict[str, list[float]]] = {}
+    for label, options in (("default", {}), ("tight", TIGHT)):
+        per[label] = {"rms_lat_err_m": [], "max_abs_lat_err_m": [], "max_abs_beta_deg": []}
+        for offset in START_OFFSETS_M:
+            sc = scenario.replace(s0_m=scenario.s0_m + offset)
+            out = run(sc, MPCController(MPCParams(**options), sc.vehicle), trace_every=1)
+            lat = (out.trace["e_m"] - sc.e_ref_m).to_numpy()
+            per[label]["rms_lat_err_m"].append(float(np.sqrt(np.mean(lat**2))))
+            per[label]["max_abs_lat_err_m"].append(out.metrics["max_abs_lat_err_m"])
+            per[label]["max_abs_beta_deg"].append(out.metrics["max_abs_beta_deg"])
+    med = {label: {k: float(np.median(v)) for k, v in d.items()} for label, d in per.items()}
+    return {
+        "start_offsets_m": list(START_OFFSETS_M), "runs": per, "median": med,
+        "relative": {k: med["default"][k] / med["tight"][k] - 1.0
+                     for k in ("rms_lat_err_m", "max_abs_lat_err_m")},
+    }  # fmt: skip
+
+
+def run_mpc_bench(speed_mps: float = 25.0, tight: bool = True, compile_times: bool = True,
+                  s1: bool = True) -> dict:
     from drifteval.control.mpc import MPCParams
     from drifteval.scenario.scenarios import make_scenario
 
@@ -128,6 +216,9 @@ def run_mpc_bench(speed_mps: float = 25.0, tight: bool = True, compile_times: bo
         result["default"] = _closed_loop(scenario)
         if tight:
             result["tight"] = {"settings": TIGHT, **_closed_loop(scenario, **TIGHT)}
+            result["default_vs_tight"] = _quality_spread(scenario)
+        if s1:  # the slowest case of Table I's scenarios (issue 14)
+            result["s1"] = _closed_loop(make_scenario("s1", S1_SPEED_MPS), trace_every=5)
     finally:
         if affinity:
             os.sched_setaffinity(0, affinity)
@@ -161,6 +252,34 @@ def format_mpc_bench(d: dict) -> str:
             f" m, max |beta| {r['max_abs_beta_deg']:.1f} deg, min V {r['min_speed_mps']:.2f} m/s",
             f"    {r['sim_time_s']:.1f} s simulated in {r['wall_time_s']:.1f} s wall",
         ]
+    if "default_vs_tight" in d:
+        v = d["default_vs_tight"]
+        runs = v["runs"]
+        lines.append(
+            f"  default vs tight, medians over starts {v['start_offsets_m']} m: RMS lat err "
+            f"{100 * v['relative']['rms_lat_err_m']:+.1f}%, max lat err "
+            f"{100 * v['relative']['max_abs_lat_err_m']:+.1f}% (issue 14 bound: 2%)"
+        )
+        for label in ("default", "tight"):
+            r = runs[label]
+            rms = " ".join(f"{x:.4f}" for x in r["rms_lat_err_m"])
+            peak = " ".join(f"{x:.3f}" for x in r["max_abs_lat_err_m"])
+            beta = " ".join(f"{x:.1f}" for x in r["max_abs_beta_deg"])
+            lines.append(f"    {label}: RMS {rms} m; max {peak} m; max |beta| {beta} deg")
+    if "s1" in d:
+        r = d["s1"]
+        s = r["solve_ms"]
+        lines.append(f"  S1 at {S1_SPEED_MPS:g} m/s: {r['replans']} replans, solve ms median "
+                     f"{s['median']:.2f} p99 {s['p99']:.2f}; OSQP iters median "
+                     f"{r['osqp_iters']['median']:.0f}, capped QPs {r['qp_capped']}; max lat err "
+                     f"{r['max_abs_lat_err_m']:.3f} m, min V {r['min_speed_mps']:.2f} m/s")
+    r = d["default"]
+    sp = r["period_split_ms"]
+    lines.append(
+        "  per 20 ms period (default, ms): solver {solver:.3f} (controller step {controller:.3f}), "
+        "plant period {plant_period:.3f}, trace {trace:.3f}, metrics {metrics:.3f}, loop "
+        "{loop:.3f}; all {all:.3f}".format(**sp)
+    )
     for label, c in d.get("compile", {}).items():
         lines.append(
             f"  fresh process, {label} cache: import {c['import_s']:.2f} s, first solve "

@@ -13,7 +13,12 @@ Two figures bound the cost of a closed-loop run apart from the controller:
    - ``device_only``: the same input sequence replayed with no host round trip, so the
      difference is Python dispatch and transfer, not plant arithmetic.
 
-2. **JIT compile time** of ``plant.advance``, each in a fresh ``python -c`` subprocess (never a
+2. **The closed loop** (:func:`measure_closed_loop`): ``closed_loop.run`` of S2 with a
+   host-side numpy controller (the loop around any Python controller: one jitted period per
+   20 ms), the ESC run on the device (one compiled loop), and a full batch of ESC runs
+   (``closed_loop.run_batch``), as CPU seconds per run and for Table I's 300.
+
+3. **JIT compile time** of ``plant.advance``, each in a fresh ``python -c`` subprocess (never a
    fork of a JAX process) pinned to one core, with ``DRIFTEVAL_JAX_CACHE`` set to a new, EMPTY
    temporary folder (``cold``) and then again with the folder the cold run filled (``warm``).
    Reported: the first call's wall time (trace, lower, compile or cache load, run), the import
@@ -197,6 +202,87 @@ def measure_throughput(seconds: float = 20.0, repeats: int = 5, core: int | None
     }
 
 
+# -- the closed loop and the ESC ------------------------------------------------------------------
+
+
+class _LaneKeeper:
+    """The bench's numpy lane keeper as a host-side controller (the protocol of
+    :mod:`drifteval.control.base`): what the closed loop costs around a trivial controller."""
+
+    name = "bench-lane-keeper"
+
+    def __init__(self, scenario) -> None:
+        self.p, self.road = scenario.vehicle, scenario.road
+
+    def init(self, scenario):
+        return None
+
+    def step(self, state, meas):
+        from drifteval.control.base import Command
+
+        u = _lane_keeping_input(self.p, self.road, meas.x_plant)
+        return Command(np.asarray(meas.u_applied, dtype=float), u), state, {}
+
+    def summary(self, state):
+        return {}
+
+
+def measure_closed_loop(repeats: int = 5, core: int | None = None) -> dict:
+    """Wall times, pinned to one core, median of ``repeats`` (compiled outside the clock):
+
+    - ``host_loop``: :func:`drifteval.sim.closed_loop.run` of S2 (paper patches, 800 m at
+      25 m/s) with the bench's numpy lane keeper, a host-side controller: one jitted period
+      per 20 ms (plant, stop tests, running metrics) plus the host glue and the trace;
+    - ``esc_run``: the same scenario with the ESC, which runs on the device (one compiled loop);
+    - ``esc_batch``: :func:`drifteval.sim.closed_loop.run_batch` of one full batch of ESC runs
+      (``BATCH_LANES`` random ice sets at 25 m/s), CPU seconds per run and for 300 runs.
+    """
+    from drifteval.scenario.friction import IcePatch
+    from drifteval.scenario.scenarios import make_scenario
+    from drifteval.sim import closed_loop
+
+    scenario = make_scenario("s2", V_REF_MPS)
+    rng = np.random.default_rng(2025)
+    batch = [
+        make_scenario("s2", V_REF_MPS, patches=tuple(
+            IcePatch(axle, start, float(rng.uniform(5.0, 15.0)))
+            for axle, start in (("front", 147.0), ("rear", 415.0), ("both", 600.0))))
+        for _ in range(closed_loop.BATCH_LANES)
+    ]  # fmt: skip
+    host = _LaneKeeper(scenario)
+
+    def timed(fn):
+        fn()  # compile
+        walls = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = fn()
+            walls.append(time.perf_counter() - t0)
+        return median(walls), walls, out
+
+    with pinned_to_one_core(core) as pinned:
+        host_s, host_all, host_out = timed(lambda: closed_loop.run(scenario, host))
+        esc_s, esc_all, esc_out = timed(lambda: closed_loop.run(scenario, "esc"))
+        batch_s, batch_all, _ = timed(lambda: closed_loop.run_batch(batch, "esc"))
+    sim_host = host_out.metrics["sim_time_s"]
+    per_run = batch_s / len(batch)
+    return {
+        "pinned_core": pinned,
+        "repeats": repeats,
+        "host_loop": {
+            "sim_time_s": sim_host, "wall_s_median": host_s, "wall_s_all": host_all,
+            "realtime_factor": sim_host / host_s,
+            "ms_per_period": 1e3 * host_s / (sim_host / scenario.control_period_s),
+        },
+        "esc_run": {
+            "sim_time_s": esc_out.metrics["sim_time_s"], "wall_s_median": esc_s,
+            "wall_s_all": esc_all, "realtime_factor": esc_out.metrics["sim_time_s"] / esc_s,
+        },
+        "esc_batch": {"runs": len(batch), "wall_s_median": batch_s, "wall_s_all": batch_all,
+                      "cpu_s_per_run": per_run, "cpu_s_300_runs": 300 * per_run},
+    }  # fmt: skip
+
+
 # -- compile time ----------------------------------------------------------------------------------
 
 _COMPILE_SCRIPT = r"""
@@ -284,6 +370,7 @@ def run_plant_bench(seconds: float = 20.0, repeats: int = 5) -> dict:
         "cpus_allowed": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "throughput": measure_throughput(seconds=seconds, repeats=repeats),
+        "closed_loop": measure_closed_loop(repeats=repeats),
         "compile": measure_compile(),
     }
 
@@ -304,6 +391,20 @@ def format_plant_bench(d: dict) -> str:
         f"RK4 step)",
         f"  final state finite: {t['final_state_finite']}, s = {t['final_s_m']:.1f} m, "
         f"e = {t['final_e_m']:.2f} m",
+    ]
+    if "closed_loop" in d:
+        h, e, b = (d["closed_loop"][k] for k in ("host_loop", "esc_run", "esc_batch"))
+        lines += [
+            "closed loop, S2 800 m at 25 m/s (paper patches), median of "
+            f"{d['closed_loop']['repeats']}:",
+            f"  host-side controller (numpy lane keeper): {h['realtime_factor']:7.1f} x real time "
+            f"({h['ms_per_period']:.3f} ms per 20 ms period, plant + loop + metrics + trace)",
+            f"  ESC run on the device: {e['wall_s_median']:.3f} s ({e['realtime_factor']:.0f} x "
+            "real time)",
+            f"  ESC batch of {b['runs']}: {b['wall_s_median']:.2f} s, {b['cpu_s_per_run']:.3f} s "
+            f"CPU per run, {b['cpu_s_300_runs']:.1f} s for 300 runs",
+        ]
+    lines += [
         "JIT of plant.advance (fresh subprocess, "
         + ("unpinned" if c["pinned_core"] is None else f"pinned to core {c['pinned_core']}")
         + "):",

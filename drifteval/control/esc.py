@@ -233,6 +233,17 @@ class ESCController:
         }
         return command, new_state, info
 
+    def device_policy(self, scenario):
+        """This controller as a pure JAX step, ``(policy, data)``
+        (:mod:`drifteval.control.esc_jax`), so the closed loop can run it on the device; None
+        for a subclass that changed the law (it runs through :meth:`step`)."""
+        cls = type(self)
+        if cls.step is not ESCController.step or cls._feedforward is not ESCController._feedforward:
+            return None
+        from drifteval.control.esc_jax import ESCPolicy
+
+        return ESCPolicy.of(self.gains), ESCPolicy.data(self.params, self.gains, scenario)
+
     def _feedforward(self, kappa: float, vx: float, mu: float) -> tuple[float, float]:
         """Steady-state steer angle and sideslip on a curve of curvature ``kappa`` at ``vx``.
 

@@ -38,19 +38,31 @@ Metrics (:mod:`drifteval.sim.metrics`) use every plant step. The trace keeps eve
   other_e_m, other_theta_rad, other_V_mps, other_beta_rad``, its driver's ``other_panic,
   other_delta_rad, other_brake_Nm`` (:data:`drifteval.sim.other_vehicle.INFO_KEYS`), and the gap
   between the two bodies ``clearance_m``.
+
+How it runs (issue 14): the cars are one stage, ``(params, env, x, u) -> x`` vmapped over a car
+axis (the ego, and in S3 the other car); one jitted call per control period (:func:`_period`)
+integrates them, tests the stop conditions at every plant step and updates the running metrics
+(:mod:`drifteval.sim.metrics`, ``ACC_FIELDS``); only the states the controller needs cross to
+the host, packed in one vector, and the trace is built from arrays at the end. A controller
+that can run on the device (``controller.device_policy()`` returns a pure JAX step, as the
+ESC's does: :mod:`drifteval.control.esc_jax`) runs the whole run as one compiled loop
+(:func:`_device_run`), and :func:`run_batch` runs many such runs as one call. Any other
+controller (a host-side Python object, a user's plugin) goes through the per-period path.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
@@ -79,6 +91,16 @@ INPUT_COLUMNS = ("delta_rad", "tau_eng_Nm", "tau_brake_fl_Nm", "tau_brake_fr_Nm"
                  "tau_brake_rl_Nm", "tau_brake_rr_Nm")  # fmt: skip
 MU_COLUMNS = ("mu_fl", "mu_fr", "mu_rl", "mu_rr")
 
+# Why a period ended early (the event codes of _integrate).
+_RUNNING, _DIVERGED_EGO, _DIVERGED_OTHER, _DONE, _HIT = 0, 1, 2, 3, 4
+# How a device run ended (its lane status).
+_END_RUNNING, _END_EVENT, _END_TIME, _END_NONFINITE = 0, 1, 2, 3
+# Lanes of one batched device call (run_batch): the same compiled program for every batch, so a
+# run's bits never depend on how runs were grouped. 8 measured fastest per run (issue 14).
+BATCH_LANES = 8
+_LIMITS = ("s_end_m", "abort_lat_err_m", "e_ref_m", "left_edge_m", "right_edge_m")
+_NX, _NU, _NACC = dt.NX, dt.NU, run_metrics.N_ACC
+
 
 @dataclass
 class RunOutcome:
@@ -86,25 +108,117 @@ class RunOutcome:
     message: str  # why the run ended (always set)
     metrics: dict[str, Any]  # metrics.METRIC_COLUMNS plus the controller's summary keys
     trace: pd.DataFrame  # down-sampled time history, columns in the module docstring
+    # The controller's state after the run (for benchmarks and diagnostics; not serialised).
+    final_state: Any = field(default=None, repr=False, compare=False)
 
 
-@partial(jax.jit, static_argnames=("n_steps",))
-def _period(p: VehicleParams, env: plant.Env, x, u_start, u_end, n_steps: int):
-    """One control period: plant states after each step ``(n_steps, 15)``, the single-track
-    measurement ``(9,)`` and wheel frictions ``(4,)`` at its end. One dispatch per period."""
-    X = plant.advance_trajectory(p, env, x, u_start, u_end, n_steps)
-    return X, dt.to_single_track(p, X[-1]), plant.wheel_mu(p, env, X[-1])
+# -- the stage and the period (device) -------------------------------------------------------------
 
 
-@jax.jit
-def _measure(p: VehicleParams, env: plant.Env, x):
-    return dt.to_single_track(p, x), plant.wheel_mu(p, env, x)
+def _pack(tree) -> tuple[np.ndarray, tuple]:
+    """A pytree of float arrays as one flat vector and its (hashable) layout: one argument to
+    dispatch instead of dozens of leaves (each costs the jitted call about half a microsecond)."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    arrays = [np.asarray(leaf, dtype=np.float64) for leaf in leaves]
+    flat = np.concatenate([a.ravel() for a in arrays]) if arrays else np.zeros(0)
+    return flat, (treedef, tuple(a.shape for a in arrays))
 
 
-@jax.jit
-def _derivative(p: VehicleParams, env: plant.Env, x, u):
-    """Plant state derivative ``(15,)`` at ``x`` under input ``u`` (the sensed accelerations)."""
-    return dt.derivative(p, x, u, plant.kappa_at(env, x[dt.IS]), plant.wheel_mu(p, env, x))
+def _unpack(flat, layout):
+    treedef, shapes = layout
+    leaves, i = [], 0
+    for shape in shapes:
+        n = math.prod(shape)
+        leaves.append(flat[i : i + n].reshape(shape))
+        i += n
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _diverged_jax(x):
+    """Whether plant states ``x: (..., 15)`` are a numerical blow-up, ``(...)``."""
+    bad = ~jnp.all(jnp.isfinite(x), axis=-1)
+    bad |= jnp.hypot(x[..., dt.IVX], x[..., dt.IVY]) > V_DIVERGED_MPS
+    return bad | (jnp.abs(x[..., dt.IR]) > R_DIVERGED_RADPS)
+
+
+_CAR_AXES = plant.Env(None, None, 0)  # cars share the road, each has its own friction
+
+
+def _gap(p: VehicleParams, x):
+    """Body clearance and overlap of the two cars ``x: (2, 15)``."""
+    return run_metrics.rectangle_clearance_jax(run_metrics.body_rectangle_jax(x[0], p),
+                                               run_metrics.body_rectangle_jax(x[1], p))  # fmt: skip
+
+
+def _integrate(p: VehicleParams, envs: plant.Env, lim, x, u0, u1, acc, n_steps: int):
+    """One control period of every car: ``x, u0, u1: (C, 15), (C, 6), (C, 6)`` (C = 1, or 2 with
+    the other car), ``acc: (N_ACC,)`` the ego's running metrics, ``lim`` = :data:`_LIMITS`.
+
+    Steps until the first event (a car diverged, the ego reached ``s_end`` or the abort bound,
+    the bodies touch); the metrics take every state up to it (a diverged state excluded).
+    Returns ``(x_stop (C, 15), code, i_stop, acc)``: the last state taken, the event code
+    (``_RUNNING`` if none), the 0-based step of the event."""
+    n_cars = x.shape[0]
+    step = jax.vmap(partial(plant.step, p), in_axes=(_CAR_AXES, 0, 0, 0, None, None))
+
+    def body(carry, k):
+        x, alive, acc, x_stop, code, i_stop = carry
+        x = step(envs, x, u0, u1, k, n_steps)
+        bad_car = _diverged_jax(x)
+        bad = jnp.any(bad_car)
+        ego = x[0]
+        done = (ego[dt.IS] >= lim[0]) | (jnp.abs(ego[dt.IE]) > lim[1])
+        gap, hit = _gap(p, x) if n_cars == 2 else (None, False)
+        take = alive & ~bad
+        acc = jnp.where(take, run_metrics.accumulate(acc, ego, lim[2:], p, gap), acc)
+        x_stop = jnp.where(take, x, x_stop)
+        event = alive & (bad | done | hit)
+        which = jnp.where(bad_car[-1] & (n_cars == 2), _DIVERGED_OTHER, _DIVERGED_EGO)
+        code = jnp.where(event, jnp.where(bad, which, jnp.where(hit, _HIT, _DONE)), code)
+        i_stop = jnp.where(event, k, i_stop)
+        return (x, alive & ~event, acc, x_stop, code, i_stop), None
+
+    carry = (x, jnp.asarray(True), acc, x, jnp.asarray(_RUNNING), jnp.asarray(0.0))
+    steps = jnp.arange(n_steps, dtype=jnp.float64)
+    _, _, acc, x_stop, code, i_stop = jax.lax.scan(body, carry, steps)[0]
+    return x_stop, code, i_stop, acc
+
+
+def _sensed(p: VehicleParams, envs: plant.Env, x, u_other):
+    """What the host needs at the cars' states ``x: (C, 15)``: the ego's single-track state
+    ``(9,)``, every car's wheel frictions ``(C*4,)`` and, with another car, its state
+    derivative ``(15,)`` under its input ``u_other`` (the sensed accelerations)."""
+    mu = jax.vmap(partial(plant.wheel_mu, p), in_axes=(_CAR_AXES, 0))(envs, x)
+    parts = [dt.to_single_track(p, x[0]), mu.reshape(-1)]
+    if x.shape[0] == 2:
+        env_o = plant.Env(envs.knots_s, envs.knots_kappa,
+                          jax.tree_util.tree_map(lambda a: a[1], envs.friction))  # fmt: skip
+        parts.append(dt.derivative(p, x[1], u_other, plant.kappa_at(env_o, x[1, dt.IS]), mu[1]))
+    return jnp.concatenate(parts)
+
+
+@partial(jax.jit, static_argnames=("layout", "n_steps"))
+def _period(data, inp, layout, n_steps: int):
+    """One control period, one dispatch: ``data`` = packed ``(params, envs, lim)``
+    (:func:`_pack`), ``inp`` = ``[x (C*15), u0 (C*6), u1 (C*6), acc (N_ACC)]``. Returns one
+    vector ``[x_stop (C*15), code, i_stop, sensed (:func:`_sensed`), acc]``."""
+    p, envs, lim = _unpack(data, layout)
+    n_cars = envs.friction.base_mu.shape[0]
+    x = inp[: n_cars * _NX].reshape(n_cars, _NX)
+    u = inp[n_cars * _NX : n_cars * (_NX + 2 * _NU)].reshape(2, n_cars, _NU)
+    acc = inp[n_cars * (_NX + 2 * _NU) :]
+    x_stop, code, i_stop, acc = _integrate(p, envs, lim, x, u[0], u[1], acc, n_steps)
+    sensed = _sensed(p, envs, x_stop, u[1, -1])
+    return jnp.concatenate([x_stop.reshape(-1), jnp.stack([code, i_stop]), sensed, acc])
+
+
+@partial(jax.jit, static_argnames=("layout",))
+def _start(data, x, u_other, layout):
+    """At the initial states ``x: (C, 15)``: ``[sensed, acc]`` (see :func:`_period`)."""
+    p, envs, lim = _unpack(data, layout)
+    gap = _gap(p, x)[0] if x.shape[0] == 2 else None
+    acc = run_metrics.init_accumulators(x[0], lim[2:], p, gap)
+    return jnp.concatenate([_sensed(p, envs, x, u_other), acc])
 
 
 def initial_state(scenario: Scenario, params: VehicleParams | None = None) -> np.ndarray:
@@ -140,6 +254,34 @@ def input_limits(params: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+
+
+def _input_limits_jax(params: VehicleParams):
+    bf, br = 0.5 * params.tau_brake_f_max, 0.5 * params.tau_brake_r_max
+    zero = 0.0 * bf
+    lo = jnp.stack([-params.delta_max, zero, -bf, -bf, -br, -br])
+    hi = jnp.stack([params.delta_max, params.tau_eng_max, zero, zero, zero, zero])
+    return lo, hi
+
+
+def _limits(scenario: Scenario) -> np.ndarray:
+    """``lim`` of :func:`_integrate` (order :data:`_LIMITS`)."""
+    road = scenario.road
+    return np.array([scenario.s_end_m, scenario.abort_lat_err_m, scenario.e_ref_m,
+                     road.left_edge_m, road.right_edge_m], dtype=float)  # fmt: skip
+
+
+def _car_envs(scenario: Scenario) -> plant.Env:
+    """The cars' environments, friction stacked on a leading car axis (the ego first)."""
+    frictions = [scenario.friction]
+    if scenario.other is not None:
+        frictions.append(scenario.other.friction(scenario.friction.base_mu))
+    envs = [plant.make_env(scenario.road, f) for f in frictions]
+    stacked = jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]),
+                                     *[e.friction for e in envs])  # fmt: skip
+    return plant.Env(np.asarray(envs[0].knots_s), np.asarray(envs[0].knots_kappa), stacked)
+
+
 def run(
     scenario: Scenario,
     controller: str | Controller,
@@ -158,11 +300,61 @@ def run(
     arguments raise; nothing after the start does.
     """
     wall0 = time.perf_counter()
+    scenario, ctrl = _prepare(scenario, controller, trace_every, params, controller_options)
+    device = _device_policy(ctrl, scenario)
+    if device is not None:
+        return _run_device([scenario], [device], trace_every, wall0)[0]
+    return _run_host(scenario, ctrl, trace_every, wall0)
+
+
+def run_batch(
+    scenarios: list[Scenario],
+    controller: str | Controller,
+    *,
+    trace_every: int = 5,
+    **controller_options: Any,
+) -> list[RunOutcome]:
+    """:func:`run` of ``controller`` on each scenario, in order; the runs whose controller can
+    run on the device (the ESC) and that share a shape (road knots, control period, no other
+    car) are simulated together, :data:`BATCH_LANES` at a time, as one vmapped call (the other
+    runs one by one, as :func:`run`). A reference ``controller`` is built per scenario (each
+    reads its own car); ``wall_time_s`` is the batch's wall time shared among its runs.
+
+    Reproducibility: a batched run's result depends only on its own scenario, never on the
+    other runs of its batch or on its place in it (a last, partial batch is padded to
+    :data:`BATCH_LANES`), so any grouping of the same runs gives the same bits. It agrees with
+    :func:`run` (one lane, compiled apart) to round-off, not bit for bit: a campaign should run
+    all its device runs through this function or none (``tests/test_perf_equivalence.py``)."""
+    prepared = [_prepare(sc, controller, trace_every, None, dict(controller_options))
+                for sc in scenarios]  # fmt: skip
+    outcomes: list[RunOutcome | None] = [None] * len(prepared)
+    groups: dict[tuple, list[int]] = {}
+    for i, (sc, ctrl) in enumerate(prepared):
+        device = _device_policy(ctrl, sc)
+        if device is None:
+            outcomes[i] = _run_host(sc, ctrl, trace_every, time.perf_counter())
+            continue
+        key = (device[0], len(sc.road.knots_s), round(sc.control_period_s / plant.DT_PLANT_S),
+               _pack(device[1])[1])  # fmt: skip
+        groups.setdefault(key, []).append(i)
+    for members in groups.values():
+        for start in range(0, len(members), BATCH_LANES):
+            chunk = members[start : start + BATCH_LANES]
+            lanes = chunk + [chunk[0]] * (BATCH_LANES - len(chunk))  # padding, discarded
+            t0 = time.perf_counter()
+            devices = [_device_policy(prepared[i][1], prepared[i][0]) for i in lanes]
+            batch = _run_device([prepared[i][0] for i in lanes], devices, trace_every, t0)
+            for i, out in zip(chunk, batch):
+                out.metrics["wall_time_s"] *= BATCH_LANES / len(chunk)
+                outcomes[i] = out
+    return outcomes  # type: ignore[return-value]
+
+
+def _prepare(scenario, controller, trace_every, params, controller_options):
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
     if params is not None and params != scenario.vehicle:
         scenario = scenario.replace(vehicle=params)
-    params = scenario.vehicle
     if int(trace_every) != trace_every or trace_every < 0:
         raise ValueError(f"trace_every must be an integer >= 0, got {trace_every!r}")
     if isinstance(controller, str):
@@ -173,41 +365,79 @@ def run(
         if controller_options:
             raise TypeError("controller options are only accepted with a controller name")
         ctrl = controller
+    return scenario, ctrl
 
-    env = plant.make_env(scenario.road, scenario.friction)
+
+def _device_policy(ctrl, scenario: Scenario):
+    """``(policy, data)`` if ``ctrl`` offers a pure JAX step for this scenario, else None."""
+    offer = getattr(ctrl, "device_policy", None)
+    if offer is None or scenario.other is not None:  # S3: the other car's driver is host-side
+        return None
+    return offer(scenario)
+
+
+# -- host-side controllers: one jitted period per control step -------------------------------------
+
+
+class _Rows:
+    """The trace's control instants, kept as arrays of states (rows built at the end)."""
+
+    def __init__(self) -> None:
+        self.t, self.x, self.x_st, self.u, self.mu = [], [], [], [], []
+        self.info, self.x_o, self.info_o = [], [], []
+
+    def add(self, t, x, x_st, u, mu, info, x_o=None, info_o=None) -> None:
+        self.t.append(t)
+        self.x.append(x)
+        self.x_st.append(x_st)
+        self.u.append(u)
+        self.mu.append(mu)
+        self.info.append({key: float(value) for key, value in info.items()})
+        if x_o is not None:
+            self.x_o.append(x_o)
+            self.info_o.append({key: float(info_o.get(key, np.nan))
+                                for key in other_vehicle.INFO_KEYS})  # fmt: skip
+
+
+def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOutcome:
+    params = scenario.vehicle
+    other = scenario.other is not None
+    n_cars = 2 if other else 1
     n_sub = int(round(scenario.control_period_s / plant.DT_PLANT_S))
+    dt_period = plant.DT_PLANT_S * n_sub  # as t + DT * arange(1, n + 1)[-1]
     lo, hi = input_limits(params)
     s_end, abort = scenario.s_end_m, scenario.abort_lat_err_m
     t_limit = scenario.time_limit_s
+    data_host, layout = _pack((params, _car_envs(scenario), _limits(scenario)))
+    data = jnp.asarray(data_host)
 
     x = initial_state(scenario, params)
     u_applied = initial_input(scenario, params)
-    x_st, mu = (np.asarray(a) for a in _measure(params, env, x))
-    cstate = ctrl.init(scenario)
-
-    other = scenario.other is not None
-    history_o: list[np.ndarray] = []
+    x_o = xdot_o = mu_o = None
+    u_applied_o = np.zeros(dt.NU)  # the other car's input (a placeholder when alone)
     if other:  # the oncoming car: same plant, its own friction, a human driver
-        env_o = plant.make_env(scenario.road, scenario.other.friction(scenario.friction.base_mu))
         driver = other_vehicle.HumanDriver(scenario, params)
         dstate = driver.init()
         x_o = other_vehicle.initial_state(scenario, params)
         u_applied_o = initial_input(scenario.replace(v0_mps=scenario.other.v0_mps), params)
-        mu_o = np.asarray(_measure(params, env_o, x_o)[1])
-        history_o.append(x_o[None, :])
-    info_o: dict[str, float] = {}
+    x_cars = np.stack([x, x_o]) if other else x[None]
+    out = np.asarray(_start(data, x_cars, u_applied_o, layout))
+    sensed, acc = out[:-_NACC], out[-_NACC:]
+    x_st, mu = sensed[:9], sensed[9:13]
+    if other:
+        mu_o, xdot_o = sensed[13:17], sensed[17:32]
+    cstate = ctrl.init(scenario)
+    x_first = x
 
-    history = [x[None, :]]  # plant-rate states, for the metrics
-    rows: list[dict[str, float]] = []
+    rows = _Rows()
     info: dict[str, float] = {}
+    info_o: dict[str, float] = {}
     status, message = "ok", ""
     t, k = 0.0, 0
+    n_x = n_cars * _NX
     while True:
-        sensed = None
-        if other:
-            xdot_o = np.asarray(_derivative(params, env_o, x_o, u_applied_o))
-            sensed = OtherMeasurement(x_plant=x_o, xdot=xdot_o)
-        meas = Measurement(t=t, x_st=x_st, x_plant=x, u_applied=u_applied, other=sensed)
+        sensed_o = OtherMeasurement(x_plant=x_o, xdot=xdot_o) if other else None
+        meas = Measurement(t=t, x_st=x_st, x_plant=x, u_applied=u_applied, other=sensed_o)
         try:
             cmd, cstate, info = ctrl.step(cstate, meas)
             u0 = np.asarray(cmd.u_start, dtype=float).reshape(dt.NU)
@@ -217,142 +447,319 @@ def run(
             status = status if status in STATUSES and status != "ok" else "error"
             message = f"controller step failed at {_where(t, x)}: {type(exc).__name__}: {exc}"
             break
-        if not (np.all(np.isfinite(u0)) and np.all(np.isfinite(u1))):
+        if not (np.isfinite(u0).all() and np.isfinite(u1).all()):
             status = "error"
             message = f"controller returned a non-finite command at {_where(t, x)}: {u1}"
             break
-        u0, u1 = np.clip(u0, lo, hi), np.clip(u1, lo, hi)
+        u0, u1 = np.minimum(np.maximum(u0, lo), hi), np.minimum(np.maximum(u1, lo), hi)
         if other:
             cmd_o, dstate, info_o = driver.step(dstate, t, x_o, mu_o, u_applied_o)
-            uo0, uo1 = np.clip(cmd_o.u_start, lo, hi), np.clip(cmd_o.u_end, lo, hi)
+            uo0 = np.minimum(np.maximum(cmd_o.u_start, lo), hi)
+            uo1 = np.minimum(np.maximum(cmd_o.u_end, lo), hi)
+            inp = np.concatenate([x, x_o, u0, uo0, u1, uo1, acc])
+        else:
+            inp = np.concatenate([x, u0, u1, acc])
         if trace_every and k % trace_every == 0 or k == 0:
-            rows.append(_row(t, x, x_st, u0, mu, info, scenario,
-                             *((x_o, info_o, params) if other else ())))  # fmt: skip
+            rows.add(t, x, x_st, u0, mu, info, x_o, info_o)
 
-        X, x_st_next, mu_next = _period(params, env, x, u0, u1, n_sub)
-        X = np.asarray(X)
-        t_steps = t + plant.DT_PLANT_S * np.arange(1, n_sub + 1)
-        bad = _diverged(X)
+        out = np.asarray(_period(data, inp, layout, n_sub))
+        x_stop = out[:n_x].reshape(n_cars, _NX)
+        code, i = int(out[n_x]), int(out[n_x + 1])
+        sensed, acc = out[n_x + 2 : -_NACC], out[-_NACC:]
+        x_st, mu = sensed[:9], sensed[9:13]
+        if code == _RUNNING:
+            x, t, u_applied = x_stop[0], t + dt_period, u1
+            if other:
+                x_o, u_applied_o = x_stop[1], uo1
+                mu_o, xdot_o = sensed[13:17], sensed[17:32]
+            k += 1
+            if t >= t_limit - 1e-9:
+                message = f"time limit {t_limit:g} s reached at {_where(t, x)}"
+                break
+            continue
+        x = x_stop[0]
         if other:
-            X_o, _, mu_o_next = _period(params, env_o, x_o, uo0, uo1, n_sub)
-            X_o = np.asarray(X_o)
-            bad_o = _diverged(X_o)
-            bad |= bad_o
-        if bad.any():
-            i = int(np.argmax(bad))
-            history.append(X[:i])
-            which = "other car's plant" if other and bad_o[i] else "plant"
+            x_o = x_stop[1]
+        if code in (_DIVERGED_EGO, _DIVERGED_OTHER):
             status = "diverged"
-            message = (f"{which} state diverged at t = {t_steps[i]:.3f} s after {_where(t, x)} "
-                       f"(non-finite or beyond {V_DIVERGED_MPS:g} m/s, {R_DIVERGED_RADPS:g} rad/s)")
-            if other:
-                history_o.append(X_o[:i])
-                x_o = X_o[i - 1] if i > 0 else x_o
-            x = X[i - 1] if i > 0 else x
-            t = t_steps[i - 1] if i > 0 else t
+            message = _diverged_message(code, t + plant.DT_PLANT_S * (i + 1),
+                                        t + plant.DT_PLANT_S * i, x)  # fmt: skip
+            t = t + plant.DT_PLANT_S * i
             break
-        done = (X[:, dt.IS] >= s_end) | (np.abs(X[:, dt.IE]) > abort)
-        hit = np.zeros(n_sub, dtype=bool)
+        t = t + plant.DT_PLANT_S * (i + 1)
+        u_applied = u0 + (i + 1) / n_sub * (u1 - u0)
         if other:
-            hit = run_metrics.rectangles_overlap(run_metrics.body_rectangle(X, params),
-                                                 run_metrics.body_rectangle(X_o, params))
-        if done.any() or hit.any():
-            i = int(np.argmax(done | hit))
-            history.append(X[: i + 1])
-            x, t = X[i], float(t_steps[i])
-            u_applied = u0 + (i + 1) / n_sub * (u1 - u0)
-            if other:
-                history_o.append(X_o[: i + 1])
-                x_o = X_o[i]
-                u_applied_o = uo0 + (i + 1) / n_sub * (uo1 - uo0)
-            if hit[i]:
-                message = (f"collision with the other car at {_where(t, x)}, other car at "
-                           f"s = {x_o[dt.IS]:.1f} m, e = {x_o[dt.IE]:.2f} m")
-            elif abs(x[dt.IE]) > abort:
-                message = f"aborted: |e| = {abs(x[dt.IE]):.2f} m > {abort:g} m at {_where(t, x)}"
-            else:
-                message = f"reached s = {s_end:g} m at t = {t:.2f} s"
-            break
-        history.append(X)
-        x, t, u_applied = X[-1], float(t_steps[-1]), u1
-        x_st, mu = np.asarray(x_st_next), np.asarray(mu_next)
-        if other:
-            history_o.append(X_o)
-            x_o, u_applied_o, mu_o = X_o[-1], uo1, np.asarray(mu_o_next)
-        k += 1
-        if t >= t_limit - 1e-9:
-            message = f"time limit {t_limit:g} s reached at {_where(t, x)}"
-            break
+            u_applied_o = uo0 + (i + 1) / n_sub * (uo1 - uo0)
+        if code == _HIT:
+            message = (f"collision with the other car at {_where(t, x)}, other car at "
+                       f"s = {x_o[dt.IS]:.1f} m, e = {x_o[dt.IE]:.2f} m")  # fmt: skip
+        else:
+            message = _end_message(x, t, s_end, abort)
+        break
 
-    if not rows or rows[-1]["t_s"] != t:  # the last instant
-        x_st, mu = (np.asarray(a) for a in _measure(params, env, x))
-        rows.append(_row(t, x, x_st, u_applied, mu, info, scenario,
-                         *((x_o, info_o, params) if other else ())))  # fmt: skip
-    states = np.concatenate(history, axis=0)
-    states_o = np.concatenate(history_o, axis=0) if other else None
-    times = plant.DT_PLANT_S * np.arange(states.shape[0])
-    result = run_metrics.state_metrics(
-        times, states,
-        e_ref_m=scenario.e_ref_m,
-        lane_half_width_m=scenario.lane_half_width_m,
-        abort_lat_err_m=abort,
-        left_edge_m=scenario.road.left_edge_m,
-        right_edge_m=scenario.road.right_edge_m,
-        params=params,
-        X_other=states_o,
+    if not rows.t or rows.t[-1] != t:  # the last instant
+        rows.add(t, x, x_st, u_applied, mu, info, x_o, info_o)
+    result = run_metrics.from_accumulators(
+        acc, x_first, x, dt_s=plant.DT_PLANT_S, lane_half_width_m=scenario.lane_half_width_m,
+        abort_lat_err_m=abort, other=other,
     )  # fmt: skip
+    status, message, summary = _summary(ctrl, cstate, status, message)
+    result["wall_time_s"] = time.perf_counter() - wall0
+    result["status"] = status
+    result.update(summary)
+    trace = _trace_frame(
+        np.asarray(rows.t), np.asarray(rows.x), np.asarray(rows.x_st), np.asarray(rows.u),
+        np.asarray(rows.mu), _info_columns(rows.info), scenario,
+        np.asarray(rows.x_o) if other else None, _info_columns(rows.info_o) if other else None,
+    )  # fmt: skip
+    return RunOutcome(status=status, message=message, metrics=result, trace=trace,
+                      final_state=cstate)  # fmt: skip
+
+
+def _summary(ctrl, cstate, status: str, message: str):
     try:
         summary = {key: v if isinstance(v, str) else float(v)
-                   for key, v in ctrl.summary(cstate).items()}
+                   for key, v in ctrl.summary(cstate).items()}  # fmt: skip
     except Exception as exc:  # noqa: BLE001
         summary = {}
         if status == "ok":
             status, message = "error", f"controller summary failed: {type(exc).__name__}: {exc}"
-    result["wall_time_s"] = time.perf_counter() - wall0
-    result["status"] = status
-    result.update(summary)
-    trace = pd.DataFrame(rows)
-    return RunOutcome(status=status, message=message, metrics=result, trace=trace)
+    return status, message, summary
 
 
 def _where(t: float, x: np.ndarray) -> str:
     return f"t = {t:.2f} s, s = {x[dt.IS]:.1f} m"
 
 
-def _diverged(X: np.ndarray) -> np.ndarray:
-    """Which plant-rate states ``X: (n, 15)`` are a numerical blow-up, ``(n,)``."""
-    bad = ~np.all(np.isfinite(X), axis=1)
-    bad |= np.hypot(X[:, dt.IVX], X[:, dt.IVY]) > V_DIVERGED_MPS
-    bad |= np.abs(X[:, dt.IR]) > R_DIVERGED_RADPS
-    return bad
+def _diverged_message(code: int, t_bad: float, t: float, x: np.ndarray) -> str:
+    which = "other car's plant" if code == _DIVERGED_OTHER else "plant"
+    return (f"{which} state diverged at t = {t_bad:.3f} s after {_where(t, x)} "
+            f"(non-finite or beyond {V_DIVERGED_MPS:g} m/s, {R_DIVERGED_RADPS:g} rad/s)")
 
 
-def _row(t, x, x_st, u, mu, info, scenario: Scenario, x_o=None, info_o=None,
-         params: VehicleParams | None = None) -> dict[str, float]:  # fmt: skip
-    row = {
-        "t_s": float(t),
-        "s_m": float(x[dt.IS]),
-        "e_m": float(x[dt.IE]),
-        "lat_err_m": float(x[dt.IE] - scenario.e_ref_m),
-        "beta_rad": float(x_st[single_track.IBETA]),
-        "V_mps": float(x_st[single_track.IV]),
-        "dphi_rad": float(x_st[single_track.IDPHI]),
+def _end_message(x: np.ndarray, t: float, s_end: float, abort: float) -> str:
+    if abs(x[dt.IE]) > abort:
+        return f"aborted: |e| = {abs(x[dt.IE]):.2f} m > {abort:g} m at {_where(t, x)}"
+    return f"reached s = {s_end:g} m at t = {t:.2f} s"
+
+
+def _info_columns(infos: list[dict[str, float]]) -> dict[str, np.ndarray]:
+    """Columns of a list of per-row dicts (keys in order of first appearance, nan if absent)."""
+    keys = list(dict.fromkeys(key for d in infos for key in d))
+    return {key: np.array([d.get(key, np.nan) for d in infos], dtype=float) for key in keys}
+
+
+def _trace_frame(T, X, XST, U, MU, info: dict[str, np.ndarray], scenario: Scenario,
+                 XO=None, info_o: dict[str, np.ndarray] | None = None) -> pd.DataFrame:  # fmt: skip
+    """The trace (module docstring) from its rows as arrays: times ``(n,)``, plant states
+    ``(n, 15)``, single-track states ``(n, 9)``, inputs ``(n, 6)``, frictions ``(n, 4)``, the
+    controller's info columns, and with another car its states and its driver's info."""
+    cols: dict[str, np.ndarray] = {
+        "t_s": T,
+        "s_m": X[:, dt.IS],
+        "e_m": X[:, dt.IE],
+        "lat_err_m": X[:, dt.IE] - scenario.e_ref_m,
+        "beta_rad": XST[:, single_track.IBETA],
+        "V_mps": XST[:, single_track.IV],
+        "dphi_rad": XST[:, single_track.IDPHI],
     }
-    row.update({name: float(x[i]) for name, i in _STATE_COLUMNS})
-    row.update(zip(INPUT_COLUMNS, map(float, u)))
-    row.update(zip(MU_COLUMNS, map(float, mu)))
-    row.update({key: float(value) for key, value in info.items()})
-    if x_o is not None:
-        row.update({
-            "other_X_m": float(x_o[dt.IX]), "other_Y_m": float(x_o[dt.IY]),
-            "other_psi_rad": float(x_o[dt.IPSI]), "other_s_m": float(x_o[dt.IS]),
-            "other_e_m": float(x_o[dt.IE]), "other_theta_rad": float(x_o[dt.ITHETA]),
-            "other_V_mps": float(np.hypot(x_o[dt.IVX], x_o[dt.IVY])),
-            "other_beta_rad": float(np.arctan2(x_o[dt.IVY], x_o[dt.IVX])),
+    cols.update({name: X[:, i] for name, i in _STATE_COLUMNS})
+    cols.update({name: U[:, j] for j, name in enumerate(INPUT_COLUMNS)})
+    cols.update({name: MU[:, j] for j, name in enumerate(MU_COLUMNS)})
+    cols.update(info)
+    if XO is not None:
+        cols.update({
+            "other_X_m": XO[:, dt.IX], "other_Y_m": XO[:, dt.IY],
+            "other_psi_rad": XO[:, dt.IPSI], "other_s_m": XO[:, dt.IS],
+            "other_e_m": XO[:, dt.IE], "other_theta_rad": XO[:, dt.ITHETA],
+            "other_V_mps": np.hypot(XO[:, dt.IVX], XO[:, dt.IVY]),
+            "other_beta_rad": np.arctan2(XO[:, dt.IVY], XO[:, dt.IVX]),
         })  # fmt: skip
-        row.update({key: float(info_o.get(key, np.nan)) for key in other_vehicle.INFO_KEYS})
-        row["clearance_m"] = float(run_metrics.clearance(x[None], x_o[None], params, params)[0])
-    return row
+        cols.update(info_o or {})
+        p = scenario.vehicle
+        cols["clearance_m"] = run_metrics.clearance(X, XO, p, p)
+    return pd.DataFrame({key: np.array(v, dtype=float) for key, v in cols.items()})
+
+
+# -- device controllers: the whole run as one compiled loop, a batch of runs as one call ----------
+
+
+class _Lane(NamedTuple):
+    """One run's loop state in :func:`_device_run` (each leaf has a leading batch axis)."""
+
+    x: jax.Array  # (15,) plant state
+    u: jax.Array  # (6,) input applied now
+    t: jax.Array
+    end: jax.Array  # _END_* code
+    code: jax.Array  # the event code of the last period (_integrate)
+    i_stop: jax.Array
+    acc: jax.Array  # (N_ACC,)
+    cstate: Any  # the controller's state
+    info: jax.Array  # (n_info,) the last step's info
+    n_rows: jax.Array  # trace rows written
+    u_bad: jax.Array  # (6,) a non-finite command end
+
+
+def _rows_bucket(n: int) -> int:
+    """Trace buffer rows: 4096 (every run of Table I at 10 Hz: 213 s at 15 m/s), or the next
+    power of two, so one compiled shape serves nearly every run and a batch's program does not
+    depend on which runs it holds."""
+    return max(4096, 1 << (int(n) - 1).bit_length())
+
+
+@partial(jax.jit, static_argnames=("layout", "policy", "n_steps", "max_rows", "trace_every"))
+def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
+                trace_every: int):  # fmt: skip
+    """Whole runs of a device controller ``policy`` (see :mod:`drifteval.control.esc_jax`),
+    batched: ``data: (B, n)``, each row the packed ``(params, env, lim, t_limit, x0, u0,
+    policy data)``. The loop runs control periods while any run is going; a finished run is
+    frozen. Returns the final lanes, the trace buffer ``(max_rows, B, n_cols)`` and the
+    single-track states and frictions at the final states."""
+    tree = jax.vmap(lambda d: _unpack(d, layout))(data)
+    p, env, lim, t_limit, x0, u_init, cdata = tree
+    n_batch = data.shape[0]
+    n_info = len(policy.info_keys)
+    n_cols = 1 + _NX + single_track.NX + _NU + 4 + n_info
+    dt_period = plant.DT_PLANT_S * n_steps
+    dt_plant = plant.DT_PLANT_S
+
+    def lane_init(p, lim, x0, cdata):
+        return run_metrics.init_accumulators(x0, lim[2:], p), policy.init(cdata)
+
+    acc, cstate = jax.vmap(lane_init)(p, lim, x0, cdata)
+    zeros_i = jnp.zeros(n_batch, dtype=jnp.int32)
+    lanes = _Lane(x=x0, u=u_init, t=jnp.zeros(n_batch), end=zeros_i, code=zeros_i,
+                  i_stop=jnp.zeros(n_batch), acc=acc, cstate=cstate,
+                  info=jnp.zeros((n_batch, n_info)), n_rows=zeros_i,
+                  u_bad=jnp.zeros((n_batch, _NU)))  # fmt: skip
+    trace = jnp.zeros((max_rows + 1, n_batch, n_cols))
+
+    def period(p, env, lim, t_limit, cdata, lane: _Lane):
+        x, t, u_app = lane.x, lane.t, lane.u
+        x_st = dt.to_single_track(p, x)
+        mu = plant.wheel_mu(p, env, x)
+        u0, u1, cstate, info = policy.step(cdata, lane.cstate, x, u_app)
+        finite = jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(u1))
+        lo, hi = _input_limits_jax(p)
+        u0c, u1c = jnp.minimum(jnp.maximum(u0, lo), hi), jnp.minimum(jnp.maximum(u1, lo), hi)
+        row = jnp.concatenate([t[None], x, x_st, u0c, mu, info])
+        envs = plant.Env(env.knots_s, env.knots_kappa,
+                         jax.tree_util.tree_map(lambda a: a[None], env.friction))  # fmt: skip
+        x_stop, code, i_stop, acc = _integrate(p, envs, lim, x[None], u0c[None], u1c[None],
+                                               lane.acc, n_steps)  # fmt: skip
+        running = code == _RUNNING
+        bad = (code == _DIVERGED_EGO) | (code == _DIVERGED_OTHER)
+        t_event = jnp.where(bad, t + dt_plant * i_stop, t + dt_plant * (i_stop + 1.0))
+        t_new = jnp.where(running, t + dt_period, t_event)
+        u_event = jnp.where(bad, u_app, u0c + (i_stop + 1.0) / n_steps * (u1c - u0c))
+        u_new = jnp.where(running, u1c, u_event)
+        end = jnp.where(running, jnp.where(t_new >= t_limit - 1e-9, _END_TIME, _END_RUNNING),
+                        _END_EVENT)  # fmt: skip
+        end = jnp.where(finite, end, _END_NONFINITE)
+        moved = _Lane(x=x_stop[0], u=u_new, t=t_new, end=end, code=code, i_stop=i_stop,
+                      acc=acc, cstate=cstate, info=info, n_rows=lane.n_rows, u_bad=u1)  # fmt: skip
+        return moved, row, finite
+
+    def body(carry):
+        k, lanes, trace = carry
+        moved, row, finite = jax.vmap(period)(p, env, lim, t_limit, cdata, lanes)
+        alive = lanes.end == _END_RUNNING
+        ok = alive & finite
+
+        def pick(mask, new, old):
+            m = mask.reshape(mask.shape + (1,) * (new.ndim - 1))
+            return jnp.where(m, new, old)
+
+        keep = {name: ok for name in ("x", "u", "t", "code", "i_stop", "acc")}
+        keep.update(end=alive, cstate=alive, info=alive, u_bad=alive & ~finite)
+        new = {}
+        for name in _Lane._fields:
+            if name == "n_rows":
+                continue
+            mask = keep[name]
+            new[name] = jax.tree_util.tree_map(partial(pick, mask), getattr(moved, name),
+                                               getattr(lanes, name))  # fmt: skip
+        if trace_every:
+            record = (k % trace_every) == 0
+            r = k // trace_every
+        else:
+            record, r = k == 0, jnp.asarray(0)
+        # Every lane's row goes to row r of the buffer, or to its last (scratch) row between
+        # recorded instants; a lane's rows past its n_rows are never read, so a finished lane
+        # may overwrite them. Written without reading the buffer, the update stays in place.
+        trace = jax.lax.dynamic_update_index_in_dim(trace, row, jnp.where(record, r, max_rows), 0)
+        new["n_rows"] = jnp.where(ok & record, r + 1, lanes.n_rows)
+        return k + 1, _Lane(**new), trace
+
+    def cond(carry):
+        k, lanes, _ = carry
+        return (k < max_periods) & jnp.any(lanes.end == _END_RUNNING)
+
+    _, lanes, trace = jax.lax.while_loop(cond, body, (jnp.asarray(0), lanes, trace))
+    x_st = jax.vmap(dt.to_single_track)(p, lanes.x)
+    mu = jax.vmap(plant.wheel_mu)(p, env, lanes.x)
+    return lanes, trace, x_st, mu
+
+
+def _run_device(scenarios: list[Scenario], devices: list, trace_every: int,
+                wall0: float) -> list[RunOutcome]:  # fmt: skip
+    """Runs of device controllers ``devices[i] = (policy, data)`` (one policy) as one call."""
+    policy = devices[0][0]
+    packed, layouts = [], set()
+    n_sub = int(round(scenarios[0].control_period_s / plant.DT_PLANT_S))
+    max_periods = 0
+    for sc, (_, cdata) in zip(scenarios, devices):
+        params = sc.vehicle
+        env = plant.make_env(sc.road, sc.friction)
+        tree = (params, env, _limits(sc), np.asarray(sc.time_limit_s, dtype=float),
+                initial_state(sc, params), initial_input(sc, params), cdata)  # fmt: skip
+        flat, layout = _pack(tree)
+        packed.append(flat)
+        layouts.add(layout)
+        max_periods = max(max_periods, int(sc.time_limit_s / sc.control_period_s) + 2)
+    if len(layouts) != 1:
+        raise ValueError("runs of one device batch must share their shapes (road knots, ...)")
+    layout = layouts.pop()
+    need = max_periods // trace_every + 2 if trace_every else 1
+    out = _device_run(jnp.asarray(np.stack(packed)), max_periods, layout=layout, policy=policy,
+                      n_steps=n_sub, max_rows=_rows_bucket(need), trace_every=int(trace_every))
+    lanes, trace, x_st_end, mu_end = jax.device_get(out)
+    wall = (time.perf_counter() - wall0) / len(scenarios)
+    outcomes = []
+    for b, sc in enumerate(scenarios):
+        lane = jax.tree_util.tree_map(lambda a: a[b], lanes)
+        x, t = np.asarray(lane.x), float(lane.t)
+        status, message = "ok", ""
+        if int(lane.end) == _END_NONFINITE:
+            status = "error"
+            message = (f"controller returned a non-finite command at {_where(t, x)}: "
+                       f"{np.asarray(lane.u_bad)}")  # fmt: skip
+        elif int(lane.end) == _END_EVENT and int(lane.code) in (_DIVERGED_EGO, _DIVERGED_OTHER):
+            status = "diverged"  # t, x: the last finite state, one plant step before
+            message = _diverged_message(int(lane.code), t + plant.DT_PLANT_S, t, x)
+        elif int(lane.end) == _END_EVENT:
+            message = _end_message(x, t, sc.s_end_m, sc.abort_lat_err_m)
+        else:
+            message = f"time limit {sc.time_limit_s:g} s reached at {_where(t, x)}"
+        rows = trace[: int(lane.n_rows), b, :]
+        if rows.shape[0] == 0 or rows[-1, 0] != t:  # the last instant
+            last = np.concatenate([[t], x, x_st_end[b], lane.u, mu_end[b], lane.info])
+            rows = np.concatenate([rows, last[None]], axis=0)
+        i0 = 1 + _NX + single_track.NX
+        info = {key: rows[:, i0 + _NU + 4 + j] for j, key in enumerate(policy.info_keys)}
+        frame = _trace_frame(rows[:, 0], rows[:, 1 : 1 + _NX], rows[:, 1 + _NX : i0],
+                             rows[:, i0 : i0 + _NU], rows[:, i0 + _NU : i0 + _NU + 4], info, sc)
+        result = run_metrics.from_accumulators(
+            lane.acc, initial_state(sc, sc.vehicle), x, dt_s=plant.DT_PLANT_S,
+            lane_half_width_m=sc.lane_half_width_m, abort_lat_err_m=sc.abort_lat_err_m,
+            other=False,
+        )  # fmt: skip
+        result["wall_time_s"] = wall
+        result["status"] = status
+        result.update(policy.summary(lane.cstate))
+        outcomes.append(RunOutcome(status=status, message=message, metrics=result, trace=frame,
+                                   final_state=lane.cstate))  # fmt: skip
+    return outcomes
 
 
 # -- trace files ----------------------------------------------------------------------------------

@@ -168,3 +168,142 @@ def clearance(
 ) -> np.ndarray:
     """Gap between the two cars' bodies at every instant, ``(N,)`` [m]; 0 while they overlap."""
     return rectangle_clearance(body_rectangle(X, params), body_rectangle(X_other, params_other))
+
+
+# -- running metrics on the device ----------------------------------------------------------------
+#
+# The closed loop never keeps the plant-rate history: every plant step updates a few running
+# sums, maxima and minima (a flat vector, :data:`ACC_FIELDS`), inside the same jitted function
+# that integrates the plant. :func:`from_accumulators` turns them into the metrics of
+# :func:`state_metrics` (the same formulas; the sums are taken in time order instead of numpy's
+# pairwise order, a round-off difference). ``lim`` is :data:`LIMIT_FIELDS` as an array.
+
+ACC_FIELDS = (
+    "lat_sum",  # sum over steps of (l_k + l_{k-1}) / 2, l = |e - e_ref| (trapezoid, unit dt)
+    "lat_prev",  # l at the last state
+    "max_lat",  # max l
+    "max_abs_beta",  # max |atan2(vy, vx)|, rad
+    "max_abs_e",  # max |e| (the abort test)
+    "max_beyond",  # max distance of a body corner beyond a road edge (negative: inside)
+    "min_speed",
+    "min_gap",  # smallest body clearance to the other car (inf without one)
+    "n_states",  # states accumulated, the initial one included
+)
+N_ACC = len(ACC_FIELDS)
+LIMIT_FIELDS = ("e_ref_m", "left_edge_m", "right_edge_m")
+
+
+def limits_array(e_ref_m: float, left_edge_m: float, right_edge_m: float):
+    return np.array([e_ref_m, left_edge_m, right_edge_m], dtype=float)
+
+
+def _state_terms(x, lim, params: VehicleParams):
+    """Per-state terms ``(l, |beta|, |e|, beyond, V)`` of one plant state ``x: (15,)``, JAX."""
+    import jax.numpy as jnp
+
+    e, th = x[dt.IE], x[dt.ITHETA]
+    half_l, half_w = 0.5 * params.body_length_m, 0.5 * params.body_width_m
+    xc = jnp.stack([half_l, half_l, -half_l, -half_l])
+    yc = jnp.stack([half_w, -half_w, half_w, -half_w])
+    e_c = e + xc * jnp.sin(th) + yc * jnp.cos(th)
+    beyond = jnp.max(jnp.maximum(e_c - lim[1], lim[2] - e_c))
+    return (
+        jnp.abs(e - lim[0]),
+        jnp.abs(jnp.arctan2(x[dt.IVY], x[dt.IVX])),
+        jnp.abs(e),
+        beyond,
+        jnp.hypot(x[dt.IVX], x[dt.IVY]),
+    )
+
+
+def init_accumulators(x, lim, params: VehicleParams, gap=None):
+    """Accumulators ``(N_ACC,)`` holding the initial state ``x: (15,)`` (and the initial body
+    clearance ``gap`` to another car, None: alone). JAX."""
+    import jax.numpy as jnp
+
+    lat, beta, abs_e, beyond, speed = _state_terms(x, lim, params)
+    gap = jnp.inf if gap is None else gap
+    zero = 0.0 * lat
+    return jnp.stack([zero, lat, lat, beta, abs_e, beyond, speed, gap + zero, 1.0 + zero])
+
+
+def accumulate(acc, x, lim, params: VehicleParams, gap=None):
+    """``acc`` after one more state ``x: (15,)`` (clearance ``gap`` to the other car). JAX."""
+    import jax.numpy as jnp
+
+    lat, beta, abs_e, beyond, speed = _state_terms(x, lim, params)
+    gap = jnp.inf if gap is None else gap
+    return jnp.stack([
+        acc[0] + 0.5 * (lat + acc[1]), lat,
+        jnp.maximum(acc[2], lat), jnp.maximum(acc[3], beta), jnp.maximum(acc[4], abs_e),
+        jnp.maximum(acc[5], beyond), jnp.minimum(acc[6], speed), jnp.minimum(acc[7], gap),
+        acc[8] + 1.0,
+    ])  # fmt: skip
+
+
+def from_accumulators(
+    acc: np.ndarray,
+    x_first: np.ndarray,
+    x_last: np.ndarray,
+    *,
+    dt_s: float,
+    lane_half_width_m: float,
+    abort_lat_err_m: float,
+    other: bool,
+) -> dict[str, float | bool]:
+    """The metrics of :func:`state_metrics` from accumulators ``acc: (N_ACC,)`` over states at a
+    uniform step ``dt_s``; ``x_first, x_last: (15,)`` the first and last state."""
+    acc = np.asarray(acc, dtype=float)
+    n = int(round(acc[8]))
+    duration = dt_s * (n - 1)  # as state_metrics' t[-1] - t[0] with t = dt_s * arange(n)
+    mean_lat = float(acc[0] * dt_s / duration) if duration > 0.0 else float(acc[1])
+    max_lat = float(acc[2])
+    return {
+        "mean_abs_lat_err_m": mean_lat,
+        "max_abs_lat_err_m": max_lat,
+        "max_abs_beta_deg": float(np.degrees(acc[3])),
+        "departed": bool(max_lat > lane_half_width_m),
+        "aborted": bool(acc[4] > abort_lat_err_m),
+        "max_off_road_m": float(max(0.0, acc[5])),
+        "collided": bool(other and acc[7] <= 0.0),
+        "min_clearance_m": float(acc[7]) if other else float("nan"),
+        "min_speed_mps": float(acc[6]),
+        "distance_m": float(x_last[dt.IS] - x_first[dt.IS]),
+        "sim_time_s": float(duration),
+    }
+
+
+def body_rectangle_jax(x, params: VehicleParams):
+    """:func:`body_rectangle` of one state ``x: (15,)``: corners ``(4, 2)``. JAX."""
+    import jax.numpy as jnp
+
+    half_l, half_w = 0.5 * params.body_length_m, 0.5 * params.body_width_m
+    xc = jnp.stack([half_l, -half_l, -half_l, half_l])
+    yc = jnp.stack([half_w, half_w, -half_w, -half_w])
+    c, s = jnp.cos(x[dt.IPSI]), jnp.sin(x[dt.IPSI])
+    return jnp.stack([x[dt.IX] + xc * c - yc * s, x[dt.IY] + xc * s + yc * c], axis=-1)
+
+
+def rectangle_clearance_jax(A, B):
+    """:func:`rectangle_clearance` of two quadrilaterals ``A, B: (4, 2)``: ``(gap, overlap)``,
+    gap 0 where they overlap. JAX."""
+    import jax.numpy as jnp
+
+    def separated(poly):
+        edges = jnp.roll(poly, -1, axis=0) - poly
+        normals = jnp.stack([-edges[:, 1], edges[:, 0]], axis=-1)  # (4, 2)
+        pa, pb = normals @ A.T, normals @ B.T  # (4 axes, 4 vertices)
+        return jnp.any((pa.min(-1) > pb.max(-1)) | (pb.min(-1) > pa.max(-1)))
+
+    overlap = ~(separated(A) | separated(B))
+
+    def point_segment(P, S0, S1):
+        d = S1 - S0  # (1, 4, 2)
+        length2 = jnp.maximum(jnp.sum(d * d, axis=-1), 1e-12)
+        u = jnp.clip(jnp.sum((P - S0) * d, axis=-1) / length2, 0.0, 1.0)
+        return jnp.linalg.norm(P - (S0 + u[..., None] * d), axis=-1)
+
+    d_ab = point_segment(A[:, None], B[None], jnp.roll(B, -1, axis=0)[None])
+    d_ba = point_segment(B[:, None], A[None], jnp.roll(A, -1, axis=0)[None])
+    dist = jnp.minimum(d_ab.min(), d_ba.min())
+    return jnp.where(overlap, 0.0, dist), overlap

@@ -22,7 +22,7 @@ from drifteval.scenario.friction import FrictionArrays, FrictionMap, mu_at_jax
 from drifteval.scenario.road import Road
 from drifteval.scenario.road import kappa_at as road_kappa_at
 from drifteval.vehicle import double_track as dt
-from drifteval.vehicle.integrators import rk4_foh
+from drifteval.vehicle.integrators import rk4_foh, rk4_foh_step
 from drifteval.vehicle.params import VehicleParams
 
 DT_PLANT_S = 0.001  # RK4 step of the plant
@@ -65,6 +65,14 @@ def rhs(p: VehicleParams, env: Env):
         return dt.derivative(p, x, u, kappa_at(env, x[dt.IS]), mu)
 
     return f
+
+
+def step(p: VehicleParams, env: Env, x, u_start, u_end, k, n_steps: int, dt_s: float = DT_PLANT_S):
+    """Plant step ``k`` (0-based) of a period of ``n_steps`` with the input ramped from
+    ``u_start`` to ``u_end``: the state ``(15,)`` one RK4 step after ``x``. Unjitted, for
+    composing (the closed loop's period, a vmapped batch of cars); the same arithmetic as
+    :func:`advance`."""
+    return rk4_foh_step(rhs(p, env), partial(wheel_mu, p, env), x, u_start, u_end, dt_s, k, n_steps)
 
 
 @partial(jax.jit, static_argnames=("n_steps",))

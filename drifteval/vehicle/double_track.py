@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from drifteval.vehicle import single_track, tire
+from drifteval.vehicle import single_track
 from drifteval.vehicle.params import G, VehicleParams
 
 STATE_NAMES = (
@@ -77,9 +77,30 @@ def wheel_forces(p: VehicleParams, x, u, mu):
     v_wx, v_wy = vbx * cd + vby * sd, -vbx * sd + vby * cd
     R = jnp.array([p.R_f, p.R_f, p.R_r, p.R_r])
     C = 0.5 * jnp.array([p.C_f, p.C_f, p.C_r, p.C_r])
-    lam, tan_a = tire.slips(v_wx, v_wy, x[IW], R, p.v_floor)
-    Fx_w, Fy_w = tire.forces(lam, tan_a, mu, wheel_loads(p, x), C, p.sigma_eps)
+    lam, tan_a = _slips(v_wx, v_wy, x[IW], R, p.v_floor)
+    Fx_w, Fy_w = _forces(lam, tan_a, mu, wheel_loads(p, x), C, p.sigma_eps)
     return Fx_w, Fy_w, delta
+
+
+# The tyre of :mod:`drifteval.vehicle.tire` (eqs. (2)-(4)), the same formulas arranged for the
+# plant's inner loop: each division or square root whose value has several users becomes one
+# reciprocal followed by products. XLA does not duplicate such "expensive" values into their
+# users' fused kernels, so each one costs a kernel launch of its own, which at four wheels is
+# most of the time of a plant step (measured: 81 -> 57 kernels per RK4 step, 2x faster). Equal
+# to ``tire.slips`` / ``tire.forces`` to round-off (tests/test_plant.py).
+
+
+def _slips(v_wx, v_wy, omega, R, v_floor):
+    inv = 1.0 / jnp.maximum(jnp.abs(v_wx), v_floor)
+    return (omega * R - v_wx) * inv, v_wy * inv
+
+
+def _forces(lam, tan_alpha, mu, Fz, C, sigma_eps):
+    sigma = jnp.sqrt(lam**2 + tan_alpha**2 + sigma_eps**2)
+    mu_Fz = mu * jnp.maximum(Fz, 1.0)
+    y = jnp.minimum(sigma, 3.0 * mu_Fz / C) * C
+    F_per_sigma = (y - y**2 / (3.0 * mu_Fz) + y**3 / (27.0 * mu_Fz**2)) / sigma
+    return lam * F_per_sigma, -tan_alpha * F_per_sigma
 
 
 def derivative(p: VehicleParams, x, u, kappa, mu):

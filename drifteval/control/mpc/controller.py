@@ -10,8 +10,7 @@ run's metrics.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -54,23 +53,46 @@ def shift_plan(Z, shift_stages: float):
     return (1.0 - frac) * Z[i0] + frac * Z[i1]
 
 
-@dataclass
-class MPCState:
+class ReplanRecord(NamedTuple):
+    """Bookkeeping of one warm replan (the cold first solve of a run is not recorded)."""
+
+    solve_ms: float
+    sqp_iters: int
+    osqp_iters: int
+    t_lin_ms: float
+    t_upd_ms: float
+    t_qp_ms: float
+    qp_capped: int
+    rho_updates: int
+
+
+class MPCState(NamedTuple):
+    """The MPC's state between replans, immutable like the ESC's: ``step`` returns a new one.
+    The OSQP object inside ``solver`` is the one side-effecting part, kept at the edge
+    (style.md): it holds the factorisation and the multipliers of the last QP."""
+
     solver: SQPSolver
     P: np.ndarray  # (N+1, NP) stage data
+    period_s: float  # the control period (the plan shift per replan)
+    obstacle: Any = None  # prediction hook for scenarios with another vehicle
     Z: np.ndarray | None = None  # current plan
     n_solves: int = 0
     fallbacks: int = 0
     consecutive_fallbacks: int = 0
     max_consecutive_fallbacks: int = 0
-    solve_ms: list[float] = field(default_factory=list)
-    sqp_iters: list[int] = field(default_factory=list)
-    osqp_iters: list[int] = field(default_factory=list)
-    t_lin_ms: list[float] = field(default_factory=list)
-    t_upd_ms: list[float] = field(default_factory=list)
-    t_qp_ms: list[float] = field(default_factory=list)
-    qp_capped: list[int] = field(default_factory=list)
-    obstacle: Any = None  # prediction hook for scenarios with another vehicle
+    log: tuple = ()  # replan records, newest first, as a linked list (record, older log)
+
+
+def replan_log(state: MPCState) -> dict[str, np.ndarray]:
+    """Every :class:`ReplanRecord` field over the run's warm replans, oldest first."""
+    records = []
+    log = state.log
+    while log:
+        records.append(log[0])
+        log = log[1]
+    records.reverse()
+    return {name: np.array([getattr(r, name) for r in records], dtype=float)
+            for name in ReplanRecord._fields}  # fmt: skip
 
 
 class MPCController:
@@ -83,17 +105,16 @@ class MPCController:
     def init(self, scenario) -> MPCState:
         road = scenario.road
         ocp = get_ocp(self.vp, self.mp, road.knots_s, road.knots_kappa)
-        self.control_period_s = scenario.control_period_s
         P = np.zeros((self.mp.N + 1, NP))
         P[:, P_VREF] = scenario.v_ref_mps
         P[:, P_EREF] = scenario.e_ref_m
-        state = MPCState(solver=SQPSolver(ocp), P=P)
+        obstacle = None
         if getattr(scenario, "other", None) is not None:  # S3: predict the other car (V-C)
             from drifteval.control.mpc.obstacle import ObstaclePredictor
 
-            state.obstacle = ObstaclePredictor(road, self.mp.N, self.mp.dt_s)
-        self.last_state = state  # for benchmarks and diagnostics after a run
-        return state
+            obstacle = ObstaclePredictor(road, self.mp.N, self.mp.dt_s)
+        return MPCState(solver=SQPSolver(ocp), P=P, period_s=float(scenario.control_period_s),
+                        obstacle=obstacle)  # fmt: skip
 
     def _cold_guess(self, x, u):
         """Hold the measured state and input, advancing ``s`` at the current speed."""
@@ -105,10 +126,11 @@ class MPCController:
     def step(self, state: MPCState, meas: Measurement):
         mp = self.mp
         x = np.asarray(meas.x_st, dtype=float)
-        u_meas = plant_to_st_input(np.asarray(meas.u_applied, dtype=float))
+        u_applied = np.asarray(meas.u_applied, dtype=float)
+        u_meas = plant_to_st_input(u_applied)
         cold = state.Z is None
         guess = self._cold_guess(x, u_meas) if cold else shift_plan(
-            state.Z, self.control_period_s / mp.dt_s
+            state.Z, state.period_s / mp.dt_s
         )
         guess[0, :NX], guess[0, NX:] = x, u_meas
         P = state.P if state.obstacle is None else state.obstacle(state.P, meas)
@@ -119,31 +141,27 @@ class MPCController:
             osqp_max_iter=10 * mp.osqp_max_iter if cold else mp.osqp_max_iter,
         )  # fmt: skip
         fallback = info.status != STATUS_OK and info.sqp_iters == 0
-        if fallback:
-            Z = guess
-            state.fallbacks += 1
-            state.consecutive_fallbacks += 1
-            state.max_consecutive_fallbacks = max(
-                state.max_consecutive_fallbacks, state.consecutive_fallbacks
-            )
-        else:
-            state.consecutive_fallbacks = 0
-        state.Z = Z
-        state.n_solves += 1
+        consecutive = state.consecutive_fallbacks + 1 if fallback else 0
+        log = state.log
         if not cold:  # the first solve of a run is a cold start, reported apart
-            state.solve_ms.append(1e3 * info.t_total_s)
-            state.sqp_iters.append(info.sqp_iters)
-            state.osqp_iters.append(info.osqp_iters)
-            state.t_lin_ms.append(1e3 * info.t_linearise_s)
-            state.t_upd_ms.append(1e3 * info.t_update_s)
-            state.t_qp_ms.append(1e3 * info.t_solve_s)
-            state.qp_capped.append(info.qp_capped)
-        # first-order hold from u^0 = u_meas toward u^1 over one control period
-        frac = min(self.control_period_s / mp.dt_s, 1.0)
-        u_end = u_meas + frac * (Z[1, NX:] - u_meas)
-        cmd = Command(
-            u_start=np.asarray(meas.u_applied, dtype=float), u_end=st_to_plant_input(u_end)
+            record = ReplanRecord(
+                1e3 * info.t_total_s, info.sqp_iters, info.osqp_iters, 1e3 * info.t_linearise_s,
+                1e3 * info.t_update_s, 1e3 * info.t_solve_s, info.qp_capped, info.rho_updates,
+            )  # fmt: skip
+            log = (record, log)
+        new = state._replace(
+            Z=guess if fallback else Z,
+            n_solves=state.n_solves + 1,
+            fallbacks=state.fallbacks + int(fallback),
+            consecutive_fallbacks=consecutive,
+            max_consecutive_fallbacks=max(state.max_consecutive_fallbacks, consecutive),
+            log=log,
         )
+        Z = new.Z
+        # first-order hold from u^0 = u_meas toward u^1 over one control period
+        frac = min(state.period_s / mp.dt_s, 1.0)
+        u_end = u_meas + frac * (Z[1, NX:] - u_meas)
+        cmd = Command(u_start=u_applied, u_end=st_to_plant_input(u_end))
         diag = {
             "mpc_solve_ms": 1e3 * info.t_total_s,
             "mpc_sqp_iters": float(info.sqp_iters),
@@ -151,18 +169,20 @@ class MPCController:
             "mpc_fallback": float(fallback),
             "mpc_cost": info.cost,
         }
-        return cmd, state, diag
+        return cmd, new, diag
 
     def summary(self, state: MPCState) -> dict[str, float]:
-        ms = np.asarray(state.solve_ms) if state.solve_ms else np.array([np.nan])
+        log = replan_log(state)
+        ms = log["solve_ms"] if log["solve_ms"].size else np.array([np.nan])
+        mean = lambda a: float(np.mean(a)) if a.size else 0.0  # noqa: E731
         return {
             "mpc_solve_ms_median": float(np.median(ms)),
             "mpc_solve_ms_p99": float(np.percentile(ms, 99)),
             "mpc_solve_ms_max": float(np.max(ms)),
             "mpc_fallbacks": int(state.fallbacks),
             "mpc_max_consecutive_fallbacks": int(state.max_consecutive_fallbacks),
-            "mpc_sqp_iters_mean": float(np.mean(state.sqp_iters)) if state.sqp_iters else 0.0,
-            "mpc_osqp_iters_mean": float(np.mean(state.osqp_iters)) if state.osqp_iters else 0.0,
+            "mpc_sqp_iters_mean": mean(log["sqp_iters"]),
+            "mpc_osqp_iters_mean": mean(log["osqp_iters"]),
         }
 
 

@@ -125,16 +125,88 @@ def defects(vp: VehicleParams, mp: MPCParams, knots, Z):
     return Z[1:, :NX] - Z[:-1, :NX] - 0.5 * mp.dt_s * (F[1:] + F[:-1])
 
 
+# -- sparsity from the structure -------------------------------------------------------------------
+
+
+def _dependency_pattern(fn, points, data):
+    """Which outputs of ``fn(z, d): (13,) -> (m,)`` can depend on which input ``z``:
+    ``(m, 13)`` bool, over the ``points: (n, 13)`` with data ``data: (n, k)``.
+
+    A NaN tangent is pushed through ``jax.jvp`` along each input direction at each of the
+    ``points: (n, 13)``: a structural dependency carries the NaN whatever the primal values
+    (``0 * nan`` is nan, so an entry that merely VANISHES at a point, such as d(sdot)/d(dphi)
+    at dphi = 0, is still found; design.md), and only a branch not taken (a ``max``, a clip, a
+    relu) blocks it, which the spread of points covers. The union over the points is the
+    pattern; tests check it against Jacobians at other points."""
+    seeds = jnp.where(jnp.eye(NZ, dtype=bool), jnp.nan, 0.0)
+
+    def one(z, d, t):
+        return jnp.isnan(jax.jvp(lambda z: fn(z, d), (z,), (t,))[1])
+
+    hits = jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, 0, None))
+    return jnp.any(hits(points, data, seeds), axis=0).T  # (m, 13)
+
+
+def _pattern_points(n: int, s_max: float) -> np.ndarray:
+    """Stage points spread over (beyond) the driving range, every branch of the models taken."""
+    rng = np.random.default_rng(20251216)
+    lo = np.array([-2.0, -1.5, 0.2, -6e3, 0.0, 0.0, 0.0, -1.5, -6.0, -0.6, 0.0, -5e3, -4e3])
+    hi = np.array([2.0, 1.5, 45.0, 6e3, 130.0, 130.0, s_max, 1.5, 6.0, 0.6, 5e3, 0.0, 0.0])
+    return lo + (hi - lo) * rng.random((n, NZ))
+
+
+@lru_cache(maxsize=None)
+def model_patterns() -> tuple[np.ndarray, np.ndarray]:
+    """Structural patterns of one stage: the model Jacobian ``d f / d z: (9, 13)`` and the cost
+    residuals' Jacobian ``d r / d z: (n_res, 13)``.
+
+    The car, the road and the weights are traced data, so the patterns are taken for every
+    value of them: at the LC500 on the paper road, with a soft sideslip bound that binds and an
+    obstacle that is present (a zero weight multiplies, never cuts, a dependency)."""
+    model, residual = _model_patterns()
+    return np.asarray(model), np.asarray(residual)
+
+
+@jax.jit
+def _model_patterns():
+    from drifteval.scenario.road import paper_road
+    from drifteval.vehicle.params import LC500
+
+    road = paper_road()
+    knots = (jnp.asarray(road.knots_s), jnp.asarray(road.knots_kappa))
+    mp = MPCParams(beta_max_deg=5.0)
+    points = _pattern_points(512, road.length_m)
+    model = _dependency_pattern(lambda z, d: dynamics(LC500, mp, knots, z[:NX], z[NX:]), points,
+                                np.zeros((len(points), 1)))  # fmt: skip
+    # an oncoming car near each point, at every distance from -8 to 8 m along the road
+    obs = np.zeros((len(points), NP))
+    obs[:, P_VREF], obs[:, P_EREF] = 25.0, -1.85
+    obs[:, P_OBS_ON], obs[:, P_OBS_E], obs[:, P_OBS_THETA] = 1.0, 1.85, np.pi
+    obs[:, P_OBS_S] = points[:, st.IS] + np.linspace(-8.0, 8.0, len(points))
+    residual = _dependency_pattern(partial(stage_residual, mp), points, obs)
+    return model, residual
+
+
 @lru_cache(maxsize=None)
 def structure(N: int, lm_reg: float) -> dict:
     """Fixed CSC patterns of P (upper triangle) and A for ``N`` stages, the COO->CSC
     permutations, and the constant parts: the identity rows of A, the Levenberg-Marquardt
-    diagonal, and the input-rate Hessian pattern per unit weight (its weights are data)."""
+    diagonal, and the input-rate Hessian pattern per unit weight (its weights are data).
+
+    Only structural nonzeros are stored (:func:`model_patterns`): a defect block
+    ``[z_i, z_{i+1}]`` holds the model Jacobian's pattern plus the state identity (60 of
+    117 entries per stage, with the LC500 model), a stage Hessian block the Gauss-Newton pattern
+    of the variables the cost reads plus the diagonal (19 of 91 in the upper triangle). That
+    halves OSQP's KKT matrix, and its factorisation and solves with it."""
+    model, residual = model_patterns()
+    used = residual.any(axis=0)  # the stage variables the cost reads
     n_var, n_con = (N + 1) * NZ, N * NX + NZ + N * NU + N * 2
-    # --- A: defect rows with dense [z_i, z_{i+1}] blocks, then identity rows.
-    i, r, c = np.meshgrid(np.arange(N), np.arange(NX), np.arange(2 * NZ), indexing="ij")
-    rows = [(NX * i + r).ravel()]
-    cols = [(NZ * i + c).ravel()]
+    # --- A: defect rows [z_i, z_{i+1}], then identity rows.
+    half = model | np.eye(NX, NZ, dtype=bool)
+    blk_r, blk_c = np.nonzero(np.concatenate([half, half], axis=1))  # (nnz,) into (9, 26)
+    i = np.arange(N)[:, None]
+    rows = [(NX * i + blk_r[None, :]).ravel()]
+    cols = [(NZ * i + blk_c[None, :]).ravel()]
     row0 = N * NX
     ident_cols = list(range(NZ))  # z_0 fixed
     for k in range(1, N + 1):
@@ -145,8 +217,11 @@ def structure(N: int, lm_reg: float) -> dict:
     cols.append(np.array(ident_cols))
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     A_perm, A_ind, A_ptr = _csc_permutation(rows, cols, (n_con, n_var))
-    # --- P: 13x13 upper-triangular stage blocks, plus the (u_k, u_{k+1}) rate coupling.
-    a, b = np.triu_indices(NZ)
+    # --- P: stage blocks (upper triangle of the Gauss-Newton pattern and the diagonal), plus the
+    # (u_k, u_{k+1}) rate coupling.
+    gauss_newton = (residual.T.astype(int) @ residual.astype(int)) > 0  # of 2 J'J
+    hess = np.triu(gauss_newton | np.eye(NZ, dtype=bool))
+    a, b = np.nonzero(hess)
     k = np.arange(N + 1)[:, None]
     prow = [(NZ * k + a[None, :]).ravel()]
     pcol = [(NZ * k + b[None, :]).ravel()]
@@ -172,42 +247,76 @@ def structure(N: int, lm_reg: float) -> dict:
     lm = np.zeros(len(prow))
     for col in range(NZ * (N + 1)):
         lm[diag_pos[(col, col)]] += lm_reg
+    res_cols = np.nonzero(used)[0]
+    # the Hessian entries (a, b) as positions in the (used x used) Gauss-Newton block
+    where_used = -np.ones(NZ, dtype=int)
+    where_used[res_cols] = np.arange(len(res_cols))
+    on_used = gauss_newton[a, b]
     return dict(
-        n_var=n_var, n_con=n_con,
-        A_perm=A_perm, A_ind=A_ind, A_ptr=A_ptr,
+        N=N, n_var=n_var, n_con=n_con,
+        A_perm=A_perm, A_ind=A_ind, A_ptr=A_ptr, blk=(blk_r, blk_c),
         n_ident=len(ident_cols), P_perm=P_perm, P_ind=P_ind, P_ptr=P_ptr,
         P_lm=lm[P_perm], P_rate_unit=rate_unit[:, P_perm], n_stage=n_stage, n_cross=N * NU,
-        triu=(a, b),
+        triu=(a, b), res_cols=res_cols,
+        hess_on_used=on_used, hess_ab=(where_used[a[on_used]], where_used[b[on_used]]),
     )  # fmt: skip
 
 
 def linearise(S: dict, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_meas, u_meas):
     """QP data at the trajectory ``Z``: ``(Px, q, Ax, l, u, cost, max_defect)``, with ``Px``
     and ``Ax`` in CSC value order of the structure ``S``. Pure JAX in the vehicle ``vp`` and the
-    MPC's numbers ``mp`` (both traced: a new car or new weights never recompile)."""
+    MPC's numbers ``mp`` (both traced: a new car or new weights never recompile).
+
+    One forward-mode pass per function (``jacfwd`` with ``has_aux``): the model's values (for
+    the defects) come with its Jacobian, and the stage residuals (for the cost and its exact
+    gradient ``2 J' r``, the cost being their squared norm) with theirs, taken only along the
+    variables the cost reads."""
     dt = mp.dt_s
     Dz = jnp.asarray(D_STAGE)
     Dx = Dz[:NX]
-    # dynamics: model Jacobians at every node (N+1, 9, 13)
-    J = jax.vmap(jax.jacfwd(lambda z: dynamics(vp, mp, knots, z[:NX], z[NX:])))(Z)
+
+    # dynamics: model values and Jacobians at every node, (N+1, 9) and (N+1, 9, 13)
+    def f(z):
+        y = dynamics(vp, mp, knots, z[:NX], z[NX:])
+        return y, y
+
+    J, F = jax.vmap(jax.jacfwd(f, has_aux=True))(Z)
     E = jnp.eye(NX, NZ)
     blk0 = -E[None] - 0.5 * dt * J[:-1]
     blk1 = E[None] - 0.5 * dt * J[1:]
     blk = jnp.concatenate([blk0, blk1], axis=2)  # (N, 9, 26)
     blk = blk * jnp.tile(Dz, 2)[None, None, :] / Dx[None, :, None]
-    A_coo = jnp.concatenate([blk.reshape(-1), jnp.ones(S["n_ident"])])
+    br, bc = S["blk"]
+    A_coo = jnp.concatenate([blk[:, br, bc].reshape(-1), jnp.ones(S["n_ident"])])
     Ax = A_coo[S["A_perm"]]
-    # cost: Gauss-Newton Hessian of the stage residuals, exact gradient of the whole cost
-    Jr = jax.vmap(jax.jacfwd(partial(stage_residual, mp)))(Z, P) * Dz[None, None, :]
-    H = 2.0 * jnp.einsum("kra,krb->kab", Jr, Jr)  # (N+1, 13, 13)
-    a, b = S["triu"]
-    P_coo = jnp.concatenate([H[:, a, b].reshape(-1), jnp.zeros(S["n_cross"])])
+
+    # cost: stage residuals and their Jacobian along the variables the cost reads
+    cols = S["res_cols"]
+
+    def r(z_used, z, p):
+        y = stage_residual(mp, z.at[cols].set(z_used), p)
+        return y, y
+
+    Jr, R = jax.vmap(jax.jacfwd(r, has_aux=True))(Z[:, cols], Z, P)  # (N+1, n_res, n_used)
+    Jr = Jr * Dz[cols][None, None, :]
+    H = 2.0 * jnp.einsum("kra,krb->kab", Jr, Jr)  # Gauss-Newton, (N+1, n_used, n_used)
+    ha, hb = S["hess_ab"]
+    a, _ = S["triu"]
+    on_used = np.nonzero(S["hess_on_used"])[0]
+    stage = jnp.zeros((Z.shape[0], len(a))).at[:, on_used].set(H[:, ha, hb])
+    P_coo = jnp.concatenate([stage.reshape(-1), jnp.zeros(S["n_cross"])])
     w_rate = 2.0 * rate_weights(mp) / dt**2 * Dz[NX:] ** 2
     Px = P_coo[S["P_perm"]] + S["P_lm"] + w_rate @ S["P_rate_unit"]
-    J_cost, grad = jax.value_and_grad(partial(cost, mp))(Z, P)
-    q = (grad * Dz[None, :]).reshape(-1)
+    U = Z[:, NX:]
+    rate_cost, rate_grad = jax.value_and_grad(
+        lambda U: jnp.sum(rate_weights(mp) * (jnp.diff(U, axis=0) / dt) ** 2)
+    )(U)
+    J_cost = jnp.sum(R**2) + rate_cost
+    grad = jnp.zeros_like(Z).at[:, cols].set(2.0 * jnp.einsum("kra,kr->ka", Jr, R))
+    q = (grad + jnp.zeros_like(Z).at[:, NX:].set(rate_grad * Dz[NX:])).reshape(-1)
+
     # constraint bounds on the scaled step
-    d = defects(vp, mp, knots, Z) / Dx[None, :]
+    d = (Z[1:, :NX] - Z[:-1, :NX] - 0.5 * dt * (F[1:] + F[:-1])) / Dx[None, :]
     lo_u, hi_u = input_bounds(vp)
     U = Z[1:, NX:]
     W = Z[1:, [st.IWF, st.IWR]]
@@ -226,13 +335,62 @@ def linearise(S: dict, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_meas, u_
     return Px, q, Ax, l, u, J_cost, jnp.max(jnp.abs(d))
 
 
+def pack_data(vp: VehicleParams, mp: MPCParams, knots) -> tuple[np.ndarray, tuple]:
+    """The linearisation's constant arguments as one flat vector and its (hashable) layout:
+    one argument to dispatch per replan instead of ~60 leaves. The solver-only static fields
+    of ``mp`` are normalised away, so a change of OSQP settings does not recompile."""
+    mp = mp.replace(**_SOLVER_ONLY)
+    leaves, treedef = jax.tree_util.tree_flatten((vp, mp, knots))
+    arrays = [np.asarray(leaf, dtype=np.float64) for leaf in leaves]
+    return np.concatenate([a.ravel() for a in arrays]), (treedef, tuple(a.shape for a in arrays))
+
+
+_SOLVER_ONLY = dict(
+    sqp_iters=1, sqp_iters_cold=1, sqp_step_tol=1e-3, osqp_eps=1e-3, osqp_warm_duals=True,
+    osqp_max_iter=1, osqp_scaling=0, osqp_rho=1.0,
+)
+
+
+def _unpack(flat, layout):
+    treedef, shapes = layout
+    leaves, i = [], 0
+    for shape in shapes:
+        n = int(np.prod(shape, dtype=int))
+        leaves.append(flat[i : i + n].reshape(shape))
+        i += n
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def linearise_packed(S: dict, data, inp, layout):
+    """:func:`linearise` with one input vector ``inp = [Z, P, x_meas, u_meas]`` (ravelled)
+    and one output vector ``[Px, q, Ax, l, u, cost, max_defect]``: one transfer each way."""
+    vp, mp, knots = _unpack(data, layout)
+    N1 = S["N"] + 1
+    Z = inp[: N1 * NZ].reshape(N1, NZ)
+    P = inp[N1 * NZ : N1 * (NZ + NP)].reshape(N1, NP)
+    x_meas = inp[N1 * (NZ + NP) : N1 * (NZ + NP) + NX]
+    u_meas = inp[N1 * (NZ + NP) + NX :]
+    Px, q, Ax, l, u, c, dmax = linearise(S, vp, mp, knots, Z, P, x_meas, u_meas)
+    return jnp.concatenate([Px, q, Ax, l, u, jnp.stack([c, dmax])])
+
+
+def split_packed(S: dict, out: np.ndarray):
+    """The seven parts of :func:`linearise_packed`'s output (views)."""
+    sizes = [len(S["P_perm"]), S["n_var"], len(S["A_perm"]), S["n_con"], S["n_con"], 1, 1]
+    parts, i = [], 0
+    for n in sizes:
+        parts.append(out[i : i + n])
+        i += n
+    return parts[:5] + [parts[5][0], parts[6][0]]
+
+
 @lru_cache(maxsize=None)
 def _compiled(N: int, lm_reg: float) -> dict:
     """The jitted functions for one horizon length: one compilation serves every vehicle,
     weight set and road of that length (the knots are data too)."""
     S = structure(N, lm_reg)
     return {
-        "linearise": jax.jit(partial(linearise, S)),
+        "linearise": jax.jit(partial(linearise_packed, S), static_argnames=("layout",)),
         "cost": jax.jit(cost),
         "defects": jax.jit(defects),
     }
@@ -279,8 +437,21 @@ class OCP:
     def _fns(self) -> dict:
         return _compiled(self.mp.N, self.mp.sqp_lm_reg)
 
+    @cached_property
+    def packed(self):
+        """``(data, layout)`` of :func:`pack_data`, the data on the device."""
+        flat, layout = pack_data(self.vp, self.mp, self.knots)
+        return jnp.asarray(flat), layout
+
+    def linearise_vector(self, inp: np.ndarray) -> np.ndarray:
+        """:func:`linearise_packed` on ``inp = [Z, P, x_meas, u_meas]``, as a host array."""
+        data, layout = self.packed
+        return np.asarray(self._fns["linearise"](data, inp, layout=layout))
+
     def jitted_linearise(self, Z, P, x_meas, u_meas):
-        return self._fns["linearise"](self.vp, self.mp, self.knots, Z, P, x_meas, u_meas)
+        """``(Px, q, Ax, l, u, cost, max_defect)`` at ``Z`` (host arrays)."""
+        inp = np.concatenate([np.ravel(Z), np.ravel(P), np.ravel(x_meas), np.ravel(u_meas)])
+        return tuple(split_packed(self.structure, self.linearise_vector(inp.astype(float))))
 
     def jitted_cost(self, Z, P):
         return self._fns["cost"](self.mp, Z, P)

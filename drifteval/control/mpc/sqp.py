@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import osqp
 
-from drifteval.control.mpc.ocp import OCP, D_STAGE, NZ
+from drifteval.control.mpc.ocp import OCP, D_STAGE, NZ, split_packed
 
 # OSQP 1.x status values (osqp.ext_builtin.osqp_status_type)
 OSQP_SOLVED, OSQP_SOLVED_INACCURATE, OSQP_MAX_ITER_REACHED = 1, 2, 7
@@ -37,6 +37,7 @@ class SQPInfo:
     t_update_s: float = 0.0
     t_solve_s: float = 0.0
     t_total_s: float = 0.0
+    rho_updates: int = 0  # OSQP's adaptive-rho updates (each one a KKT refactorisation)
     osqp_status: list[str] = field(default_factory=list)
 
 
@@ -46,7 +47,7 @@ class SQPSolver:
         mp = ocp.mp
         ocp.structure  # built here, on the host: the jitted linearisation closes over it
         self._D = np.tile(D_STAGE, mp.N + 1)
-        self._lin = ocp.jitted_linearise
+        self._S = ocp.structure
         self._qp = None  # set up at the first solve, with the first QP's values
         self._settings = dict(
             eps_abs=mp.osqp_eps, eps_rel=mp.osqp_eps, max_iter=mp.osqp_max_iter,
@@ -61,8 +62,8 @@ class SQPSolver:
         self._zero_y = np.zeros(ocp.n_con)
 
     def _linearise(self, Z, P, x_meas, u_meas):
-        out = self._lin(Z, P, x_meas, u_meas)
-        return [np.asarray(o) for o in out]
+        inp = np.concatenate([Z.ravel(), np.ravel(P), x_meas, u_meas])
+        return split_packed(self._S, self.ocp.linearise_vector(inp))
 
     def solve(
         self, Z, P, x_meas, u_meas, max_iters: int, step_tol: float, damping: float = 1.0,
@@ -86,38 +87,42 @@ class SQPSolver:
                     P=self.ocp.csc("P", Px), q=q, A=self.ocp.csc("A", Ax), l=l, u=u,
                     **self._settings,
                 )  # fmt: skip
-            else:
-                self._qp.update(Px=Px, Ax=Ax, q=q, l=l, u=u)
+                self._solver = self._qp._solver
+            else:  # the wrapper's update() also keeps derivative caches we never use
+                self._solver.update_data_vec(q=q, l=l, u=u)
+                self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
             if osqp_max_iter is not None and osqp_max_iter != self._max_iter:
                 self._qp.update_settings(max_iter=osqp_max_iter)
                 self._max_iter = osqp_max_iter
             # The step of the previous QP is no guess for this one (the linearisation point
             # moved by it); its multipliers are.
             if self.ocp.mp.osqp_warm_duals:
-                self._qp.warm_start(x=self._zero)
+                self._solver.warm_start(self._zero, None)
             else:
-                self._qp.warm_start(x=self._zero, y=self._zero_y)
+                self._solver.warm_start(self._zero, self._zero_y)
             t2 = time.perf_counter()
-            res = self._qp.solve(raise_error=False)
+            self._solver.solve()
             t3 = time.perf_counter()
+            res = self._solver.info
             info.t_linearise_s += t1 - t0
             info.t_update_s += t2 - t1
             info.t_solve_s += t3 - t2
             info.cost, info.max_defect = float(cost), float(max_def)
-            info.osqp_iters += int(res.info.iter)
-            info.osqp_status.append(str(res.info.status))
+            info.osqp_iters += int(res.iter)
+            info.rho_updates += int(res.rho_updates)
+            info.osqp_status.append(str(res.status))
             # Accepted: solved, solved inaccurate, and an iteration-capped ADMM iterate whose
             # primal residual is small (real-time iteration: the next replan refines it).
             # Anything else (infeasible, non-convex, ...) is a failure.
-            status = res.info.status_val
+            status = res.status_val
             capped = status == OSQP_MAX_ITER_REACHED
             info.qp_capped += int(capped)
             if not (status in (OSQP_SOLVED, OSQP_SOLVED_INACCURATE) or (
-                capped and res.info.prim_res <= MAX_ACCEPTED_PRIM_RES
+                capped and res.prim_res <= MAX_ACCEPTED_PRIM_RES
             )):
                 info.status = STATUS_QP_FAILED
                 break
-            dz = res.x
+            dz = np.array(self._solver.solution.x)
             if not np.all(np.isfinite(dz)):
                 info.status = STATUS_NONFINITE
                 break

@@ -1,0 +1,225 @@
+"""The fast paths of issue 14 compute what the reference paths compute.
+
+- The closed loop's running metrics (accumulated on the device, never keeping the plant-rate
+  history) equal :func:`drifteval.sim.metrics.state_metrics` over the full history of a
+  re-simulation with the same commands, on S2 and on S3 (two cars, clearance, collision).
+- The ESC in JAX equals the Python ESC step for step, and an ESC run on the device equals the
+  same controller through the per-period host path, to round-off.
+- A batch of device runs gives each run the bits it gets in any other batch; it agrees with
+  single runs to round-off. Repeated runs are bit-identical.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drifteval.control.base import Measurement
+from drifteval.control.esc import ESCController, ESCGains, make_esc
+from drifteval.scenario.friction import IcePatch
+from drifteval.scenario.scenarios import make_scenario
+from drifteval.sim import closed_loop, metrics, other_vehicle, plant
+from drifteval.vehicle import double_track as dt
+from drifteval.vehicle.params import LC500
+
+STATE_KEYS = ("mean_abs_lat_err_m", "max_abs_lat_err_m", "max_abs_beta_deg", "max_off_road_m",
+              "min_speed_mps", "distance_m", "sim_time_s", "min_clearance_m")  # fmt: skip
+FLAGS = ("departed", "aborted", "collided")
+
+
+class HostESC(ESCController):
+    """The ESC through the per-period host path (no device policy), recording its commands."""
+
+    device_policy = None
+
+    def init(self, scenario):
+        self.commands = []
+        return super().init(scenario)
+
+    def step(self, state, meas):
+        cmd, state, info = super().step(state, meas)
+        self.commands.append((np.array(cmd.u_start), np.array(cmd.u_end)))
+        return cmd, state, info
+
+
+def _resimulate(scenario, commands, commands_other=None):
+    """The plant-rate history of ``commands`` (per period, clipped as the closed loop clips),
+    integrated with the plant's own function and cut where a run stops; the other car too."""
+    p = scenario.vehicle
+    lo, hi = closed_loop.input_limits(p)
+    n = int(round(scenario.control_period_s / plant.DT_PLANT_S))
+    env = plant.make_env(scenario.road, scenario.friction)
+    X = [closed_loop.initial_state(scenario)[None]]
+    if commands_other is not None:
+        env_o = plant.make_env(scenario.road, scenario.other.friction(scenario.friction.base_mu))
+        X_o = [other_vehicle.initial_state(scenario)[None]]
+    for k, (u0, u1) in enumerate(commands):
+        Xk = np.asarray(plant.advance_trajectory(p, env, X[-1][-1], np.clip(u0, lo, hi),
+                                                 np.clip(u1, lo, hi), n))  # fmt: skip
+        stop = Xk[:, dt.IS] >= scenario.s_end_m
+        stop |= np.abs(Xk[:, dt.IE]) > scenario.abort_lat_err_m
+        if commands_other is not None:
+            v0, v1 = commands_other[k]
+            Xo = np.asarray(plant.advance_trajectory(p, env_o, X_o[-1][-1], v0, v1, n))
+            stop |= metrics.rectangles_overlap(metrics.body_rectangle(Xk, p),
+                                               metrics.body_rectangle(Xo, p))  # fmt: skip
+        if stop.any():
+            i = int(np.argmax(stop)) + 1
+            X.append(Xk[:i])
+            if commands_other is not None:
+                X_o.append(Xo[:i])
+            break
+        X.append(Xk)
+        if commands_other is not None:
+            X_o.append(Xo)
+    X = np.concatenate(X)
+    X_o = np.concatenate(X_o) if commands_other is not None else None
+    t = plant.DT_PLANT_S * np.arange(len(X))
+    road = scenario.road
+    return metrics.state_metrics(
+        t, X, e_ref_m=scenario.e_ref_m, lane_half_width_m=scenario.lane_half_width_m,
+        abort_lat_err_m=scenario.abort_lat_err_m, left_edge_m=road.left_edge_m,
+        right_edge_m=road.right_edge_m, params=p, X_other=X_o,
+    )  # fmt: skip
+
+
+def _assert_metrics_close(a, b, rtol=1e-9):
+    for key in STATE_KEYS:
+        if np.isnan(b[key]):
+            assert np.isnan(a[key]), key
+        else:
+            assert a[key] == pytest.approx(b[key], rel=rtol, abs=1e-12), key
+    for key in FLAGS:
+        assert a[key] == b[key], key
+
+
+@pytest.fixture(scope="module")
+def s2_host():
+    scenario = make_scenario("s2", 25.0)
+    ctrl = HostESC(scenario.vehicle)
+    return scenario, ctrl, closed_loop.run(scenario, ctrl)
+
+
+def test_device_metrics_equal_the_numpy_reference_on_s2(s2_host):
+    scenario, ctrl, out = s2_host
+    assert out.status == "ok" and out.metrics["max_abs_lat_err_m"] > 0.8  # the ice did act
+    _assert_metrics_close(out.metrics, _resimulate(scenario, ctrl.commands))
+
+
+def test_device_metrics_equal_the_numpy_reference_on_s3_with_a_collision(monkeypatch):
+    recorded = []
+
+    class RecordingDriver(other_vehicle.HumanDriver):
+        def step(self, state, t, x, mu, u_applied):
+            cmd, state, info = super().step(state, t, x, mu, u_applied)
+            recorded.append((np.array(cmd.u_start), np.array(cmd.u_end)))
+            return cmd, state, info
+
+    monkeypatch.setattr(closed_loop.other_vehicle, "HumanDriver", RecordingDriver)
+    scenario = make_scenario("s3", 25.0)
+    ctrl = HostESC(scenario.vehicle)
+    out = closed_loop.run(scenario, ctrl)
+    assert out.status == "ok" and out.metrics["collided"] and "collision" in out.message
+    ref = _resimulate(scenario, ctrl.commands, recorded)
+    _assert_metrics_close(out.metrics, ref)
+    assert out.metrics["min_clearance_m"] == 0.0
+    # the trace's clearance column is the numpy geometry at the trace rows
+    assert out.trace.clearance_m.min() >= 0.0 and out.trace.clearance_m.iloc[-1] == 0.0
+
+
+def test_device_esc_run_equals_the_host_path_to_round_off(s2_host):
+    scenario, _, host = s2_host
+    device = closed_loop.run(scenario, "esc")
+    assert device.status == host.status == "ok" and device.message == host.message
+    _assert_metrics_close(device.metrics, host.metrics)
+    for key in ("esc_intervention_time_s", "esc_first_intervention_s_m"):
+        assert device.metrics[key] == pytest.approx(host.metrics[key], rel=1e-12)
+    assert list(device.trace.columns) == list(host.trace.columns)
+    assert len(device.trace) == len(host.trace)
+    np.testing.assert_allclose(device.trace.to_numpy(), host.trace.to_numpy(), rtol=1e-9, atol=1e-8)
+
+
+@pytest.mark.parametrize("gains", [
+    ESCGains(), ESCGains(yaw_exit_threshold_radps=0.04), ESCGains(brush_feedforward=False),
+    ESCGains(sideslip_feedforward=False, engine_restore_Nm_per_s=float("inf")),
+])  # fmt: skip
+def test_esc_step_in_jax_equals_the_python_step(gains):
+    scenario = make_scenario("s2", 25.0)
+    ctrl = ESCController(LC500, gains)
+    policy, data = ctrl.device_policy(scenario)
+    rng = np.random.default_rng(7)
+    x0 = closed_loop.initial_state(scenario)
+    step = jax.jit(policy.step)
+    py_state = ctrl.init(scenario)
+    jx_state = policy.init(data)
+    for k in range(300):
+        x = x0.copy()
+        x[dt.IS] = rng.uniform(0.0, 800.0)
+        x[dt.IE] = -1.85 + rng.normal(0.0, 1.0)
+        x[dt.ITHETA] = rng.normal(0.0, 0.1)
+        x[dt.IVX] = rng.uniform(5.0, 35.0)
+        x[dt.IR] = rng.normal(0.0, 0.4)  # the ESC acts on many of these
+        u = np.concatenate([[rng.normal(0.0, 0.1), rng.uniform(0.0, 2000.0)],
+                            -rng.uniform(0.0, 500.0, 4)])  # fmt: skip
+        cmd, py_state, info = ctrl.step(py_state, Measurement(0.02 * k, np.zeros(9), x, u))
+        u0, u1, jx_state, jinfo = step(data, jx_state, jnp.asarray(x), jnp.asarray(u))
+        np.testing.assert_allclose(np.asarray(u0), cmd.u_start, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(u1), cmd.u_end, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(jinfo), [info[key] for key in policy.info_keys],
+                                   rtol=1e-12, atol=1e-9)  # fmt: skip
+        assert bool(jx_state.active) == py_state.active
+    assert float(jx_state.intervention_time_s) == pytest.approx(py_state.intervention_time_s)
+    assert py_state.intervention_time_s > 1.0  # the ESC branch was exercised
+
+
+def _ice(v, length, distance_m=200.0):
+    patches = (IcePatch("front", 40.0, length), IcePatch("rear", 90.0, length + 2.0))
+    return make_scenario("s2", v, patches=patches, distance_m=distance_m)
+
+
+def _bits(out):
+    m = {k: v for k, v in out.metrics.items() if k != "wall_time_s"}
+    return repr(m), out.trace.to_numpy().tobytes()
+
+
+def test_batched_runs_do_not_depend_on_their_batch_and_agree_with_single_runs():
+    a, b, c, d = _ice(25.0, 12.0), _ice(15.0, 5.0), _ice(20.0, 9.0), _ice(25.0, 6.0)
+    first = closed_loop.run_batch([a, b, c], "esc")
+    second = closed_loop.run_batch([d, c, a, b, a], "esc")
+    assert _bits(first[0]) == _bits(second[2]) == _bits(second[4])
+    assert _bits(first[1]) == _bits(second[3]) and _bits(first[2]) == _bits(second[1])
+    for out, scenario in zip(first, (a, b, c)):
+        single = closed_loop.run(scenario, "esc")
+        assert out.status == single.status and out.message == single.message
+        _assert_metrics_close(out.metrics, single.metrics)
+        np.testing.assert_allclose(out.trace.to_numpy(), single.trace.to_numpy(), rtol=1e-9,
+                                   atol=1e-8)  # fmt: skip
+    # a controller without a device step runs one by one, as run() does
+    host = closed_loop.run_batch([a], HostESC(a.vehicle))[0]
+    _assert_metrics_close(host.metrics, first[0].metrics)
+
+
+def test_device_run_ends_by_time_limit_and_by_divergence_as_the_host_path():
+    timed = _ice(20.0, 9.0).replace(max_time_s=3.0)
+    dev, host = closed_loop.run(timed, "esc"), closed_loop.run(timed, HostESC(LC500))
+    assert dev.message == host.message and "time limit" in dev.message
+    assert dev.metrics["sim_time_s"] == host.metrics["sim_time_s"] == pytest.approx(3.0)
+    # negative drag, planted past the validation (as in test_closed_loop): a numerical blow-up
+    blow_up = _ice(25.0, 9.0, distance_m=700.0).replace(abort_lat_err_m=1e4)
+    object.__setattr__(blow_up, "vehicle", dataclasses.replace(LC500, drag_quad=-20.0))
+    dev = closed_loop.run(blow_up, make_esc(blow_up))
+    host = closed_loop.run(blow_up, HostESC(blow_up.vehicle))
+    assert dev.status == host.status == "diverged" and dev.message == host.message
+    _assert_metrics_close(dev.metrics, host.metrics)
+
+
+def test_repeated_mpc_runs_are_bit_identical():
+    scenario = _ice(25.0, 9.0, distance_m=100.0)
+    runs = [closed_loop.run(scenario, "mpc") for _ in range(2)]
+    timing = [k for k in runs[0].metrics if "_ms" in k or k == "wall_time_s"]
+    m0, m1 = ({k: v for k, v in r.metrics.items() if k not in timing} for r in runs)
+    assert repr(m0) == repr(m1)
+    cols = [c for c in runs[0].trace.columns if c != "mpc_solve_ms"]
+    assert runs[0].trace[cols].equals(runs[1].trace[cols])
