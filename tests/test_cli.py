@@ -214,3 +214,16 @@ def test_the_report_default_is_the_report_module_s():
     from drifteval.cli.analyze import report_cmd
 
     assert inspect.signature(report_cmd).parameters["outliers"].default == N_OUTLIERS
+
+
+def test_study_commands_refuse_bad_input_in_one_line(tmp_path):
+    empty = tmp_path / "not-a-campaign"
+    empty.mkdir()
+    bad_spec = tmp_path / "cal.toml"
+    bad_spec.write_text("[calibration]\nname = 3\n")
+    for args in (["sensitivity", str(empty)], ["calibrate", str(tmp_path / "missing.toml")],
+                 ["calibrate", str(bad_spec)], ["sensitivity", str(empty), "--top", "0"]):
+        result = runner.invoke(app, args)
+        lines = result.stderr.strip().splitlines()
+        assert result.exit_code == 2, (args, result.output)
+        assert len(lines) == 1 and lines[0].startswith("Error: "), (args, result.stderr)

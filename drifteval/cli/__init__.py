@@ -9,6 +9,7 @@ controllers     ``controllers``                                       ``control.
 analyze         ``analyze stability``, ``report``                     ``analysis``
 plot            ``plot trace | snapshots | compare | campaign``       ``plots``
 bench           ``bench plant | mpc | store``                         ``bench``
+study           ``sensitivity``, ``calibrate``                        ``analysis``
 ==============  ====================================================  =====================
 
 Each command parses its options (typer checks choices, numbers and paths), calls one domain
@@ -22,7 +23,7 @@ from __future__ import annotations
 import os
 import sys
 
-from drifteval.cli import analyze, bench, campaign, controllers, plot, simulate
+from drifteval.cli import analyze, bench, campaign, controllers, plot, simulate, study
 from drifteval.cli._common import App
 
 app = App(name="drifteval", help="Monte Carlo evaluation of drift-capable vehicle control in winter driving "
@@ -33,6 +34,7 @@ app.add_typer(simulate.app)
 app.add_typer(controllers.app)
 app.add_typer(campaign.app)
 app.add_typer(analyze.report_app)
+app.add_typer(study.app)
 app.add_typer(plot.app, name="plot")
 app.add_typer(analyze.app, name="analyze")
 app.add_typer(bench.app, name="bench")
