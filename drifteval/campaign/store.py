@@ -501,10 +501,9 @@ def check_run_file(path: Path, *, full: bool = False) -> str | None:
     :data:`REQUIRED_COLUMNS` column, or holds another run than its name says."""
     try:
         f = pq.ParquetFile(path)
-        names = set(f.schema_arrow.names)
-        missing = [c for c in REQUIRED_COLUMNS if c not in names]
+        missing = _missing_columns(f)
         if missing:
-            return f"no column {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"
+            return missing
         if f.metadata.num_rows != 1:
             return f"{f.metadata.num_rows} rows, not 1"
         ids = (f.read(use_threads=False) if full else f.read(columns=["run_id"],
@@ -522,16 +521,24 @@ def check_part_file(path: Path) -> str | None:
     """Why the compacted part ``path`` does not count (None: it does)."""
     try:
         f = pq.ParquetFile(path)
-        names = set(f.schema_arrow.names)
-        missing = [c for c in REQUIRED_COLUMNS if c not in names]
+        missing = _missing_columns(f)
         if missing:
-            return f"no column {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"
+            return missing
         f.read(columns=["run_id", "status"], use_threads=False)
     except FileNotFoundError:
         return None if not path.exists() else "vanished"
     except (OSError, pa.ArrowException, ValueError) as err:
         return _reason(err)
     return None
+
+
+def _missing_columns(f: pq.ParquetFile) -> str | None:
+    """Which :data:`REQUIRED_COLUMNS` the file lacks, as a reason (None: it has them all)."""
+    names = set(f.schema_arrow.names)
+    missing = [c for c in REQUIRED_COLUMNS if c not in names]
+    if not missing:
+        return None
+    return f"no column {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"
 
 
 def _reason(err: BaseException) -> str:
