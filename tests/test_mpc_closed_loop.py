@@ -53,3 +53,26 @@ def test_simulate_cli_reports_mpc_timing_in_json():
         assert key in row
     assert row["controller"] == "mpc" and row["v_ref_mps"] == 20.0
     assert row["status"] == "ok"
+
+
+def test_an_mpc_that_keeps_failing_ends_the_run_as_solver_failed(monkeypatch):
+    """After max_consecutive_fallbacks failed replans in a row the run ends as solver_failed,
+    with the reason in its message (not an 'ok' run flying on stale plans)."""
+    from drifteval.control.mpc import sqp
+    from drifteval.scenario.scenarios import make_scenario
+    from drifteval.sim.closed_loop import run
+
+    solve = sqp.SQPSolver.solve
+
+    def failing(self, Z, *args, **kwargs):
+        Z_new, info = solve(self, Z, *args, **kwargs)
+        if self._qp is not None and kwargs.get("max_iters", 1) == 1:  # after the cold start
+            info.status, info.sqp_iters = sqp.STATUS_QP_FAILED, 0
+        return Z_new, info
+
+    monkeypatch.setattr(sqp.SQPSolver, "solve", failing)
+    out = run(make_scenario("s2", 20.0, patches=(), distance_m=150.0), "mpc",
+              max_consecutive_fallbacks=5)  # fmt: skip
+    assert out.status == "solver_failed" and out.metrics["status"] == "solver_failed"
+    assert "5 consecutive failed replans" in out.message
+    assert out.metrics["sim_time_s"] < 0.5

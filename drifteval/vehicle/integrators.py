@@ -57,13 +57,3 @@ def rk4_foh(f: Callable, x, u_start, u_end, dt: float, n_steps: int, hold: Calla
 
     return jax.lax.scan(body, x, jnp.arange(n_steps, dtype=jnp.float64))
 
-
-def trapezoid_defect(f: Callable, dt: float) -> Callable:
-    """Implicit-trapezoid defect ``x1 - x0 - dt/2 (f(x0, u0) + f(x1, u1))`` (paper eq. (5)),
-    zero on a consistent step. ``f`` may take extra stage data ``p`` as ``f(x, u, p)``.
-    """
-
-    def defect(x0, u0, p0, x1, u1, p1):
-        return x1 - x0 - 0.5 * dt * (f(x0, u0, p0) + f(x1, u1, p1))
-
-    return defect

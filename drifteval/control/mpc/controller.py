@@ -5,7 +5,9 @@ the control period (linear interpolation between stages, the last stage held), p
 ``(x^0, u^0) = (x_meas, u_meas)``, run ``sqp_iters`` SQP iterations, and send the plant the
 first-order hold from ``u^0`` toward ``u^1`` over the control period. A failed QP falls back to
 the shifted previous plan; the count and the longest run of consecutive fallbacks go into the
-run's metrics.
+run's metrics. After ``max_consecutive_fallbacks`` fallbacks in a row the MPC has been flying
+blind for that many periods: it raises :class:`SolverFailed` and the run ends with status
+``solver_failed`` (:mod:`drifteval.sim.closed_loop`).
 """
 
 from __future__ import annotations
@@ -142,6 +144,9 @@ class MPCController:
         )  # fmt: skip
         fallback = info.status != STATUS_OK and info.sqp_iters == 0
         consecutive = state.consecutive_fallbacks + 1 if fallback else 0
+        if consecutive >= mp.max_consecutive_fallbacks:
+            raise SolverFailed(f"{consecutive} consecutive failed replans (last QP: {info.status}, "
+                               f"OSQP {', '.join(info.osqp_status[-1:]) or '-'})")
         log = state.log
         if not cold:  # the first solve of a run is a cold start, reported apart
             record = ReplanRecord(
@@ -184,6 +189,13 @@ class MPCController:
             "mpc_sqp_iters_mean": mean(log["sqp_iters"]),
             "mpc_osqp_iters_mean": mean(log["osqp_iters"]),
         }
+
+
+class SolverFailed(RuntimeError):
+    """The MPC cannot go on; its ``status`` is the run's (style.md: status, not exceptions, in
+    the rows)."""
+
+    status = "solver_failed"
 
 
 def make_mpc(scenario=None, **options) -> MPCController:

@@ -58,6 +58,9 @@ class MPCParams:
     osqp_eps: float = static_field(1e-3)  # OSQP eps_abs = eps_rel
     osqp_warm_duals: bool = static_field(True)  # warm-start OSQP's multipliers (primal: 0)
     osqp_max_iter: int = static_field(200)  # OSQP iteration cap per QP (x10 at a cold start)
+    # A run ends as solver_failed after this many failed replans in a row (each falls back to
+    # the shifted previous plan): 25 periods = 0.5 s without a solution. None in paper-table1.
+    max_consecutive_fallbacks: int = static_field(25)
     osqp_scaling: int = static_field(10)  # OSQP's Ruiz scaling on top of ocp.D_STAGE (halves iterations)
     osqp_rho: float = static_field(3.0)  # initial ADMM rho; 1-10 best on S2 QPs (bench)
 
@@ -85,6 +88,7 @@ OPTIONS = options.from_dataclass(MPCParams, {
     "sqp_lm_reg": _W, "sqp_step_tol": {"low": 0.0, "low_open": True},
     "osqp_eps": {"low": 0.0, "high": 1.0, "low_open": True}, "osqp_warm_duals": {},
     "osqp_max_iter": {"low": 1, "high": 100_000}, "osqp_scaling": {"low": 0, "high": 100},
+    "max_consecutive_fallbacks": {"low": 1, "high": 1_000_000},
     "osqp_rho": {"low": 0.0, "low_open": True},
 })  # fmt: skip
 """The MPC's options (:mod:`drifteval.control.options`), from :class:`MPCParams`."""

@@ -66,7 +66,7 @@ class SQPSolver:
         return split_packed(self._S, self.ocp.linearise_vector(inp))
 
     def solve(
-        self, Z, P, x_meas, u_meas, max_iters: int, step_tol: float, damping: float = 1.0,
+        self, Z, P, x_meas, u_meas, max_iters: int, step_tol: float,
         osqp_max_iter: int | None = None,
     ):
         """Run up to ``max_iters`` SQP iterations from the guess ``Z: (N+1, 13)``.
@@ -126,7 +126,7 @@ class SQPSolver:
             if not np.all(np.isfinite(dz)):
                 info.status = STATUS_NONFINITE
                 break
-            Z = Z + damping * (dz * self._D).reshape(Z.shape)
+            Z = Z + (dz * self._D).reshape(Z.shape)
             info.sqp_iters += 1
             info.step_inf = float(np.max(np.abs(dz)))
             if info.step_inf < step_tol:
