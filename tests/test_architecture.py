@@ -9,16 +9,16 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent / "drifteval"
 # docs/architecture.md, "Layers": a module may import its own layer and the layers listed.
 ALLOWED = {
-    "_pytree": set(), "_jax": set(), "__init__": {"_jax"},
-    "vehicle": {"_pytree"},
-    "scenario": {"vehicle", "_pytree"},
-    "control": {"scenario", "vehicle", "_pytree"},
-    "sim": {"control", "scenario", "vehicle", "_pytree"},
-    "campaign": {"sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__"},
-    "analysis": {"plots", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
-    "plots": {"analysis", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
-    "bench": {"campaign", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__"},
-    "cli": {"bench", "analysis", "plots", "campaign", "sim", "control", "scenario", "vehicle",
+    "_pytree": set(), "_jax": set(), "_io": set(), "__init__": {"_jax"},
+    "vehicle": {"_io", "_pytree"},
+    "scenario": {"_io", "vehicle", "_pytree"},
+    "control": {"_io", "scenario", "vehicle", "_pytree"},
+    "sim": {"_io", "control", "scenario", "vehicle", "_pytree"},
+    "campaign": {"_io", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__"},
+    "analysis": {"_io", "plots", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
+    "plots": {"_io", "analysis", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
+    "bench": {"_io", "campaign", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__"},
+    "cli": {"_io", "bench", "analysis", "plots", "campaign", "sim", "control", "scenario", "vehicle",
             "_pytree", "_jax", "__init__"},
 }  # fmt: skip
 

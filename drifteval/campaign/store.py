@@ -46,6 +46,7 @@ from typing import Any, Iterable
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from drifteval._io import atomic_write, fsync_dir
 from drifteval.campaign.provenance import PACKAGES, git_commit, source_hash  # noqa: F401
 from drifteval.sim.metrics import METRIC_COLUMNS
 
@@ -237,8 +238,8 @@ class CampaignStore:
             target = self.quarantine_dir / f"{path.name}.{k}"
             k += 1
         os.replace(path, target)
-        _fsync_dir(path.parent)
-        _fsync_dir(self.quarantine_dir)
+        fsync_dir(path.parent)
+        fsync_dir(self.quarantine_dir)
         return target
 
     def quarantined_files(self) -> list[Path]:
@@ -346,7 +347,7 @@ class CampaignStore:
             path = self.add_part(table)
             for p in read:  # only now: the part is durable
                 p.unlink(missing_ok=True)
-            _fsync_dir(self.runs_dir)
+            fsync_dir(self.runs_dir)
             parts = parts + [path]
             n = table.num_rows
         if len(parts) > MAX_PARTS:
@@ -370,7 +371,7 @@ class CampaignStore:
         atomic_write_parquet(path, table, page_checksum=True, durable=True)
         for p in parts:
             p.unlink(missing_ok=True)
-        _fsync_dir(self.parts_dir)
+        fsync_dir(self.parts_dir)
 
     # -- expected runs (a cache of the expansion) ----------------------------------------------
 
@@ -610,19 +611,6 @@ def _live_rows(table: pa.Table) -> pa.Table:
     return table.take(pa.array(keep))
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _guard(path: Path, write) -> None:
     """Run ``write`` (which writes ``path`` atomically); an OSError becomes a :class:`StoreError`
     and any temporary file of ``path`` is removed."""
@@ -636,35 +624,16 @@ def _guard(path: Path, write) -> None:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    def write():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-
-    _guard(path, write)
+    _guard(path, lambda: atomic_write(path, lambda f: f.write(data), durable=True))
 
 
 def atomic_write_parquet(path: Path, table: pa.Table, *, page_checksum: bool = False,
                          durable: bool = False) -> None:  # fmt: skip
     """``durable``: also fsync the folder, so the rename survives a power cut (a compacted part,
     before the files it replaces are removed); a killed process never needs it."""
-    def write():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            pq.write_table(table, f, write_page_checksum=page_checksum)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        if durable:
-            _fsync_dir(path.parent)
-
-    _guard(path, write)
+    _guard(path, lambda: atomic_write(
+        path, lambda f: pq.write_table(table, f, write_page_checksum=page_checksum),
+        durable=durable))  # fmt: skip
 
 
 def _now() -> str:

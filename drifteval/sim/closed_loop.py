@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -66,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from drifteval._io import atomic_write
 from drifteval.control.base import Controller, Measurement, OtherMeasurement
 from drifteval.scenario.scenarios import Scenario
 from drifteval.sim import metrics as run_metrics
@@ -786,11 +786,7 @@ def write_trace(
     meta[TRACE_META_KEY] = json.dumps(scenario.to_dict()).encode()
     meta[TRACE_EXTRA_KEY] = json.dumps(extra).encode()
     table = table.replace_schema_metadata(meta)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    pq.write_table(table, tmp)
-    with open(tmp, "rb") as fh:  # flush to disk before the rename makes the file count
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: pq.write_table(table, f))
     return path
 
 
