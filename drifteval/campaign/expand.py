@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
-from drifteval.campaign.spec import Campaign, Constant
+from drifteval.campaign.spec import PATCH_PARAMETER, Campaign, Constant
 from drifteval.scenario.friction import IcePatch
 from drifteval.scenario.scenarios import Scenario, make_scenario
 from drifteval.vehicle.params import LC500, preset
@@ -197,13 +197,10 @@ def design_point(campaign: Campaign, i: int) -> dict[str, float]:
     return {name: float(x) for (name, _, _), x in zip(campaign.sensitivity.parameters, row)}
 
 
-def _apply_design(point: dict[str, float], patches: list[dict[str, Any]], arms, options):
+def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
+                  option_kinds: dict[str, dict[str, str]], options):
     """Split a design point into car fields, base_mu, patches, other-car fields and per-arm
-    options (integer options rounded)."""
-    import re
-
-    from drifteval.control.registry import resolve
-
+    options (integer options rounded; ``option_kinds``: arm -> option -> declared kind)."""
     car, other, base_mu, patches, options = {}, {}, None, [dict(p) for p in patches], {
         k: dict(v) for k, v in options.items()}  # fmt: skip
     for name, value in point.items():
@@ -215,13 +212,21 @@ def _apply_design(point: dict[str, float], patches: list[dict[str, Any]], arms, 
         elif head == "scenario":
             base_mu = value
         elif head == "ice":
-            j, field = re.fullmatch(r"ice\.patches\[(\d+)\]\.(\w+)", name).groups()
+            j, field = PATCH_PARAMETER.fullmatch(name).groups()
             patches[int(j)][field] = float(value)
-        elif head in options:  # an option of an arm of this cost group
-            kinds = {o.name: o.kind for o in resolve(next(a.controller for a in arms
-                                                           if a.name == head)).options}
-            options[head][tail] = int(round(value)) if kinds.get(tail) == "int" else value
+        elif head in options:  # an option of an arm
+            kind = option_kinds[head].get(tail)
+            options[head][tail] = int(round(value)) if kind == "int" else value
     return car, other, base_mu, tuple(patches), options
+
+
+def _option_kinds(campaign: Campaign) -> dict[str, dict[str, str]]:
+    """Declared kind of every option, per arm (read once per expansion, not per set)."""
+    from drifteval.control.registry import resolve
+
+    if campaign.sensitivity is None:
+        return {}
+    return {a.name: {o.name: o.kind for o in resolve(a.controller).options} for a in campaign.arms}
 
 
 def arm_cost(campaign: Campaign) -> dict[str, float]:
@@ -308,6 +313,7 @@ def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
         campaign.sensitivity.parameters if campaign.sensitivity else ()) if n.startswith("vehicle."))
     fields = tuple(sorted({*campaign.vehicle_fields, *design_fields}))
     base_options = {a.name: campaign.options_for(a.name) for a in arms}
+    option_kinds = _option_kinds(campaign)
     scen_opts = dict(campaign.scenario_options)
     templates, other0, base_mu0 = {}, None, None
     for v in campaign.v_ref_mps:  # validated (spec), then opened
@@ -320,7 +326,7 @@ def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
         dpoint = design_point(campaign, i)
         design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
         d_car, d_other, d_mu, patches, options = _apply_design(
-            dpoint, _patch_dicts(campaign, i), campaign.arms, base_options)  # fmt: skip
+            dpoint, _patch_dicts(campaign, i), option_kinds, base_options)  # fmt: skip
         options_plain = {name: dumps(o, sort_keys=True) for name, o in options.items()}
         options_canon = {name: canonical_json(o) for name, o in options.items()}
         drawn_other = {**other_set(campaign, i), **d_other}

@@ -82,7 +82,7 @@ SENSITIVITY_KEYS = ("method", "trajectories", "levels", "parameters")
 SENSITIVITY_METHODS = ("morris",)
 # what a [sensitivity.parameters] name may address: "vehicle.<field>", "<arm>.<option>",
 # "scenario.base_mu", "ice.patches[<j>].<start_m|length_m|mu>", "other.<field>" (S3)
-_PATCH_PARAM = re.compile(r"ice\.patches\[(\d+)\]\.(start_m|length_m|mu)")
+PATCH_PARAMETER = re.compile(r"ice\.patches\[(\d+)\]\.(start_m|length_m|mu)")
 CAMPAIGN_KEYS = ("name", "seed", "description", "trace_every", "run_timeout_s")
 ARM_KEYS = ("controller", "options", "description")
 REPORT_KEYS = ("baseline",)
@@ -597,7 +597,7 @@ def _parse_sensitivity(v: _Validator, raw: Any, arms: tuple[Arm, ...], n_patches
             elif head == "scenario" and tail == "base_mu":
                 v.within(key, Uniform(lo, hi), 0.0, friction.MAX_MU, low_open=True)
             elif head == "ice":
-                m = _PATCH_PARAM.fullmatch(name)
+                m = PATCH_PARAMETER.fullmatch(name)
                 if not m or int(m.group(1)) >= n_patches:
                     v.fail(key, f"must be ice.patches[j].start_m|length_m|mu with j < {n_patches}")
                 if m.group(2) == "mu":
