@@ -6,6 +6,7 @@ from pathlib import Path
 from drifteval.campaign.expand import expand
 from drifteval.campaign.runner import config_columns
 from drifteval.campaign.spec import parse_campaign
+from drifteval.campaign.provenance import ROW_COLUMNS as PROVENANCE_ROW_COLUMNS
 from drifteval.sim.metrics import METRIC_COLUMNS
 
 DOC = (Path(__file__).resolve().parent.parent / "docs" / "interfaces.md").read_text()
@@ -42,6 +43,11 @@ def test_the_documented_columns_are_in_a_row():
             if col and col != "..." and not col.startswith("mpc_") and not col.startswith("esc_"):
                 if col in ("status", "message", "error", "drifteval_version", "host",
                            "worker_pid", "started_at", "wall_time_s", "ok", "diverged",
-                           "solver_failed", "worker_died", "timeout"):  # fmt: skip
+                           "solver_failed", "worker_died", "timeout", "worker_core",
+                           *PROVENANCE_ROW_COLUMNS):  # fmt: skip
                     continue  # set by the runner / store after the run
                 assert col in known, col
+    # the provenance the page lists is what a row carries
+    documented = {n.strip() for cell in cells for c in re.findall(r"`([^`]+)`", cell)
+                  for n in c.split(",")}  # fmt: skip
+    assert set(PROVENANCE_ROW_COLUMNS) <= documented
