@@ -1,4 +1,5 @@
-"""Atomic file writes (one writer for the store, the traces and the CLI's outputs).
+"""Atomic file writes (one writer for the store, the traces and the CLI's outputs) and JSON-safe
+values (one converter for trace metadata, ``--format json`` tables and calibration records).
 
 A file is written to ``.<name>.<pid>.tmp`` beside its target, flushed and fsynced, then renamed
 over the target (``os.replace``), so a reader or a crash never sees half a file; ``durable``
@@ -8,9 +9,13 @@ the failing call, with the temporary file removed.
 
 from __future__ import annotations
 
+import math
 import os
+from datetime import datetime
 from pathlib import Path
-from typing import BinaryIO, Callable
+from typing import Any, BinaryIO, Callable
+
+import numpy as np
 
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object], *,
@@ -45,3 +50,22 @@ def fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` as strict JSON has it, recursively through dicts, lists and tuples: numpy
+    scalars unwrapped (bools stay bools, integers ints), NaN and +-inf as None, times (datetime,
+    pandas Timestamp) as ISO 8601 text and NaT as None; anything else unchanged."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, datetime):
+        return None if value != value else value.isoformat()  # NaT is the one unequal to itself
+    return value

@@ -68,6 +68,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from drifteval._io import json_safe
 from drifteval.campaign.hashing import canonical_hash
 
 KEYS = ("name", "seed", "trials", "startup_trials", "preset", "description", "jobs")
@@ -609,18 +610,8 @@ def _tell(storage, study, number: int, res: dict[str, Any]) -> None:
                        ("outputs", {k: v for k, v in res["outputs"].items()
                                     if k != "run_ids" and isinstance(v, (int, float))}),
                        ("run_ids", res["outputs"]["run_ids"])):  # fmt: skip
-        storage.set_trial_user_attr(trial_id, key, _jsonable(value))
+        storage.set_trial_user_attr(trial_id, key, json_safe(value))
     study.tell(number, res["value"])
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _n_complete(study) -> int:

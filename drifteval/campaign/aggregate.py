@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from drifteval._io import json_safe
 from drifteval.campaign.choices import QUERY_FORMATS, TABLE_FORMATS  # noqa: F401
 from drifteval.campaign.spec import Campaign
 from drifteval.campaign.store import CampaignStore, atomic_write_bytes, atomic_write_parquet
@@ -295,8 +296,7 @@ def format_frame(frame: pd.DataFrame, fmt: str, *, title: str | None = None,
     if fmt == "csv":
         return frame.to_csv(index=False)
     if fmt == "json":
-        records = [{k: json_value(v) for k, v in rec.items()}
-                   for rec in frame.to_dict(orient="records")]  # fmt: skip
+        records = json_safe(frame.to_dict(orient="records"))
         return json.dumps(records, indent=1, allow_nan=False)
     if fmt not in ("text", "md"):
         raise ValueError(f"format must be one of {', '.join(TABLE_FORMATS)}, got {fmt!r}")
@@ -340,18 +340,3 @@ def _cell(value: Any, digits: int | None) -> str:
             return f"{value:.4g}"
         return f"{value:g}" if value == int(value) else f"{value:.{digits}f}"
     return str(value)
-
-
-def json_value(value: Any) -> Any:
-    """``value`` as JSON has it: numpy scalars unwrapped, NaN and inf as None, times as ISO."""
-    if isinstance(value, (np.bool_, bool)):
-        return bool(value)
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, pd.Timestamp):
-        return value.isoformat()
-    if value is pd.NaT or value is None:
-        return None
-    return value

@@ -265,7 +265,7 @@ class CampaignStore:
 
             path = self.trace_path(result.run_id)
             _guard(path, lambda: write_trace(path, result.trace, run_spec.scenario,
-                                             metrics=_jsonable_row(row),
+                                             metrics=row,
                                              controller=run_spec.controller))  # fmt: skip
         elif self.trace_path(result.run_id).exists():  # a retried run that now failed early
             self.trace_path(result.run_id).unlink()
@@ -665,12 +665,3 @@ def _describe_holder(holder: dict[str, Any]) -> str:
         return "another process"
     return (f"pid {holder.get('pid')} on {holder.get('host', '?')} since "
             f"{holder.get('started_at', '?')}")  # fmt: skip
-
-
-def _jsonable_row(row: dict[str, Any]) -> dict[str, Any]:
-    out = {}
-    for key, value in row.items():
-        if isinstance(value, datetime):
-            value = value.isoformat()
-        out[key] = value
-    return out

@@ -172,13 +172,14 @@ def _print_run(outcome, scenario_obj: Scenario, controller: str, trace: Path | N
                as_json: bool) -> None:  # fmt: skip
     import pandas as pd
 
-    from drifteval.campaign.aggregate import format_frame, json_value
+    from drifteval._io import json_safe
+    from drifteval.campaign.aggregate import format_frame
     from drifteval.scenario.options import describe_scenario
     from drifteval.sim.closed_loop import write_trace
 
     row = {"scenario": scenario_obj.kind, "controller": controller,
            "v_ref_mps": scenario_obj.v_ref_mps,
-           **{k: json_value(v) for k, v in outcome.metrics.items()}}  # fmt: skip
+           **json_safe(outcome.metrics)}  # fmt: skip
     if trace is not None:
         write_trace(trace, outcome.trace, scenario_obj, metrics=row, controller=controller)
     if as_json:

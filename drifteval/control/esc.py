@@ -48,6 +48,7 @@ from drifteval.control import options
 from drifteval.control.base import Command, Measurement
 from drifteval.control.options import OptionError
 from drifteval.vehicle import double_track as dt
+from drifteval.vehicle.single_track import drag_force
 from drifteval.vehicle.params import LC500, VehicleParams
 
 # Trace diagnostics, in this order (info keys are stable).
@@ -182,8 +183,8 @@ class ESCController:
         delta = delta_prev + np.clip(delta_target - delta_prev, -max_step, max_step)
 
         # Cruise control: P on speed plus drag feedforward, in the ACC envelope.
-        force = -_drag(p, vx) - g.k_speed_Npmps * (vx - state.v_ref_mps)
-        force = np.clip(force, p.m * g.a_min_mps2, p.m * g.a_max_mps2 - _drag(p, vx))
+        force = -drag_force(p, vx, np) - g.k_speed_Npmps * (vx - state.v_ref_mps)
+        force = np.clip(force, p.m * g.a_min_mps2, p.m * g.a_max_mps2 - drag_force(p, vx, np))
         torque = force * p.R_r
         tau_eng = min(max(torque, 0.0), p.tau_eng_max)
         brakes = self._brake_split * min(torque, 0.0)
@@ -281,11 +282,6 @@ def _brush_inverse(fy: float, mu_fz: float, C: float, max_utilisation: float) ->
     u = min(abs(fy) / mu_fz, max_utilisation)
     z = 1.0 - (1.0 - u) ** (1.0 / 3.0)
     return float(np.sign(fy)) * 3.0 * mu_fz * z / C
-
-
-def _drag(p: VehicleParams, v: float) -> float:
-    """Body-x drag force (negative), the numpy twin of ``single_track.drag_force``."""
-    return -(p.drag_quad * v * v + p.drag_roll * np.tanh(v / 1.0))
 
 
 def make_esc(scenario=None, *, params: VehicleParams | None = None, **gains) -> ESCController:

@@ -29,6 +29,7 @@ import numpy as np
 
 from drifteval.control.esc import FL, FR, INFO_KEYS, RL, RR, ESCGains
 from drifteval.vehicle import double_track as dt
+from drifteval.vehicle.single_track import drag_force
 from drifteval.vehicle.params import VehicleParams
 
 # Gains that are numbers (traced); the switches are ESCPolicy's (static).
@@ -120,7 +121,7 @@ class ESCPolicy:
         delta = delta_prev + jnp.clip(delta_target - delta_prev, -max_step, max_step)
 
         # Cruise control: P on speed plus drag feedforward, in the ACC envelope.
-        drag = _drag(p, vx)
+        drag = drag_force(p, vx)
         force = -drag - k_speed * (vx - v_ref)
         force = jnp.clip(force, p.m * a_min, p.m * a_max - drag)
         torque = force * p.R_r
@@ -190,7 +191,3 @@ def _brush_inverse(fy, mu_fz, C, max_utilisation):
     u = jnp.minimum(jnp.abs(fy) / mu_fz, max_utilisation)
     z = 1.0 - (1.0 - u) ** (1.0 / 3.0)
     return jnp.sign(fy) * 3.0 * mu_fz * z / C
-
-
-def _drag(p: VehicleParams, v):
-    return -(p.drag_quad * v * v + p.drag_roll * jnp.tanh(v / 1.0))

@@ -65,7 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from drifteval._io import atomic_write
+from drifteval._io import atomic_write, json_safe
 from drifteval.control.base import Controller, Measurement, OtherMeasurement
 from drifteval.scenario.scenarios import Scenario
 from drifteval.sim import metrics as run_metrics
@@ -239,9 +239,8 @@ def initial_input(scenario: Scenario, params: VehicleParams | None = None) -> np
     balancing the drag at the initial speed (cruising)."""
     params = scenario.vehicle if params is None else params
     v0 = scenario.initial_speed_mps
-    drag = params.drag_quad * v0**2 + params.drag_roll * np.tanh(v0)
     u = np.zeros(dt.NU)
-    u[1] = min(drag * params.R_r, params.tau_eng_max)
+    u[1] = min(-single_track.drag_force(params, v0, np) * params.R_r, params.tau_eng_max)
     return u
 
 
@@ -781,7 +780,7 @@ def write_trace(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     table = pa.Table.from_pandas(trace, preserve_index=False)
-    extra = {"controller": controller, "metrics": _jsonable(metrics or {})}
+    extra = {"controller": controller, "metrics": json_safe(metrics or {})}
     meta = dict(table.schema.metadata or {})
     meta[TRACE_META_KEY] = json.dumps(scenario.to_dict()).encode()
     meta[TRACE_EXTRA_KEY] = json.dumps(extra).encode()
@@ -805,17 +804,3 @@ def read_trace(path: str | Path) -> tuple[pd.DataFrame, Scenario]:
     frame.attrs["metrics"] = extra.get("metrics", {})
     frame.attrs["controller"] = extra.get("controller")
     return frame, scenario
-
-
-def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
-    """Floats as floats (NaN -> None), bools as bools, numpy scalars unwrapped."""
-    out = {}
-    for key, value in d.items():
-        if isinstance(value, (bool, np.bool_)):
-            out[key] = bool(value)
-        elif isinstance(value, (int, float, np.integer, np.floating)):
-            value = float(value) if not isinstance(value, (int, np.integer)) else int(value)
-            out[key] = None if isinstance(value, float) and not np.isfinite(value) else value
-        else:
-            out[key] = value
-    return out

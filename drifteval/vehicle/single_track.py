@@ -26,12 +26,15 @@ NX, NU = 9, 4
 IR, IBETA, IV, IDFZ, IWF, IWR, IS, IDPHI, IE = range(NX)
 
 
-def drag_force(p: VehicleParams, V):
+def drag_force(p: VehicleParams, V, xp=jnp):
     """Body-x drag, negative-valued (opposes motion): quadratic air drag plus rolling resistance.
+    The one copy of the formula: ``xp`` is the array module, ``jax.numpy`` in the models (traced)
+    and ``numpy`` on the host (the Python ESC, a run's initial input); XLA's tanh may differ
+    from numpy's in the last bit.
 
     The rolling part fades out below ~1 m/s so a car at rest is not pushed backwards.
     """
-    return -(p.drag_quad * V**2 + p.drag_roll * jnp.tanh(V / 1.0))
+    return -(p.drag_quad * V**2 + p.drag_roll * xp.tanh(V / 1.0))
 
 
 def axle_forces(p: VehicleParams, x, u, mu_f, mu_r):
