@@ -206,3 +206,14 @@ def test_bad_input_is_one_line_exit_2(args, start, store, tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(start), result.stderr
     assert "Traceback" not in result.output and result.stdout == ""
+
+
+def test_compare_figures_colour_an_arm_as_the_campaign_figures_do():
+    from drifteval.plots.campaign import arm_colours
+    from drifteval.plots.compare import label_colours
+
+    arms = arm_colours(["mpc", "esc", "stanley"])
+    labels = label_colours(["MPC", "ESC (run-a)", "ESC (run-b)", "STANLEY"])
+    assert labels == {"MPC": arms["mpc"], "ESC (run-a)": arms["esc"],
+                      "ESC (run-b)": arms["esc"], "STANLEY": arms["stanley"]}
+    assert len(set(arms.values())) == 3

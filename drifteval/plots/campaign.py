@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Iterator, Mapping, Sequence
 import numpy as np
 
 from drifteval.analysis import stats
-from drifteval.plots.compare import CONTROLLER_COLOURS, RC
+from drifteval.plots.compare import RC, arm_colours
 from drifteval.plots.road import legend_and_title
 
 if TYPE_CHECKING:
@@ -55,19 +55,6 @@ PAIRED_FIGURE = {"s1": ("max_abs_lat_err_m", "max_lat_err"),
 LANE_HALF_WIDTH_M = 1.85  # Table I's departure bound, drawn on the max-error axes
 MAX_WIDTH_IN = 7.16  # two paper columns
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
-
-
-def arm_colours(arms: Sequence[str]) -> dict[str, str]:
-    """One colour (hex) per arm: the paper's for ``mpc`` and ``esc``, the other arms the
-    remaining colours of matplotlib's tab10 cycle in the order of ``arms``."""
-    from matplotlib import colormaps
-    from matplotlib.colors import to_hex
-
-    fixed = {a: to_hex(CONTROLLER_COLOURS[str(a).upper()]) for a in arms
-             if str(a).upper() in CONTROLLER_COLOURS}  # fmt: skip
-    free = [to_hex(c) for c in colormaps["tab10"].colors if to_hex(c) not in fixed.values()]
-    rest = [a for a in arms if a not in fixed]
-    return {a: fixed.get(a) or free[rest.index(a) % len(free)] for a in arms}
 
 
 def _ok(runs: pd.DataFrame) -> pd.DataFrame:

@@ -14,7 +14,7 @@ column, 3.5 in wide, 8 pt). Works headless: pyplot is imported inside the functi
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -27,7 +27,6 @@ if TYPE_CHECKING:
     from drifteval.scenario.scenarios import Scenario
 
 CONTROLLER_COLOURS = {"MPC": "tab:blue", "ESC": "tab:orange"}
-_OTHER_COLOURS = ("tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:gray")
 LAYOUTS = {
     "s1": ("V", "e", "delta", "tau"),
     "s2": ("V", "e", "beta", "r", "delta", "tau"),
@@ -38,10 +37,25 @@ RC = {"font.size": FONTSIZE, "axes.titlesize": FONTSIZE, "axes.labelsize": FONTS
       "legend.fontsize": FONTSIZE - 1, "xtick.labelsize": FONTSIZE, "ytick.labelsize": FONTSIZE}
 
 
-def colour_of(label: str, i: int) -> str:
-    """The paper's colours for MPC and ESC (by the label's first word), others in turn."""
-    key = str(label).split()[0].upper() if str(label).strip() else ""
-    return CONTROLLER_COLOURS.get(key, _OTHER_COLOURS[i % len(_OTHER_COLOURS)])
+def arm_colours(arms: Sequence[str]) -> dict[str, str]:
+    """One colour (hex) per arm: the paper's for ``mpc`` and ``esc``, the other arms the
+    remaining colours of matplotlib's tab10 cycle in the order of ``arms``."""
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    fixed = {a: to_hex(CONTROLLER_COLOURS[str(a).upper()]) for a in arms
+             if str(a).upper() in CONTROLLER_COLOURS}  # fmt: skip
+    free = [to_hex(c) for c in colormaps["tab10"].colors if to_hex(c) not in fixed.values()]
+    rest = [a for a in arms if a not in fixed]
+    return {a: fixed.get(a) or free[rest.index(a) % len(free)] for a in arms}
+
+
+def label_colours(labels) -> dict[str, str]:
+    """The colour of each run label: that of its arm (the label's first word) by
+    :func:`arm_colours`, so an arm has the same colour here as in the campaign figures."""
+    arm = {label: (str(label).split() or [""])[0].lower() for label in labels}
+    colours = arm_colours(list(dict.fromkeys(arm.values())))
+    return {label: colours[arm[label]] for label in labels}
 
 
 def run_labels(controllers: list[str | None], names: list[str]) -> list[str]:
@@ -101,10 +115,11 @@ def plot_runs(traces: dict[str, pd.DataFrame], scenario: Scenario, layout: str =
         fig = plt.figure(figsize=(3.5, 0.6 + PANEL_HEIGHT_IN * len(panels)), layout="constrained")
         axes = fig.subplots(len(panels), 1, sharex=True)
         ax_of = dict(zip(panels, np.atleast_1d(axes)))
-        for i, (label, trace) in enumerate(traces.items()):
+        colours = label_colours(traces)
+        for label, trace in traces.items():
             tr = _clip(trace, s_range)
             s = tr["s_m"].to_numpy()
-            c = "k" if single else colour_of(label, i)
+            c = "k" if single else colours[label]
             kw = {"color": c, "linewidth": 0.9, "label": label}
             if "V" in ax_of:
                 ax_of["V"].plot(s, tr["V_mps"], **kw)
@@ -181,10 +196,11 @@ def plot_stability(tables: dict[str, pd.DataFrame], scenario: Scenario,
         fig = plt.figure(figsize=(3.5, 3.9), layout="constrained")
         ax_eig, ax_r, ax_b = fig.subplots(3, 1, sharex=True)
         n = len(tables)
+        colours = label_colours(tables)
         for i, (label, table) in enumerate(tables.items()):
             tb = _clip(table, s_range)
             s = tb["s_m"].to_numpy()
-            c = colour_of(label, i)
+            c = colours[label]
             ax_eig.plot(s, tb["max_real_eig_1ps"], color=c, linewidth=0.9, label=label)
             ax_r.plot(s, tb["drdot_ddelta_1ps2"], color=c, linewidth=0.9, label=label)
             ax_b.plot(s, tb["dbetadot_ddelta_1ps"], color=c, linewidth=0.9, label=label)
