@@ -2,10 +2,11 @@
 
 Runs S2 at 25 m/s with the paper's ice patches (front, rear and both-axle patches: the paper's
 hardest S2 run) and reports, over all replanning steps after the first (cold) one: solve time
-median / p90 / p99 / max, SQP and OSQP iterations, the split into linearisation (the JAX call),
-QP update (OSQP's refactorisation) and OSQP iterations, and the closed-loop quality (RMS and max
-lateral error), and the closed loop's time per 20 ms period split into the solver, the rest of
-the controller step, the jitted plant period, the trace, the metrics and the loop itself. The
+median / p90 / p99 / max / mean (the mean sets a campaign's time), SQP and OSQP iterations, the
+split into linearisation (the JAX call), QP update (OSQP's refactorisation) and OSQP
+iterations, and the closed-loop quality (RMS and max lateral error), and the closed loop's time
+per 20 ms period split into the solver, the rest of the controller step, the jitted plant
+period, the trace, the metrics and the loop itself. The
 same controller then runs once with a tight QP tolerance and more SQP iterations, so the two
 can be compared, and once on S1 at 32 m/s (the slowest replans of Table I's scenarios).
 
@@ -33,7 +34,13 @@ from types import SimpleNamespace
 
 import numpy as np
 
-TIGHT = dict(osqp_eps=1e-6, sqp_iters=8, sqp_step_tol=1e-6, osqp_max_iter=20000)
+# The reference: a tight tolerance, SQP to convergence, and OSQP's strictest termination (its
+# duality-gap test too, as before issue 14), whatever the default's ADMM settings are.
+TIGHT = dict(
+    osqp_eps=1e-6, sqp_iters=8, sqp_step_tol=1e-6, osqp_max_iter=20000,
+    osqp_check_dualgap=True, osqp_adaptive_rho=True, osqp_check_termination=10, osqp_alpha=1.6,
+    osqp_scaling=10,
+)  # fmt: skip
 S1_SPEED_MPS = 32.0
 START_OFFSETS_M = (0.0, 1e-9, 1e-6, 1e-3, 2e-3)  # default vs tight: starts a round-off apart
 
@@ -143,11 +150,15 @@ def _closed_loop(scenario, trace_every: int = 1, **mpc_options) -> dict:
         "replans": int(len(ms)),
         "solve_ms": {
             "median": _pct(ms, 50), "p90": _pct(ms, 90), "p99": _pct(ms, 99),
-            "max": float(ms.max()),
+            "max": float(ms.max()), "mean": float(ms.mean()),  # the mean sets campaign time
         },
         "split_ms_median": {
             "linearise": _pct(st.t_lin_ms, 50), "qp_update": _pct(st.t_upd_ms, 50),
             "osqp_solve": _pct(st.t_qp_ms, 50),
+        },
+        "split_ms_mean": {
+            "linearise": float(np.mean(st.t_lin_ms)), "qp_update": float(np.mean(st.t_upd_ms)),
+            "osqp_solve": float(np.mean(st.t_qp_ms)),
         },
         "split_ms_total": {
             "linearise": float(np.sum(st.t_lin_ms)), "qp_update": float(np.sum(st.t_upd_ms)),
@@ -156,6 +167,7 @@ def _closed_loop(scenario, trace_every: int = 1, **mpc_options) -> dict:
         "sqp_iters": {"mean": float(np.mean(st.sqp_iters)), "max": int(np.max(st.sqp_iters))},
         "osqp_iters": {
             "median": _pct(st.osqp_iters, 50), "p99": _pct(st.osqp_iters, 99),
+            "mean": float(np.mean(st.osqp_iters)),
             "max": int(np.max(st.osqp_iters)),
         },
         "qp_capped": int(np.sum(st.qp_capped)),
@@ -241,11 +253,14 @@ def format_mpc_bench(d: dict) -> str:
         lines += [
             f"  {name}: {r['replans']} replans, status {r['status']}",
             f"    solve ms: median {s['median']:.2f}  p90 {s['p90']:.2f}  p99 {s['p99']:.2f}  "
-            f"max {s['max']:.2f}",
+            f"max {s['max']:.2f}  mean {s['mean']:.2f}",
             "    split (median ms): linearise {linearise:.2f}  qp update {qp_update:.2f}  "
-            "osqp {osqp_solve:.2f}".format(**r["split_ms_median"]),
+            "osqp {osqp_solve:.2f}".format(**r["split_ms_median"])
+            + "; (mean ms): {linearise:.2f}  {qp_update:.2f}  {osqp_solve:.2f}".format(
+                **r["split_ms_mean"]),
             f"    SQP iters mean {r['sqp_iters']['mean']:.2f} (max {r['sqp_iters']['max']}); "
-            f"OSQP iters median {r['osqp_iters']['median']:.0f} p99 {r['osqp_iters']['p99']:.0f}"
+            f"OSQP iters median {r['osqp_iters']['median']:.0f} mean "
+            f"{r['osqp_iters']['mean']:.1f} p99 {r['osqp_iters']['p99']:.0f}"
             f" max {r['osqp_iters']['max']}; capped QPs {r['qp_capped']}; "
             f"fallbacks {r['fallbacks']}",
             f"    quality: RMS lat err {r['rms_lat_err_m']:.4f} m, max {r['max_abs_lat_err_m']:.3f}"
@@ -270,8 +285,9 @@ def format_mpc_bench(d: dict) -> str:
         r = d["s1"]
         s = r["solve_ms"]
         lines.append(f"  S1 at {S1_SPEED_MPS:g} m/s: {r['replans']} replans, solve ms median "
-                     f"{s['median']:.2f} p99 {s['p99']:.2f}; OSQP iters median "
-                     f"{r['osqp_iters']['median']:.0f}, capped QPs {r['qp_capped']}; max lat err "
+                     f"{s['median']:.2f} p99 {s['p99']:.2f} mean {s['mean']:.2f}; OSQP iters "
+                     f"median {r['osqp_iters']['median']:.0f} mean {r['osqp_iters']['mean']:.1f}, "
+                     f"capped QPs {r['qp_capped']}; max lat err "
                      f"{r['max_abs_lat_err_m']:.3f} m, min V {r['min_speed_mps']:.2f} m/s")
     r = d["default"]
     sp = r["period_split_ms"]

@@ -12,6 +12,7 @@ blind for that many periods: it raises :class:`SolverFailed` and the run ends wi
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -45,14 +46,22 @@ def st_to_plant_input(u4):
     return np.array([u4[0], u4[1], 0.5 * u4[2], 0.5 * u4[2], 0.5 * u4[3], 0.5 * u4[3]])
 
 
-def shift_plan(Z, shift_stages: float):
-    """The plan ``Z: (N+1, 13)`` evaluated ``shift_stages`` stages later (hold past the end)."""
-    n = Z.shape[0]
+@lru_cache(maxsize=16)
+def _shift_weights(n: int, shift_stages: float):
     tau = np.minimum(np.arange(n) + shift_stages, n - 1)
     i0 = np.floor(tau).astype(int)
     i1 = np.minimum(i0 + 1, n - 1)
     frac = (tau - i0)[:, None]
-    return (1.0 - frac) * Z[i0] + frac * Z[i1]
+    out = (i0, i1, 1.0 - frac, frac)
+    for a in out:
+        a.flags.writeable = False  # shared by every caller (cached)
+    return out
+
+
+def shift_plan(Z, shift_stages: float):
+    """The plan ``Z: (N+1, 13)`` evaluated ``shift_stages`` stages later (hold past the end)."""
+    i0, i1, w0, w1 = _shift_weights(Z.shape[0], float(shift_stages))
+    return w0 * Z[i0] + w1 * Z[i1]
 
 
 class ReplanRecord(NamedTuple):

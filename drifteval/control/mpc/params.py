@@ -57,12 +57,28 @@ class MPCParams:
     sqp_step_tol: float = static_field(1e-3)  # stop when the scaled step's inf-norm is below
     osqp_eps: float = static_field(1e-3)  # OSQP eps_abs = eps_rel
     osqp_warm_duals: bool = static_field(True)  # warm-start OSQP's multipliers (primal: 0)
-    osqp_max_iter: int = static_field(200)  # OSQP iteration cap per QP (x10 at a cold start)
+    # The cap bounds the replan's tail: with the settings below S2 at 15 and 20 m/s needs at
+    # most 20 iterations, S1 at 32 m/s 40, S2 at 25 m/s about 120 for its p99 (200 before).
+    osqp_max_iter: int = static_field(100)  # OSQP iteration cap per QP (x10 at a cold start)
     # A run ends as solver_failed after this many failed replans in a row (each falls back to
     # the shifted previous plan): 25 periods = 0.5 s without a solution. None in paper-table1.
     max_consecutive_fallbacks: int = static_field(25)
-    osqp_scaling: int = static_field(10)  # OSQP's Ruiz scaling on top of ocp.D_STAGE (halves iterations)
-    osqp_rho: float = static_field(3.0)  # initial ADMM rho; 1-10 best on S2 QPs (bench)
+    # OSQP's ADMM settings, chosen on S1 at 32 m/s and S2 at 25 m/s (issue 14; bench mpc and
+    # replays of the QPs of those runs). OSQP 1.x also requires the duality gap below eps
+    # (check_dualgap): on these RTI QPs that test alone took S1 from 29 to 100 iterations per
+    # QP on average (S2: 29 to 40) and capped 114 of S1's 1330 QPs at 200 iterations; without
+    # it the criterion is OSQP 0.6's (primal and dual residuals below eps). Adaptive rho moved
+    # rho to 0.03-2.5 (median 0.46) and kept it for the next replans (OSQP carries it over),
+    # where it capped more QPs than the fixed rho = 3 (S1 114 against 39). Over-relaxation 1.4
+    # instead of 1.6 meets the same residual test in 15-21 iterations instead of 25-30.
+    # Closed-loop errors stay within the start-to-start spread of the tight solve (bench mpc,
+    # default vs tight); tests/test_mpc_osqp.py compares single steps with the strictest solve.
+    osqp_scaling: int = static_field(3)  # OSQP's Ruiz passes on ocp.D_STAGE (10: +0.1 ms/update)
+    osqp_rho: float = static_field(3.0)  # ADMM rho (fixed, adaptive rho off); 2-3 best on S1, S2
+    osqp_adaptive_rho: bool = static_field(False)  # OSQP's adaptive rho (fixed interval, sqp.py)
+    osqp_check_dualgap: bool = static_field(False)  # OSQP 1.x: also require the duality gap < eps
+    osqp_check_termination: int = static_field(5)  # test the residuals every n iterations
+    osqp_alpha: float = static_field(1.4)  # ADMM over-relaxation (OSQP's default 1.6)
 
     def replace(self, **changes) -> "MPCParams":
         return dataclasses.replace(self, **changes)
@@ -89,6 +105,8 @@ OPTIONS = options.from_dataclass(MPCParams, {
     "osqp_eps": {"low": 0.0, "high": 1.0, "low_open": True}, "osqp_warm_duals": {},
     "osqp_max_iter": {"low": 1, "high": 100_000}, "osqp_scaling": {"low": 0, "high": 100},
     "max_consecutive_fallbacks": {"low": 1, "high": 1_000_000},
-    "osqp_rho": {"low": 0.0, "low_open": True},
+    "osqp_rho": {"low": 0.0, "low_open": True}, "osqp_adaptive_rho": {},
+    "osqp_check_dualgap": {}, "osqp_check_termination": {"low": 1, "high": 1000},
+    "osqp_alpha": {"low": 0.0, "high": 2.0, "low_open": True, "high_open": True},
 })  # fmt: skip
 """The MPC's options (:mod:`drifteval.control.options`), from :class:`MPCParams`."""

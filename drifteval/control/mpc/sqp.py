@@ -52,7 +52,8 @@ class SQPSolver:
         self._settings = dict(
             eps_abs=mp.osqp_eps, eps_rel=mp.osqp_eps, max_iter=mp.osqp_max_iter,
             warm_starting=True, polishing=False, verbose=False, scaling=mp.osqp_scaling,
-            adaptive_rho=True, check_termination=10, rho=mp.osqp_rho,
+            adaptive_rho=mp.osqp_adaptive_rho, check_termination=mp.osqp_check_termination,
+            check_dualgap=mp.osqp_check_dualgap, alpha=mp.osqp_alpha, rho=mp.osqp_rho,
             # a fixed interval: OSQP's default (0) adapts rho on a fraction of the measured setup
             # TIME, which makes iterates, and so campaign results, depend on machine load
             adaptive_rho_interval=25,
@@ -60,10 +61,14 @@ class SQPSolver:
         self._max_iter = mp.osqp_max_iter
         self._zero = np.zeros(ocp.n_var)
         self._zero_y = np.zeros(ocp.n_con)
+        # bound once: a replan's host work is a few microseconds per Python call on this path
+        self._lin_fn = ocp._fns["linearise"]
+        self._lin_data, self._lin_layout = ocp.packed
 
     def _linearise(self, Z, P, x_meas, u_meas):
         inp = np.concatenate([Z.ravel(), np.ravel(P), x_meas, u_meas])
-        return split_packed(self._S, self.ocp.linearise_vector(inp))
+        out = np.asarray(self._lin_fn(self._lin_data, inp, layout=self._lin_layout))
+        return split_packed(self._S, out)
 
     def solve(
         self, Z, P, x_meas, u_meas, max_iters: int, step_tol: float,
@@ -122,13 +127,14 @@ class SQPSolver:
             )):
                 info.status = STATUS_QP_FAILED
                 break
-            dz = np.array(self._solver.solution.x)
-            if not np.all(np.isfinite(dz)):
+            dz = self._solver.solution.x  # a fresh array (the binding copies it out)
+            step_inf = float(np.max(np.abs(dz)))
+            if not np.isfinite(step_inf):  # a NaN or an inf anywhere in dz
                 info.status = STATUS_NONFINITE
                 break
             Z = Z + (dz * self._D).reshape(Z.shape)
             info.sqp_iters += 1
-            info.step_inf = float(np.max(np.abs(dz)))
+            info.step_inf = step_inf
             if info.step_inf < step_tol:
                 break
         info.t_total_s = time.perf_counter() - t_start
