@@ -237,3 +237,13 @@ def test_fast_expansion_equals_the_plain_path(name):
         config = run_config(scenario, r.controller, json.loads(r.controller_options_json),
                             r.ice_set, r.seed)  # fmt: skip
         assert run_id_of(config) == r.run_id
+
+
+def test_a_folders_spec_is_read_back_without_building_its_controllers():
+    """table and status read the spec of a folder without building its arms' controllers (they
+    need none): a plugin removed since the launch does not hide the tables."""
+    text = GOOD.replace('controller = ["mpc", "esc"]', 'controller = ["esc", "gone.plugin:make"]')
+    with pytest.raises(SpecError, match="gone.plugin:make"):
+        parse_campaign(text, "x.toml")
+    campaign = parse_campaign(text, "x.toml", check_controllers=False)
+    assert campaign.arm_names == ("esc", "gone.plugin:make") and campaign.n_runs == 20

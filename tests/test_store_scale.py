@@ -132,6 +132,33 @@ def test_the_expected_runs_are_cached_per_spec_and_sources(filled):
     assert expected_runs(campaign, store, runs=lambda: iter(())).equals(table)  # from the cache
 
 
+
+def test_a_reader_that_expands_caches_the_expected_runs(filled, monkeypatch):
+    """After a change of the sources the first table expands the spec and caches the result;
+    the next reader reads it; a folder that cannot be written is only read."""
+    from drifteval.campaign import provenance
+
+    campaign, runs, store = filled
+    store.write_manifest({"spec": campaign.to_dict()})
+    assert not store.expected_path.exists()
+    table = summary_table(campaign, store)
+    assert store.expected_path.exists()
+    cached = expected_runs(campaign, store, runs=lambda: iter(()))  # no expansion: the cache
+    assert cached["run_id"].to_pylist() == [r.run_id for r in runs]
+    monkeypatch.setattr(provenance, "source_hash", lambda: "edited")
+    assert expected_runs(campaign, store, runs=lambda: iter(())).num_rows == 0  # a miss
+    assert expected_runs(campaign, store).num_rows == 40  # expanded again, and cached
+    assert expected_runs(campaign, store, runs=lambda: iter(())).num_rows == 40
+
+    def refuse(*args, **kwargs):
+        raise store_module.StoreError("read-only")
+
+    store.expected_path.unlink()
+    monkeypatch.setattr(store, "write_expected", refuse)
+    pd.testing.assert_frame_equal(summary_table(campaign, store), table, check_exact=True)
+    assert not store.expected_path.exists()
+
+
 def test_bench_store_runs_end_to_end(tmp_path):
     result = run_cli("bench", "store", 40, "--dry-run-runs", 40, "--json", "--dir", tmp_path)
     assert result.exit_code == 0, result.output

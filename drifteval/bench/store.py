@@ -74,20 +74,33 @@ def _fake_result(spec, rng):
     return RunResult(run_id=spec.run_id, row=row, trace=None)
 
 
+# Runs ``drifteval ARGS`` as the child of a small launcher: Linux keeps a process's peak RSS
+# across fork and exec, so a child forked by this (large) process would report this process's
+# peak; one forked by a fresh interpreter starts from that interpreter's few MiB.
+_LAUNCHER = """\
+import os, subprocess, sys, time
+out, err = sys.argv[1], sys.argv[2]
+with open(err, "wb") as stderr:
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(sys.argv[3:], stdout=subprocess.DEVNULL, stderr=stderr)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+with open(out, "w") as f:
+    f.write(f"{wall!r} {os.waitstatus_to_exitcode(status)} {usage.ru_maxrss}")
+"""
+
+
 def _timed_process(args: list[str]) -> dict[str, float]:
     """Wall time and peak memory (max RSS) of ``drifteval ARGS`` in a fresh process (its
-    output discarded)."""
-    with tempfile.TemporaryFile() as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "drifteval.cli", *args],
-                                stdout=subprocess.DEVNULL, stderr=err)  # fmt: skip
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        if proc.returncode != 0:
-            err.seek(0)
-            raise RuntimeError(f"drifteval {' '.join(args)} failed: {err.read().decode()[-500:]}")
-    return {"wall_s": wall, "max_rss_mib": usage.ru_maxrss / 1024.0}
+    output discarded), as a user runs it: interpreter start-up and imports included."""
+    with tempfile.TemporaryDirectory(prefix="drifteval-bench-") as tmp:
+        out, err = Path(tmp) / "out", Path(tmp) / "err"
+        subprocess.run([sys.executable, "-c", _LAUNCHER, str(out), str(err), sys.executable,
+                        "-m", "drifteval.cli", *args], check=True)  # fmt: skip
+        wall, code, maxrss_kib = out.read_text().split()
+        if int(code) != 0:
+            raise RuntimeError(f"drifteval {' '.join(args)} failed: {err.read_text()[-500:]}")
+    return {"wall_s": float(wall), "max_rss_mib": int(maxrss_kib) / 1024.0}
 
 
 def run_store_bench(n_runs: int = 100_000, *, folder: str | Path | None = None,

@@ -19,7 +19,8 @@ the number of runs that ``collided``, the median ``min_clearance_m`` (0 for a co
 The counting is DuckDB SQL over the columns it needs (read from the compacted parts and the loose
 run files, :meth:`CampaignStore.read_rows`) joined with the expected runs
 (:func:`expected_runs`: the spec's run ids with their grid point, cached in the folder as
-``expected.parquet`` by each launch, so ``table`` and ``status`` need not expand the spec).
+``expected.parquet`` by each launch and by the first reader after a change of the sources, so
+``table`` and ``status`` need not expand the spec).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ import pyarrow as pa
 from drifteval._io import json_safe
 from drifteval.campaign.choices import QUERY_FORMATS, TABLE_FORMATS  # noqa: F401
 from drifteval.campaign.spec import Campaign
-from drifteval.campaign.store import CampaignStore, atomic_write_bytes, atomic_write_parquet
+from drifteval.campaign.store import (CampaignStore, StoreError, atomic_write_bytes,
+                                      atomic_write_parquet)  # fmt: skip
 
 BETA_THRESHOLD_DEG = 10.0  # Table I: N_{|beta|max > 10 deg}
 SUMMARY_SCHEMA = pa.schema([
@@ -82,15 +84,21 @@ def expected_runs(campaign: Campaign, store: CampaignStore | None = None, *,
                   runs: Callable[[], Iterator[Any]] | None = None) -> pa.Table:  # fmt: skip
     """The campaign's runs as a table (:data:`EXPECTED_SCHEMA`, run order): ``store``'s cached
     ``expected.parquet`` if it was made for this spec and these sources, else from ``runs()``
-    (default: the expansion)."""
+    (default: the expansion, then cached in ``store``, a campaign folder, for the next reader:
+    after a change of the sources only the first ``table`` or ``status`` expands the spec.
+    Writing it needs no lock (one atomic rename of what any process with these sources would
+    write; a folder that cannot be written is only read)."""
+    key = _expected_key(campaign) if store is not None else None
     if store is not None:
-        cached = store.read_expected(_expected_key(campaign))
+        cached = store.read_expected(key)
         if cached is not None and cached.schema.names == EXPECTED_SCHEMA.names:
             return cached
-    if runs is None:
-        from drifteval.campaign.launch import run_source
+    expanded = runs is None  # the spec's own runs: worth caching (a caller's ``runs`` is not)
+    if expanded:
+        from drifteval.campaign.expand import iter_run_keys
 
-        runs = run_source(campaign)
+        def runs():
+            return iter_run_keys(campaign)
     cols: dict[str, list] = {name: [] for name in EXPECTED_SCHEMA.names}
     for r in runs():
         cols["run_id"].append(r.run_id)
@@ -98,7 +106,13 @@ def expected_runs(campaign: Campaign, store: CampaignStore | None = None, *,
         cols["controller"].append(r.controller)
         cols["v_ref_mps"].append(r.v_ref_mps)
         cols["ice_set"].append(r.ice_set)
-    return pa.table(cols, schema=EXPECTED_SCHEMA)
+    table = pa.table(cols, schema=EXPECTED_SCHEMA)
+    if expanded and store is not None and store.exists():
+        try:
+            store.write_expected(table, key)
+        except (StoreError, OSError):
+            pass  # a read-only folder: expand again next time
+    return table
 
 
 def write_expected(campaign: Campaign, store: CampaignStore, table: pa.Table) -> None:

@@ -18,17 +18,19 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import math
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
-from drifteval.campaign.spec import PATCH_PARAMETER, Campaign, Constant
+from drifteval.campaign.spec import PATCH_PARAMETER, Campaign, Constant, Uniform
 from drifteval.scenario.friction import IcePatch
 from drifteval.scenario.scenarios import Scenario, make_scenario
 from drifteval.vehicle.params import LC500, preset
@@ -170,6 +172,158 @@ def base_mu_of_set(campaign: Campaign, i: int) -> float | None:
     return _draw(campaign.base_mu, [campaign.seed, i, 300])
 
 
+# -- per-set draws, a block of sets at a time --------------------------------------------------
+#
+# The first value of ``default_rng(key).random()`` is the first 64-bit output of a PCG64 seeded
+# by ``SeedSequence(key)``; a uniform draw ``Generator.uniform(low, high)`` is
+# ``low + (high - low) * random()``. Constructing a Generator costs ~20 us, a run of S2 with
+# three random patch lengths needs three per set: at 10^6 runs that alone was a minute. So the
+# uniform draws of a block of sets are computed here directly, SeedSequence's hash vectorised
+# over the block with numpy and PCG64's first step in Python integers (numpy's
+# bit_generator.pyx and pcg64.h, in their order): the same bits (tests/test_expand_draws.py
+# compares them with numpy's for many keys; :func:`_fast_draws_hold` checks a few at first
+# use and falls back to numpy's Generators if they ever differ). Normal draws use numpy's
+# Generator as before.
+
+_SS_INIT_A, _SS_MULT_A = 0x43B0D7E5, 0x931E8875  # SeedSequence's hash constants
+_SS_INIT_B, _SS_MULT_B = 0x8B51F9DD, 0x58F38DED
+_SS_MIX_L, _SS_MIX_R = 0xCA01F9DD, 0x4973F715
+_PCG64_MULT = (2549297995355413924 << 64) + 4865540595714422341  # PCG_DEFAULT_MULTIPLIER_128
+_M32, _M64, _M128 = (1 << 32) - 1, (1 << 64) - 1, (1 << 128) - 1
+DRAW_BLOCK = 2048  # sets per block of draws
+
+
+def _uint32_words(n: int) -> list[int]:
+    """An entropy integer as SeedSequence reads it: 32-bit words, least significant first."""
+    words = [n & _M32]
+    while n > _M32:
+        n >>= 32
+        words.append(n & _M32)
+    return words
+
+
+def first_randoms(prefix: tuple[int, ...], sets: range, suffix: tuple[int, ...]) -> list[float]:
+    """``default_rng([*prefix, i, *suffix]).random()`` for each ``i`` of ``sets`` (each
+    ``0 <= i < 2**32``, every key word a non-negative integer), without a Generator."""
+    n = len(sets)
+    if n == 0:
+        return []
+    if sets.start < 0 or sets[-1] > _M32 or sets.step != 1:
+        raise ValueError(f"set indices must be consecutive in [0, 2**32), got {sets}")
+    u32 = np.uint32
+    cols = [np.full(n, w, u32) for x in prefix for w in _uint32_words(x)]
+    cols.append(np.arange(sets.start, sets.stop, dtype=u32))
+    cols += [np.full(n, w, u32) for x in suffix for w in _uint32_words(x)]
+    hash_const = _SS_INIT_A
+
+    def hashmix(value):
+        nonlocal hash_const
+        value = value ^ u32(hash_const)
+        hash_const = (hash_const * _SS_MULT_A) & _M32
+        value = value * u32(hash_const)
+        return value ^ (value >> u32(16))
+
+    def mix(x, y):
+        result = x * u32(_SS_MIX_L) - y * u32(_SS_MIX_R)
+        return result ^ (result >> u32(16))
+
+    # SeedSequence.mix_entropy, pool size 4
+    pool = [hashmix(cols[k] if k < len(cols) else np.zeros(n, u32)) for k in range(4)]
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                pool[dst] = mix(pool[dst], hashmix(pool[src]))
+    for src in range(4, len(cols)):
+        for dst in range(4):
+            pool[dst] = mix(pool[dst], hashmix(cols[src]))
+    # SeedSequence.generate_state(4, np.uint64): 8 words, paired little-endian
+    hash_const, words = _SS_INIT_B, []
+    for k in range(8):
+        value = pool[k % 4] ^ u32(hash_const)
+        hash_const = (hash_const * _SS_MULT_B) & _M32
+        value = value * u32(hash_const)
+        words.append((value ^ (value >> u32(16))).astype(np.uint64))
+    state = [(words[2 * k] | (words[2 * k + 1] << np.uint64(32))).tolist() for k in range(4)]
+    out = []
+    for s0, s1, s2, s3 in zip(*state):
+        # pcg64_set_seed (srandom: state 0, step, add the seed, step), then one step and the
+        # XSL-RR output; next_double keeps its top 53 bits
+        inc = ((((s2 << 64) | s3) << 1) | 1) & _M128
+        s = (inc + ((s0 << 64) | s1)) & _M128
+        s = (s * _PCG64_MULT + inc) & _M128
+        s = (s * _PCG64_MULT + inc) & _M128
+        x, rot = (s >> 64) ^ (s & _M64), s >> 122
+        x = ((x >> rot) | (x << (64 - rot))) & _M64
+        out.append((x >> 11) * (1.0 / 9007199254740992.0))
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _fast_draws_hold() -> bool:
+    """Whether :func:`first_randoms` and ``low + (high - low) * u`` give numpy's bits here
+    (a few keys, once per process)."""
+    keys = ((2025,), (0,), (2**63 - 1,), (2**32,))
+    for prefix in keys:
+        got = first_randoms(prefix, range(3, 7), (1, 300))
+        for i, u in zip(range(3, 7), got):
+            rng = np.random.default_rng([*prefix, i, 1, 300])
+            if float(rng.uniform(0.1, 14.7)) != 0.1 + (14.7 - 0.1) * u:
+                return False
+    return True
+
+
+def _column(seed: int, dist, suffix: tuple[int, ...], sets: range) -> list[float]:
+    """``dist`` drawn for each set of ``sets`` from ``default_rng([seed, i, *suffix])``: the
+    values of :func:`_draw`."""
+    if isinstance(dist, Constant):
+        return [dist.value] * len(sets)
+    if isinstance(dist, Uniform) and _fast_draws_hold():
+        low, span = dist.low, dist.high - dist.low
+        return [low + span * u for u in first_randoms((seed,), sets, suffix)]
+    return [_draw(dist, [seed, i, *suffix]) for i in sets]
+
+
+class SetDraws(NamedTuple):
+    """What set ``i`` drew: the patches (``IcePatch`` fields, before a design point), the
+    [other] and [vehicle] distributions' values, the snow friction (None: the default)."""
+
+    patches: list[dict[str, Any]]
+    other: dict[str, float]
+    vehicle: dict[str, float]
+    base_mu: float | None
+
+
+def iter_set_draws(campaign: Campaign, sets: range | None = None,
+                   block: int = DRAW_BLOCK) -> Iterator[SetDraws]:  # fmt: skip
+    """The draws of each set of ``sets`` (default: all), as :func:`ice_set`, :func:`other_set`,
+    :func:`vehicle_set` and :func:`base_mu_of_set` give them, computed ``block`` sets at a
+    time."""
+    sets = range(campaign.sets) if sets is None else sets
+    seed = campaign.seed
+    patch_sites = [(p.axle, (p.start_m, (j, 0)), (p.length_m, (j, 1)), (p.mu, (j, 2)))
+                   for j, p in enumerate(campaign.patches)]  # fmt: skip
+    other_sites = [(name, dist, (100 + k,)) for k, (name, dist) in enumerate(campaign.other)
+                   if not isinstance(dist, tuple)]  # fmt: skip
+    car_sites = [(name, dist, (200, zlib.crc32(name.encode()))) for name, dist in campaign.vehicle
+                 if not isinstance(dist, tuple)]  # fmt: skip
+    for first in range(sets.start, sets.stop, block):
+        chunk = range(first, min(first + block, sets.stop))
+        patches = [(axle, *(_column(seed, d, key, chunk) for d, key in fields))
+                   for axle, *fields in patch_sites]  # fmt: skip
+        others = [(name, _column(seed, d, key, chunk)) for name, d, key in other_sites]
+        cars = [(name, _column(seed, d, key, chunk)) for name, d, key in car_sites]
+        mus = (_column(seed, campaign.base_mu, (300,), chunk) if campaign.base_mu is not None
+               else [None] * len(chunk))  # fmt: skip
+        for k in range(len(chunk)):
+            yield SetDraws(
+                [{"axle": axle, "start_m": float(s[k]), "length_m": float(length[k]),
+                  "mu": float(mu[k])} for axle, s, length, mu in patches],
+                {name: col[k] for name, col in others},
+                {name: col[k] for name, col in cars},
+                mus[k],
+            )  # fmt: skip
+
+
 _DESIGNS: dict[str, np.ndarray] = {}
 
 
@@ -244,68 +398,99 @@ def arm_cost(campaign: Campaign) -> dict[str, float]:
 
 class _Template:
     """The JSON of one speed's scenario with its per-set parts left open, so a run's scenario
-    JSON and its id's canonical JSON are a join of fixed pieces and three small dumps instead of
-    a Scenario, a dict and a whole canonical encoding per run (10^6 runs must expand in
-    seconds). ``run_id`` stays the hash of :func:`run_config`'s canonical JSON: this is the same
-    string, assembled (checked against the plain path in tests/test_campaign_spec.py)."""
+    JSON and its id's canonical JSON are a ``str.format`` of fixed text and three small dumps
+    instead of a Scenario, a dict and a whole canonical encoding per run (10^6 runs must expand
+    in seconds). ``run_id`` stays the hash of :func:`run_config`'s canonical JSON: this is the
+    same string, assembled (checked against the plain path in tests/test_campaign_spec.py)."""
 
     OPEN = ("friction", "vehicle", "other")
 
     def __init__(self, scenario: dict[str, Any]) -> None:
         marks = {key: f"\x00{key}\x00" for key in self.OPEN}
         filled = {**scenario, **marks}
-        self.plain = self._split(json.dumps(filled, sort_keys=True), marks)
-        self.canon = self._split(canonical_json(filled), marks)
+        self.plain = self._format(json.dumps(filled, sort_keys=True), marks)
+        self.canon = self._format(canonical_json(filled), marks)
         no_car = {k: v for k, v in filled.items() if k != "vehicle"}
-        self.canon_no_car = self._split(canonical_json(no_car), marks)
+        self.canon_no_car = self._format(canonical_json(no_car), marks)
 
     @staticmethod
-    def _split(text: str, marks: dict[str, str]) -> list[str | None]:
-        """``text`` cut at the quoted marks: fixed pieces and the open keys' names between."""
-        pieces: list[str | None] = [text]
+    def _format(text: str, marks: dict[str, str]) -> str:
+        """``text`` as a format string: its braces doubled, each quoted mark ``{key}``."""
+        text = text.replace("{", "{{").replace("}", "}}")
         for key, mark in marks.items():
             quoted = json.dumps(mark)
-            out: list[str | None] = []
-            for piece in pieces:
-                if piece is None or piece in marks or quoted not in piece:
-                    out.append(piece)
-                    continue
-                head, tail = piece.split(quoted)
-                out += [head, key, tail]
-            pieces = out
-        return pieces
-
-    @staticmethod
-    def join(pieces: list[str | None], values: dict[str, str]) -> str:
-        return "".join(values[p] if p in values else p for p in pieces)
+            if text.count(quoted) > 1:
+                raise ValueError(f"the scenario holds {key!r} twice")
+            text = text.replace(quoted, "{" + key + "}")
+        return text
 
 
-def _friction_json(base_mu: float, patches: list[dict[str, Any]]) -> tuple[dict, dict]:
-    """The friction's JSON, as ``json.dumps(sort_keys=True)`` and as :func:`canonical_json`
-    would write it (keys sorted: axle, length_m, mu, start_m; floats by ``repr``)."""
-    if not all(math.isfinite(x) for p in patches for x in (p["start_m"], p["length_m"], p["mu"])):
-        raise ValueError("a drawn ice patch is not finite")  # validation makes this impossible
-    plain = ", ".join(f'{{"axle": "{p["axle"]}", "length_m": {p["length_m"]!r}, "mu": '
-                      f'{p["mu"]!r}, "start_m": {p["start_m"]!r}}}' for p in patches)
-    canon = ",".join(f'{{"axle":"{p["axle"]}","length_m":{p["length_m"]!r},"mu":{p["mu"]!r},'
-                     f'"start_m":{p["start_m"]!r}}}' for p in patches)
-    return ({"friction": f'{{"base_mu": {base_mu!r}, "patches": [{plain}]}}'},
-            {"friction": f'{{"base_mu":{base_mu!r},"patches":[{canon}]}}'})
+class _FrictionFormat:
+    """The friction's JSON for the campaign's patches (their axles fixed), as
+    ``json.dumps(sort_keys=True)`` and as :func:`canonical_json` would write it (keys sorted:
+    axle, length_m, mu, start_m; floats by ``repr``): one %-format each, filled per set."""
+
+    def __init__(self, axles: list[str]) -> None:
+        self.plain = ('{"base_mu": %r, "patches": [' + ", ".join(
+            '{"axle": "%s", "length_m": %%r, "mu": %%r, "start_m": %%r}' % a for a in axles)
+            + "]}")  # fmt: skip
+        self.canon = ('{"base_mu":%r,"patches":[' + ",".join(
+            '{"axle":"%s","length_m":%%r,"mu":%%r,"start_m":%%r}' % a for a in axles) + "]}")
+
+    def json(self, base_mu: float, patches: tuple[dict[str, Any], ...]) -> tuple[dict, dict]:
+        values = [base_mu]
+        for p in patches:
+            values += (p["length_m"], p["mu"], p["start_m"])
+        if not all(map(math.isfinite, values)):
+            raise ValueError("a drawn ice patch is not finite")  # validation makes this impossible
+        values = tuple(values)
+        return {"friction": self.plain % values}, {"friction": self.canon % values}
 
 
-def _config_json(controller: str, options_canon: str, i: int, scenario_canon: str,
-                 seed: int) -> str:  # fmt: skip
-    """:func:`canonical_json` of :func:`run_config`, from its canonical parts (sorted keys)."""
-    return (f'{{"controller":{json.dumps(controller)},"controller_options":{options_canon},'
-            f'"ice_set":{float(i)!r},"scenario":{scenario_canon},"seed":{float(seed)!r}}}')
+class RunKey(NamedTuple):
+    """A run's id and grid point, without what a worker needs to run it (cheaper to make: the
+    expected runs and the dry run need only this)."""
+
+    run_id: str
+    arm: str
+    controller: str
+    v_ref_mps: float
+    ice_set: int
+
+    @property
+    def arm_name(self) -> str:
+        return self.arm
+
+
+class RunGroup(NamedTuple):
+    """The runs of one set at one [vehicle] and [other] grid point: every speed and arm, one
+    draw. ``patches``, ``base_mu`` and ``car`` (every field) are the scenario's, as the dry run
+    lists them; ``runs`` are :class:`RunSpec` (or :class:`RunKey`)."""
+
+    ice_set: int
+    patches: tuple[dict[str, Any], ...]
+    base_mu: float
+    car: dict[str, Any]
+    runs: list
 
 
 def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
     """Every run of ``campaign``, generated one at a time: by set, car grid point, [other] grid
     point and speed, and within them the costliest arms first (the order changes no result;
     ending on cheap runs keeps the pool's tail short)."""
-    import hashlib
+    for group in iter_run_groups(campaign):
+        yield from group.runs
 
+
+def iter_run_keys(campaign: Campaign) -> Iterator[RunKey]:
+    """The :class:`RunKey` of every run of :func:`iter_runs`, in its order."""
+    for group in iter_run_groups(campaign, specs=False):
+        yield from group.runs
+
+
+def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGroup]:
+    """The runs of :func:`iter_runs`, in its order, grouped by set and grid point; ``specs``:
+    as :class:`RunSpec`, else as :class:`RunKey` (the same ids)."""
     costs = arm_cost(campaign)
     arms = sorted(campaign.arms, key=lambda a: -costs[a.name])  # stable: grid order within
     car0 = preset(campaign.vehicle_preset).to_dict()
@@ -315,58 +500,80 @@ def iter_runs(campaign: Campaign) -> Iterator[RunSpec]:
     base_options = {a.name: campaign.options_for(a.name) for a in arms}
     option_kinds = _option_kinds(campaign)
     scen_opts = dict(campaign.scenario_options)
-    templates, other0, base_mu0 = {}, None, None
+    speeds, other0, base_mu0 = [], None, None
     for v in campaign.v_ref_mps:  # validated (spec), then opened
         scenario = make_scenario(campaign.kind, v, patches=(), **scen_opts).to_dict()
-        templates[v] = _Template(scenario)
+        speeds.append((float(v), _Template(scenario)))
         other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
-    dumps = json.dumps
-    car_json: dict[tuple, tuple[str, str, bool]] = {}
-    for i in range(campaign.sets):
-        dpoint = design_point(campaign, i)
-        design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
-        d_car, d_other, d_mu, patches, options = _apply_design(
-            dpoint, _patch_dicts(campaign, i), option_kinds, base_options)  # fmt: skip
-        options_plain = {name: dumps(o, sort_keys=True) for name, o in options.items()}
-        options_canon = {name: canonical_json(o) for name, o in options.items()}
-        drawn_other = {**other_set(campaign, i), **d_other}
-        drawn_car = {**vehicle_set(campaign, i), **d_car}
-        mu = base_mu_of_set(campaign, i) if d_mu is None else d_mu
-        open_plain, open_canon = _friction_json(float(base_mu0 if mu is None else mu), patches)
-        for car_point in campaign.vehicle_grid:
+    vehicle_grid, other_grid = campaign.vehicle_grid, campaign.other_grid
+    dumps, sha256 = json.dumps, hashlib.sha256
+    seed_json = f"{float(campaign.seed)!r}"
+
+    def arm_parts(options: dict[str, dict[str, Any]]) -> list[tuple[Any, str, str]]:
+        """Per arm: the arm, its options' JSON and the head of its id's canonical JSON: the
+        canonical JSON of :func:`run_config` (keys sorted: controller, controller_options,
+        ice_set, scenario, seed) is ``head + set index + scenario + seed``."""
+        return [(arm, dumps(options[arm.name], sort_keys=True),
+                 f'{{"controller":{dumps(arm.controller)},"controller_options":'
+                 f'{canonical_json(options[arm.name])},"ice_set":') for arm in arms]  # fmt: skip
+
+    fixed_arms = arm_parts(base_options) if campaign.sensitivity is None else None
+    friction_format = _FrictionFormat([p.axle for p in campaign.patches])
+    car_json: dict[tuple, tuple[str, str, bool, dict[str, Any]]] = {}
+    for i, drawn in enumerate(iter_set_draws(campaign)):
+        if fixed_arms is not None:  # no design: the options are the same for every set
+            design_json, arm_info = "", fixed_arms
+            d_car, d_other, d_mu, patches = {}, {}, None, tuple(drawn.patches)
+        else:
+            dpoint = design_point(campaign, i)
+            design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
+            d_car, d_other, d_mu, patches, options = _apply_design(
+                dpoint, drawn.patches, option_kinds, base_options)  # fmt: skip
+            arm_info = arm_parts(options)
+        drawn_other = {**drawn.other, **d_other}
+        drawn_car = {**drawn.vehicle, **d_car}
+        mu = drawn.base_mu if d_mu is None else d_mu
+        base_mu = float(base_mu0 if mu is None else mu)
+        open_plain, open_canon = friction_format.json(base_mu, patches)
+        set_json = f'{float(i)!r},"scenario":'
+        for car_point in vehicle_grid:
             changes = tuple(sorted((k, float(x)) for k, x in {**drawn_car, **car_point}.items()))
             if changes not in car_json:  # one car for every set unless the spec varies it
                 if len(car_json) > 64:
                     car_json.clear()
                 car = {**car0, **dict(changes)}
                 car_json[changes] = (dumps(car, sort_keys=True), canonical_json(car),
-                                     car == _DEFAULT_CAR)  # fmt: skip
-            open_plain["vehicle"], open_canon["vehicle"], default_car = car_json[changes]
-            for point in campaign.other_grid:
+                                     car == _DEFAULT_CAR, car)  # fmt: skip
+            open_plain["vehicle"], open_canon["vehicle"], default_car, car = car_json[changes]
+            for point in other_grid:
                 if other0 is not None:
                     other = {**other0, **{k: float(x) for k, x in {**drawn_other, **point}.items()}}
                     open_plain["other"] = dumps(other, sort_keys=True)
                     open_canon["other"] = canonical_json(other)
                 else:
                     open_plain["other"] = open_canon["other"] = "null"
-                for v in campaign.v_ref_mps:
-                    tmpl = templates[v]
-                    scenario_json = tmpl.join(tmpl.plain, open_plain)
-                    canon = tmpl.join(tmpl.canon_no_car if default_car else tmpl.canon,
-                                      open_canon)  # fmt: skip
-                    for arm in arms:
-                        config = _config_json(arm.controller, options_canon[arm.name], i, canon,
-                                              campaign.seed)  # fmt: skip
-                        rid = hashlib.sha256(config.encode()).hexdigest()[:RUN_ID_HEX]
-                        yield RunSpec(
+                runs = []
+                for v, tmpl in speeds:
+                    canon_format = tmpl.canon_no_car if default_car else tmpl.canon
+                    canon = canon_format.format_map(open_canon)
+                    tail = f'{set_json}{canon},"seed":{seed_json}}}'
+                    if not specs:
+                        runs += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
+                                        arm.name, arm.controller, v, i)
+                                 for arm, _, head in arm_info]  # fmt: skip
+                        continue
+                    scenario_json = tmpl.plain.format_map(open_plain)
+                    for arm, options_plain, head in arm_info:
+                        rid = sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX]
+                        runs.append(RunSpec(
                             run_id=rid, campaign=campaign.name, seed=campaign.seed,
-                            ice_set=i, controller=arm.controller, v_ref_mps=float(v),
-                            scenario_json=scenario_json,
-                            controller_options_json=options_plain[arm.name],
+                            ice_set=i, controller=arm.controller, v_ref_mps=v,
+                            scenario_json=scenario_json, controller_options_json=options_plain,
                             trace_every=campaign.trace_every, arm=arm.name,
                             vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
                             design_json=design_json,
-                        )  # fmt: skip
+                        ))  # fmt: skip
+                yield RunGroup(i, patches, base_mu, car, runs)
 
 
 def expand(campaign: Campaign) -> list[RunSpec]:

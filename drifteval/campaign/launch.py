@@ -21,7 +21,6 @@ folder that is not writable, a full disk): :class:`~drifteval.campaign.store.Sto
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import sys
@@ -35,7 +34,7 @@ from drifteval.campaign import provenance
 from drifteval.campaign.choices import BACKENDS
 from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.spec import Campaign, parse_campaign
-from drifteval.campaign.store import CampaignStore, LockError, StoreError  # noqa: F401
+from drifteval.campaign.store import MANIFEST_FORMAT, CampaignStore, LockError, StoreError  # noqa: F401
 
 DEFAULT_RESULTS = Path("results")
 # A Dask scheduler's address: protocol://host:port (distributed's comm protocols).
@@ -95,15 +94,17 @@ def campaign_folder(campaign: Campaign, results: str | Path = DEFAULT_RESULTS) -
     return Path(results) / campaign.name
 
 
-def load_folder_campaign(folder: str | Path) -> Campaign:
-    """The campaign a results folder was run with (its manifest's spec)."""
+def load_folder_campaign(folder: str | Path, *, check_controllers: bool = True) -> Campaign:
+    """The campaign a results folder was run with (its manifest's spec; ``check_controllers``:
+    see :func:`~drifteval.campaign.spec.parse_campaign`)."""
     store = CampaignStore(folder)
     if not store.exists():
         raise CampaignError(f"{folder} is not a campaign folder (no manifest.json)")
     manifest = store.read_manifest()
     if not isinstance(manifest.get("spec_text"), str):
         raise StoreError(f"{store.manifest_path} is damaged (no spec_text); nothing was changed")
-    return parse_campaign(manifest["spec_text"], source=f"{store.manifest_path} (spec_text)")
+    return parse_campaign(manifest["spec_text"], source=f"{store.manifest_path} (spec_text)",
+                          check_controllers=check_controllers)  # fmt: skip
 
 
 def spec_diff(old: dict[str, Any], new: dict[str, Any], where: str = "") -> list[str]:
@@ -149,7 +150,7 @@ def _now() -> str:
 
 def _manifest(campaign: Campaign, n_runs: int, prov: dict[str, Any]) -> dict[str, Any]:
     return {
-        "format": 1,
+        "format": MANIFEST_FORMAT,
         "campaign": campaign.name,
         "spec_source": campaign.source,
         "spec_text": campaign.text,
@@ -316,23 +317,26 @@ def dry_run_lines(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
     extra = " ".join([*(["base_mu"] if show_mu else []), *car_fields])
     yield (f"{'run_id':16}  {'arm':14}  {'v_ref_mps':>9}  {'ice_set':>7}  {'state':6}  "
            f"patches (axle:start_m+length_m@mu){'  ' + extra if extra else ''}")  # fmt: skip
+    from drifteval.campaign.expand import iter_run_groups
+
     n_expected = n_done = n_todo = 0
-    last_json, described = None, ""
-    for r in run_source(campaign)():
-        state = "failed" if r.run_id in failed else "done" if r.run_id in done else "todo"
-        n_expected += 1
-        n_done += state != "todo"
-        n_todo += state != "done"
-        if r.scenario_json is not last_json:  # the arms of a set share one scenario string
-            last_json, scen = r.scenario_json, json.loads(r.scenario_json)
-            fric, car = scen["friction"], scen.get("vehicle", {})
-            described = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
-                                 for p in fric["patches"]) or "-"  # fmt: skip
-            values = ([f"{fric['base_mu']:.4g}"] if show_mu else []) + [
-                f"{name}={car[name]:.6g}" for name in car_fields]  # fmt: skip
-            described += ("  " + " ".join(values)) if values else ""
-        yield (f"{r.run_id:16}  {r.arm_name:14}  {r.v_ref_mps:9g}  {r.ice_set:7d}  {state:6}  "
-               f"{described}")  # fmt: skip
+    arm_speed: dict[tuple[str, float], str] = {}
+    for group in iter_run_groups(campaign, specs=False):  # a set's runs share its draws
+        described = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
+                             for p in group.patches) or "-"  # fmt: skip
+        values = ([f"{group.base_mu:.4g}"] if show_mu else []) + [
+            f"{name}={group.car[name]:.6g}" for name in car_fields]  # fmt: skip
+        described += ("  " + " ".join(values)) if values else ""
+        ice = f"{group.ice_set:7d}"
+        for r in group.runs:
+            state = "failed" if r.run_id in failed else "done" if r.run_id in done else "todo"
+            n_expected += 1
+            n_done += state != "todo"
+            n_todo += state != "done"
+            key = (r.arm_name, r.v_ref_mps)
+            if key not in arm_speed:
+                arm_speed[key] = f"{r.arm_name:14}  {r.v_ref_mps:9g}"
+            yield f"{r.run_id:16}  {arm_speed[key]}  {ice}  {state:6}  {described}"
     points = len(campaign.vehicle_grid) * len(campaign.other_grid)
     grid = f" x {points} grid points" if points > 1 else ""
     yield (f"{campaign.name}: {n_expected} runs ({campaign.sets} sets x "

@@ -351,8 +351,12 @@ def load_campaign(path: str | Path) -> Campaign:
     return parse_campaign(text, source)
 
 
-def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
-    """Validate TOML ``text``; ``source`` names it in error messages."""
+def parse_campaign(text: str, source: str = "<spec>", *,
+                   check_controllers: bool = True) -> Campaign:  # fmt: skip
+    """Validate TOML ``text``; ``source`` names it in error messages. ``check_controllers``:
+    also build each arm's controller from its options (False for a spec read back from a
+    results folder only to make its tables: it was checked when the folder was made, and the
+    tables need no controller, so a plugin since removed does not hide them)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -475,7 +479,8 @@ def parse_campaign(text: str, source: str = "<spec>") -> Campaign:
         source=source, text=text,
     )  # fmt: skip
     _check_scenarios(campaign, v)
-    _check_controllers(campaign, v)
+    if check_controllers:
+        _check_controllers(campaign, v)
     return campaign
 
 

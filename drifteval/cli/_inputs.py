@@ -100,14 +100,15 @@ FolderArg = Annotated[Path, typer.Argument(
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")]
 
 
-def load_folder(path: Path):
-    """The campaign of a results folder (the spec in its manifest); bad input otherwise."""
+def load_folder(path: Path, *, check_controllers: bool = True):
+    """The campaign of a results folder (the spec in its manifest); bad input otherwise.
+    ``check_controllers=False`` for commands that only read its rows (``status``, ``table``)."""
     from drifteval.campaign.launch import CampaignError, load_folder_campaign
     from drifteval.campaign.spec import SpecError
     from drifteval.campaign.store import StoreError
 
     with bad_input("FOLDER", CampaignError, SpecError, StoreError):
-        return load_folder_campaign(path)
+        return load_folder_campaign(path, check_controllers=check_controllers)
 
 
 def read_store(path: Path, read: Callable[[], Any]) -> Any:

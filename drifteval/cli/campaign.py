@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import sys
+from itertools import islice
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
@@ -139,9 +140,12 @@ def run_cmd(
     if dry_run:
         from drifteval.campaign.launch import dry_run_lines
 
-        for line in dry_run_lines(campaign, results, retry_failed=retry_failed):
-            sys.stdout.write(line + "\n")  # streamed: a spec of 10^6 runs prints 10^6 lines
-        return
+        lines = dry_run_lines(campaign, results, retry_failed=retry_failed)
+        while True:  # streamed, a block at a time: a spec of 10^6 runs prints 10^6 lines
+            block = list(islice(lines, 4096))
+            if not block:
+                return
+            sys.stdout.write("\n".join(block) + "\n")
     launch_and_report(campaign, results, extend=extend, **_launch_options(ctx))
 
 
@@ -168,7 +172,7 @@ def status(folder: FolderArg) -> None:
     from drifteval.campaign.aggregate import status_lines
     from drifteval.campaign.store import CampaignStore
 
-    campaign = load_folder(folder)
+    campaign = load_folder(folder, check_controllers=False)
     lines = read_store(folder, lambda: status_lines(campaign, CampaignStore(folder)))
     typer.echo("\n".join(lines))
 
@@ -185,7 +189,7 @@ def table(
     from drifteval.campaign.aggregate import format_frame, summary_table, table_title
     from drifteval.campaign.store import CampaignStore
 
-    campaign = load_folder(folder)
+    campaign = load_folder(folder, check_controllers=False)
     frame = read_store(folder, lambda: summary_table(campaign, CampaignStore(folder)))
     title = table_title(campaign, frame) if fmt in ("text", "md") else None
     typer.echo(format_frame(frame, fmt, title=title))
@@ -211,7 +215,7 @@ def query(
 
     store = CampaignStore(folder)
     if not store.exists():  # no manifest is needed to query, but a folder of no campaign is bad
-        load_folder(folder)
+        load_folder(folder, check_controllers=False)
     with bad_input(None, QueryRefused), bad_input("SQL", duckdb.Error):
         frame = run_query(store, sql)
     typer.echo(format_frame(frame, fmt, digits=None))
