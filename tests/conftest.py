@@ -5,15 +5,15 @@ import pytest
 
 @pytest.fixture
 def count_runs(monkeypatch):
-    """The run ids that in-process (--jobs 1) pools hand to run_one, in order."""
+    """The run ids that in-process (--jobs 1) pools hand to run_task, in order."""
     import drifteval.campaign.pool as pool
 
     calls = []
-    original = pool.run_one
+    original = pool.run_task
 
-    def counting(spec, worker=False):
-        calls.append(spec.run_id)
-        return original(spec, worker=worker)
+    def counting(specs, worker=False):
+        calls.extend(spec.run_id for spec in specs)
+        return original(specs, worker=worker)
 
-    monkeypatch.setattr(pool, "run_one", counting)
+    monkeypatch.setattr(pool, "run_task", counting)
     return calls

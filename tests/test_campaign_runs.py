@@ -120,14 +120,14 @@ def test_extend_accepts_added_runs_and_refuses_other_changes(tmp_path, count_run
 def test_a_run_that_raises_is_a_row_and_retry_failed_reruns_it(tmp_path, monkeypatch):
     import drifteval.sim.closed_loop as closed_loop
 
-    original = closed_loop.run
+    original = closed_loop.prepare
 
     def flaky(scenario, controller, **kw):
         if scenario.v_ref_mps == 25.0:
             raise RuntimeError("boom")
         return original(scenario, controller, **kw)
 
-    monkeypatch.setattr(closed_loop, "run", flaky)
+    monkeypatch.setattr(closed_loop, "prepare", flaky)
     spec = write_spec(tmp_path / "c.toml", sets=2)
     res = tmp_path / "results"
     result = run_cli("run", spec, "--results", res, "--jobs", 1)
@@ -146,7 +146,7 @@ def test_a_run_that_raises_is_a_row_and_retry_failed_reruns_it(tmp_path, monkeyp
     status = run_cli("status", res / "c").stdout
     assert "4 of 4 runs done (ok 2, error 2), 0 left" in status
 
-    monkeypatch.setattr(closed_loop, "run", original)
+    monkeypatch.setattr(closed_loop, "prepare", original)
     assert run_cli("run", spec, "--results", res, "--jobs", 1).exit_code == 0
     assert (rows(res / "c").status != "ok").sum() == 2  # plain resume keeps failures
     result = run_cli("run", spec, "--results", res, "--jobs", 1, "--retry-failed")

@@ -294,3 +294,25 @@ def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(
     pd.testing.assert_frame_equal(rows(res / "c").drop(columns=PROVENANCE),
                                   rows(tmp_path / "clean" / "c").drop(columns=PROVENANCE),
                                   check_exact=True)  # fmt: skip
+
+
+def test_a_hanging_run_on_dask_ends_as_timeout_and_the_others_go_on(tmp_path, monkeypatch):
+    """The per-run limit holds on a cluster too (issue 12): the task runs in a thread of its
+    own and, past the limit, comes back as the local pool's ``timeout`` row; the campaign goes
+    on and ends."""
+    from drifteval.control.registry import CONTROLLERS
+
+    monkeypatch.setitem(CONTROLLERS, "sleepy", "tests.fault_plugins:make_sleepy")
+    spec = write_spec(tmp_path / "c.toml", sets=1, speeds=(20,), controllers=("sleepy", "esc"))
+    t0 = time.monotonic()
+    result = run_cli("run", spec, "--results", tmp_path / "r", "--backend", "dask", "--jobs", 2,
+                     "--run-timeout", 12)  # ESC: ~1 s a run; slack for a loaded machine
+    assert result.exit_code == 0, result.output
+    assert time.monotonic() - t0 < 120
+    frame = rows(tmp_path / "r" / "c").set_index("controller")
+    assert frame.loc["esc", "status"] == "ok"
+    assert frame.loc["sleepy", "status"] == "timeout"
+    assert frame.loc["sleepy", "message"].startswith("no result within the 12 s limit: stopped")
+    assert 12.0 <= frame.loc["sleepy", "wall_time_s"] < 40.0
+    status = run_cli("status", tmp_path / "r" / "c").stdout
+    assert "2 of 2 runs done (ok 1, timeout 1), 0 left" in status

@@ -4,8 +4,9 @@
   :class:`~drifteval.campaign.spec.SpecError` names file, key and allowed values);
 - :mod:`~drifteval.campaign.expand`: ``expand(campaign) -> [RunSpec]``, seeded ice sets, stable
   run ids;
-- :mod:`~drifteval.campaign.runner`: ``run_one(RunSpec) -> RunResult``, the top-level function
-  the workers run;
+- :mod:`~drifteval.campaign.runner`: ``run_task([RunSpec]) -> [RunResult]``, the top-level
+  function the workers run (a batch of device runs of one ``batch_key``, or one run), and
+  ``run_one(RunSpec)``, a task of one run;
 - :mod:`~drifteval.campaign.pool`: ``run_pool(specs, jobs=, on_result=)`` under joblib (loky);
 - :mod:`~drifteval.campaign.store`: ``CampaignStore(folder)``, atomic files, manifest, lock;
 - :mod:`~drifteval.campaign.aggregate`: Table I, status, DuckDB queries, text/md/csv/json;

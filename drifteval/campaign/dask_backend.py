@@ -4,10 +4,12 @@ drifteval does not grow its own distributed system: :func:`dask_parallel` connec
 ``distributed.Client`` to an existing scheduler (or starts a ``LocalCluster`` on loopback when no
 address is given), sets the workers up with :class:`WorkerSetup`, and makes joblib's ``dask``
 backend the active one. :func:`drifteval.campaign.pool.run_pool` finds that backend's client and
-submits every run at once as its own future (:func:`drifteval.campaign.pool.run_on_dask_worker`,
-the same top-level :func:`~drifteval.campaign.runner.run_one`), so results stream back to this
-process, the only writer of the store, as they finish, and one run's failure is that run's alone;
-the scheduler hands the runs out as workers free up or join, which a batch-queued cluster needs.
+submits every task at once as its own future (:func:`drifteval.campaign.pool.run_on_dask_worker`,
+the same top-level :func:`~drifteval.campaign.runner.run_task` as a local worker's, with the same
+tasks: a batch of device runs of one key, or one host run; :class:`drifteval.campaign.pool.Tasks`),
+so results stream back to this process, the only writer of the store, as they finish, and one
+task's failure is that task's alone; the scheduler hands the tasks out as workers free up or join,
+which a batch-queued cluster needs.
 
 - Worker set-up, not forking: every worker (also one that joins or restarts later) runs
   :meth:`WorkerSetup.setup`: the JAX compilation cache (``jax_cache``, e.g. a folder on shared
@@ -24,12 +26,16 @@ the scheduler hands the runs out as workers free up or join, which a batch-queue
   (:func:`drifteval.campaign.store.source_hash`) and the same numerical packages as this process
   (:func:`check_workers`), else nothing is run. XLA compiles for the host's instruction set, so
   workers with different CPU models get a warning (their rows may differ in the last digits).
-- Retries: a run whose worker dies is rescheduled by the scheduler (up to
+- Retries: a task whose worker dies is rescheduled by the scheduler (up to
   ``distributed.scheduler.allowed-failures`` times); runs are deterministic functions of their
-  spec, so the retry gives the same row, and the pool stores each run id once. A run the
-  scheduler gives up on (``KilledWorker``) is stored as ``worker_died``, as on the local pool,
-  and the campaign goes on; ``--retry-failed`` reruns it. The per-run time limit is not enforced
-  on a cluster (a task's thread cannot be stopped).
+  spec (whatever batch they are in), so the retry gives the same rows, and the pool stores each
+  run id once. A task the scheduler gives up on (``KilledWorker``) stores its runs as
+  ``worker_died``, as on the local pool, and the campaign goes on; ``--retry-failed`` reruns them.
+- Time limit: as locally, a task may take the per-run limit times its runs. The task runs in a
+  thread of its own on the worker and, past its limit, returns its runs as ``timeout`` rows (the
+  local pool's status), so the campaign goes on; the stuck thread is sent ``RunTimeout``, which
+  ends a run stuck in Python code but not one stuck in a C call: that thread stays on the worker
+  (a daemon thread, asleep or spinning on the worker's core) until the call returns.
 """
 
 from __future__ import annotations

@@ -1,17 +1,27 @@
-"""The worker pool: runs stream through :func:`drifteval.campaign.runner.run_one`, one run per
-worker at a time, so a worker that dies or hangs costs its own run and nothing else.
+"""The worker pool: runs stream through :func:`drifteval.campaign.runner.run_task`, one task per
+worker at a time, so a worker that dies or hangs costs its own task and nothing else.
 
+- Tasks (:class:`Tasks`): runs a controller can simulate on the device (the ESC) go in batches
+  of up to :data:`~drifteval.sim.closed_loop.BATCH_LANES` runs of one
+  :func:`~drifteval.campaign.runner.batch_key` (controller, shape, speed), grouped from the run
+  stream as they come (a run waits for its batch behind at most :data:`LOOKAHEAD_RUNS` others),
+  and run as one vmapped call; any other run (the MPC, a host-side plugin) is a task of its own.
+  Every mode (``--jobs 1``, local workers, Dask, a retry, a resume) runs every device run in a
+  padded batch, so a run's bits never depend on the mode, the grouping or the worker count. A
+  task's time limit is ``run_timeout_s`` times its number of runs; a failure of the task (its
+  worker died, its limit passed) is the failure of each of its runs, which ``--retry-failed``
+  runs again. Results are delivered per run, as their task finishes.
 - Local (``--jobs N > 1``): ``N`` worker processes, spawned (fresh interpreters, never a fork of
-  this process, which may have JAX loaded). This process hands each worker one
-  :class:`~drifteval.campaign.expand.RunSpec` at a time over a pipe and waits on the pipes and the
-  processes together, so it always knows which run is on which worker (a joblib/loky batch only
-  says that *some* worker died, and loky then breaks the whole executor):
+  this process, which may have JAX loaded). This process hands each worker one task (a list of
+  :class:`~drifteval.campaign.expand.RunSpec`) at a time over a pipe and waits on the pipes and
+  the processes together, so it always knows which runs are on which worker (a joblib/loky batch
+  only says that *some* worker died, and loky then breaks the whole executor):
 
-  - a worker that dies (OOM kill, segfault, ``kill -9``) ends its run as ``worker_died``, with
-    the signal or exit code in the message; a new worker takes its place and the other runs go
-    on (``--retry-failed`` runs it again);
-  - a run past ``run_timeout_s`` of wall time (from its start on the worker) has its worker
-    killed and ends as ``timeout``; a new worker takes its place.
+  - a worker that dies (OOM kill, segfault, ``kill -9``) ends its task's runs as
+    ``worker_died``, with the signal or exit code in the message; a new worker takes its place
+    and the other runs go on (``--retry-failed`` runs them again);
+  - a task past its limit of wall time (from its start on the worker) has its worker killed and
+    its runs end as ``timeout``; a new worker takes its place.
 
   Each worker pins itself to a free core on its first run (:func:`runner.pin_to_free_core`),
   dies with this process (``PR_SET_PDEATHSIG``), ignores Ctrl-C (this process stops it), keeps
@@ -20,16 +30,21 @@ worker at a time, so a worker that dies or hangs costs its own run and nothing e
 - ``--jobs 1`` runs in this process, pinned to one core for the duration like a worker; the time
   limit is a ``SIGALRM`` there, which interrupts Python code but not a call stuck in C.
 - A Dask cluster (the caller made joblib's ``dask`` backend active with ``parallel_config``,
-  :mod:`drifteval.campaign.dask_backend`): every run is submitted at once as its own future
-  through the backend's ``distributed.Client``; the scheduler retries a run whose worker died
+  :mod:`drifteval.campaign.dask_backend`): every task is submitted at once as its own future
+  through the backend's ``distributed.Client``; the scheduler retries a task whose worker died
   (``distributed.scheduler.allowed-failures``), and one that still fails (``KilledWorker``) ends
-  as ``worker_died``, as on the local pool. The time limit is not enforced there (a task's
-  thread cannot be stopped). Any other joblib backend runs through ``joblib.Parallel`` as is.
+  its runs as ``worker_died``, as on the local pool. The time limit holds there too
+  (:func:`run_on_dask_worker`): the task runs in a thread of its own and, past the limit,
+  returns its runs as ``timeout`` rows, the rows a local pool writes; the stuck thread is sent
+  :class:`RunTimeout`, which stops a run stuck in Python code at its next bytecode, but not a
+  call stuck in C, whose thread stays behind on that worker (daemonic, it blocks nothing but
+  its core). Any other joblib backend runs through ``joblib.Parallel`` with the same tasks.
 - A run id that arrives twice is handed on once.
 - Ctrl-C (or SIGTERM): the results that arrived are already stored; the workers are stopped;
   :func:`run_pool` returns with ``interrupted = True``.
-- Progress: a rich progress bar (done, failed, running, ETA) when stderr is a terminal, else a
-  log line every ``log_every`` runs or ``log_seconds`` seconds, and one per failed run.
+- Progress (in runs, not tasks): a rich progress bar (done, failed, running, ETA) when stderr
+  is a terminal, else a log line every ``log_every`` runs or ``log_seconds`` seconds, and one
+  per failed run.
 """
 
 from __future__ import annotations
@@ -45,14 +60,16 @@ from typing import Any, Callable, Iterable, Iterator, TextIO
 
 from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.runner import RunResult, config_columns, pin_to_free_core, release_core
-from drifteval.campaign.runner import run_one
+from drifteval.campaign.runner import batch_key, run_task
 from drifteval.campaign.store import TIMEOUT, WORKER_DIED
 
 # A worker that has not said it started its run this long after it was handed over is treated
 # as hung (a spawned interpreter imports drifteval and JAX in a few seconds).
 WORKER_START_ALLOWANCE_S = 120.0
-# A worker that dies before it starts a run (e.g. at import) gets the run again this many times.
+# A worker that dies before it starts a task (e.g. at import) gets the task again this many times.
 MAX_START_FAILURES = 2
+# Runs held back at most while device runs wait for a full batch of their key (Tasks).
+LOOKAHEAD_RUNS = 64
 
 
 @dataclass
@@ -113,9 +130,9 @@ def run_pool(
     kind, client = _backend()
     try:
         if kind == "dask":
-            _run_dask(client, specs, deliver)
+            _run_dask(client, specs, deliver, run_timeout_s)
         elif kind == "joblib":
-            _run_joblib(specs, jobs, deliver)
+            _run_joblib(specs, jobs, deliver, run_timeout_s)
         elif jobs == 1:
             _run_here(specs, deliver, run_timeout_s)
         else:
@@ -170,6 +187,80 @@ def describe_exit(exitcode: int | None) -> str:
     return f"exited with code {exitcode}"
 
 
+# -- tasks ---------------------------------------------------------------------------------------
+
+
+class Tasks:
+    """The tasks of a stream of runs (an iterator of lists of :class:`RunSpec`), in stream
+    order as far as batching allows: a run with a :func:`~drifteval.campaign.runner.batch_key`
+    waits until ``lanes`` runs of its key have come and goes with them as one task (or with
+    fewer: when the stream ends, or when ``lookahead`` runs are held back, the oldest key's runs
+    go); any other run is a task of its own, at once. ``requeue`` puts a task back in front."""
+
+    def __init__(self, specs: Iterable[RunSpec], *, key: Callable[[RunSpec], Any] = batch_key,
+                 lanes: int | None = None, lookahead: int = LOOKAHEAD_RUNS) -> None:  # fmt: skip
+        if lanes is None:
+            from drifteval.sim.closed_loop import BATCH_LANES
+
+            lanes = BATCH_LANES
+        self.source: Iterator[RunSpec] = iter(specs)
+        self.key, self.lanes, self.lookahead = key, lanes, lookahead
+        self.groups: dict[Any, list[RunSpec]] = {}
+        self.held = 0
+        self.exhausted = False
+        self.requeued: list[list[RunSpec]] = []
+
+    def __iter__(self) -> Tasks:
+        return self
+
+    def __next__(self) -> list[RunSpec]:
+        if self.requeued:
+            return self.requeued.pop(0)
+        while True:
+            full = next((k for k, g in self.groups.items() if len(g) >= self.lanes), None)
+            if full is not None:
+                return self._take(full)
+            if self.exhausted or self.held >= self.lookahead:
+                if not self.groups:
+                    raise StopIteration
+                return self._take(next(iter(self.groups)))  # the oldest key
+            spec = next(self.source, None)
+            if spec is None:
+                self.exhausted = True
+                continue
+            key = self.key(spec)
+            if key is None:
+                return [spec]
+            self.groups.setdefault(key, []).append(spec)
+            self.held += 1
+
+    def requeue(self, task: list[RunSpec]) -> None:
+        self.requeued.insert(0, task)
+
+    def _take(self, key) -> list[RunSpec]:
+        group = self.groups[key]
+        task, rest = group[: self.lanes], group[self.lanes :]
+        if rest:
+            self.groups[key] = rest
+        else:
+            del self.groups[key]
+        self.held -= len(task)
+        return task
+
+
+def task_limit(run_timeout_s: float | None, task: list[RunSpec]) -> float | None:
+    """A task's wall-clock limit: the per-run limit times its runs."""
+    return None if run_timeout_s is None else run_timeout_s * len(task)
+
+
+def limit_text(run_timeout_s: float, task: list[RunSpec]) -> str:
+    """``the 12 s limit`` / ``the 96 s limit of its batch of 8 runs (12 s each)``."""
+    if len(task) == 1:
+        return f"the {run_timeout_s:g} s limit"
+    return (f"the {run_timeout_s * len(task):g} s limit of its batch of {len(task)} runs "
+            f"({run_timeout_s:g} s each)")
+
+
 # -- in this process -------------------------------------------------------------------------------
 
 
@@ -179,21 +270,24 @@ def _run_here(specs: Iterable[RunSpec], deliver, run_timeout_s: float | None) ->
     use_alarm = run_timeout_s is not None and _can_alarm()
     previous = signal.signal(signal.SIGALRM, _raise_timeout) if use_alarm else None
     try:
-        for spec in specs:
+        for task in Tasks(specs):
             started_at, t0 = datetime.now(timezone.utc), time.perf_counter()
             try:
                 if use_alarm:
-                    signal.setitimer(signal.ITIMER_REAL, run_timeout_s)
+                    signal.setitimer(signal.ITIMER_REAL, task_limit(run_timeout_s, task))
                 try:
-                    result = run_one(spec, worker=False)
+                    results = run_task(task, worker=False)
                 finally:
                     if use_alarm:
                         signal.setitimer(signal.ITIMER_REAL, 0)
             except RunTimeout:
-                result = failed_result(spec, TIMEOUT, f"no result within the {run_timeout_s:g} s "
-                                       f"limit: stopped", pid=os.getpid(), started_at=started_at,
-                                       wall_time_s=time.perf_counter() - t0)  # fmt: skip
-            deliver(result, spec, 1)
+                wall = (time.perf_counter() - t0) / len(task)
+                message = f"no result within {limit_text(run_timeout_s, task)}: stopped"
+                results = [failed_result(spec, TIMEOUT, message, pid=os.getpid(),
+                                         started_at=started_at, wall_time_s=wall)
+                           for spec in task]  # fmt: skip
+            for i, (result, spec) in enumerate(zip(results, task)):
+                deliver(result, spec, len(task) - i)
     finally:
         if use_alarm:
             signal.signal(signal.SIGALRM, previous)
@@ -214,8 +308,8 @@ def _raise_timeout(signum, frame):
 
 
 def _worker_main(conn, controllers: dict[str, str]) -> None:
-    """A worker: one run at a time from ``conn``, ``("started", run_id)`` then
-    ``("result", RunResult)`` back; exits when the pipe closes or on ``None``."""
+    """A worker: one task (a list of runs) at a time from ``conn``, ``("started", run ids)``
+    then ``("result", [RunResult, ...])`` back; exits when the pipe closes or on ``None``."""
     from drifteval.campaign.runner import die_with_parent
     from drifteval.control.registry import CONTROLLERS
 
@@ -224,21 +318,21 @@ def _worker_main(conn, controllers: dict[str, str]) -> None:
     CONTROLLERS.update(controllers)
     while True:
         try:
-            spec = conn.recv()
+            task = conn.recv()
         except (EOFError, OSError):
             return
-        if spec is None:
+        if task is None:
             return
-        conn.send(("started", spec.run_id))
-        conn.send(("result", run_one(spec, worker=True)))
+        conn.send(("started", [spec.run_id for spec in task]))
+        conn.send(("result", run_task(task, worker=True)))
 
 
 @dataclass
 class _Worker:
     process: Any
     conn: Any
-    spec: RunSpec | None = None
-    handed_at: float = 0.0  # time.monotonic() when the spec was sent
+    task: list[RunSpec] | None = None
+    handed_at: float = 0.0  # time.monotonic() when the task was sent
     started_at: float | None = None  # when the worker said it started it
     started_utc: datetime | None = None
 
@@ -251,17 +345,17 @@ class _LocalPool:
         self.run_timeout_s = run_timeout_s
         self.ctx = multiprocessing.get_context("spawn")
         self.workers: list[_Worker] = []
-        self.requeued: list[RunSpec] = []
+        self.source: Tasks | None = None
         self.start_failures: dict[str, int] = {}
 
     def run(self, specs: Iterable[RunSpec], deliver) -> None:
         from multiprocessing.connection import wait
 
-        source: Iterator[RunSpec] = iter(specs)
+        self.source = source = Tasks(specs)
         try:
             while True:
                 self._dispatch(source)
-                busy = [w for w in self.workers if w.spec is not None]
+                busy = [w for w in self.workers if w.task is not None]
                 if not busy:
                     return
                 handles = [w.conn for w in busy] + [w.process.sentinel for w in busy]
@@ -285,22 +379,22 @@ class _LocalPool:
         self.workers.append(worker)
         return worker
 
-    def _dispatch(self, source: Iterator[RunSpec]) -> None:
+    def _dispatch(self, source: Tasks) -> None:
         while True:
-            idle = [w for w in self.workers if w.spec is None]
+            idle = [w for w in self.workers if w.task is None]
             if not idle and len(self.workers) >= self.jobs:
                 return
-            spec = self.requeued.pop(0) if self.requeued else next(source, None)
-            if spec is None:
+            task = next(source, None)
+            if task is None:
                 return
             worker = idle[0] if idle else self._spawn()
             try:
-                worker.conn.send(spec)
-            except OSError:  # it died idle: the run never reached it
+                worker.conn.send(task)
+            except OSError:  # it died idle: the task never reached it
                 self._retire(worker)
-                self.requeued.insert(0, spec)
+                source.requeue(task)
                 continue
-            worker.spec, worker.handed_at = spec, time.monotonic()
+            worker.task, worker.handed_at = task, time.monotonic()
             worker.started_at = worker.started_utc = None
 
     def _service(self, w: _Worker, deliver) -> None:
@@ -310,36 +404,40 @@ class _LocalPool:
                 if kind == "started":
                     w.started_at, w.started_utc = time.monotonic(), datetime.now(timezone.utc)
                 elif kind == "result":
-                    spec, w.spec = w.spec, None
-                    deliver(payload, spec, self._running())
+                    task, w.task = w.task, None
+                    for result, spec in zip(payload, task):
+                        deliver(result, spec, self._running())
                     return  # if it died right after, the next hand-over finds out
         except (EOFError, OSError):
             pass
         else:
             if w.process.is_alive():
                 return
-        # the worker is gone with its run
+        # the worker is gone with its task
         w.process.join(timeout=5)
-        spec, exitcode, pid = w.spec, w.process.exitcode, w.process.pid
+        task, exitcode, pid = w.task, w.process.exitcode, w.process.pid
         self._retire(w)
-        if spec is None:
+        if task is None:
             return
-        if w.started_at is None and self.start_failures.get(spec.run_id, 0) < MAX_START_FAILURES:
-            self.start_failures[spec.run_id] = self.start_failures.get(spec.run_id, 0) + 1
-            self.requeued.insert(0, spec)  # it died before the run began
+        first = task[0].run_id
+        if w.started_at is None and self.start_failures.get(first, 0) < MAX_START_FAILURES:
+            self.start_failures[first] = self.start_failures.get(first, 0) + 1
+            self.source.requeue(task)  # it died before the task began
             return
-        wall = time.monotonic() - (w.started_at or w.handed_at)
-        message = f"the worker process (pid {pid}) {describe_exit(exitcode)} during the run"
-        deliver(failed_result(spec, WORKER_DIED, message, pid=pid, started_at=w.started_utc,
-                              wall_time_s=wall), spec, self._running())  # fmt: skip
+        wall = (time.monotonic() - (w.started_at or w.handed_at)) / len(task)
+        during = "the run" if len(task) == 1 else f"its batch of {len(task)} runs"
+        message = f"the worker process (pid {pid}) {describe_exit(exitcode)} during {during}"
+        for spec in task:
+            deliver(failed_result(spec, WORKER_DIED, message, pid=pid, started_at=w.started_utc,
+                                  wall_time_s=wall), spec, self._running())  # fmt: skip
 
     def _enforce_limits(self, deliver) -> None:
         now = time.monotonic()
-        for w in [w for w in self.workers if w.spec is not None]:
+        for w in [w for w in self.workers if w.task is not None]:
             over = self._deadline(w) is not None and now > self._deadline(w)
             if not over:
                 continue
-            spec, pid = w.spec, w.process.pid
+            task, pid = w.task, w.process.pid
             w.process.kill()
             w.process.join(timeout=10)
             self._retire(w)
@@ -347,16 +445,18 @@ class _LocalPool:
                 message = (f"the worker process (pid {pid}) did not start the run within "
                            f"{WORKER_START_ALLOWANCE_S:g} s: killed")  # fmt: skip
             else:
-                message = (f"no result within the {self.run_timeout_s:g} s limit: its worker "
-                           f"process (pid {pid}) was killed")  # fmt: skip
-            wall = now - (w.started_at or w.handed_at)
-            deliver(failed_result(spec, TIMEOUT, message, pid=pid, started_at=w.started_utc,
-                                  wall_time_s=wall), spec, self._running())  # fmt: skip
+                message = (f"no result within {limit_text(self.run_timeout_s, task)}: its "
+                           f"worker process (pid {pid}) was killed")  # fmt: skip
+            wall = (now - (w.started_at or w.handed_at)) / len(task)
+            for spec in task:
+                deliver(failed_result(spec, TIMEOUT, message, pid=pid, started_at=w.started_utc,
+                                      wall_time_s=wall), spec, self._running())  # fmt: skip
 
     def _deadline(self, w: _Worker) -> float | None:
+        limit = task_limit(self.run_timeout_s, w.task)
         if w.started_at is None:
-            return w.handed_at + WORKER_START_ALLOWANCE_S + (self.run_timeout_s or 0.0)
-        return None if self.run_timeout_s is None else w.started_at + self.run_timeout_s
+            return w.handed_at + WORKER_START_ALLOWANCE_S + (limit or 0.0)
+        return None if limit is None else w.started_at + limit
 
     def _wait_s(self, busy: list[_Worker]) -> float:
         deadlines = [d for d in (self._deadline(w) for w in busy) if d is not None]
@@ -365,7 +465,7 @@ class _LocalPool:
         return min(5.0, max(0.01, min(deadlines) - time.monotonic() + 0.01))
 
     def _running(self) -> int:
-        return sum(w.spec is not None for w in self.workers)
+        return sum(len(w.task) for w in self.workers if w.task is not None)
 
     def _retire(self, w: _Worker) -> None:
         try:
@@ -378,7 +478,7 @@ class _LocalPool:
     def _stop(self) -> None:
         """Idle workers are told to exit; busy ones (an interruption) are killed."""
         for w in list(self.workers):
-            if w.spec is None:
+            if w.task is None:
                 try:
                     w.conn.send(None)
                 except OSError:
@@ -402,62 +502,111 @@ def _registered() -> dict[str, str]:
     return dict(CONTROLLERS)
 
 
-def run_on_dask_worker(spec: RunSpec, controllers: dict[str, str]) -> RunResult:
-    """The task a Dask worker runs: :func:`run_one` with this process's controllers."""
+def run_on_dask_worker(task: list[RunSpec] | RunSpec, controllers: dict[str, str],
+                       run_timeout_s: float | None = None) -> list[RunResult]:  # fmt: skip
+    """The task a Dask worker runs: :func:`run_task` of ``task`` with this process's
+    controllers, in a thread of its own under the task's limit (:func:`task_limit`): past it,
+    its runs are ``timeout`` rows, as on the local pool, and the thread is asked to stop
+    (:func:`_stop_thread`)."""
     from drifteval.control.registry import CONTROLLERS
 
     CONTROLLERS.update(controllers)
-    return run_one(spec, worker=False)
+    task = [task] if isinstance(task, RunSpec) else list(task)
+    limit = task_limit(run_timeout_s, task)
+    if limit is None:
+        return run_task(task, worker=False)
+    import threading
+
+    box: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            box["results"] = run_task(task, worker=False)
+        except BaseException as exc:  # noqa: BLE001 - handed to the task's own thread
+            box["error"] = exc
+
+    started_at, t0 = datetime.now(timezone.utc), time.perf_counter()
+    # a new thread inherits this thread's core affinity (dask_backend.pin_worker_process)
+    thread = threading.Thread(target=target, name="drifteval-run", daemon=True)
+    thread.start()
+    thread.join(limit)
+    if thread.is_alive():
+        _stop_thread(thread)
+        wall = (time.perf_counter() - t0) / len(task)
+        message = (f"no result within {limit_text(run_timeout_s, task)}: stopped (its thread "
+                   f"on the Dask worker was sent RunTimeout)")  # fmt: skip
+        return [failed_result(spec, TIMEOUT, message, pid=os.getpid(), started_at=started_at,
+                              wall_time_s=wall) for spec in task]  # fmt: skip
+    if "error" in box:
+        raise box["error"]
+    return box["results"]
 
 
-def _run_dask(client, specs: Iterable[RunSpec], deliver) -> None:
-    """Every run at once, as its own future: the scheduler hands them to workers as they free up
-    or join; a future that failed because its workers died becomes a ``worker_died`` row."""
+def _stop_thread(thread) -> None:
+    """Raise :class:`RunTimeout` in ``thread`` at its next Python bytecode (a call stuck in C
+    is not interrupted: the thread ends when it returns)."""
+    import ctypes
+
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread.ident),
+                                               ctypes.py_object(RunTimeout))  # fmt: skip
+
+
+def _run_dask(client, specs: Iterable[RunSpec], deliver,
+              run_timeout_s: float | None = None) -> None:  # fmt: skip
+    """Every task at once, as its own future: the scheduler hands them to workers as they free
+    up or join; a future that failed because its workers died makes its runs ``worker_died``
+    rows."""
     from distributed import KilledWorker, as_completed
 
     controllers = _registered()
-    by_key: dict[str, RunSpec] = {}
+    by_key: dict[str, list[RunSpec]] = {}
     futures = []
-    for spec in specs:
-        future = client.submit(run_on_dask_worker, spec, controllers, pure=False,
-                               key=f"drifteval-run-{spec.run_id}-{os.urandom(4).hex()}")
-        by_key[future.key] = spec
+    for task in Tasks(specs):
+        future = client.submit(run_on_dask_worker, task, controllers, run_timeout_s, pure=False,
+                               key=f"drifteval-run-{task[0].run_id}-{len(task)}-"
+                                   f"{os.urandom(4).hex()}")  # fmt: skip
+        by_key[future.key] = task
         futures.append(future)
-    running = len(futures)
+    running = sum(len(task) for task in by_key.values())
     # the backend's client is not the process default (dask_backend opens it with
     # set_as_default=False, so a user's own client is left alone): make it current here
     with client.as_current():
         try:
             for future in as_completed(futures):
-                spec = by_key.pop(future.key)
-                running -= 1
+                task = by_key.pop(future.key)
                 if future.status == "finished":
-                    result = future.result()
+                    results = future.result()
                 else:
                     err = future.exception()
                     if not isinstance(err, KilledWorker):
                         raise err
-                    result = failed_result(spec, WORKER_DIED, "the Dask workers running it died "
-                                           f"(KilledWorker: {' '.join(str(err).split())})")
+                    message = ("the Dask workers running it died (KilledWorker: "
+                               f"{' '.join(str(err).split())})")  # fmt: skip
+                    results = [failed_result(spec, WORKER_DIED, message) for spec in task]
                 future.release()
-                deliver(result, spec, min(running, len(client.ncores()) or 1))
+                for result, spec in zip(results, task):
+                    running -= 1
+                    deliver(result, spec, min(running, len(client.ncores()) or 1))
         finally:
             for future in futures:
                 if future.key in by_key:
                     future.cancel()
 
 
-def _run_joblib(specs: Iterable[RunSpec], jobs: int, deliver) -> None:
-    """A joblib backend other than loky and dask: one ``Parallel`` over the runs."""
+def _run_joblib(specs: Iterable[RunSpec], jobs: int, deliver,
+                run_timeout_s: float | None = None) -> None:  # fmt: skip
+    """A joblib backend other than loky and dask: one ``Parallel`` over the tasks."""
     from joblib import Parallel, delayed
 
-    specs = list(specs)
-    by_id = {s.run_id: s for s in specs}
+    tasks = list(Tasks(specs))
     parallel = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1)
-    results = parallel(delayed(run_on_dask_worker)(s, _registered()) for s in specs)
+    results = parallel(delayed(run_on_dask_worker)(task, _registered(), run_timeout_s)
+                       for task in tasks)  # fmt: skip
+    by_id = {spec.run_id: spec for task in tasks for spec in task}
     try:
-        for result in results:
-            deliver(result, by_id[result.run_id], jobs)
+        for batch in results:
+            for result in batch:
+                deliver(result, by_id[result.run_id], jobs)
     finally:
         results.close()
 

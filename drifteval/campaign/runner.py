@@ -1,9 +1,13 @@
-"""One run in a worker: :func:`run_one` (a top-level function of one :class:`RunSpec`).
+"""Runs in a worker: :func:`run_task` (a top-level function of a list of :class:`RunSpec`, one
+pool task) and :func:`run_one` (a task of one run).
 
-It builds the scenario, runs :func:`drifteval.sim.closed_loop.run` and returns a
-:class:`RunResult`: the summary row (configuration, metrics, status, provenance) and the
-down-sampled trace. It never raises for a failing run: any exception becomes a row with status
-``error`` and the message, so the campaign goes on.
+It builds each run's scenario and controller, runs them through
+:func:`drifteval.sim.closed_loop.run_prepared` (device runs of one :func:`batch_key`, the ESC's,
+as vmapped calls of :data:`~drifteval.sim.closed_loop.BATCH_LANES` padded lanes; host runs one by
+one) and returns one :class:`RunResult` per run: the summary row (configuration, metrics,
+status, provenance) and the down-sampled trace. A run's bits do not depend on the task it was
+in. It never raises for a failing run: any exception becomes a row with status ``error`` and
+the message, so the campaign goes on.
 
 Worker set-up, once per process, on the first call with ``worker=True`` (the pool's workers):
 
@@ -18,9 +22,9 @@ Worker set-up, once per process, on the first call with ``worker=True`` (the poo
 - ``PR_SET_PDEATHSIG`` (Linux): the worker dies with the process that started it, so a campaign
   killed with SIGKILL leaves no worker behind holding a core.
 
-The parent of a ``--jobs 1`` pool runs :func:`run_one` itself (``worker=False``) and pins itself
+The parent of a ``--jobs 1`` pool runs :func:`run_task` itself (``worker=False``) and pins itself
 with :func:`pin_to_free_core` / :func:`release_core` around the pool. The models and controllers
-are imported inside :func:`run_one`, after pinning: importing ``drifteval`` configures JAX but
+are imported inside :func:`run_task`, after pinning: importing ``drifteval`` configures JAX but
 does not start XLA, whose CPU backend (and its thread pool) comes up at the first computation.
 """
 
@@ -118,38 +122,92 @@ def die_with_parent() -> None:
 
 def run_one(spec: RunSpec, worker: bool = False) -> RunResult:
     """Simulate one run; never raises for a failing run (status ``error`` with the message).
+    :func:`run_task` of this run alone: a device run is one padded lane group of
+    :func:`drifteval.sim.closed_loop.run_batch`, so it gets the bits it gets in any batch.
 
     ``worker=True`` (a pool worker): on the first call, pin the process to a free core and tie
     its life to its parent's (module docstring)."""
+    return run_task([spec], worker=worker)[0]
+
+
+def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
+    """Simulate ``specs`` (one pool task: a batch of runs of one :func:`batch_key`, or one run)
+    through :func:`drifteval.sim.closed_loop.run_prepared`, so device runs share vmapped calls;
+    one :class:`RunResult` per spec, in order. Never raises for a failing run: a run that cannot
+    be built is an ``error`` row of its own; an exception of the batched call makes every run
+    of the call an ``error`` row. ``wall_time_s``: the task's wall time shared among its runs;
+    ``started_at``: the task's start."""
     started_at = datetime.now(timezone.utc)
     wall0 = time.perf_counter()
     if worker and _CORE["core"] is None:
         die_with_parent()
     core = pin_to_free_core() if worker else _CORE["core"]
-    row = config_columns(spec)
-    trace = None
+    rows = [config_columns(spec) for spec in specs]
+    traces: list[Any] = [None] * len(specs)
     try:
         import drifteval
-        from drifteval.sim.closed_loop import run
+        from drifteval.sim.closed_loop import prepare, run_prepared
 
-        row["drifteval_version"] = drifteval.__version__
-        outcome = run(spec.scenario, spec.controller, trace_every=spec.trace_every,
-                      **spec.controller_options)  # fmt: skip
-        row.update(outcome.metrics)
-        row["status"] = outcome.status
-        row["message"] = outcome.message
-        row["error"] = None if outcome.status == "ok" else outcome.message
-        trace = outcome.trace
-    except Exception as exc:  # noqa: BLE001 - a failing run is a result, not a crash
-        row["status"] = "error"
-        row["error"] = row["message"] = _describe(exc)
-    row["host"] = socket.gethostname()
-    row["worker_pid"] = os.getpid()
-    row["worker_core"] = core
-    row["worker_core_shared"] = bool(_CORE["shared"]) if core is not None else None
-    row["started_at"] = started_at
-    row["wall_time_s"] = time.perf_counter() - wall0
-    return RunResult(run_id=spec.run_id, row=row, trace=trace)
+        by_trace: dict[int, list[int]] = {}  # one trace_every per batched call
+        prepared: dict[int, Any] = {}
+        for i, spec in enumerate(specs):
+            rows[i]["drifteval_version"] = drifteval.__version__
+            try:
+                prepared[i] = prepare(spec.scenario, spec.controller, trace_every=spec.trace_every,
+                                      **spec.controller_options)  # fmt: skip
+                by_trace.setdefault(spec.trace_every, []).append(i)
+            except Exception as exc:  # noqa: BLE001 - a failing run is a result, not a crash
+                _error(rows[i], exc)
+        for trace_every, members in by_trace.items():
+            try:
+                outcomes = run_prepared([prepared[i] for i in members], trace_every=trace_every)
+            except Exception as exc:  # noqa: BLE001
+                for i in members:
+                    _error(rows[i], exc)
+                continue
+            for i, outcome in zip(members, outcomes):
+                row = rows[i]
+                row.update(outcome.metrics)
+                row["status"] = outcome.status
+                row["message"] = outcome.message
+                row["error"] = None if outcome.status == "ok" else outcome.message
+                traces[i] = outcome.trace
+    except Exception as exc:  # noqa: BLE001 - e.g. an import failing on this worker
+        for row in rows:
+            if "status" not in row:
+                _error(row, exc)
+    wall = (time.perf_counter() - wall0) / max(1, len(specs))
+    for row in rows:
+        row["host"] = socket.gethostname()
+        row["worker_pid"] = os.getpid()
+        row["worker_core"] = core
+        row["worker_core_shared"] = bool(_CORE["shared"]) if core is not None else None
+        row["started_at"] = started_at
+        row["wall_time_s"] = wall
+    return [RunResult(run_id=spec.run_id, row=row, trace=trace)
+            for spec, row, trace in zip(specs, rows, traces)]  # fmt: skip
+
+
+def batch_key(spec: RunSpec) -> tuple | None:
+    """The key of the runs a pool may hand to one worker as one :func:`run_task` (device runs
+    that :func:`drifteval.sim.closed_loop.run_prepared` simulates as one call: same controller,
+    trace sampling, shape and speed, so the batch's lanes end together), or None for a run that
+    goes alone (a host controller such as the MPC, or a run that cannot be built: its worker
+    reports why). Builds the controller here, without starting JAX's backend."""
+    try:
+        from drifteval.sim.closed_loop import batch_key as device_key, prepare
+
+        scenario, ctrl = prepare(spec.scenario, spec.controller, trace_every=spec.trace_every,
+                                 **spec.controller_options)  # fmt: skip
+        key = device_key(scenario, ctrl)
+    except Exception:  # noqa: BLE001 - the run's own task will report it
+        return None
+    return None if key is None else (spec.controller, spec.trace_every, spec.v_ref_mps, key)
+
+
+def _error(row: dict[str, Any], exc: BaseException) -> None:
+    row["status"] = "error"
+    row["error"] = row["message"] = _describe(exc)
 
 
 def config_columns(spec: RunSpec) -> dict[str, Any]:

@@ -56,7 +56,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from functools import partial
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -226,12 +226,24 @@ def initial_state(scenario: Scenario, params: VehicleParams | None = None) -> np
     initial speed, wheels rolling without slip, no load transfer. ``params``: None = the
     scenario's car."""
     params = scenario.vehicle if params is None else params
-    road = scenario.road
-    v0 = scenario.initial_speed_mps
-    x_st = single_track.steady_state(params, v0, e=scenario.e_ref_m, s=scenario.s0_m)
-    X0, Y0 = road.frenet_to_xy(scenario.s0_m, scenario.e_ref_m)
-    psi0 = float(road.heading(scenario.s0_m))
-    return np.asarray(dt.from_single_track(params, x_st, float(X0), float(Y0), psi0), dtype=float)
+    key = (params, scenario.road, scenario.initial_speed_mps, scenario.e_ref_m, scenario.s0_m)
+    try:
+        x0 = _initial_state(*key)
+    except TypeError:  # unhashable (a car with array fields): not memoised
+        x0 = _initial_state.__wrapped__(*key)
+    return x0.copy()
+
+
+@lru_cache(maxsize=256)
+def _initial_state(params: VehicleParams, road, v0: float, e_ref: float, s0: float) -> np.ndarray:
+    """:func:`initial_state`, memoised (a dozen eager JAX operations, ~12 ms; every run of a
+    campaign at one speed with one car starts from the same state). Read-only: copy it."""
+    x_st = single_track.steady_state(params, v0, e=e_ref, s=s0)
+    X0, Y0 = road.frenet_to_xy(s0, e_ref)
+    psi0 = float(road.heading(s0))
+    x0 = np.asarray(dt.from_single_track(params, x_st, float(X0), float(Y0), psi0), dtype=float)
+    x0.setflags(write=False)
+    return x0
 
 
 def initial_input(scenario: Scenario, params: VehicleParams | None = None) -> np.ndarray:
@@ -311,30 +323,61 @@ def run_batch(
     controller: str | Controller,
     *,
     trace_every: int = 5,
+    options: list[dict[str, Any]] | None = None,
     **controller_options: Any,
 ) -> list[RunOutcome]:
     """:func:`run` of ``controller`` on each scenario, in order; the runs whose controller can
     run on the device (the ESC) and that share a shape (road knots, control period, no other
     car) are simulated together, :data:`BATCH_LANES` at a time, as one vmapped call (the other
     runs one by one, as :func:`run`). A reference ``controller`` is built per scenario (each
-    reads its own car); ``wall_time_s`` is the batch's wall time shared among its runs.
+    reads its own car), with ``controller_options``, or with ``options[i]`` for scenario ``i``
+    (runs whose options differ only in numbers, e.g. ESC gains, still share a call);
+    ``wall_time_s`` is the batch's wall time shared among its runs.
 
     Reproducibility: a batched run's result depends only on its own scenario, never on the
     other runs of its batch or on its place in it (a last, partial batch is padded to
     :data:`BATCH_LANES`), so any grouping of the same runs gives the same bits. It agrees with
     :func:`run` (one lane, compiled apart) to round-off, not bit for bit: a campaign should run
     all its device runs through this function or none (``tests/test_perf_equivalence.py``)."""
-    prepared = [_prepare(sc, controller, trace_every, None, dict(controller_options))
-                for sc in scenarios]  # fmt: skip
+    if options is not None and controller_options:
+        raise TypeError("give the controller options either per run (options=) or for all")
+    per_run = [controller_options] * len(scenarios) if options is None else list(options)
+    if len(per_run) != len(scenarios):
+        raise ValueError(f"{len(per_run)} option sets for {len(scenarios)} scenarios")
+    prepared = [prepare(sc, controller, trace_every=trace_every, **dict(o))
+                for sc, o in zip(scenarios, per_run)]  # fmt: skip
+    return run_prepared(prepared, trace_every=trace_every)
+
+
+def prepare(scenario: Scenario, controller: str | Controller, *, trace_every: int = 5,
+            **controller_options: Any) -> tuple[Scenario, Controller]:  # fmt: skip
+    """The checked scenario and the built controller of one run of :func:`run_batch` (raises
+    for bad arguments, as :func:`run` does); the pair :func:`batch_key` and
+    :func:`run_prepared` take."""
+    return _prepare(scenario, controller, trace_every, None, dict(controller_options))
+
+
+def batch_key(scenario: Scenario, ctrl: Controller) -> tuple | None:
+    """The key under which :func:`run_prepared` simulates this run together with others (runs
+    of equal keys share one vmapped call), or None if it runs alone on the host."""
+    device = _device_policy(ctrl, scenario)
+    if device is None:
+        return None
+    return (device[0], len(scenario.road.knots_s),
+            round(scenario.control_period_s / plant.DT_PLANT_S), _pack(device[1])[1])  # fmt: skip
+
+
+def run_prepared(prepared: list[tuple[Scenario, Controller]], *,
+                 trace_every: int = 5) -> list[RunOutcome]:  # fmt: skip
+    """:func:`run_batch` of runs :func:`prepare` made: host runs one by one, in order, device
+    runs grouped by :func:`batch_key`, :data:`BATCH_LANES` (padded) at a time."""
     outcomes: list[RunOutcome | None] = [None] * len(prepared)
     groups: dict[tuple, list[int]] = {}
     for i, (sc, ctrl) in enumerate(prepared):
-        device = _device_policy(ctrl, sc)
-        if device is None:
+        key = batch_key(sc, ctrl)
+        if key is None:
             outcomes[i] = _run_host(sc, ctrl, trace_every, time.perf_counter())
             continue
-        key = (device[0], len(sc.road.knots_s), round(sc.control_period_s / plant.DT_PLANT_S),
-               _pack(device[1])[1])  # fmt: skip
         groups.setdefault(key, []).append(i)
     for members in groups.values():
         for start in range(0, len(members), BATCH_LANES):
@@ -707,14 +750,16 @@ def _run_device(scenarios: list[Scenario], devices: list, trace_every: int,
     packed, layouts = [], set()
     n_sub = int(round(scenarios[0].control_period_s / plant.DT_PLANT_S))
     max_periods = 0
+    done: dict[int, np.ndarray] = {}  # a padding lane is a run of the batch again
     for sc, (_, cdata) in zip(scenarios, devices):
-        params = sc.vehicle
-        env = plant.make_env(sc.road, sc.friction)
-        tree = (params, env, _limits(sc), np.asarray(sc.time_limit_s, dtype=float),
-                initial_state(sc, params), initial_input(sc, params), cdata)  # fmt: skip
-        flat, layout = _pack(tree)
-        packed.append(flat)
-        layouts.add(layout)
+        if id(sc) not in done:
+            params = sc.vehicle
+            env = plant.make_env(sc.road, sc.friction)
+            tree = (params, env, _limits(sc), np.asarray(sc.time_limit_s, dtype=float),
+                    initial_state(sc, params), initial_input(sc, params), cdata)  # fmt: skip
+            done[id(sc)], layout = _pack(tree)
+            layouts.add(layout)
+        packed.append(done[id(sc)])
         max_periods = max(max_periods, int(sc.time_limit_s / sc.control_period_s) + 2)
     if len(layouts) != 1:
         raise ValueError("runs of one device batch must share their shapes (road knots, ...)")
