@@ -42,8 +42,9 @@ JaxCacheOpt = Annotated[Optional[Path], typer.Option(
 RunTimeoutOpt = Annotated[Optional[float], typer.Option(
     "--run-timeout", metavar="SECONDS", help="Wall-clock limit of one run: a run past it has "
     "its worker killed and ends as 'timeout'; default: the spec's [campaign] run_timeout_s, "
-    "else 20x the run's simulated-time limit plus 120 s (local workers; not enforced on a Dask "
-    "cluster).")]
+    "else 20x the run's simulated-time limit plus 120 s. A batch of N ESC runs gets N times "
+    "the limit. On a Dask cluster the run's thread is stopped instead (a call stuck in C "
+    "keeps its thread until it returns).")]
 AllowCodeChangeOpt = Annotated[bool, typer.Option(
     "--allow-code-change", help="Resume or extend a folder run with other drifteval sources "
     "or package versions; the manifest keeps both and the tables say 'mixed provenance'.")]
