@@ -86,7 +86,7 @@ def test_an_esc_and_mpc_campaign_is_bit_identical_for_jobs_2_jobs_1_and_a_resume
 def test_a_worker_killed_in_a_batch_fails_its_runs_and_retry_failed_reruns_them(tmp_path,
                                                                               monkeypatch):
     monkeypatch.setitem(CONTROLLERS, "esc_die_in_worker",
-                        "tests.batch_plugins:make_esc_die_in_worker")  # fmt: skip
+                        "tests.fault_plugins:make_esc_die_in_worker")  # fmt: skip
     marker = tmp_path / "died"
     monkeypatch.setenv(DIE_ONCE_MARKER, str(marker))
     spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(20, 25),

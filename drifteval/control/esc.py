@@ -183,8 +183,9 @@ class ESCController:
         delta = delta_prev + np.clip(delta_target - delta_prev, -max_step, max_step)
 
         # Cruise control: P on speed plus drag feedforward, in the ACC envelope.
-        force = -drag_force(p, vx, np) - g.k_speed_Npmps * (vx - state.v_ref_mps)
-        force = np.clip(force, p.m * g.a_min_mps2, p.m * g.a_max_mps2 - drag_force(p, vx, np))
+        drag = drag_force(p, vx, np)
+        force = -drag - g.k_speed_Npmps * (vx - state.v_ref_mps)
+        force = np.clip(force, p.m * g.a_min_mps2, p.m * g.a_max_mps2 - drag)
         torque = force * p.R_r
         tau_eng = min(max(torque, 0.0), p.tau_eng_max)
         brakes = self._brake_split * min(torque, 0.0)

@@ -61,14 +61,10 @@ class SQPSolver:
         self._max_iter = mp.osqp_max_iter
         self._zero = np.zeros(ocp.n_var)
         self._zero_y = np.zeros(ocp.n_con)
-        # bound once: a replan's host work is a few microseconds per Python call on this path
-        self._lin_fn = ocp._fns["linearise"]
-        self._lin_data, self._lin_layout = ocp.packed
 
     def _linearise(self, Z, P, x_meas, u_meas):
         inp = np.concatenate([Z.ravel(), np.ravel(P), x_meas, u_meas])
-        out = np.asarray(self._lin_fn(self._lin_data, inp, layout=self._lin_layout))
-        return split_packed(self._S, out)
+        return split_packed(self._S, self.ocp.linearise_vector(inp))
 
     def solve(
         self, Z, P, x_meas, u_meas, max_iters: int, step_tol: float,
