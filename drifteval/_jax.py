@@ -2,6 +2,10 @@
 
 - float64 everywhere: without ``jax_enable_x64`` JAX silently downcasts and the tyre and MPC
   derivatives lose the precision the SQP needs (design.md, pitfalls).
+- synchronous CPU dispatch: every caller waits for each result at once (the closed loop needs
+  each period's state on the host), so running the computation on the calling thread saves the
+  hand-off to XLA's thread per call (interleaved ``bench mpc`` runs: about 3% per period;
+  results are bit-identical).
 - the persistent compilation cache, so a worker or a second run does not recompile. The folder is
   ``$DRIFTEVAL_JAX_CACHE`` or ``~/.cache/drifteval/jax`` (outside the repository).
 """
@@ -27,6 +31,7 @@ def configure_jax() -> None:
 
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_platforms", "cpu")
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
     path = cache_dir()
     try:
         path.mkdir(parents=True, exist_ok=True)

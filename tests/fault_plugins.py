@@ -38,6 +38,11 @@ class _Wrapped:
         return self.inner.summary(state)
 
 
+def make_host_esc(scenario=None, **options):
+    """The ESC as a host-side controller (no device policy: one run per task)."""
+    return _Wrapped(make_esc(scenario, **options), lambda n: None)
+
+
 def make_sleepy(scenario=None, **options):
     """ESC whose third step never returns (a solver that hangs)."""
 

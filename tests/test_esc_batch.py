@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from drifteval.campaign.pool import Tasks, limit_text
+from drifteval.campaign import runner
 from drifteval.campaign.runner import batch_key
 from drifteval.campaign.spec import load_campaign
 from drifteval.campaign.expand import expand
@@ -59,6 +60,18 @@ def test_the_batch_key_batches_the_esc_by_speed_and_not_the_mpc(tmp_path):
     assert all({r.controller for r in t} == {"esc"} for t in tasks if len(t) > 1)
 
 
+def test_the_batch_key_is_memoised_apart_from_the_ice_and_equals_the_built_key(tmp_path):
+    spec = write_spec(tmp_path / "c.toml", sets=4, speeds=(20, 25), controllers=("esc", "mpc"))
+    runs = expand(load_campaign(spec))
+    runner._KEYS.clear()
+    keys = [batch_key(r) for r in runs]
+    # one entry per controller and speed: runs that differ only in their ice share it
+    assert len({r.patches[0]["length_m"] for r in runs}) == 4
+    assert len(runner._KEYS) == 4
+    # and the memo gives what building each run's controller gives
+    assert keys == [runner._batch_key(r) for r in runs]
+
+
 def test_an_esc_and_mpc_campaign_is_bit_identical_for_jobs_2_jobs_1_and_a_resume(tmp_path):
     spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(20, 25), controllers=("esc", "mpc"),
                       distance_m=100)  # 6 ESC runs (batches by speed), 6 MPC runs
@@ -81,6 +94,20 @@ def test_an_esc_and_mpc_campaign_is_bit_identical_for_jobs_2_jobs_1_and_a_resume
     assert (esc.started_at.nunique() == 1).all() and (esc.worker_pid.nunique() == 1).all()
     assert (esc.wall_time_s.nunique() == 1).all()
     assert a[a.controller == "mpc"].started_at.nunique() == 6  # one task per MPC run
+
+
+def test_the_progress_counts_every_busy_worker(tmp_path, monkeypatch):
+    # a worker gets its next run before the results of its last are stored, so while runs are
+    # left the log says both workers are running (it said 1: the count was taken in between)
+    monkeypatch.setitem(CONTROLLERS, "host_esc", "tests.fault_plugins:make_host_esc")
+    spec = write_spec(tmp_path / "c.toml", sets=4, speeds=(20, 25), controllers=("host_esc",),
+                      distance_m=60)  # fmt: skip
+    result = run_cli("run", spec, "--results", tmp_path / "r", "--jobs", 2)
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.stderr.splitlines() if " done, " in line and "] " in line]
+    counts = {int(line.split("/")[0].split()[-1]): int(line.split(" running")[0].split()[-1])
+              for line in lines}  # fmt: skip
+    assert counts and all(running == min(2, 8 - done) for done, running in counts.items()), lines
 
 
 def test_a_worker_killed_in_a_batch_fails_its_runs_and_retry_failed_reruns_them(tmp_path,

@@ -405,6 +405,10 @@ class _LocalPool:
                     w.started_at, w.started_utc = time.monotonic(), datetime.now(timezone.utc)
                 elif kind == "result":
                     task, w.task = w.task, None
+                    # hand out the next task before storing these results (the store syncs
+                    # each file: about 20 ms a run, a worker's idle time otherwise), which
+                    # also makes the progress's count of running runs include it
+                    self._dispatch(self.source)
                     for result, spec in zip(payload, task):
                         deliver(result, spec, self._running())
                     return  # if it died right after, the next hand-over finds out

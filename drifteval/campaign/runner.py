@@ -193,7 +193,32 @@ def batch_key(spec: RunSpec) -> tuple | None:
     that :func:`drifteval.sim.closed_loop.run_prepared` simulates as one call: same controller,
     trace sampling, shape and speed, so the batch's lanes end together), or None for a run that
     goes alone (a host controller such as the MPC, or a run that cannot be built: its worker
-    reports why). Builds the controller here, without starting JAX's backend."""
+    reports why). Builds the controller here, without starting JAX's backend.
+
+    Memoised on everything of the run but its ice patches (:func:`_key_signature`): in a
+    campaign the patches are what changes from run to run, and they never change the key (a
+    vmapped call takes every friction map). The key is only a grouping hint: ``run_prepared``
+    groups a task's runs by their own keys again, so a run grouped wrongly would still be
+    simulated correctly, only in a call of its own."""
+    signature = _key_signature(spec)
+    if signature not in _KEYS:
+        if len(_KEYS) > 4096:  # e.g. a car drawn per ice set: bound the memory
+            _KEYS.clear()
+        _KEYS[signature] = _batch_key(spec)
+    return _KEYS[signature]
+
+
+_KEYS: dict[tuple, tuple | None] = {}
+
+
+def _key_signature(spec: RunSpec) -> tuple:
+    scenario = json.loads(spec.scenario_json)
+    scenario.pop("friction", None)
+    return (spec.controller, spec.controller_options_json, spec.trace_every, spec.v_ref_mps,
+            json.dumps(scenario, sort_keys=True))  # fmt: skip
+
+
+def _batch_key(spec: RunSpec) -> tuple | None:
     try:
         from drifteval.sim.closed_loop import batch_key as device_key, prepare
 
