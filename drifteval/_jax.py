@@ -4,8 +4,8 @@
   derivatives lose the precision the SQP needs (design.md, pitfalls).
 - synchronous CPU dispatch: every caller waits for each result at once (the closed loop needs
   each period's state on the host), so running the computation on the calling thread saves the
-  hand-off to XLA's thread per call (interleaved ``bench mpc`` runs: about 3% per period;
-  results are bit-identical).
+  hand-off to XLA's thread per call (interleaved closed-loop runs of ``bench mpc``: 0-3% per
+  period, within this machine's noise; results are bit-identical).
 - the persistent compilation cache, so a worker or a second run does not recompile. The folder is
   ``$DRIFTEVAL_JAX_CACHE`` or ``~/.cache/drifteval/jax`` (outside the repository).
 """
