@@ -216,3 +216,13 @@ def test_full_throttle_on_ice_accelerates_at_mu_g():
     # total load is conserved under load transfer, so mu (Fzf + Fzr) = mu m g whatever dFz is,
     # and the load moved to the rear approaches h/L * m * mu g
     assert X[-1, st.IDFZ] == pytest.approx(p.h_cg / p.L * p.m * mu * G, rel=0.01)
+
+
+def test_only_the_front_wheels_steer_and_their_trigonometry_is_the_steer_angle_s():
+    from drifteval.vehicle.double_track import steer_cos_sin
+
+    for delta in (-0.6, -1e-9, 0.0, 0.3, 1.2):
+        c, s = (np.asarray(a) for a in steer_cos_sin(jnp.float64(delta)))
+        np.testing.assert_allclose(c[:2], np.cos(delta), rtol=1e-15)
+        np.testing.assert_allclose(s[:2], np.sin(delta), rtol=1e-15, atol=1e-300)
+        assert list(c[2:]) == [1.0, 1.0] and list(s[2:]) == [0.0, 0.0]  # exactly

@@ -66,6 +66,14 @@ def wheel_loads(p: VehicleParams, x):
     ])  # fmt: skip
 
 
+def steer_cos_sin(delta):
+    """``cos`` and ``sin`` of each wheel's steer angle ``(4,)``: the front wheels' ``delta``,
+    the rear wheels' 0 (exactly 1 and 0). One cosine and one sine, not four each: in the plant's
+    inner loop the trigonometry is most of a step."""
+    c, s = jnp.cos(delta), jnp.sin(delta)
+    return jnp.stack([c, c, 1.0, 1.0]), jnp.stack([s, s, 0.0, 0.0])
+
+
 def wheel_forces(p: VehicleParams, x, u, mu):
     """Wheel-frame tyre forces ``(Fx_w, Fy_w)``, each ``(4,)``, and the steer angle per wheel."""
     xi, yi = wheel_positions(p)
@@ -73,7 +81,7 @@ def wheel_forces(p: VehicleParams, x, u, mu):
     delta = jnp.array([1.0, 1.0, 0.0, 0.0]) * u[0]
     # velocity of each wheel centre in the body frame, then in its own (steered) frame
     vbx, vby = vx - r * yi, vy + r * xi
-    cd, sd = jnp.cos(delta), jnp.sin(delta)
+    cd, sd = steer_cos_sin(u[0])
     v_wx, v_wy = vbx * cd + vby * sd, -vbx * sd + vby * cd
     R = jnp.array([p.R_f, p.R_f, p.R_r, p.R_r])
     C = 0.5 * jnp.array([p.C_f, p.C_f, p.C_r, p.C_r])
@@ -109,7 +117,7 @@ def derivative(p: VehicleParams, x, u, kappa, mu):
     xi, yi = wheel_positions(p)
     psi, vx, vy, r = x[IPSI], x[IVX], x[IVY], x[IR]
     Fx_w, Fy_w, delta = wheel_forces(p, x, u, mu)
-    cd, sd = jnp.cos(delta), jnp.sin(delta)
+    cd, sd = steer_cos_sin(u[0])
     Fx_b, Fy_b = Fx_w * cd - Fy_w * sd, Fx_w * sd + Fy_w * cd
     Fx_tyres, Fy_tyres = jnp.sum(Fx_b), jnp.sum(Fy_b)
     V = jnp.hypot(vx, vy)
