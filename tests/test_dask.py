@@ -109,8 +109,9 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
 
     from drifteval._jax import cache_dir
 
-    # 6 ESC runs of about a second each
-    spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(20, 25), distance_m=600)
+    # 9 ESC runs in batches by speed: after the first launch's 2, the resumed launch has 3
+    # batches for 2 workers, so one is still running when the first batch's rows appear
+    spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(15, 20, 25), distance_m=600)
     on_dask, local = tmp_path / "dask", tmp_path / "local"
     dask_options = ["--backend", "dask", "--scheduler", loopback_cluster.address,
                     "--jax-cache", cache_dir()]  # fmt: skip
@@ -148,14 +149,14 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
             proc.wait()
     assert proc.returncode == 0, stderr
     assert victim.wait(timeout=10) == -signal.SIGKILL
-    assert n_at_kill < 6, "the kill came too late: every run had finished"
-    assert "dask: 2 worker(s), 2 thread(s)" in stderr and "4/4 done" in stderr
+    assert n_at_kill < 9, "the kill came too late: every run had finished"
+    assert "dask: 2 worker(s), 2 thread(s)" in stderr and "7/7 done" in stderr
 
     result = run_cli("run", spec, "--results", local, "--jobs", 2)
     assert result.exit_code == 0, result.output
 
     on_cluster, on_pool = rows(on_dask / "c"), rows(local / "c")
-    assert len(on_cluster) == 6 and (on_cluster.status == "ok").all()
+    assert len(on_cluster) == 9 and (on_cluster.status == "ok").all()
     assert list(on_cluster.columns) == list(on_pool.columns)
     pd.testing.assert_frame_equal(on_cluster.drop(columns=PROVENANCE),
                                   on_pool.drop(columns=PROVENANCE), check_exact=True)  # fmt: skip
