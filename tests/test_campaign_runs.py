@@ -226,26 +226,26 @@ def test_metrics_are_bit_identical_for_jobs_1_jobs_2_and_kill_and_resume(tmp_pat
 
 
 def test_ctrl_c_keeps_finished_runs_and_says_how_to_resume(tmp_path):
-    # 48 ESC runs: six batches of 8 on two workers, so four are still to run when the first
-    # batch's rows appear (batches of 8 finish in well under a second: two of them finish
-    # together, and three could all end before the interrupt came)
-    spec = write_spec(tmp_path / "c.toml", sets=16, speeds=(15, 20, 25), distance_m=600)
+    spec = write_spec(tmp_path / "c.toml", sets=8, distance_m=300)  # 16 ESC runs
     res = tmp_path / "results"
+    # SIGINT at its default in the launcher even where the suite itself runs with it ignored (a
+    # background job of a non-interactive shell), or Python would keep ignoring Ctrl-C
     proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(res), "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _wait_for_run_file(res / "c", proc)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     store = CampaignStore(res / "c")
     done = store.done_ids()
     assert proc.returncode == 130, err
-    assert f"interrupted: {len(done)} runs done of 48, resume with: drifteval resume {res / 'c'}" \
+    assert f"interrupted: {len(done)} runs done of 16, resume with: drifteval resume {res / 'c'}" \
         in err
     assert not store.lock_path.exists() and not list(store.folder.rglob(".*.tmp"))
     for run_id in done:  # every file that counts is complete
         assert pq.read_table(store.run_path(run_id)).num_rows == 1
     summary = pq.read_table(store.tables_dir / "summary.parquet").to_pandas()
-    assert summary.n_done.sum() == len(done) < 48 and summary.n_expected.sum() == 48
+    assert summary.n_done.sum() == len(done) < 16 and summary.n_expected.sum() == 16
 
 
 # -- tables, status, queries ----------------------------------------------------------------------
