@@ -361,8 +361,11 @@ def batch_key(scenario: Scenario, ctrl: Controller) -> tuple | None:
     """The key under which :func:`run_prepared` simulates this run together with others (runs
     of equal keys share one vmapped call), or None if it runs alone on the host."""
     device = _device_policy(ctrl, scenario)
-    if device is None:
-        return None
+    return None if device is None else _device_key(scenario, device)
+
+
+def _device_key(scenario: Scenario, device) -> tuple:
+    """:func:`batch_key` of a run whose device policy ``(policy, data)`` is ``device``."""
     return (device[0], len(scenario.road.knots_s),
             round(scenario.control_period_s / plant.DT_PLANT_S), _pack(device[1])[1])  # fmt: skip
 
@@ -372,20 +375,22 @@ def run_prepared(prepared: list[tuple[Scenario, Controller]], *,
     """:func:`run_batch` of runs :func:`prepare` made: host runs one by one, in order, device
     runs grouped by :func:`batch_key`, :data:`BATCH_LANES` (padded) at a time."""
     outcomes: list[RunOutcome | None] = [None] * len(prepared)
+    devices: dict[int, Any] = {}  # each device run's (policy, data), built once
     groups: dict[tuple, list[int]] = {}
     for i, (sc, ctrl) in enumerate(prepared):
-        key = batch_key(sc, ctrl)
-        if key is None:
+        device = _device_policy(ctrl, sc)
+        if device is None:
             outcomes[i] = _run_host(sc, ctrl, trace_every, time.perf_counter())
             continue
-        groups.setdefault(key, []).append(i)
+        devices[i] = device
+        groups.setdefault(_device_key(sc, device), []).append(i)
     for members in groups.values():
         for start in range(0, len(members), BATCH_LANES):
             chunk = members[start : start + BATCH_LANES]
             lanes = chunk + [chunk[0]] * (BATCH_LANES - len(chunk))  # padding, discarded
             t0 = time.perf_counter()
-            devices = [_device_policy(prepared[i][1], prepared[i][0]) for i in lanes]
-            batch = _run_device([prepared[i][0] for i in lanes], devices, trace_every, t0)
+            batch = _run_device([prepared[i][0] for i in lanes], [devices[i] for i in lanes],
+                                trace_every, t0)  # fmt: skip
             for i, out in zip(chunk, batch):
                 out.metrics["wall_time_s"] *= BATCH_LANES / len(chunk)
                 outcomes[i] = out

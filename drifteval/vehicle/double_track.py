@@ -116,8 +116,8 @@ def derivative(p: VehicleParams, x, u, kappa, mu):
     friction ``mu: (4,)``."""
     xi, yi = wheel_positions(p)
     psi, vx, vy, r = x[IPSI], x[IVX], x[IVY], x[IR]
-    Fx_w, Fy_w, delta = wheel_forces(p, x, u, mu)
-    cd, sd = steer_cos_sin(u[0])
+    Fx_w, Fy_w, _ = wheel_forces(p, x, u, mu)
+    cd, sd = steer_cos_sin(u[0])  # as in wheel_forces: XLA computes it once
     Fx_b, Fy_b = Fx_w * cd - Fy_w * sd, Fx_w * sd + Fy_w * cd
     Fx_tyres, Fy_tyres = jnp.sum(Fx_b), jnp.sum(Fy_b)
     V = jnp.hypot(vx, vy)
