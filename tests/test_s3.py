@@ -256,6 +256,31 @@ def test_collision_metrics_of_a_hand_made_pass():
 # -- scenario data ---------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("failure", ["raises", "nan"])
+def test_a_failing_other_driver_ends_the_run_with_an_error_not_an_exception(monkeypatch, failure):
+    """The other car's driver is a car's driver like the ego's controller: its failure is the
+    run's status and message, at the instant it failed, with the rows up to it kept."""
+    step = HumanDriver.step
+
+    def failing(self, state, t, x, mu, u_applied):
+        cmd, state, info = step(self, state, t, x, mu, u_applied)
+        if t < 1.0 - 1e-9:
+            return cmd, state, info
+        if failure == "raises":
+            raise RuntimeError("driver gave up")
+        return Command(cmd.u_start, np.full(dt.NU, np.nan)), state, info
+
+    monkeypatch.setattr(HumanDriver, "step", failing)
+    out = run(make_scenario("s3", distance_m=100.0), Parked(), trace_every=1)
+    assert out.status == "error" and out.metrics["status"] == "error"
+    expected = ("other car's driver step failed at t = 1.00 s" if failure == "raises"
+                else "other car's driver returned a non-finite command at t = 1.00 s")
+    assert out.message.startswith(expected), out.message
+    assert out.metrics["sim_time_s"] == pytest.approx(1.0)
+    assert out.trace.t_s.iloc[-1] == pytest.approx(1.0)
+    assert np.isfinite(out.trace[["other_s_m", "other_e_m"]].to_numpy()).all()
+
+
 def test_s3_round_trips_and_validates():
     sc = make_scenario("s3", other={"ice_s_m": 480.0, "reaction_delay_s": 0.2})
     assert Scenario.from_dict(json.loads(json.dumps(sc.to_dict()))) == sc

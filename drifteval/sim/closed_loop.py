@@ -19,7 +19,8 @@ modelled, so what would follow a crash means nothing).
 It never raises for a failure during the run (style.md, status not exceptions):
 
 - ``diverged``: the plant state became non-finite or left any physical range;
-- ``error``: the controller raised, or returned a non-finite command;
+- ``error``: the controller (or in S3 the other car's driver) raised, or returned a non-finite
+  command;
 - ``solver_failed``: the controller raised an exception whose ``status`` attribute is
   ``"solver_failed"`` (how an MPC reports a solve it cannot recover from).
 
@@ -40,7 +41,9 @@ Metrics (:mod:`drifteval.sim.metrics`) use every plant step. The trace keeps eve
   between the two bodies ``clearance_m``.
 
 How it runs (issue 14): the cars are one stage, ``(params, env, x, u) -> x`` vmapped over a car
-axis (the ego, and in S3 the other car); one jitted call per control period (:func:`_period`)
+axis (the ego, and in S3 the other car), and each car has a driver deciding its input every
+period (the run's controller, or the other car's human driver: the same loop serves both);
+one jitted call per control period (:func:`_period`)
 integrates them, tests the stop conditions at every plant step and updates the running metrics
 (:mod:`drifteval.sim.metrics`, ``ACC_FIELDS``); only the states the controller needs cross to
 the host, packed in one vector, and the trace is built from arrays at the end. A controller
@@ -433,123 +436,167 @@ class _Rows:
         self.t, self.x, self.x_st, self.u, self.mu = [], [], [], [], []
         self.info, self.x_o, self.info_o = [], [], []
 
-    def add(self, t, x, x_st, u, mu, info, x_o=None, info_o=None) -> None:
+    def add(self, t: float, cars: "_Cars", u, infos: list[dict[str, float]]) -> None:
+        """The instant ``t``: every car's state, the ego's input ``u`` and each driver's info."""
         self.t.append(t)
-        self.x.append(x)
-        self.x_st.append(x_st)
+        self.x.append(cars.x[0])
+        self.x_st.append(cars.x_st)
         self.u.append(u)
-        self.mu.append(mu)
-        self.info.append({key: float(value) for key, value in info.items()})
-        if x_o is not None:
-            self.x_o.append(x_o)
-            self.info_o.append({key: float(info_o.get(key, np.nan))
+        self.mu.append(cars.mu[0])
+        self.info.append({key: float(value) for key, value in infos[0].items()})
+        if cars.n == 2:
+            self.x_o.append(cars.x[1])
+            self.info_o.append({key: float(infos[1].get(key, np.nan))
                                 for key in other_vehicle.INFO_KEYS})  # fmt: skip
 
 
+class _ControllerDriver:
+    """The run's controller as the ego car's driver: ``decide`` builds its
+    :class:`~drifteval.control.base.Measurement` from the cars and returns its command."""
+
+    what = "controller"
+
+    def __init__(self, ctrl: Controller, scenario: Scenario) -> None:
+        self.ctrl, self.state = ctrl, ctrl.init(scenario)
+
+    def decide(self, t: float, cars: "_Cars"):
+        other = None if cars.n == 1 else OtherMeasurement(x_plant=cars.x[1], xdot=cars.xdot_other)
+        meas = Measurement(t=t, x_st=cars.x_st, x_plant=cars.x[0], u_applied=cars.u[0],
+                           other=other)  # fmt: skip
+        cmd, self.state, info = self.ctrl.step(self.state, meas)
+        return cmd.u_start, cmd.u_end, info
+
+
+class _OtherDriver:
+    """The other car's human driver (:class:`~drifteval.sim.other_vehicle.HumanDriver`)."""
+
+    what = "other car's driver"
+
+    def __init__(self, scenario: Scenario, params: VehicleParams) -> None:
+        self.driver = other_vehicle.HumanDriver(scenario, params)
+        self.state = self.driver.init()
+
+    def decide(self, t: float, cars: "_Cars"):
+        cmd, self.state, info = self.driver.step(self.state, t, cars.x[1], cars.mu[1], cars.u[1])
+        return cmd.u_start, cmd.u_end, info
+
+
+@dataclass
+class _Cars:
+    """The host's view of every car, the ego first (car axis 0, as :func:`_period`'s): plant
+    states ``x: (C, 15)``, applied inputs ``u: (C, 6)``, wheel frictions ``mu: (C, 4)``, the
+    ego's single-track state and, with another car, that car's state derivative."""
+
+    x: np.ndarray
+    u: np.ndarray
+    x_st: np.ndarray | None = None
+    mu: np.ndarray | None = None
+    xdot_other: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+    def sense(self, sensed: np.ndarray) -> None:
+        """Take :func:`_sensed`'s vector: ``[x_st (9), mu (C*4), xdot of the other car (15)]``."""
+        n_mu = 4 * self.n
+        self.x_st, self.mu = sensed[:9], sensed[9 : 9 + n_mu].reshape(self.n, 4)
+        self.xdot_other = sensed[9 + n_mu :] if self.n == 2 else None
+
+
 def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOutcome:
+    """The per-period path: each period every car's driver decides on the host (the run's
+    controller for the ego; in S3 the other car's human driver), then one jitted call
+    (:func:`_period`) integrates all cars as one stage."""
     params = scenario.vehicle
-    other = scenario.other is not None
-    n_cars = 2 if other else 1
     n_sub = int(round(scenario.control_period_s / plant.DT_PLANT_S))
     dt_period = plant.DT_PLANT_S * n_sub  # as t + DT * arange(1, n + 1)[-1]
     lo, hi = input_limits(params)
-    s_end, abort = scenario.s_end_m, scenario.abort_lat_err_m
     t_limit = scenario.time_limit_s
     data_host, layout = _pack((params, _car_envs(scenario), _limits(scenario)))
     data = jnp.asarray(data_host)
 
-    x = initial_state(scenario, params)
-    u_applied = initial_input(scenario, params)
-    x_o = xdot_o = mu_o = None
-    u_applied_o = np.zeros(dt.NU)  # the other car's input (a placeholder when alone)
-    if other:  # the oncoming car: same plant, its own friction, a human driver
-        driver = other_vehicle.HumanDriver(scenario, params)
-        dstate = driver.init()
-        x_o = other_vehicle.initial_state(scenario, params)
-        u_applied_o = initial_input(scenario.replace(v0_mps=scenario.other.v0_mps), params)
-    x_cars = np.stack([x, x_o]) if other else x[None]
-    out = np.asarray(_start(data, x_cars, u_applied_o, layout))
-    sensed, acc = out[:-_NACC], out[-_NACC:]
-    x_st, mu = sensed[:9], sensed[9:13]
-    if other:
-        mu_o, xdot_o = sensed[13:17], sensed[17:32]
-    cstate = ctrl.init(scenario)
-    x_first = x
+    others = []
+    x0, u0 = [initial_state(scenario, params)], [initial_input(scenario, params)]
+    if scenario.other is not None:  # the oncoming car: same plant, its own friction, a human driver
+        others.append(_OtherDriver(scenario, params))
+        x0.append(other_vehicle.initial_state(scenario, params))
+        u0.append(initial_input(scenario.replace(v0_mps=scenario.other.v0_mps), params))
+    cars = _Cars(x=np.stack(x0), u=np.stack(u0))
+    n_x = cars.n * _NX
+    out = np.asarray(_start(data, cars.x, cars.u[-1], layout))
+    cars.sense(out[:-_NACC])
+    acc = out[-_NACC:]
+    drivers = [_ControllerDriver(ctrl, scenario), *others]  # car order: the ego first
+    x_first = cars.x[0]
 
     rows = _Rows()
-    info: dict[str, float] = {}
-    info_o: dict[str, float] = {}
+    infos: list[dict[str, float]] = [{} for _ in drivers]
     status, message = "ok", ""
     t, k = 0.0, 0
-    n_x = n_cars * _NX
     while True:
-        sensed_o = OtherMeasurement(x_plant=x_o, xdot=xdot_o) if other else None
-        meas = Measurement(t=t, x_st=x_st, x_plant=x, u_applied=u_applied, other=sensed_o)
-        try:
-            cmd, cstate, info = ctrl.step(cstate, meas)
-            u0 = np.asarray(cmd.u_start, dtype=float).reshape(dt.NU)
-            u1 = np.asarray(cmd.u_end, dtype=float).reshape(dt.NU)
-        except Exception as exc:  # noqa: BLE001 - any failure inside a step ends the run
-            status = getattr(exc, "status", "error")
-            status = status if status in STATUSES and status != "ok" else "error"
-            message = f"controller step failed at {_where(t, x)}: {type(exc).__name__}: {exc}"
+        U = np.empty((2, cars.n, dt.NU))  # [u_start, u_end] of each car
+        for j, driver in enumerate(drivers):
+            try:
+                u_start, u_end, infos[j] = driver.decide(t, cars)
+                U[0, j] = np.asarray(u_start, dtype=float).reshape(dt.NU)
+                U[1, j] = np.asarray(u_end, dtype=float).reshape(dt.NU)
+            except Exception as exc:  # noqa: BLE001 - any failure inside a step ends the run
+                status = getattr(exc, "status", "error")
+                status = status if status in STATUSES and status != "ok" else "error"
+                message = (f"{driver.what} step failed at {_where(t, cars.x[0])}: "
+                           f"{type(exc).__name__}: {exc}")  # fmt: skip
+                break
+            if not np.isfinite(U[:, j]).all():
+                status = "error"
+                message = (f"{driver.what} returned a non-finite command at "
+                           f"{_where(t, cars.x[0])}: {U[1, j]}")  # fmt: skip
+                break
+        if status != "ok":
             break
-        if not (np.isfinite(u0).all() and np.isfinite(u1).all()):
-            status = "error"
-            message = f"controller returned a non-finite command at {_where(t, x)}: {u1}"
-            break
-        u0, u1 = np.minimum(np.maximum(u0, lo), hi), np.minimum(np.maximum(u1, lo), hi)
-        if other:
-            cmd_o, dstate, info_o = driver.step(dstate, t, x_o, mu_o, u_applied_o)
-            uo0 = np.minimum(np.maximum(cmd_o.u_start, lo), hi)
-            uo1 = np.minimum(np.maximum(cmd_o.u_end, lo), hi)
-            inp = np.concatenate([x, x_o, u0, uo0, u1, uo1, acc])
-        else:
-            inp = np.concatenate([x, u0, u1, acc])
+        np.minimum(np.maximum(U, lo, out=U), hi, out=U)
         if trace_every and k % trace_every == 0 or k == 0:
-            rows.add(t, x, x_st, u0, mu, info, x_o, info_o)
+            rows.add(t, cars, U[0, 0], infos)
 
-        out = np.asarray(_period(data, inp, layout, n_sub))
-        x_stop = out[:n_x].reshape(n_cars, _NX)
+        out = np.asarray(_period(data, np.concatenate([cars.x.ravel(), U.ravel(), acc]), layout,
+                                 n_sub))  # fmt: skip
         code, i = int(out[n_x]), int(out[n_x + 1])
-        sensed, acc = out[n_x + 2 : -_NACC], out[-_NACC:]
-        x_st, mu = sensed[:9], sensed[9:13]
+        acc = out[-_NACC:]
+        u_before = cars.u
+        cars.x, cars.u = out[:n_x].reshape(cars.n, _NX), U[1]
+        cars.sense(out[n_x + 2 : -_NACC])
         if code == _RUNNING:
-            x, t, u_applied = x_stop[0], t + dt_period, u1
-            if other:
-                x_o, u_applied_o = x_stop[1], uo1
-                mu_o, xdot_o = sensed[13:17], sensed[17:32]
-            k += 1
+            t, k = t + dt_period, k + 1
             if t >= t_limit - 1e-9:
-                message = f"time limit {t_limit:g} s reached at {_where(t, x)}"
+                message = f"time limit {t_limit:g} s reached at {_where(t, cars.x[0])}"
                 break
             continue
-        x = x_stop[0]
-        if other:
-            x_o = x_stop[1]
         if code in (_DIVERGED_EGO, _DIVERGED_OTHER):
             status = "diverged"
             message = _diverged_message(code, t + plant.DT_PLANT_S * (i + 1),
-                                        t + plant.DT_PLANT_S * i, x)  # fmt: skip
+                                        t + plant.DT_PLANT_S * i, cars.x[0])  # fmt: skip
+            cars.u = u_before  # the last finite state is one step before the blow-up
             t = t + plant.DT_PLANT_S * i
             break
         t = t + plant.DT_PLANT_S * (i + 1)
-        u_applied = u0 + (i + 1) / n_sub * (u1 - u0)
-        if other:
-            u_applied_o = uo0 + (i + 1) / n_sub * (uo1 - uo0)
+        cars.u = U[0] + (i + 1) / n_sub * (U[1] - U[0])
         if code == _HIT:
-            message = (f"collision with the other car at {_where(t, x)}, other car at "
+            x_o = cars.x[1]
+            message = (f"collision with the other car at {_where(t, cars.x[0])}, other car at "
                        f"s = {x_o[dt.IS]:.1f} m, e = {x_o[dt.IE]:.2f} m")  # fmt: skip
         else:
-            message = _end_message(x, t, s_end, abort)
+            message = _end_message(cars.x[0], t, scenario.s_end_m, scenario.abort_lat_err_m)
         break
 
     if not rows.t or rows.t[-1] != t:  # the last instant
-        rows.add(t, x, x_st, u_applied, mu, info, x_o, info_o)
+        rows.add(t, cars, cars.u[0], infos)
+    other = cars.n == 2
     result = run_metrics.from_accumulators(
-        acc, x_first, x, dt_s=plant.DT_PLANT_S, lane_half_width_m=scenario.lane_half_width_m,
-        abort_lat_err_m=abort, other=other,
+        acc, x_first, cars.x[0], dt_s=plant.DT_PLANT_S,
+        lane_half_width_m=scenario.lane_half_width_m, abort_lat_err_m=scenario.abort_lat_err_m,
+        other=other,
     )  # fmt: skip
+    cstate = drivers[0].state
     status, message, summary = _summary(ctrl, cstate, status, message)
     result["wall_time_s"] = time.perf_counter() - wall0
     result["status"] = status
