@@ -223,3 +223,18 @@ def test_repeated_mpc_runs_are_bit_identical():
     assert repr(m0) == repr(m1)
     cols = [c for c in runs[0].trace.columns if c != "mpc_solve_ms"]
     assert runs[0].trace[cols].equals(runs[1].trace[cols])
+
+
+def test_small_packing_round_trips_in_vectors_of_at_most_64_doubles():
+    """The per-period program gets its data in vectors XLA:CPU counts as small (at most 512
+    bytes each, so it runs the program on the calling thread): every vector is within that,
+    no leaf is split, and unpacking gives every leaf back exactly, S3's two cars included."""
+    cl = closed_loop
+    for scenario in (make_scenario("s2", 25.0), make_scenario("s3")):
+        tree = (scenario.vehicle, cl._car_envs(scenario), cl._limits(scenario))
+        flats, layout = cl._pack_small(tree)
+        assert len(flats) >= 2 and all(f.size <= cl._SMALL_DOUBLES for f in flats)
+        assert sum(f.size for f in flats) == cl._pack(tree)[0].size
+        back = cl._unpack_small(flats, layout)
+        for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back)):
+            assert np.array_equal(np.asarray(a, dtype=float), b)

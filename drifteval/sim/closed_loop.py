@@ -129,11 +129,46 @@ def _pack(tree) -> tuple[np.ndarray, tuple]:
 
 def _unpack(flat, layout):
     treedef, shapes = layout
+    return jax.tree_util.tree_unflatten(treedef, _slices(flat, shapes))
+
+
+def _slices(flat, shapes) -> list:
     leaves, i = [], 0
     for shape in shapes:
         n = math.prod(shape)
         leaves.append(flat[i : i + n].reshape(shape))
         i += n
+    return leaves
+
+
+# XLA:CPU runs a compiled program on the calling thread only if it is "sequential": at most 8
+# thunks, or every buffer it touches at most 512 bytes (ThunkExecutor's execute_sequential_*
+# thresholds, compile-time constants of xla::cpu::CpuExecutable; no flag sets them). Anything
+# else goes to XLA's intra-op thread pool and the caller waits, whatever
+# jax_cpu_enable_async_dispatch says. The per-period program of one car touches only small
+# buffers once its data arrives in chunks of at most 64 doubles: it then runs inline (measured:
+# the caller's CPU time equals the call's wall time, no involuntary context switches; before,
+# two thirds of the call ran on the pool thread), with the same bits.
+_SMALL_DOUBLES = 64
+
+
+def _pack_small(tree) -> tuple[tuple[np.ndarray, ...], tuple]:
+    """:func:`_pack` into several flat vectors of at most :data:`_SMALL_DOUBLES` each (a leaf
+    never straddles two; a larger leaf gets a vector of its own) and their layout."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    arrays = [np.asarray(leaf, dtype=np.float64) for leaf in leaves]
+    groups: list[list[np.ndarray]] = [[]]
+    for a in arrays:
+        if groups[-1] and sum(b.size for b in groups[-1]) + a.size > _SMALL_DOUBLES:
+            groups.append([])
+        groups[-1].append(a)
+    flats = tuple(np.concatenate([a.ravel() for a in g]) if g else np.zeros(0) for g in groups)
+    return flats, (treedef, tuple(tuple(a.shape for a in g) for g in groups))
+
+
+def _unpack_small(flats, layout):
+    treedef, shapes = layout
+    leaves = [leaf for flat, group in zip(flats, shapes) for leaf in _slices(flat, group)]
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
@@ -202,10 +237,10 @@ def _sensed(p: VehicleParams, envs: plant.Env, x, u_other):
 
 @partial(jax.jit, static_argnames=("layout", "n_steps"))
 def _period(data, inp, layout, n_steps: int):
-    """One control period, one dispatch: ``data`` = packed ``(params, envs, lim)``
-    (:func:`_pack`), ``inp`` = ``[x (C*15), u0 (C*6), u1 (C*6), acc (N_ACC)]``. Returns one
-    vector ``[x_stop (C*15), code, i_stop, sensed (:func:`_sensed`), acc]``."""
-    p, envs, lim = _unpack(data, layout)
+    """One control period, one dispatch: ``data`` = ``(params, envs, lim)`` in small vectors
+    (:func:`_pack_small`), ``inp`` = ``[x (C*15), u0 (C*6), u1 (C*6), acc (N_ACC)]``. Returns
+    one vector ``[x_stop (C*15), code, i_stop, sensed (:func:`_sensed`), acc]``."""
+    p, envs, lim = _unpack_small(data, layout)
     n_cars = envs.friction.base_mu.shape[0]
     x = inp[: n_cars * _NX].reshape(n_cars, _NX)
     u = inp[n_cars * _NX : n_cars * (_NX + 2 * _NU)].reshape(2, n_cars, _NU)
@@ -218,7 +253,7 @@ def _period(data, inp, layout, n_steps: int):
 @partial(jax.jit, static_argnames=("layout",))
 def _start(data, x, u_other, layout):
     """At the initial states ``x: (C, 15)``: ``[sensed, acc]`` (see :func:`_period`)."""
-    p, envs, lim = _unpack(data, layout)
+    p, envs, lim = _unpack_small(data, layout)
     gap = _gap(p, x)[0] if x.shape[0] == 2 else None
     acc = run_metrics.init_accumulators(x[0], lim[2:], p, gap)
     return jnp.concatenate([_sensed(p, envs, x, u_other), acc])
@@ -513,8 +548,8 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
     dt_period = plant.DT_PLANT_S * n_sub  # as t + DT * arange(1, n + 1)[-1]
     lo, hi = input_limits(params)
     t_limit = scenario.time_limit_s
-    data_host, layout = _pack((params, _car_envs(scenario), _limits(scenario)))
-    data = jnp.asarray(data_host)
+    data_host, layout = _pack_small((params, _car_envs(scenario), _limits(scenario)))
+    data = tuple(jnp.asarray(chunk) for chunk in data_host)
 
     others = []
     x0, u0 = [initial_state(scenario, params)], [initial_input(scenario, params)]
