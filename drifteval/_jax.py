@@ -8,6 +8,14 @@
   period, within this machine's noise; results are bit-identical).
 - the persistent compilation cache, so a worker or a second run does not recompile. The folder is
   ``$DRIFTEVAL_JAX_CACHE`` or ``~/.cache/drifteval/jax`` (outside the repository).
+- XLA's CPU client with a one-thread intra-op pool (:func:`start_cpu_backend`, about 10 ms at
+  import): XLA sizes that pool by the cores the process may use when
+  the client is created, and runs every program that is not "sequential" to it on the pool
+  (:mod:`drifteval.sim.closed_loop`, ``_SMALL_DOUBLES``). Our programs are far too small to gain
+  from two threads: in an unpinned process an ESC batch of 8 took 0.12-0.16 s of CPU per run
+  (both cores busy, the pool splitting each step between them) against 0.053 s with one thread,
+  and more wall time too. Campaign workers pin themselves to a core as well
+  (:mod:`drifteval.campaign.runner`).
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ import os
 from pathlib import Path
 
 _CONFIGURED = False
+_BACKEND_STARTED = False
 
 
 def cache_dir() -> Path:
@@ -42,3 +51,35 @@ def configure_jax() -> None:
     except OSError:
         pass  # a read-only home: run without the persistent cache rather than fail
     _CONFIGURED = True
+    start_cpu_backend()  # ~10 ms
+
+
+def start_cpu_backend() -> None:
+    """Create XLA's CPU client now, its intra-op pool one thread (idempotent): while the client
+    starts, this thread is pinned to one of its cores; afterwards it, and the threads the client
+    started, get this thread's mask back. A process already on one core, or a client already
+    created (JAX used before drifteval), is left as it is."""
+    global _BACKEND_STARTED
+    if _BACKEND_STARTED:
+        return
+    import jax
+
+    try:
+        mask = os.sched_getaffinity(0)
+        before = set(os.listdir("/proc/self/task"))
+    except (AttributeError, OSError):  # not Linux: nothing to size
+        mask, before = set(), set()
+    pin = len(mask) > 1
+    if pin:
+        os.sched_setaffinity(0, {min(mask)})
+    try:
+        jax.devices()
+    finally:
+        if pin:
+            started = set(os.listdir("/proc/self/task")) - before
+            for tid in [0, *map(int, started)]:
+                try:
+                    os.sched_setaffinity(tid, mask)
+                except OSError:
+                    pass  # a thread that ended meanwhile
+    _BACKEND_STARTED = True

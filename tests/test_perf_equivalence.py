@@ -7,9 +7,14 @@
   same controller through the per-period host path, to round-off.
 - A batch of device runs gives each run the bits it gets in any other batch; it agrees with
   single runs to round-off. Repeated runs are bit-identical.
+- The per-period program's data comes in vectors XLA:CPU counts as small (so it runs on the
+  calling thread), and XLA's thread pool has one thread in every drifteval process.
 """
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -238,3 +243,31 @@ def test_small_packing_round_trips_in_vectors_of_at_most_64_doubles():
         back = cl._unpack_small(flats, layout)
         for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back)):
             assert np.array_equal(np.asarray(a, dtype=float), b)
+
+
+_THREADS = """
+import os, sys
+{setup}
+tids = os.listdir("/proc/self/task")
+names = [open(f"/proc/self/task/{{t}}/comm").read().strip() for t in tids]
+masks = {{tuple(sorted(os.sched_getaffinity(int(t)))) for t in tids}}
+print(names.count("tf_XLAEigen"), sorted(masks))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and two cores")  # fmt: skip
+def test_importing_drifteval_gives_xla_one_pool_thread_and_every_thread_all_cores():
+    """XLA sizes its pool by the cores the process may use when its CPU client starts (two
+    pool threads here with plain JAX); drifteval starts it with one, and leaves every thread
+    free to run on every core the process may use."""
+    cores = sorted(os.sched_getaffinity(0))
+
+    def threads(setup: str) -> str:
+        out = subprocess.run([sys.executable, "-c", _THREADS.format(setup=setup)],
+                             capture_output=True, text=True, check=True)  # fmt: skip
+        return out.stdout.strip()
+
+    plain = threads("import jax; jax.config.update('jax_platforms', 'cpu'); jax.devices()")
+    assert plain == f"{len(cores)} [{tuple(cores)}]"  # XLA's own sizing: a thread per core
+    assert threads("import drifteval") == f"1 [{tuple(cores)}]"

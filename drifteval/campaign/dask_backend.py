@@ -134,19 +134,7 @@ def pin_worker_process() -> int | None:
     """
     from drifteval.campaign.runner import pin_to_free_core
 
-    core = pin_to_free_core()
-    if core is None:
-        return None
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = []
-    for tid in tids:
-        try:
-            os.sched_setaffinity(tid, {core})
-        except OSError:
-            pass  # the thread ended meanwhile
-    return core
+    return pin_to_free_core()
 
 
 def environment() -> dict[str, Any]:

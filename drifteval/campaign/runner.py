@@ -17,8 +17,8 @@ Worker set-up, once per process, on the first call with ``worker=True`` (the poo
   allowed cores and pins itself there with ``os.sched_setaffinity``. The kernel drops the lock
   when the process dies, so a restarted worker finds its core free again, and two workers of one
   pool never share a core, whatever their pids. If every core is claimed (another campaign is
-  running) the process is pinned by pid and the row says ``worker_core_shared``. The claim
-  happens before the first JAX computation, so XLA sizes its thread pool for one core.
+  running) the process is pinned by pid and the row says ``worker_core_shared``. The claim pins
+  every thread of the process, XLA's pool thread included (one thread, :mod:`drifteval._jax`).
 - ``PR_SET_PDEATHSIG`` (Linux): the worker dies with the process that started it, so a campaign
   killed with SIGKILL leaves no worker behind holding a core.
 
@@ -85,13 +85,26 @@ def pin_to_free_core() -> int | None:
         except OSError:
             os.close(fd)
             continue
-        os.sched_setaffinity(0, {core})
+        _pin_threads({core})
         _CORE.update(core=core, fd=fd, shared=False)
         return core
     core = cores[os.getpid() % len(cores)]
-    os.sched_setaffinity(0, {core})
+    _pin_threads({core})
     _CORE.update(core=core, fd=None, shared=True)
     return core
+
+
+def _pin_threads(cores: set[int]) -> None:
+    """Every thread of this process on ``cores`` (threads started later inherit the caller's)."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cores)
+        except OSError:
+            pass  # the thread ended meanwhile
 
 
 def release_core() -> None:
@@ -102,7 +115,7 @@ def release_core() -> None:
         fcntl.flock(_CORE["fd"], fcntl.LOCK_UN)
         os.close(_CORE["fd"])
     if _CORE["saved"]:
-        os.sched_setaffinity(0, _CORE["saved"])
+        _pin_threads(_CORE["saved"])
     _CORE.update(core=None, fd=None, shared=False, saved=None)
 
 
