@@ -15,7 +15,8 @@
   from two threads: in an unpinned process an ESC batch of 8 took 0.12-0.16 s of CPU per run
   (both cores busy, the pool splitting each step between them) against 0.053 s with one thread,
   and more wall time too. Campaign workers pin themselves to a core as well
-  (:mod:`drifteval.campaign.runner`).
+  (:mod:`drifteval.campaign.runner`). So XLA reads ``XLA_FLAGS`` when drifteval is imported:
+  set it in the environment before that.
 """
 
 from __future__ import annotations
@@ -71,9 +72,14 @@ def start_cpu_backend() -> None:
         mask, before = set(), set()
     pin = len(mask) > 1
     if pin:
-        os.sched_setaffinity(0, {min(mask)})
+        try:
+            os.sched_setaffinity(0, {min(mask)})
+        except OSError:  # not allowed here (a restricted container): XLA sizes its pool itself
+            pin = False
     try:
         jax.devices()
+    except Exception:  # noqa: BLE001 - the first computation will say what is wrong
+        return
     finally:
         if pin:
             started = set(os.listdir("/proc/self/task")) - before

@@ -115,6 +115,24 @@ def test_run_aborts_beyond_20_m():
     assert m["steps"] == pytest.approx(m["sim_time_s"] / 0.02, abs=1.0)  # summary() in metrics
 
 
+class NotACommand(Constant):
+    """Returns a bare tuple instead of a Command from ``fail_at`` on, with its info."""
+
+    def step(self, k, meas):
+        if k >= self.fail_at:
+            return (self.u, self.u), k + 1, {"k": float(k)}
+        return super().step(k, meas)
+
+
+def test_a_step_that_returns_no_command_ends_the_run_with_its_info_in_the_last_row():
+    out = run(make_scenario("s2", 25.0), NotACommand(CRUISE, fail_at=10), trace_every=1)
+    assert out.status == "error" and "AttributeError" in out.message
+    assert out.message.startswith("controller step failed at t = 0.20 s")
+    assert out.metrics["steps"] == 11  # the failed step's state is the controller's last
+    assert out.trace.t_s.iloc[-1] == pytest.approx(0.2)
+    assert out.trace.k.iloc[-1] == 10.0  # the info the failed step returned
+
+
 def test_non_finite_command_is_an_error_not_an_exception():
     out = run(make_scenario("s2", 25.0), Constant(CRUISE, fail_at=10))
     assert out.status == "error" and "non-finite" in out.message

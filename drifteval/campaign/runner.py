@@ -23,9 +23,9 @@ Worker set-up, once per process, on the first call with ``worker=True`` (the poo
   killed with SIGKILL leaves no worker behind holding a core.
 
 The parent of a ``--jobs 1`` pool runs :func:`run_task` itself (``worker=False``) and pins itself
-with :func:`pin_to_free_core` / :func:`release_core` around the pool. The models and controllers
-are imported inside :func:`run_task`, after pinning: importing ``drifteval`` configures JAX but
-does not start XLA, whose CPU backend (and its thread pool) comes up at the first computation.
+with :func:`pin_to_free_core` / :func:`release_core` around the pool. Importing ``drifteval``
+starts XLA's CPU client with a one-thread pool (:mod:`drifteval._jax`), before any claim; the
+claim pins that thread with the others, and a release gives them all the mask saved at the claim.
 """
 
 from __future__ import annotations
@@ -95,11 +95,13 @@ def pin_to_free_core() -> int | None:
 
 
 def _pin_threads(cores: set[int]) -> None:
-    """Every thread of this process on ``cores`` (threads started later inherit the caller's)."""
+    """Every thread of this process on ``cores`` (threads started later inherit the caller's).
+    Raises if the calling thread cannot be pinned, as a claim must not report a core it lacks."""
+    os.sched_setaffinity(0, cores)
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
-        tids = [0]
+        tids = []
     for tid in tids:
         try:
             os.sched_setaffinity(tid, cores)

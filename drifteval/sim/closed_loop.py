@@ -146,7 +146,8 @@ def _slices(flat, shapes) -> list:
 # thresholds, compile-time constants of xla::cpu::CpuExecutable; no flag sets them). Anything
 # else goes to XLA's intra-op thread pool and the caller waits, whatever
 # jax_cpu_enable_async_dispatch says. The per-period program of one car touches only small
-# buffers once its data arrives in chunks of at most 64 doubles: it then runs inline (measured:
+# buffers once its data arrives in chunks of at most 64 doubles (with one car; S3's output vector
+# is 73 doubles, so its program still runs on the pool): it then runs inline (measured:
 # the caller's CPU time equals the call's wall time, no involuntary context switches; before,
 # two thirds of the call ran on the pool thread), with the same bits.
 _SMALL_DOUBLES = 64
@@ -486,8 +487,9 @@ class _Rows:
 
 
 class _ControllerDriver:
-    """The run's controller as the ego car's driver: ``decide`` builds its
-    :class:`~drifteval.control.base.Measurement` from the cars and returns its command."""
+    """The run's controller as the ego car's driver: ``decide(t, cars)`` builds its
+    :class:`~drifteval.control.base.Measurement` from the cars and returns ``(command, info)``
+    (the command as the controller gave it: the loop checks it)."""
 
     what = "controller"
 
@@ -499,7 +501,7 @@ class _ControllerDriver:
         meas = Measurement(t=t, x_st=cars.x_st, x_plant=cars.x[0], u_applied=cars.u[0],
                            other=other)  # fmt: skip
         cmd, self.state, info = self.ctrl.step(self.state, meas)
-        return cmd.u_start, cmd.u_end, info
+        return cmd, info
 
 
 class _OtherDriver:
@@ -513,7 +515,7 @@ class _OtherDriver:
 
     def decide(self, t: float, cars: "_Cars"):
         cmd, self.state, info = self.driver.step(self.state, t, cars.x[1], cars.mu[1], cars.u[1])
-        return cmd.u_start, cmd.u_end, info
+        return cmd, info
 
 
 @dataclass
@@ -573,19 +575,19 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
         U = np.empty((2, cars.n, dt.NU))  # [u_start, u_end] of each car
         for j, driver in enumerate(drivers):
             try:
-                u_start, u_end, infos[j] = driver.decide(t, cars)
-                U[0, j] = np.asarray(u_start, dtype=float).reshape(dt.NU)
-                U[1, j] = np.asarray(u_end, dtype=float).reshape(dt.NU)
+                cmd, infos[j] = driver.decide(t, cars)
+                U[0, j] = np.asarray(cmd.u_start, dtype=float).reshape(dt.NU)
+                U[1, j] = np.asarray(cmd.u_end, dtype=float).reshape(dt.NU)
             except Exception as exc:  # noqa: BLE001 - any failure inside a step ends the run
                 status = getattr(exc, "status", "error")
                 status = status if status in STATUSES and status != "ok" else "error"
-                message = (f"{driver.what} step failed at {_where(t, cars.x[0])}: "
+                message = (f"{driver.what} step failed at {_where(t, cars.x[j])}: "
                            f"{type(exc).__name__}: {exc}")  # fmt: skip
                 break
             if not np.isfinite(U[:, j]).all():
                 status = "error"
                 message = (f"{driver.what} returned a non-finite command at "
-                           f"{_where(t, cars.x[0])}: {U[1, j]}")  # fmt: skip
+                           f"{_where(t, cars.x[j])}: {U[1, j]}")  # fmt: skip
                 break
         if status != "ok":
             break
