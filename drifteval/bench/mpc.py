@@ -104,8 +104,9 @@ class _Timers:
             t0 = time.perf_counter()
             try:
                 out = original(*args, **kwargs)
-                if key == "plant_period":
-                    out = np.asarray(out)  # the transfer belongs to the period
+                if key == "plant_period":  # the transfer belongs to the period
+                    out = tuple(np.asarray(o) for o in out) if isinstance(out, tuple) else \
+                        np.asarray(out)
                 return out
             finally:
                 self.s[key] += time.perf_counter() - t0

@@ -146,8 +146,8 @@ def _slices(flat, shapes) -> list:
 # thresholds, compile-time constants of xla::cpu::CpuExecutable; no flag sets them). Anything
 # else goes to XLA's intra-op thread pool and the caller waits, whatever
 # jax_cpu_enable_async_dispatch says. The per-period program of one car touches only small
-# buffers once its data arrives in chunks of at most 64 doubles (with one car; S3's output vector
-# is 73 doubles, so its program still runs on the pool): it then runs inline (measured:
+# buffers once its data arrives in chunks of at most 64 doubles (and its results leave in two
+# vectors, for S3's two cars): it then runs inline (measured:
 # the caller's CPU time equals the call's wall time, no involuntary context switches; before,
 # two thirds of the call ran on the pool thread), with the same bits.
 _SMALL_DOUBLES = 64
@@ -240,7 +240,8 @@ def _sensed(p: VehicleParams, envs: plant.Env, x, u_other):
 def _period(data, inp, layout, n_steps: int):
     """One control period, one dispatch: ``data`` = ``(params, envs, lim)`` in small vectors
     (:func:`_pack_small`), ``inp`` = ``[x (C*15), u0 (C*6), u1 (C*6), acc (N_ACC)]``. Returns
-    one vector ``[x_stop (C*15), code, i_stop, sensed (:func:`_sensed`), acc]``."""
+    two small vectors, ``[x_stop (C*15), code, i_stop]`` and ``[sensed (:func:`_sensed`), acc]``
+    (in one, S3's would be 73 doubles: too large for XLA to run the program inline)."""
     p, envs, lim = _unpack_small(data, layout)
     n_cars = envs.friction.base_mu.shape[0]
     x = inp[: n_cars * _NX].reshape(n_cars, _NX)
@@ -248,7 +249,8 @@ def _period(data, inp, layout, n_steps: int):
     acc = inp[n_cars * (_NX + 2 * _NU) :]
     x_stop, code, i_stop, acc = _integrate(p, envs, lim, x, u[0], u[1], acc, n_steps)
     sensed = _sensed(p, envs, x_stop, u[1, -1])
-    return jnp.concatenate([x_stop.reshape(-1), jnp.stack([code, i_stop]), sensed, acc])
+    return (jnp.concatenate([x_stop.reshape(-1), jnp.stack([code, i_stop])]),
+            jnp.concatenate([sensed, acc]))  # fmt: skip
 
 
 @partial(jax.jit, static_argnames=("layout",))
@@ -595,13 +597,14 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
         if trace_every and k % trace_every == 0 or k == 0:
             rows.add(t, cars, U[0, 0], infos)
 
-        out = np.asarray(_period(data, np.concatenate([cars.x.ravel(), U.ravel(), acc]), layout,
-                                 n_sub))  # fmt: skip
-        code, i = int(out[n_x]), int(out[n_x + 1])
-        acc = out[-_NACC:]
+        moved, sensed = _period(data, np.concatenate([cars.x.ravel(), U.ravel(), acc]), layout,
+                                n_sub)  # fmt: skip
+        moved, sensed = np.asarray(moved), np.asarray(sensed)
+        code, i = int(moved[n_x]), int(moved[n_x + 1])
+        acc = sensed[-_NACC:]
         u_before = cars.u
-        cars.x, cars.u = out[:n_x].reshape(cars.n, _NX), U[1]
-        cars.sense(out[n_x + 2 : -_NACC])
+        cars.x, cars.u = moved[:n_x].reshape(cars.n, _NX), U[1]
+        cars.sense(sensed[:-_NACC])
         if code == _RUNNING:
             t, k = t + dt_period, k + 1
             if t >= t_limit - 1e-9:
