@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -56,36 +57,52 @@ def configure_jax() -> None:
 
 
 def start_cpu_backend() -> None:
-    """Create XLA's CPU client now, its intra-op pool one thread (idempotent): while the client
-    starts, this thread is pinned to one of its cores; afterwards it, and the threads the client
-    started, get this thread's mask back. A process already on one core, or a client already
-    created (JAX used before drifteval), is left as it is."""
+    """Create XLA's CPU client now, its intra-op pool one thread (idempotent): the client starts
+    inside :func:`pinned_to_one_core`. A process already on one core, or a client already created
+    (JAX used before drifteval), keeps its pool as it is."""
     global _BACKEND_STARTED
     if _BACKEND_STARTED:
         return
     import jax
 
-    try:
-        mask = os.sched_getaffinity(0)
-        before = set(os.listdir("/proc/self/task"))
-    except (AttributeError, OSError):  # not Linux: nothing to size
-        mask, before = set(), set()
-    pin = len(mask) > 1
-    if pin:
+    with pinned_to_one_core():
         try:
-            os.sched_setaffinity(0, {min(mask)})
-        except OSError:  # not allowed here (a restricted container): XLA sizes its pool itself
-            pin = False
-    try:
-        jax.devices()
-    except Exception:  # noqa: BLE001 - the first computation will say what is wrong
-        return
-    finally:
-        if pin:
-            started = set(os.listdir("/proc/self/task")) - before
-            for tid in [0, *map(int, started)]:
-                try:
-                    os.sched_setaffinity(tid, mask)
-                except OSError:
-                    pass  # a thread that ended meanwhile
+            jax.devices()
+        except Exception:  # noqa: BLE001 - the first computation will say what is wrong
+            return
     _BACKEND_STARTED = True
+
+
+def thread_ids() -> list[int]:
+    """This process's thread ids (``[0]``, the calling thread, where ``/proc`` is missing)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+@contextlib.contextmanager
+def pinned_to_one_core(core: int | None = None):
+    """Pin every thread of this process (XLA's pool included) to ``core`` (default: the lowest
+    allowed one), restore each thread's affinity afterwards. Yields the core, or ``None`` where
+    the OS has no ``sched_setaffinity``."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield None
+        return
+    process_cpus = os.sched_getaffinity(0)
+    core = min(process_cpus) if core is None else core
+    saved: dict[int, set[int]] = {}
+    for tid in thread_ids():
+        try:
+            saved[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {core})
+        except OSError:  # the thread has exited meanwhile, or pinning is not allowed here
+            pass
+    try:
+        yield core
+    finally:
+        for tid in thread_ids():  # threads started while pinned inherited the pin: undo it too
+            try:
+                os.sched_setaffinity(tid, saved.get(tid, process_cpus))
+            except OSError:
+                pass

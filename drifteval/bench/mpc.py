@@ -105,8 +105,7 @@ class _Timers:
             try:
                 out = original(*args, **kwargs)
                 if key == "plant_period":  # the transfer belongs to the period
-                    out = tuple(np.asarray(o) for o in out) if isinstance(out, tuple) else \
-                        np.asarray(out)
+                    out = tuple(np.asarray(o) for o in out)
                 return out
             finally:
                 self.s[key] += time.perf_counter() - t0

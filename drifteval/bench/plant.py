@@ -31,7 +31,6 @@ Two figures bound the cost of a closed-loop run apart from the controller:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform
@@ -42,6 +41,8 @@ import time
 from statistics import median
 
 import numpy as np
+
+from drifteval._jax import pinned_to_one_core
 
 CHUNK_STEPS = 20  # plant steps per advance call: the closed loop's 20 ms at 1 ms
 V_REF_MPS = 25.0  # scenario S2's desired speed (paper Sec. V-B)
@@ -87,43 +88,6 @@ def _lane_keeping_input(p, road, x: np.ndarray) -> np.ndarray:
     u[0] = np.clip(steer, -p.delta_max, p.delta_max)
     u[1] = np.clip(tau, 0.0, p.tau_eng_max)
     return u
-
-
-# -- pinning ---------------------------------------------------------------------------------------
-
-
-def _thread_ids() -> list[int]:
-    try:
-        return [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return [0]
-
-
-@contextlib.contextmanager
-def pinned_to_one_core(core: int | None = None):
-    """Pin every thread of this process (XLA's pool included) to ``core`` (default: the lowest
-    allowed one), restore each thread's affinity afterwards. Yields the core, or ``None`` where
-    the OS has no ``sched_setaffinity``."""
-    if not hasattr(os, "sched_setaffinity"):
-        yield None
-        return
-    process_cpus = os.sched_getaffinity(0)
-    core = min(process_cpus) if core is None else core
-    saved: dict[int, set[int]] = {}
-    for tid in _thread_ids():
-        try:
-            saved[tid] = os.sched_getaffinity(tid)
-            os.sched_setaffinity(tid, {core})
-        except OSError:  # the thread has exited meanwhile
-            pass
-    try:
-        yield core
-    finally:
-        for tid in _thread_ids():  # threads started while pinned inherited the pin: undo it too
-            try:
-                os.sched_setaffinity(tid, saved.get(tid, process_cpus))
-            except OSError:
-                pass
 
 
 # -- throughput ------------------------------------------------------------------------------------

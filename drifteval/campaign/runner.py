@@ -97,12 +97,10 @@ def pin_to_free_core() -> int | None:
 def _pin_threads(cores: set[int]) -> None:
     """Every thread of this process on ``cores`` (threads started later inherit the caller's).
     Raises if the calling thread cannot be pinned, as a claim must not report a core it lacks."""
+    from drifteval._jax import thread_ids
+
     os.sched_setaffinity(0, cores)
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = []
-    for tid in tids:
+    for tid in thread_ids():
         try:
             os.sched_setaffinity(tid, cores)
         except OSError:

@@ -156,15 +156,18 @@ _SMALL_DOUBLES = 64
 def _pack_small(tree) -> tuple[tuple[np.ndarray, ...], tuple]:
     """:func:`_pack` into several flat vectors of at most :data:`_SMALL_DOUBLES` each (a leaf
     never straddles two; a larger leaf gets a vector of its own) and their layout."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    arrays = [np.asarray(leaf, dtype=np.float64) for leaf in leaves]
-    groups: list[list[np.ndarray]] = [[]]
-    for a in arrays:
-        if groups[-1] and sum(b.size for b in groups[-1]) + a.size > _SMALL_DOUBLES:
+    flat, (treedef, shapes) = _pack(tree)
+    groups: list[list[tuple]] = [[]]
+    sizes = [0]
+    for shape in shapes:
+        n = math.prod(shape)
+        if groups[-1] and sizes[-1] + n > _SMALL_DOUBLES:
             groups.append([])
-        groups[-1].append(a)
-    flats = tuple(np.concatenate([a.ravel() for a in g]) if g else np.zeros(0) for g in groups)
-    return flats, (treedef, tuple(tuple(a.shape for a in g) for g in groups))
+            sizes.append(0)
+        groups[-1].append(shape)
+        sizes[-1] += n
+    flats = tuple(np.split(flat, np.cumsum(sizes)[:-1]))
+    return flats, (treedef, tuple(tuple(g) for g in groups))
 
 
 def _unpack_small(flats, layout):
