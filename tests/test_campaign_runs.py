@@ -228,11 +228,15 @@ def test_metrics_are_bit_identical_for_jobs_1_jobs_2_and_kill_and_resume(tmp_pat
 def test_ctrl_c_keeps_finished_runs_and_says_how_to_resume(tmp_path):
     spec = write_spec(tmp_path / "c.toml", sets=8, distance_m=300)  # 16 ESC runs
     res = tmp_path / "results"
-    # SIGINT at its default in the launcher even where the suite itself runs with it ignored (a
-    # background job of a non-interactive shell), or Python would keep ignoring Ctrl-C
-    proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(res), "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # Python's Ctrl-C handler in the launcher even where the suite itself runs with SIGINT
+    # ignored (a background job of a non-interactive shell), or Python would keep ignoring it;
+    # set by the launcher itself, not by a preexec_fn, which would run Python in a fork of this
+    # JAX-loaded process (a deadlock risk; Python warns of it)
+    launcher = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                "from drifteval.cli import main; main()")
+    proc = subprocess.Popen([sys.executable, "-c", launcher, "run", str(spec), "--results",
+                             str(res), "--jobs", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for_run_file(res / "c", proc)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
