@@ -232,7 +232,7 @@ def test_ctrl_c_keeps_finished_runs_and_says_how_to_resume(tmp_path):
     # ignored (a background job of a non-interactive shell), or Python would keep ignoring it;
     # set by the launcher itself, not by a preexec_fn, which would run Python in a fork of this
     # JAX-loaded process (a deadlock risk; Python warns of it)
-    launcher = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    launcher = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
                 "from drifteval.cli import main; main()")
     proc = subprocess.Popen([sys.executable, "-c", launcher, "run", str(spec), "--results",
                              str(res), "--jobs", "2"],
