@@ -4,7 +4,9 @@
   and the quantity alone: patch ``j`` field ``f`` (0 start, 1 length, 2 mu) from
   ``[seed, i, j, f]``; the oncoming car's k-th field (S3) from ``[seed, i, 100 + k]``; a car
   field from ``[seed, i, 200, crc32(name)]``; the snow friction ``base_mu`` from
-  ``[seed, i, 300]``. So every arm and speed meets the same friction and the same car in set i
+  ``[seed, i, 300]``; a [loop] value ``name`` from ``[seed, i, 400, crc32(name)]`` and the loop's
+  noise and jitter seed from ``SeedSequence([seed, i, 401])``. So every arm and speed meets the
+  same friction, the same car and the same sensor noise in set i
   (the paper's paired comparison), whatever the number of sets, the run order, the worker count
   or a resume; adding a patch or a car field, or turning a constant into a distribution, leaves
   the other draws alone.
@@ -30,8 +32,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
-from drifteval.campaign.spec import PATCH_PARAMETER, Campaign, Constant, Uniform
+from drifteval.campaign.spec import PATCH_PARAMETER, Campaign, Constant, Uniform, loop_jitter
 from drifteval.scenario.friction import IcePatch
+from drifteval.scenario.loop import PLANT_STEP_S, LoopConfig
 from drifteval.scenario.scenarios import Scenario, make_scenario
 from drifteval.vehicle.params import LC500, preset
 
@@ -285,12 +288,34 @@ def _column(seed: int, dist, suffix: tuple[int, ...], sets: range) -> list[float
 
 class SetDraws(NamedTuple):
     """What set ``i`` drew: the patches (``IcePatch`` fields, before a design point), the
-    [other] and [vehicle] distributions' values, the snow friction (None: the default)."""
+    [other] and [vehicle] distributions' values, the snow friction (None: the default), the
+    [loop] distributions' values and the loop's seed (0 without a [loop])."""
 
     patches: list[dict[str, Any]]
     other: dict[str, float]
     vehicle: dict[str, float]
     base_mu: float | None
+    loop: dict[str, float] = {}
+    loop_seed: int = 0
+
+
+def loop_seed(seed: int, i: int) -> int:
+    """The noise and jitter seed of set ``i``: the same for every arm and speed."""
+    return int(np.random.SeedSequence([seed, i, 401]).generate_state(1)[0])
+
+
+def loop_config(campaign: Campaign, values: dict[str, float], seed: int) -> LoopConfig:
+    """The scenario's loop of one set and [loop] grid point (``values``: latency_s,
+    noise.<channel>, bias.<channel>); a drawn latency rounded to the plant step."""
+    latency = round(values.get("latency_s", 0.0) / PLANT_STEP_S) * PLANT_STEP_S
+    parts: dict[str, dict[str, float]] = {"noise": {}, "bias": {}}
+    for name, value in values.items():
+        head, _, channel = name.partition(".")
+        if head in parts:
+            parts[head][channel] = float(value)
+    jitter = None if campaign.loop_jitter is None else loop_jitter(campaign.loop_jitter)
+    return LoopConfig(latency_s=latency, jitter=jitter, noise=parts["noise"], bias=parts["bias"],
+                      seed=seed)  # fmt: skip
 
 
 def iter_set_draws(campaign: Campaign, sets: range | None = None,
@@ -306,12 +331,16 @@ def iter_set_draws(campaign: Campaign, sets: range | None = None,
                    if not isinstance(dist, tuple)]  # fmt: skip
     car_sites = [(name, dist, (200, zlib.crc32(name.encode()))) for name, dist in campaign.vehicle
                  if not isinstance(dist, tuple)]  # fmt: skip
+    loop_sites = [(name, dist, (400, zlib.crc32(name.encode()))) for name, dist in campaign.loop
+                  if not isinstance(dist, tuple)]  # fmt: skip
+    has_loop = campaign.has_loop
     for first in range(sets.start, sets.stop, block):
         chunk = range(first, min(first + block, sets.stop))
         patches = [(axle, *(_column(seed, d, key, chunk) for d, key in fields))
                    for axle, *fields in patch_sites]  # fmt: skip
         others = [(name, _column(seed, d, key, chunk)) for name, d, key in other_sites]
         cars = [(name, _column(seed, d, key, chunk)) for name, d, key in car_sites]
+        loops = [(name, _column(seed, d, key, chunk)) for name, d, key in loop_sites]
         mus = (_column(seed, campaign.base_mu, (300,), chunk) if campaign.base_mu is not None
                else [None] * len(chunk))  # fmt: skip
         for k in range(len(chunk)):
@@ -321,6 +350,8 @@ def iter_set_draws(campaign: Campaign, sets: range | None = None,
                 {name: col[k] for name, col in others},
                 {name: col[k] for name, col in cars},
                 mus[k],
+                {name: col[k] for name, col in loops},
+                loop_seed(seed, chunk[k]) if has_loop else 0,
             )  # fmt: skip
 
 
@@ -406,7 +437,8 @@ class _Template:
     OPEN = ("friction", "vehicle", "other")
 
     def __init__(self, scenario: dict[str, Any]) -> None:
-        marks = {key: f"\x00{key}\x00" for key in self.OPEN}
+        # "loop" is open only where the scenario has one: a campaign without [loop] keeps its JSON
+        marks = {key: f"\x00{key}\x00" for key in self.OPEN + (("loop",) * ("loop" in scenario))}
         filled = {**scenario, **marks}
         self.plain = self._format(json.dumps(filled, sort_keys=True), marks)
         self.canon = self._format(canonical_json(filled), marks)
@@ -501,11 +533,13 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
     option_kinds = _option_kinds(campaign)
     scen_opts = dict(campaign.scenario_options)
     speeds, other0, base_mu0 = [], None, None
+    loop0 = {"loop": LoopConfig()} if campaign.has_loop else {}
     for v in campaign.v_ref_mps:  # validated (spec), then opened
-        scenario = make_scenario(campaign.kind, v, patches=(), **scen_opts).to_dict()
+        scenario = make_scenario(campaign.kind, v, patches=(), **scen_opts, **loop0).to_dict()
         speeds.append((float(v), _Template(scenario)))
         other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
-    vehicle_grid, other_grid = campaign.vehicle_grid, campaign.other_grid
+    vehicle_grid, other_grid, loop_grid = (campaign.vehicle_grid, campaign.other_grid,
+                                           campaign.loop_grid)  # fmt: skip
     dumps, sha256 = json.dumps, hashlib.sha256
     seed_json = f"{float(campaign.seed)!r}"
 
@@ -553,26 +587,32 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                 else:
                     open_plain["other"] = open_canon["other"] = "null"
                 runs = []
-                for v, tmpl in speeds:
-                    canon_format = tmpl.canon_no_car if default_car else tmpl.canon
-                    canon = canon_format.format_map(open_canon)
-                    tail = f'{set_json}{canon},"seed":{seed_json}}}'
-                    if not specs:
-                        runs += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
-                                        arm.name, arm.controller, v, i)
-                                 for arm, _, head in arm_info]  # fmt: skip
-                        continue
-                    scenario_json = tmpl.plain.format_map(open_plain)
-                    for arm, options_plain, head in arm_info:
-                        rid = sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX]
-                        runs.append(RunSpec(
-                            run_id=rid, campaign=campaign.name, seed=campaign.seed,
-                            ice_set=i, controller=arm.controller, v_ref_mps=v,
-                            scenario_json=scenario_json, controller_options_json=options_plain,
-                            trace_every=campaign.trace_every, arm=arm.name,
-                            vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
-                            design_json=design_json,
-                        ))  # fmt: skip
+                for loop_point in loop_grid:
+                    if campaign.has_loop:
+                        loop = loop_config(campaign, {**drawn.loop, **loop_point},
+                                           drawn.loop_seed).to_dict()  # fmt: skip
+                        open_plain["loop"] = dumps(loop, sort_keys=True)
+                        open_canon["loop"] = canonical_json(loop)
+                    for v, tmpl in speeds:
+                        canon_format = tmpl.canon_no_car if default_car else tmpl.canon
+                        canon = canon_format.format_map(open_canon)
+                        tail = f'{set_json}{canon},"seed":{seed_json}}}'
+                        if not specs:
+                            runs += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
+                                            arm.name, arm.controller, v, i)
+                                     for arm, _, head in arm_info]  # fmt: skip
+                            continue
+                        scenario_json = tmpl.plain.format_map(open_plain)
+                        for arm, options_plain, head in arm_info:
+                            rid = sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX]
+                            runs.append(RunSpec(
+                                run_id=rid, campaign=campaign.name, seed=campaign.seed,
+                                ice_set=i, controller=arm.controller, v_ref_mps=v,
+                                scenario_json=scenario_json, controller_options_json=options_plain,
+                                trace_every=campaign.trace_every, arm=arm.name,
+                                vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
+                                design_json=design_json,
+                            ))  # fmt: skip
                 yield RunGroup(i, patches, base_mu, car, runs)
 
 

@@ -268,10 +268,28 @@ def config_columns(spec: RunSpec) -> dict[str, Any]:
         row[f"vehicle_{name}"] = float(getattr(car, name))
     for key, value in (scenario.get("other") or {}).items():  # S3: the oncoming car
         row[f"other_{key}"] = value
+    row.update(loop_columns(scenario.get("loop")))
     if spec.design_json:  # a [sensitivity] design point: its parameters as columns
         for name, value in json.loads(spec.design_json).items():
             row[design_column(name)] = value
     return row
+
+
+def loop_columns(loop: dict[str, Any] | None) -> dict[str, Any]:
+    """The row columns of a run's loop (none for the ideal loop of a spec without [loop]):
+    ``loop_latency_s``, ``loop_jitter_s`` (the distribution as JSON, "" for none),
+    ``loop_seed``, and ``loop_noise_<channel>`` / ``loop_bias_<channel>`` for each channel the
+    campaign sets (in the channel's unit, as in the spec)."""
+    if loop is None:
+        return {}
+    cols: dict[str, Any] = {"loop_latency_s": float(loop["latency_s"]),
+                            "loop_jitter_s": "" if loop.get("jitter") is None
+                            else json.dumps(loop["jitter"], sort_keys=True),
+                            "loop_seed": int(loop.get("seed", 0))}  # fmt: skip
+    for what in ("noise", "bias"):
+        for name, value in sorted((loop.get(what) or {}).items()):
+            cols[f"loop_{what}_{name}"] = float(value)
+    return cols
 
 
 def design_column(parameter: str) -> str:

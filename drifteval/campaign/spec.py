@@ -34,6 +34,14 @@ speeds (paper Sec. VI-B: 100 sets of front / rear / both-axle patches with lengt
     C_r = { uniform = [90e3, 130e3] }          # any field: a number, a list (grid axis) or a
     h_cg = { normal = [0.48, 0.03], clip = [0.4, 0.56] }   # distribution drawn per set
 
+    [loop]                         # optional: the control loop (drifteval.scenario.loop)
+    latency_s = [0, 0.02, 0.04]    # a number, a list (grid axis) or a distribution per set
+    jitter_s = { uniform = [0, 0.005] }        # per control step, from the set's loop seed
+    [loop.noise]                   # sensor noise, standard deviation per channel
+    beta_deg = 0.3                 # (CHANNELS: beta_deg, r_radps, V_mps, e_m, dphi_deg, s_m,
+    e_m = 0.03                     #  omega_radps, delta_deg); same value forms
+    [loop.bias]                    # a constant offset per channel, same keys and forms
+
     [arms.mpc-nodrift]             # optional: a named (controller, options) pair
     controller = "mpc"             # a built-in name, an entry point or "package.module:factory"
     options = { beta_max_deg = 10 }
@@ -56,7 +64,8 @@ Values: a number is a constant; ``{ uniform = [a, b] }`` draws uniformly from ``
 ``{ normal = [mean, sd], clip = [lo, hi] }`` draws a normal value, clipped. A distribution is
 drawn per set from the campaign seed and the set index alone, so every arm and speed meets the
 same ice, friction and car in set i. ``[scenario] base_mu`` and ``[ice] mu`` take the same
-forms; a list is a grid axis only in ``[vehicle]`` and ``[other]``. Every error is a
+forms; a list is a grid axis only in ``[vehicle]``, ``[other]`` and ``[loop]`` (a drawn latency
+is rounded to the 1 ms plant step; a given one must be a whole number of steps). Every error is a
 :class:`SpecError` whose text names the file, the key and what is allowed, e.g.
 ``campaigns/x.toml: [grid].v_ref_mps: must be > 0 m/s, got -3``; a distribution whose support
 leaves a field's valid range is refused.
@@ -74,10 +83,12 @@ from pathlib import Path
 from typing import Any
 
 from drifteval.scenario import friction, scenarios
+from drifteval.scenario import loop as loop_config
 from drifteval.vehicle import params as vehicle_params
 
-SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other", "vehicle", "arms",
-            "report", "sensitivity")  # fmt: skip
+SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other", "vehicle", "loop",
+            "arms", "report", "sensitivity")  # fmt: skip
+LOOP_KEYS = ("latency_s", "jitter_s", "noise", "bias")
 SENSITIVITY_KEYS = ("method", "trajectories", "levels", "parameters")
 SENSITIVITY_METHODS = ("morris",)
 # what a [sensitivity.parameters] name may address: "vehicle.<field>", "<arm>.<option>",
@@ -227,6 +238,10 @@ class Campaign:
     vehicle_preset: str = vehicle_params.DEFAULT_PRESET
     # [vehicle]: sorted (VehicleParams field, Distribution or tuple of grid values) pairs
     vehicle: tuple[tuple[str, Any], ...] = ()
+    # [loop]: sorted ("latency_s" | "noise.<channel>" | "bias.<channel>", Distribution or tuple
+    # of grid values) pairs, and the per-step jitter distribution
+    loop: tuple[tuple[str, Any], ...] = ()
+    loop_jitter: Distribution | None = None
     base_mu: Distribution | None = None  # [scenario] base_mu; None: the scenario's default
     baseline: str | None = None  # [report] baseline as given
     run_timeout_s: float | None = None  # [campaign] run_timeout_s; None: derived by the pool
@@ -253,8 +268,8 @@ class Campaign:
 
     @property
     def n_runs(self) -> int:
-        return (self.sets * len(self.other_grid) * len(self.vehicle_grid) * len(self.controllers)
-                * len(self.v_ref_mps))  # fmt: skip
+        return (self.sets * len(self.other_grid) * len(self.vehicle_grid) * len(self.loop_grid)
+                * len(self.controllers) * len(self.v_ref_mps))  # fmt: skip
 
     @property
     def other_grid(self) -> list[dict[str, float]]:
@@ -265,6 +280,15 @@ class Campaign:
     def vehicle_grid(self) -> list[dict[str, float]]:
         """Every combination of the [vehicle] grid axes (lists); ``[{}]`` if none."""
         return _grid(self.vehicle)
+
+    @property
+    def loop_grid(self) -> list[dict[str, float]]:
+        """Every combination of the [loop] grid axes (lists); ``[{}]`` if none."""
+        return _grid(self.loop)
+
+    @property
+    def has_loop(self) -> bool:
+        return bool(self.loop) or self.loop_jitter is not None
 
     @property
     def vehicle_fields(self) -> tuple[str, ...]:
@@ -298,6 +322,10 @@ class Campaign:
             d["other"] = _section_json(self.other)
         if self.vehicle or self.vehicle_preset != vehicle_params.DEFAULT_PRESET:
             d["vehicle"] = {"preset": self.vehicle_preset, **_section_json(self.vehicle)}
+        if self.has_loop:
+            d["loop"] = _section_json(self.loop)
+            if self.loop_jitter is not None:
+                d["loop"]["jitter_s"] = self.loop_jitter.to_json()
         if self.arm_tables:
             d["arms"] = {a.name: {"controller": a.controller, "options": dict(a.options),
                                   "description": a.description}
@@ -443,6 +471,7 @@ def parse_campaign(text: str, source: str = "<spec>", *,
 
     other = _parse_other(v, data.get("other"), kind)
     preset, vehicle = _parse_vehicle(v, data.get("vehicle"))
+    loop, loop_jitter = _parse_loop(v, data.get("loop"))
 
     ctrl_tables = v.table("[controller]", data.get("controller", {}))
     controller_options = []
@@ -475,6 +504,7 @@ def parse_campaign(text: str, source: str = "<spec>", *,
         v_ref_mps=tuple(speeds), controller_options=tuple(controller_options),
         trace_every=trace_every, description=description, other=other, arms=arms,
         arm_tables=tuple(sorted(arm_tables)), vehicle_preset=preset, vehicle=vehicle,
+        loop=loop, loop_jitter=loop_jitter,
         base_mu=base_mu, baseline=baseline, run_timeout_s=run_timeout, sensitivity=sensitivity,
         source=source, text=text,
     )  # fmt: skip
@@ -523,6 +553,63 @@ def _parse_vehicle(v: _Validator, raw: Any) -> tuple[str, tuple[tuple[str, Any],
                        f"({err}); got {_show(value)}")  # fmt: skip
         out.append((key, entry))
     return preset, tuple(sorted(out))
+
+
+def _parse_loop(v: _Validator, raw: Any) -> tuple[tuple[tuple[str, Any], ...], Any]:
+    """[loop]: ``latency_s`` and the ``noise`` and ``bias`` channels as a number, a list (a grid
+    axis) or a distribution, every value inside its range; ``jitter_s`` a distribution."""
+    if raw is None:
+        return (), None
+    raw = v.table("[loop]", raw)
+    v.keys("[loop]", raw, LOOP_KEYS)
+    out = []
+    if "latency_s" in raw:
+        entry = v.axis_or_distribution("[loop].latency_s", raw["latency_s"])
+        if isinstance(entry, (tuple, Constant)):
+            for value in entry if isinstance(entry, tuple) else (entry.value,):
+                _loop_check(v, "[loop].latency_s", loop_config.check_latency, value)
+        elif not (entry.low >= 0.0 and entry.high < loop_config.MAX_LATENCY_S):
+            v.fail("[loop].latency_s", f"must lie in [0, {loop_config.MAX_LATENCY_S:g}) s over "
+                   f"its whole support, got {_show(raw['latency_s'])}")  # fmt: skip
+        out.append(("latency_s", entry))
+    jitter = None
+    if "jitter_s" in raw:
+        jitter = v.distribution("[loop].jitter_s", raw["jitter_s"])
+        if isinstance(jitter, Constant):
+            v.fail("[loop].jitter_s", "must be a distribution per control step ({ uniform = "
+                   "[low, high] } or { normal = [mean, sd], clip = [low, high] }); a constant "
+                   f"delay is latency_s, got {_show(raw['jitter_s'])}")  # fmt: skip
+        highest = max((x.high if not isinstance(x, tuple) else max(x))
+                      for k, x in out if k == "latency_s") if out else 0.0  # fmt: skip
+        _loop_check(v, "[loop].jitter_s", loop_config.check_jitter, loop_jitter(jitter), highest,
+                    _show(raw["jitter_s"]))
+    for what in ("noise", "bias"):
+        if what not in raw:
+            continue
+        table = v.table(f"[loop.{what}]", raw[what])
+        v.keys(f"[loop.{what}]", table, tuple(loop_config.CHANNELS))
+        for name, value in table.items():
+            key = f"[loop.{what}].{name}"
+            entry = v.axis_or_distribution(key, value)
+            for end in entry if isinstance(entry, tuple) else (entry.low, entry.high):
+                _loop_check(v, key, loop_config.check_channel, name, end, noise=what == "noise")
+            out.append((f"{what}.{name}", entry))
+    return tuple(sorted(out)), jitter
+
+
+def loop_jitter(dist: Distribution) -> loop_config.Jitter:
+    """The scenario's :class:`~drifteval.scenario.loop.Jitter` of a spec distribution."""
+    if isinstance(dist, Uniform):
+        return loop_config.Jitter("uniform", dist.low, dist.high)
+    return loop_config.Jitter("normal", dist.mean, dist.sd, dist.low, dist.high)
+
+
+def _loop_check(v: _Validator, key: str, check, *args, **kwargs) -> None:
+    try:
+        check(key, *args, **kwargs)
+    except loop_config.LoopError as err:
+        message = str(err).removeprefix(f"{key}: ").removeprefix(f"{key} ")
+        v.fail(key, message)
 
 
 def _parse_arms(v: _Validator, tables: dict, names: list, ctrl_opts: dict) -> tuple[Arm, ...]:

@@ -18,6 +18,7 @@ from drifteval.cli._common import App, bad_input, fail
 from drifteval.cli._inputs import (KeyValue, as_dict, ending_in, figure_path, key_value,
                                    number_or_text)  # fmt: skip
 from drifteval.scenario import friction, scenarios
+from drifteval.scenario import loop as loop_config
 from drifteval.scenario.scenarios import OtherVehicle, Scenario
 from drifteval.vehicle import params as vehicle_params
 
@@ -56,7 +57,10 @@ OTHER_OPTIONS = {
 FIELD_OPTIONS = {"kind": "--scenario", "v_ref_mps": "--speed", "friction": "--ice",
                  "friction.patches": "--ice", "friction.base_mu": "--base-mu",
                  "friction.ice_mu": "--ice-mu",
-                 **{f"other.{field}": opt for opt, (field, _, _) in OTHER_OPTIONS.items()}}
+                 **{f"other.{field}": opt for opt, (field, _, _) in OTHER_OPTIONS.items()},
+                 "loop.latency_s": "--latency", "loop.jitter_s": "--jitter", "loop.seed": "--loop-seed",
+                 "loop": "--latency"}
+CHANNEL_LIST = ", ".join(loop_config.CHANNELS)
 
 
 def _other(option: str) -> Any:
@@ -74,7 +78,10 @@ def scenario_or_fail(kind: str, **options: Any) -> Scenario:
     except vehicle_params.VehicleParamError as err:
         fail("--vehicle-preset" if err.field == "preset" else "--vehicle", str(err))
     except scenarios.ScenarioError as err:
-        fail(FIELD_OPTIONS.get(err.field, "--scenario"), str(err))
+        option = FIELD_OPTIONS.get(err.field)
+        if option is None and err.field.startswith(("loop.noise", "loop.bias")):
+            option = "--" + err.field.split(".")[1]
+        fail(option or "--scenario", str(err))
 
 
 SIMULATE_HELP = f"""Simulate one closed-loop run and print its metrics.
@@ -134,6 +141,23 @@ def simulate(
     other_delay: Annotated[Optional[float], _other("--other-delay")] = None,
     other_brake: Annotated[Optional[float], _other("--other-brake")] = None,
     other_steer_gain: Annotated[Optional[float], _other("--other-steer-gain")] = None,
+    latency: Annotated[Optional[float], typer.Option(
+        "--latency", metavar="S", help="Loop latency: the command computed from the measurement "
+        "at t acts from t + S (a whole number of 1 ms plant steps, below 1 s; default 0). "
+        "The MPC compensates it unless --option compensate_latency=false.")] = None,
+    jitter: Annotated[Optional[str], typer.Option(
+        "--jitter", metavar="DIST", help="Extra delay per control step: uniform:LOW:HIGH or "
+        "normal:MEAN:SD in seconds (a normal is clipped at 0), drawn from --loop-seed.")] = None,
+    noise: Annotated[Optional[list[KeyValue]], typer.Option(
+        "--noise", metavar="CHANNEL=SD", parser=key_value, help=f"Gaussian sensor noise on a "
+        f"measured channel (repeatable), the standard deviation in the channel's unit; channels: "
+        f"{CHANNEL_LIST}. E.g. --noise beta_deg=0.3 --noise e_m=0.03.")] = None,
+    bias: Annotated[Optional[list[KeyValue]], typer.Option(
+        "--bias", metavar="CHANNEL=VALUE", parser=key_value, help="A constant sensor offset on "
+        "a measured channel (repeatable), same channels and units as --noise.")] = None,
+    loop_seed: Annotated[int, typer.Option(
+        "--loop-seed", metavar="N", min=0, max=2**32 - 1,
+        help="Seed of the sensor noise and jitter.")] = 0,
 ) -> None:
     from drifteval.control.options import OptionError
     from drifteval.control.registry import ControllerError
@@ -146,13 +170,37 @@ def simulate(
     scenario_obj = scenario_or_fail(
         scenario, v_ref_mps=speed, ice=() if no_ice else ice, base_mu=base_mu, ice_mu=ice_mu,
         other={k: v for k, v in other.items() if v is not None}, vehicle_preset=vehicle_preset,
-        vehicle={k: number_or_text(v) for k, v in as_dict("--vehicle", vehicle).items()})
+        vehicle={k: number_or_text(v) for k, v in as_dict("--vehicle", vehicle).items()},
+        loop=_loop_options(latency, jitter, noise, bias, loop_seed))
     options = _controller_options(controller, as_dict("--option", option))
     with bad_input("--option", OptionError), bad_input("--controller", ControllerError):
         outcome = run(scenario_obj, controller, trace_every=trace_every, **options)
     _print_run(outcome, scenario_obj, controller, trace, as_json)
     if outcome.status != "ok":
         raise typer.Exit(code=3)
+
+
+def _loop_options(latency, jitter, noise, bias, seed) -> dict[str, Any]:
+    """The loop's fields from the options (empty: the ideal loop)."""
+    loop: dict[str, Any] = {}
+    if latency is not None:
+        loop["latency_s"] = latency
+    if jitter is not None:
+        loop["jitter"] = jitter
+    for option, name, pairs in (("--noise", "noise", noise), ("--bias", "bias", bias)):
+        values = {}
+        for channel, text in as_dict(option, pairs).items():
+            value = number_or_text(text)
+            if channel not in loop_config.CHANNELS:
+                fail(option, f"unknown channel {channel!r}; allowed: {CHANNEL_LIST}")
+            if not isinstance(value, (int, float)):
+                fail(option, f"{channel} must be a number, got {text!r}")
+            values[channel] = value
+        if values:
+            loop[name] = values
+    if loop:
+        loop["seed"] = seed
+    return loop
 
 
 def _controller_options(ref: str, texts: dict[str, str]) -> dict[str, Any]:

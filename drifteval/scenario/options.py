@@ -16,6 +16,7 @@ import dataclasses
 from typing import Any, Mapping, Sequence
 
 from drifteval.scenario.friction import FrictionMap, IcePatch, from_spec_strings
+from drifteval.scenario.loop import Jitter, LoopConfig, LoopError
 from drifteval.scenario.scenarios import Scenario, ScenarioError, make_scenario
 from drifteval.vehicle import params as vehicle_params
 
@@ -30,6 +31,7 @@ def scenario_from_options(
     other: Mapping[str, float] | None = None,
     vehicle_preset: str | None = None,
     vehicle: Mapping[str, Any] | None = None,
+    loop: Mapping[str, Any] | None = None,
 ) -> Scenario:
     """Scenario ``kind`` with these changes (None: the scenario's default).
 
@@ -37,9 +39,14 @@ def scenario_from_options(
     scenario's patches, ``()`` for none. ``base_mu``: the snow. ``ice_mu``: the friction of
     every patch. ``other``: :class:`~drifteval.scenario.scenarios.OtherVehicle` fields (S3
     only). ``vehicle_preset``: a name of :data:`~drifteval.vehicle.params.PRESETS`;
-    ``vehicle``: car fields to change, SI units.
+    ``vehicle``: car fields to change, SI units. ``loop``: the control loop's
+    :class:`~drifteval.scenario.loop.LoopConfig` fields (``latency_s``, ``jitter`` as a
+    ``"uniform:LOW:HIGH"`` or ``"normal:MEAN:SD"`` text, clipped at 0, ``noise`` and ``bias``
+    mappings of channel to value, ``seed``); its errors have ``field`` ``loop.<what>``.
     """
     car = vehicle_params.preset(vehicle_preset or vehicle_params.DEFAULT_PRESET)
+    for name, value in (vehicle or {}).items():  # each given value, the defaults aside
+        vehicle_params.check_field(name, value)
     car = car.replace(**dict(vehicle or {})).validate()
     patches = None
     if ice is not None:
@@ -58,11 +65,33 @@ def scenario_from_options(
             raise ScenarioError(f"other.{next(iter(other))}",
                                 f"needs scenario s3 (got {kind})")  # fmt: skip
         changes["other"] = dict(other)
+    if loop:
+        changes["loop"] = _loop(dict(loop))
     scenario = make_scenario(kind, v_ref_mps, patches=patches, **changes)
     if ice_mu is None:
         return scenario
     patches = tuple(dataclasses.replace(p, mu=ice_mu) for p in scenario.patches)
     return scenario.replace(friction=dataclasses.replace(scenario.friction, patches=patches))
+
+
+JITTER_FORMAT = "uniform:LOW:HIGH or normal:MEAN:SD (seconds; a normal is clipped at 0)"
+
+
+def _loop(loop: dict[str, Any]) -> LoopConfig:
+    text = loop.pop("jitter", None)
+    if text is not None:
+        kind, *numbers = str(text).split(":")
+        try:
+            values = [float(x) for x in numbers]
+        except ValueError:
+            values = []
+        if kind not in ("uniform", "normal") or len(values) != 2:
+            raise ScenarioError("loop.jitter_s", f"jitter must be {JITTER_FORMAT}, got {text!r}")
+        loop["jitter"] = Jitter(kind, *values)
+    try:
+        return LoopConfig(**loop)
+    except LoopError as err:
+        raise ScenarioError(err.field, str(err)) from None
 
 
 def _check(build, field: str):

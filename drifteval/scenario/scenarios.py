@@ -38,6 +38,7 @@ from drifteval.scenario.friction import (
     paper_s2_patches,
     validate_on_road,
 )
+from drifteval.scenario.loop import LoopConfig, LoopError
 from drifteval.scenario.road import Road, paper_road
 from drifteval.vehicle.params import LC500, VehicleParams
 
@@ -159,12 +160,26 @@ class Scenario:
     # The car (tyres included): the plant, the controller's model and every analysis read it
     # from here. The oncoming car of S3 is the same car.
     vehicle: VehicleParams = LC500
+    # The control loop's latency, jitter and sensor noise (drifteval.scenario.loop); None = the
+    # paper's ideal loop (perfect sensing, a command acts at once).
+    loop: LoopConfig | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.vehicle, VehicleParams):
             raise ScenarioError("vehicle", f"scenario vehicle must be a VehicleParams, got {self.vehicle!r}")
         self.vehicle.validate()
         self._validate()
+        if self.loop is not None:
+            if isinstance(self.loop, dict):
+                try:
+                    object.__setattr__(self, "loop", LoopConfig.from_dict(self.loop))
+                except LoopError as err:
+                    raise ScenarioError(err.field, str(err)) from None
+            if not isinstance(self.loop, LoopConfig):
+                raise ScenarioError("loop", f"scenario loop must be a LoopConfig, got {self.loop!r}")
+            if self.loop.max_delay_s >= self.time_limit_s:
+                raise ScenarioError("loop.latency_s", f"scenario loop delay {self.loop.max_delay_s:g} s "
+                                    f"must be shorter than the run ({self.time_limit_s:g} s)")
         if self.kind == "s3" and self.other is None:
             raise ScenarioError("other", "scenario s3 needs an other vehicle (other=OtherVehicle(...))")
         if self.other is not None:
@@ -275,6 +290,11 @@ class Scenario:
         return self.s0_m + self.distance_m
 
     @property
+    def loop_timing(self) -> bool:
+        """Whether a command acts later than at once (a loop with latency or jitter)."""
+        return self.loop is not None and self.loop.has_timing
+
+    @property
     def lane_half_width_m(self) -> float:
         return 0.5 * self.road.lane_width_m
 
@@ -307,6 +327,7 @@ class Scenario:
             "max_time_s": self.max_time_s,
             "other": None if self.other is None else dataclasses.asdict(self.other),
             "vehicle": self.vehicle.to_dict(),
+            **({} if self.loop is None else {"loop": self.loop.to_dict()}),
         }
 
     @classmethod

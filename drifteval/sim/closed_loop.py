@@ -71,9 +71,11 @@ import pandas as pd
 from drifteval._io import atomic_write, json_safe
 from drifteval._jax import xla_on_callers_core
 from drifteval.control.base import Controller, Measurement, OtherMeasurement
+from drifteval.scenario import loop_jax
 from drifteval.scenario.scenarios import Scenario
 from drifteval.sim import metrics as run_metrics
 from drifteval.sim import other_vehicle, plant
+from drifteval.vehicle import actuators
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle import single_track
 from drifteval.vehicle.params import VehicleParams
@@ -198,20 +200,34 @@ def _gap(p: VehicleParams, x):
                                                run_metrics.body_rectangle_jax(x[1], p))  # fmt: skip
 
 
-def _integrate(p: VehicleParams, envs: plant.Env, lim, x, u0, u1, acc, n_steps: int):
+def _integrate(p: VehicleParams, envs: plant.Env, lim, x, u0, u1, acc, n_steps: int,
+               loop=None):  # fmt: skip
     """One control period of every car: ``x, u0, u1: (C, 15), (C, 6), (C, 6)`` (C = 1, or 2 with
     the other car), ``acc: (N_ACC,)`` the ego's running metrics, ``lim`` = :data:`_LIMITS`.
 
     Steps until the first event (a car diverged, the ego reached ``s_end`` or the abort bound,
     the bodies touch); the metrics take every state up to it (a diverged state excluded).
     Returns ``(x_stop (C, 15), code, i_stop, acc)``: the last state taken, the event code
-    (``_RUNNING`` if none), the 0-based step of the event."""
+    (``_RUNNING`` if none), the 0-based step of the event.
+
+    ``loop``: None for the ideal loop (each car's input its command's ramp), else
+    :class:`_LoopPeriod`: the ego's input then comes from the command queue and the actuators
+    (:mod:`drifteval.scenario.loop_jax`), and the result has two more entries, the ego's
+    actuator state after the period and its input at the end of the last step taken ``(6,)``."""
     n_cars = x.shape[0]
-    step = jax.vmap(partial(plant.step, p), in_axes=(_CAR_AXES, 0, 0, 0, None, None))
+    if loop is None:
+        step = jax.vmap(partial(plant.step, p), in_axes=(_CAR_AXES, 0, 0, 0, None, None))
+    else:
+        step3 = jax.vmap(partial(plant.step3, p), in_axes=(_CAR_AXES, 0, 0, 0, 0))
 
     def body(carry, k):
-        x, alive, acc, x_stop, code, i_stop = carry
-        x = step(envs, x, u0, u1, k, n_steps)
+        x, alive, acc, x_stop, code, i_stop = carry[:6]
+        if loop is None:
+            x = step(envs, x, u0, u1, k, n_steps)
+        else:
+            a, u_stop = carry[6:]
+            ua, uh, ub, a = _loop_inputs(p, loop, a, u0, u1, k, n_steps)
+            x = step3(envs, x, ua, uh, ub)
         bad_car = _diverged_jax(x)
         bad = jnp.any(bad_car)
         ego = x[0]
@@ -224,12 +240,48 @@ def _integrate(p: VehicleParams, envs: plant.Env, lim, x, u0, u1, acc, n_steps: 
         which = jnp.where(bad_car[-1] & (n_cars == 2), _DIVERGED_OTHER, _DIVERGED_EGO)
         code = jnp.where(event, jnp.where(bad, which, jnp.where(hit, _HIT, _DONE)), code)
         i_stop = jnp.where(event, k, i_stop)
-        return (x, alive & ~event, acc, x_stop, code, i_stop), None
+        out = (x, alive & ~event, acc, x_stop, code, i_stop)
+        if loop is not None:
+            out += (a, jnp.where(take, ub[0], u_stop))
+        return out, None
 
     carry = (x, jnp.asarray(True), acc, x, jnp.asarray(_RUNNING), jnp.asarray(0.0))
+    if loop is not None:
+        carry += (loop.a, loop.a)
     steps = jnp.arange(n_steps, dtype=jnp.float64)
-    _, _, acc, x_stop, code, i_stop = jax.lax.scan(body, carry, steps)[0]
-    return x_stop, code, i_stop, acc
+    final = jax.lax.scan(body, carry, steps)[0]
+    _, _, acc, x_stop, code, i_stop = final[:6]
+    return (x_stop, code, i_stop, acc) + tuple(final[6:])
+
+
+class _LoopPeriod(NamedTuple):
+    """The ego's loop over one period: its static and numeric parts, the command queue (with
+    this period's command pushed), its actuator state at the start (the applied input ``(6,)``)
+    and the global plant step of the period's start."""
+
+    static: loop_jax.LoopStatic
+    data: loop_jax.LoopData
+    queue: loop_jax.Queue | None
+    a: jax.Array
+    g0: jax.Array
+
+
+def _loop_inputs(p: VehicleParams, loop: _LoopPeriod, a, u0, u1, k, n_steps: int):
+    """Every car's input at the start, middle and end of plant step ``k`` of the period, each
+    ``(C, 6)``, and the ego's actuator state after it: the other car follows its ramp; the ego
+    its command (the queue's acting one, or this period's ramp without a queue) through its
+    actuators."""
+    ramp = [u0 + f / n_steps * (u1 - u0) for f in (k, k + 0.5, k + 1.0)]
+    if loop.static.queue:
+        cmd = loop_jax.command_on_step(loop.static, loop.queue, loop.g0 + k)
+    else:
+        cmd = tuple(r[0] for r in ramp)
+    if loop.static.actuators:
+        a_next = actuators.follow(p, a, cmd[0], cmd[2], plant.DT_PLANT_S)
+        ego = (a, 0.5 * (a + a_next), a_next)
+    else:
+        a_next, ego = cmd[2], cmd
+    return (*(r.at[0].set(e) for r, e in zip(ramp, ego)), a_next)
 
 
 def _sensed(p: VehicleParams, envs: plant.Env, x, u_other):
@@ -269,6 +321,62 @@ def _start(data, x, u_other, layout):
     gap = _gap(p, x)[0] if x.shape[0] == 2 else None
     acc = run_metrics.init_accumulators(x[0], lim[2:], p, gap)
     return jnp.concatenate([_sensed(p, envs, x, u_other), acc])
+
+
+# -- the real loop's period (latency, jitter, sensing, actuators: drifteval.scenario.loop) --------
+
+
+def _split_loop_state(static: loop_jax.LoopStatic, vec):
+    q = static.queue
+    if not q:
+        return None, vec[-_NU:]
+    queue = loop_jax.Queue(vec[:q], vec[q : 2 * q], vec[2 * q : 2 * q + q * _NU].reshape(q, _NU),
+                           vec[2 * q + q * _NU : 2 * q * (1 + _NU)].reshape(q, _NU))  # fmt: skip
+    return queue, vec[-_NU:]
+
+
+@partial(jax.jit, static_argnames=("layout", "n_steps", "static"))
+def _period_loop(data, inp, lin, layout, n_steps: int, static: loop_jax.LoopStatic):
+    """:func:`_period` with the ego's real loop: ``data`` also holds the loop's numbers, ``lin``
+    = ``[loop state (:func:`_loop_state_vector`), k]`` with ``k`` the control step whose command
+    ``inp`` carries. Returns :func:`_period`'s two vectors, the new loop state and ``[x_plant,
+    x_st, u_applied]`` as the controller measures them at the period's end (control step
+    ``k + 1``), followed by the ego's input at the end of the last step taken and at the
+    period's start ``(6,)`` each."""
+    p, envs, lim, ldata = _unpack_small(data, layout)
+    n_cars = envs.friction.base_mu.shape[0]
+    x = inp[: n_cars * _NX].reshape(n_cars, _NX)
+    u = inp[n_cars * _NX : n_cars * (_NX + 2 * _NU)].reshape(2, n_cars, _NU)
+    acc = inp[n_cars * (_NX + 2 * _NU) :]
+    k = lin[-1]
+    queue, a = _split_loop_state(static, lin[:-1])
+    if queue is not None:
+        queue = loop_jax.push(static, ldata, queue, k, u[0, 0], u[1, 0])
+    loop = _LoopPeriod(static, ldata, queue, a, k * n_steps)
+    u_now = _loop_inputs(p, loop, a, u[0], u[1], 0.0, n_steps)[0][0]
+    x_stop, code, i_stop, acc, a, u_stop = _integrate(p, envs, lim, x, u[0], u[1], acc, n_steps,
+                                                      loop)  # fmt: skip
+    sensed = _sensed(p, envs, x_stop, u[1, -1])
+    meas = loop_jax.measure(static, ldata, p, x_stop[0], u_stop, k + 1)
+    return (jnp.concatenate([x_stop.reshape(-1), jnp.stack([code, i_stop])]),
+            jnp.concatenate([sensed, acc]), _loop_state_jax(queue, a),
+            jnp.concatenate([*meas, u_stop, u_now]))  # fmt: skip
+
+
+def _loop_state_jax(queue, a):
+    parts = [] if queue is None else [jnp.ravel(leaf) for leaf in queue]
+    return jnp.concatenate([*parts, a])
+
+
+@partial(jax.jit, static_argnames=("layout", "static"))
+def _start_loop(data, x, u, layout, static: loop_jax.LoopStatic):
+    """:func:`_start` with the ego's real loop (``u: (C, 6)`` the initial inputs): ``[sensed,
+    acc]`` and the ego's measurement at control step 0, ``[x_plant, x_st, u_applied]``."""
+    p, envs, lim, ldata = _unpack_small(data, layout)
+    gap = _gap(p, x)[0] if x.shape[0] == 2 else None
+    acc = run_metrics.init_accumulators(x[0], lim[2:], p, gap)
+    meas = loop_jax.measure(static, ldata, p, x[0], u[0], 0)
+    return jnp.concatenate([_sensed(p, envs, x, u[-1]), acc]), jnp.concatenate(meas)
 
 
 def initial_state(scenario: Scenario, params: VehicleParams | None = None) -> np.ndarray:
@@ -417,8 +525,10 @@ def batch_key(scenario: Scenario, ctrl: Controller) -> tuple | None:
 
 def _device_key(scenario: Scenario, device) -> tuple:
     """:func:`batch_key` of a run whose device policy ``(policy, data)`` is ``device``."""
-    return (device[0], len(scenario.road.knots_s),
-            round(scenario.control_period_s / plant.DT_PLANT_S), _pack(device[1])[1])  # fmt: skip
+    n_sub = round(scenario.control_period_s / plant.DT_PLANT_S)
+    loop = loop_jax.loop_parts(scenario.loop, scenario.vehicle.ideal_actuators, n_sub)
+    key = (device[0], len(scenario.road.knots_s), n_sub, _pack(device[1])[1])
+    return key if loop is None else (*key, loop[0])
 
 
 def run_prepared(prepared: list[tuple[Scenario, Controller]], *,
@@ -488,10 +598,15 @@ class _Rows:
 
     def __init__(self) -> None:
         self.t, self.x, self.x_st, self.u, self.mu = [], [], [], [], []
-        self.info, self.x_o, self.info_o = [], [], []
+        self.info, self.x_o, self.info_o, self.loop = [], [], [], []
 
-    def add(self, t: float, cars: "_Cars", u, infos: list[dict[str, float]]) -> None:
-        """The instant ``t``: every car's state, the ego's input ``u`` and each driver's info."""
+    def add(self, t: float, cars: "_Cars", u, infos: list[dict[str, float]],
+            command=None) -> None:  # fmt: skip
+        """The instant ``t``: every car's state, the ego's input ``u`` and each driver's info;
+        in a real loop (``command``: the ego's command ``(6,)`` decided now) the command and
+        what the controller measured (:data:`LOOP_COLUMNS`)."""
+        if command is not None:
+            self.loop.append(_loop_columns(command, cars))
         self.t.append(t)
         self.x.append(cars.x[0])
         self.x_st.append(cars.x_st)
@@ -502,6 +617,20 @@ class _Rows:
             self.x_o.append(cars.x[1])
             self.info_o.append({key: float(infos[1].get(key, np.nan))
                                 for key in other_vehicle.INFO_KEYS})  # fmt: skip
+
+
+# The trace columns of a run with a real loop: the command decided at the instant (its end value,
+# which acts latency_s later) and the measured single-track channels the controller saw.
+LOOP_COLUMNS = tuple(f"cmd_{name}" for name in INPUT_COLUMNS) + (
+    "meas_beta_rad", "meas_r_radps", "meas_V_mps", "meas_e_m", "meas_dphi_rad", "meas_s_m")
+_MEAS_INDEX = (single_track.IBETA, single_track.IR, single_track.IV, single_track.IE,
+               single_track.IDPHI, single_track.IS)  # fmt: skip
+
+
+def _loop_columns(command, cars: "_Cars") -> dict[str, float]:
+    x_st = cars.x_st if cars.meas_x_st is None else cars.meas_x_st
+    values = [*np.asarray(command, dtype=float), *(x_st[i] for i in _MEAS_INDEX)]
+    return dict(zip(LOOP_COLUMNS, map(float, values)))
 
 
 class _ControllerDriver:
@@ -516,8 +645,12 @@ class _ControllerDriver:
 
     def decide(self, t: float, cars: "_Cars"):
         other = None if cars.n == 1 else OtherMeasurement(x_plant=cars.x[1], xdot=cars.xdot_other)
-        meas = Measurement(t=t, x_st=cars.x_st, x_plant=cars.x[0], u_applied=cars.u[0],
-                           other=other)  # fmt: skip
+        if cars.meas_x is None:  # perfect sensing
+            meas = Measurement(t=t, x_st=cars.x_st, x_plant=cars.x[0], u_applied=cars.u[0],
+                               other=other)  # fmt: skip
+        else:
+            meas = Measurement(t=t, x_st=cars.meas_x_st, x_plant=cars.meas_x,
+                               u_applied=cars.meas_u, other=other)  # fmt: skip
         cmd, self.state, info = self.ctrl.step(self.state, meas)
         return cmd, info
 
@@ -547,6 +680,10 @@ class _Cars:
     x_st: np.ndarray | None = None
     mu: np.ndarray | None = None
     xdot_other: np.ndarray | None = None
+    # What the ego's controller measures in a real loop (None: the true state, perfect sensing).
+    meas_x: np.ndarray | None = None
+    meas_x_st: np.ndarray | None = None
+    meas_u: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -558,6 +695,11 @@ class _Cars:
         self.x_st, self.mu = sensed[:9], sensed[9 : 9 + n_mu].reshape(self.n, 4)
         self.xdot_other = sensed[9 + n_mu :] if self.n == 2 else None
 
+    def measured(self, meas: np.ndarray) -> None:
+        """Take a real loop's measurement ``[x_plant (15), x_st (9), u_applied (6)]``."""
+        self.meas_x, self.meas_x_st = meas[:_NX], meas[_NX : _NX + 9]
+        self.meas_u = meas[_NX + 9 : _NX + 9 + _NU]
+
 
 def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOutcome:
     """The per-period path: each period every car's driver decides on the host (the run's
@@ -568,7 +710,9 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
     dt_period = plant.DT_PLANT_S * n_sub  # as t + DT * arange(1, n + 1)[-1]
     lo, hi = input_limits(params)
     t_limit = scenario.time_limit_s
-    data_host, layout = _pack_small((params, _car_envs(scenario), _limits(scenario)))
+    loop = loop_jax.loop_parts(scenario.loop, params.ideal_actuators, n_sub)
+    parts = (params, _car_envs(scenario), _limits(scenario))
+    data_host, layout = _pack_small(parts if loop is None else (*parts, loop[1]))
     data = tuple(jnp.asarray(chunk) for chunk in data_host)
 
     others = []
@@ -579,7 +723,15 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
         u0.append(initial_input(scenario.replace(v0_mps=scenario.other.v0_mps), params))
     cars = _Cars(x=np.stack(x0), u=np.stack(u0))
     n_x = cars.n * _NX
-    out = np.asarray(_start(data, cars.x, cars.u[-1], layout))
+    if loop is None:
+        out = np.asarray(_start(data, cars.x, cars.u[-1], layout))
+    else:
+        static = loop[0]
+        out, meas = _start_loop(data, cars.x, cars.u, layout, static)
+        out = np.asarray(out)
+        cars.measured(np.asarray(meas))
+        queue = loop_jax.initial_queue(static, cars.u[0]) if static.queue else None
+        loop_state = np.asarray(_loop_state_jax(queue, jnp.asarray(cars.u[0])))
     cars.sense(out[:-_NACC])
     acc = out[-_NACC:]
     drivers = [_ControllerDriver(ctrl, scenario), *others]  # car order: the ego first
@@ -610,16 +762,29 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
         if status != "ok":
             break
         np.minimum(np.maximum(U, lo, out=U), hi, out=U)
-        if trace_every and k % trace_every == 0 or k == 0:
-            rows.add(t, cars, U[0, 0], infos)
+        recorded = trace_every and k % trace_every == 0 or k == 0
+        if recorded:
+            rows.add(t, cars, U[0, 0], infos, None if loop is None else U[1, 0])
 
-        moved, sensed = _period(data, np.concatenate([cars.x.ravel(), U.ravel(), acc]), layout,
-                                n_sub)  # fmt: skip
+        inp = np.concatenate([cars.x.ravel(), U.ravel(), acc])
+        if loop is None:
+            moved, sensed = _period(data, inp, layout, n_sub)
+        else:
+            moved, sensed, loop_state, meas = _period_loop(data, inp, np.append(loop_state, k),
+                                                           layout, n_sub, static)  # fmt: skip
+            loop_state, meas = np.asarray(loop_state), np.asarray(meas)
+            u_stop, u_now = meas[-2 * _NU : -_NU], meas[-_NU:]
+            if recorded:  # the input applied at the instant, not the command's start
+                rows.u[-1] = u_now
         moved, sensed = np.asarray(moved), np.asarray(sensed)
         code, i = int(moved[n_x]), int(moved[n_x + 1])
         acc = sensed[-_NACC:]
         u_before = cars.u
         cars.x, cars.u = moved[:n_x].reshape(cars.n, _NX), U[1]
+        if loop is not None:
+            cars.u = cars.u.copy()
+            cars.u[0] = u_stop
+            cars.measured(meas)
         cars.sense(sensed[:-_NACC])
         if code == _RUNNING:
             t, k = t + dt_period, k + 1
@@ -636,6 +801,8 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
             break
         t = t + plant.DT_PLANT_S * (i + 1)
         cars.u = U[0] + (i + 1) / n_sub * (U[1] - U[0])
+        if loop is not None:
+            cars.u[0] = u_stop
         if code == _HIT:
             x_o = cars.x[1]
             message = (f"collision with the other car at {_where(t, cars.x[0])}, other car at "
@@ -645,7 +812,7 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
         break
 
     if not rows.t or rows.t[-1] != t:  # the last instant
-        rows.add(t, cars, cars.u[0], infos)
+        rows.add(t, cars, cars.u[0], infos, None if loop is None else np.full(_NU, np.nan))
     other = cars.n == 2
     result = run_metrics.from_accumulators(
         acc, x_first, cars.x[0], dt_s=plant.DT_PLANT_S,
@@ -662,6 +829,8 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
         np.asarray(rows.mu), _info_columns(rows.info), scenario,
         np.asarray(rows.x_o) if other else None, _info_columns(rows.info_o) if other else None,
     )  # fmt: skip
+    for name, column in _info_columns(rows.loop).items():
+        trace[name] = column
     return RunOutcome(status=status, message=message, metrics=result, trace=trace,
                       final_state=cstate)  # fmt: skip
 
@@ -748,6 +917,7 @@ class _Lane(NamedTuple):
     info: jax.Array  # (n_info,) the last step's info
     n_rows: jax.Array  # trace rows written
     u_bad: jax.Array  # (6,) a non-finite command end
+    loop: Any = None  # a real loop's state: (command queue or None, actuator state (6,))
 
 
 def _rows_bucket(n: int) -> int:
@@ -757,19 +927,24 @@ def _rows_bucket(n: int) -> int:
     return max(4096, 1 << (int(n) - 1).bit_length())
 
 
-@partial(jax.jit, static_argnames=("layout", "policy", "n_steps", "max_rows", "trace_every"))
+@partial(jax.jit, static_argnames=("layout", "policy", "n_steps", "max_rows", "trace_every",
+                                   "loop"))  # fmt: skip
 def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
-                trace_every: int):  # fmt: skip
+                trace_every: int, loop: loop_jax.LoopStatic | None = None):  # fmt: skip
     """Whole runs of a device controller ``policy`` (see :mod:`drifteval.control.esc_jax`),
     batched: ``data: (B, n)``, each row the packed ``(params, env, lim, t_limit, x0, u0,
-    policy data)``. The loop runs control periods while any run is going; a finished run is
-    frozen. Returns the final lanes, the trace buffer ``(max_rows, B, n_cols)`` and the
-    single-track states and frictions at the final states."""
+    policy data[, loop data])``. The loop runs control periods while any run is going; a
+    finished run is frozen. Returns the final lanes, the trace buffer ``(max_rows, B, n_cols)``
+    and the single-track states and frictions at the final states. ``loop``: the runs' real
+    loop (:mod:`drifteval.scenario.loop_jax`; the policy then sees the noisy measurement, and
+    its command reaches the plant through the queue and the actuators), None for the ideal one;
+    its trace rows then also hold the command and the measured channels (:data:`LOOP_COLUMNS`)."""
     tree = jax.vmap(lambda d: _unpack(d, layout))(data)
-    p, env, lim, t_limit, x0, u_init, cdata = tree
+    p, env, lim, t_limit, x0, u_init, cdata = tree[:7]
+    ldata = tree[7] if loop is not None else None
     n_batch = data.shape[0]
     n_info = len(policy.info_keys)
-    n_cols = 1 + _NX + single_track.NX + _NU + 4 + n_info
+    n_cols = 1 + _NX + single_track.NX + _NU + 4 + n_info + (len(LOOP_COLUMNS) if loop else 0)
     dt_period = plant.DT_PLANT_S * n_steps
     dt_plant = plant.DT_PLANT_S
 
@@ -778,41 +953,67 @@ def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
 
     acc, cstate = jax.vmap(lane_init)(p, lim, x0, cdata)
     zeros_i = jnp.zeros(n_batch, dtype=jnp.int32)
+    lane_loop = None
+    if loop is not None:
+        queue = jax.vmap(partial(loop_jax.initial_queue, loop))(u_init) if loop.queue else None
+        lane_loop = (queue, u_init)
     lanes = _Lane(x=x0, u=u_init, t=jnp.zeros(n_batch), end=zeros_i, code=zeros_i,
                   i_stop=jnp.zeros(n_batch), acc=acc, cstate=cstate,
                   info=jnp.zeros((n_batch, n_info)), n_rows=zeros_i,
-                  u_bad=jnp.zeros((n_batch, _NU)))  # fmt: skip
+                  u_bad=jnp.zeros((n_batch, _NU)), loop=lane_loop)  # fmt: skip
     trace = jnp.zeros((max_rows + 1, n_batch, n_cols))
 
-    def period(p, env, lim, t_limit, cdata, lane: _Lane):
+    def period(k, p, env, lim, t_limit, cdata, ldata, lane: _Lane):
         x, t, u_app = lane.x, lane.t, lane.u
         x_st = dt.to_single_track(p, x)
         mu = plant.wheel_mu(p, env, x)
-        u0, u1, cstate, info = policy.step(cdata, lane.cstate, x, u_app)
+        if loop is None:
+            u0, u1, cstate, info = policy.step(cdata, lane.cstate, x, u_app)
+        else:
+            x_m, x_st_m, u_m = loop_jax.measure(loop, ldata, p, x, u_app, k)
+            u0, u1, cstate, info = policy.step(cdata, lane.cstate, x_m, u_m)
         finite = jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(u1))
         lo, hi = _input_limits_jax(p)
         u0c, u1c = jnp.minimum(jnp.maximum(u0, lo), hi), jnp.minimum(jnp.maximum(u1, lo), hi)
-        row = jnp.concatenate([t[None], x, x_st, u0c, mu, info])
         envs = plant.Env(env.knots_s, env.knots_kappa,
                          jax.tree_util.tree_map(lambda a: a[None], env.friction))  # fmt: skip
-        x_stop, code, i_stop, acc = _integrate(p, envs, lim, x[None], u0c[None], u1c[None],
-                                               lane.acc, n_steps)  # fmt: skip
+        if loop is None:
+            row = jnp.concatenate([t[None], x, x_st, u0c, mu, info])
+            x_stop, code, i_stop, acc = _integrate(p, envs, lim, x[None], u0c[None], u1c[None],
+                                                   lane.acc, n_steps)  # fmt: skip
+            lane_loop = None
+        else:
+            queue, a = lane.loop
+            if loop.queue:
+                queue = loop_jax.push(loop, ldata, queue, k, u0c, u1c)
+            lp = _LoopPeriod(loop, ldata, queue, a, k * n_steps)
+            u_now = _loop_inputs(p, lp, a, u0c[None], u1c[None], 0.0, n_steps)[0][0]
+            seen = jnp.stack([x_st_m[i] for i in _MEAS_INDEX])
+            row = jnp.concatenate([t[None], x, x_st, u_now, mu, info, u1c, seen])
+            x_stop, code, i_stop, acc, a, u_stop = _integrate(
+                p, envs, lim, x[None], u0c[None], u1c[None], lane.acc, n_steps, lp)  # fmt: skip
+            lane_loop = (queue, a)
         running = code == _RUNNING
         bad = (code == _DIVERGED_EGO) | (code == _DIVERGED_OTHER)
         t_event = jnp.where(bad, t + dt_plant * i_stop, t + dt_plant * (i_stop + 1.0))
         t_new = jnp.where(running, t + dt_period, t_event)
-        u_event = jnp.where(bad, u_app, u0c + (i_stop + 1.0) / n_steps * (u1c - u0c))
-        u_new = jnp.where(running, u1c, u_event)
+        if loop is None:
+            u_event = jnp.where(bad, u_app, u0c + (i_stop + 1.0) / n_steps * (u1c - u0c))
+            u_new = jnp.where(running, u1c, u_event)
+        else:
+            u_new = jnp.where(bad & ~running, u_app, u_stop)
         end = jnp.where(running, jnp.where(t_new >= t_limit - 1e-9, _END_TIME, _END_RUNNING),
                         _END_EVENT)  # fmt: skip
         end = jnp.where(finite, end, _END_NONFINITE)
         moved = _Lane(x=x_stop[0], u=u_new, t=t_new, end=end, code=code, i_stop=i_stop,
-                      acc=acc, cstate=cstate, info=info, n_rows=lane.n_rows, u_bad=u1)  # fmt: skip
+                      acc=acc, cstate=cstate, info=info, n_rows=lane.n_rows, u_bad=u1,
+                      loop=lane_loop)  # fmt: skip
         return moved, row, finite
 
     def body(carry):
         k, lanes, trace = carry
-        moved, row, finite = jax.vmap(period)(p, env, lim, t_limit, cdata, lanes)
+        moved, row, finite = jax.vmap(partial(period, k))(p, env, lim, t_limit, cdata, ldata,
+                                                          lanes)  # fmt: skip
         alive = lanes.end == _END_RUNNING
         ok = alive & finite
 
@@ -820,7 +1021,7 @@ def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
             m = mask.reshape(mask.shape + (1,) * (new.ndim - 1))
             return jnp.where(m, new, old)
 
-        keep = {name: ok for name in ("x", "u", "t", "code", "i_stop", "acc")}
+        keep = {name: ok for name in ("x", "u", "t", "code", "i_stop", "acc", "loop")}
         keep.update(end=alive, cstate=alive, info=alive, u_bad=alive & ~finite)
         new = {}
         for name in _Lane._fields:
@@ -859,22 +1060,26 @@ def _run_device(scenarios: list[Scenario], devices: list, trace_every: int,
     n_sub = int(round(scenarios[0].control_period_s / plant.DT_PLANT_S))
     max_periods = 0
     done: dict[int, np.ndarray] = {}  # a padding lane is a run of the batch again
+    statics = set()
     for sc, (_, cdata) in zip(scenarios, devices):
         if id(sc) not in done:
             params = sc.vehicle
             env = plant.make_env(sc.road, sc.friction)
             tree = (params, env, _limits(sc), np.asarray(sc.time_limit_s, dtype=float),
                     initial_state(sc, params), initial_input(sc, params), cdata)  # fmt: skip
-            done[id(sc)], layout = _pack(tree)
+            loop = loop_jax.loop_parts(sc.loop, params.ideal_actuators, n_sub)
+            statics.add(None if loop is None else loop[0])
+            done[id(sc)], layout = _pack(tree if loop is None else (*tree, loop[1]))
             layouts.add(layout)
         packed.append(done[id(sc)])
         max_periods = max(max_periods, int(sc.time_limit_s / sc.control_period_s) + 2)
-    if len(layouts) != 1:
-        raise ValueError("runs of one device batch must share their shapes (road knots, ...)")
-    layout = layouts.pop()
+    if len(layouts) != 1 or len(statics) != 1:
+        raise ValueError("runs of one device batch must share their shapes (road knots, loop)")
+    layout, static = layouts.pop(), statics.pop()
     need = max_periods // trace_every + 2 if trace_every else 1
     out = _device_run(jnp.asarray(np.stack(packed)), max_periods, layout=layout, policy=policy,
-                      n_steps=n_sub, max_rows=_rows_bucket(need), trace_every=int(trace_every))
+                      n_steps=n_sub, max_rows=_rows_bucket(need), trace_every=int(trace_every),
+                      loop=static)  # fmt: skip
     lanes, trace, x_st_end, mu_end = jax.device_get(out)
     wall = (time.perf_counter() - wall0) / len(scenarios)
     outcomes = []
@@ -896,11 +1101,17 @@ def _run_device(scenarios: list[Scenario], devices: list, trace_every: int,
         rows = trace[: int(lane.n_rows), b, :]
         if rows.shape[0] == 0 or rows[-1, 0] != t:  # the last instant
             last = np.concatenate([[t], x, x_st_end[b], lane.u, mu_end[b], lane.info])
+            last = np.concatenate([last, np.full(rows.shape[1] - last.size, np.nan)])
             rows = np.concatenate([rows, last[None]], axis=0)
         i0 = 1 + _NX + single_track.NX
-        info = {key: rows[:, i0 + _NU + 4 + j] for j, key in enumerate(policy.info_keys)}
+        i_info = i0 + _NU + 4
+        info = {key: rows[:, i_info + j] for j, key in enumerate(policy.info_keys)}
         frame = _trace_frame(rows[:, 0], rows[:, 1 : 1 + _NX], rows[:, 1 + _NX : i0],
-                             rows[:, i0 : i0 + _NU], rows[:, i0 + _NU : i0 + _NU + 4], info, sc)
+                             rows[:, i0 : i0 + _NU], rows[:, i0 + _NU : i_info], info, sc)
+        if static is not None:
+            i_loop = i_info + len(policy.info_keys)
+            for j, name in enumerate(LOOP_COLUMNS):
+                frame[name] = rows[:, i_loop + j]
         result = run_metrics.from_accumulators(
             lane.acc, initial_state(sc, sc.vehicle), x, dt_s=plant.DT_PLANT_S,
             lane_half_width_m=sc.lane_half_width_m, abort_lat_err_m=sc.abort_lat_err_m,

@@ -22,7 +22,7 @@ from drifteval.scenario.friction import FrictionArrays, FrictionMap, mu_at_jax
 from drifteval.scenario.road import Road
 from drifteval.scenario.road import kappa_at as road_kappa_at
 from drifteval.vehicle import double_track as dt
-from drifteval.vehicle.integrators import rk4_foh, rk4_foh_step
+from drifteval.vehicle.integrators import rk4_foh, rk4_foh_step, rk4_step3
 from drifteval.vehicle.params import VehicleParams
 
 DT_PLANT_S = 0.001  # RK4 step of the plant
@@ -73,6 +73,12 @@ def step(p: VehicleParams, env: Env, x, u_start, u_end, k, n_steps: int, dt_s: f
     composing (the closed loop's period, a vmapped batch of cars); the same arithmetic as
     :func:`advance`."""
     return rk4_foh_step(rhs(p, env), partial(wheel_mu, p, env), x, u_start, u_end, dt_s, k, n_steps)
+
+
+def step3(p: VehicleParams, env: Env, x, u0, uh, u1, dt_s: float = DT_PLANT_S):
+    """One plant step from ``x`` with the input ``u0``, ``uh``, ``u1`` at the step's start,
+    middle and end (an input that is not one ramp over the period: the real loop's)."""
+    return rk4_step3(rhs(p, env), partial(wheel_mu, p, env), x, u0, uh, u1, dt_s)
 
 
 @partial(jax.jit, static_argnames=("n_steps",))

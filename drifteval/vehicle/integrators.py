@@ -32,6 +32,12 @@ def rk4_foh_step(g: Callable, hold: Callable, x, u_start, u_end, dt: float, k, n
     u0 = u_start + t0 * (u_end - u_start)
     uh = u_start + th * (u_end - u_start)
     u1 = u_start + t1 * (u_end - u_start)
+    return rk4_step3(g, hold, x, u0, uh, u1, dt)
+
+
+def rk4_step3(g: Callable, hold: Callable, x, u0, uh, u1, dt: float):
+    """One RK4 step of size ``dt`` from ``x`` with the input ``u0`` at its start, ``uh`` at its
+    middle and ``u1`` at its end; ``g(x, u, h)`` with ``h = hold(x)`` held over the step."""
     h = hold(x)
     k1 = g(x, u0, h)
     k2 = g(x + 0.5 * dt * k1, uh, h)

@@ -62,6 +62,14 @@ class VehicleParams:
     tau_brake_f_max: float = 4500.0  # N m per front axle (magnitude); estimate
     tau_brake_r_max: float = 3000.0  # N m per rear axle (magnitude); estimate
     omega_max: float = 100.0  # rad/s wheel speed limit (36.8 m/s at the tread); estimate
+    # Actuator dynamics between the command and the plant input (drifteval.sim.loop), ideal by
+    # default: the input follows the command at once. A first-order lag per actuator (time
+    # constant, 0 = none) and a steering rate limit (inf = unlimited; a spec leaves it out for
+    # that). Real EPS steering: a rate of about 0.9 rad/s at the road wheels (Djeumou et al.
+    # 2024, App. A.5) and a lag of some 50-100 ms; brake and drive torques some 50-150 ms.
+    steer_tau_s: float = 0.0  # s, steering lag
+    torque_tau_s: float = 0.0  # s, engine and brake torque lag
+    steer_rate_limit_radps: float = math.inf  # rad/s, applied steering rate
     # Numerical regularisation (not physics): slip ratio and slip angle divide by the wheel's
     # longitudinal speed, floored here (design.md pitfalls); zero-slip smoothing of sigma.
     v_floor: float = 2.0  # m/s
@@ -93,14 +101,26 @@ class VehicleParams:
     def validate(self) -> "VehicleParams":
         """Check every field against :data:`BOUNDS` (finite, physically valid); returns self."""
         for name in FIELDS:
-            check_field(name, getattr(self, name))
+            value = getattr(self, name)
+            if name == "steer_rate_limit_radps" and value == math.inf:
+                continue  # the default, unlimited (a given limit must be finite)
+            check_field(name, value)
         if not self.body_length_m > self.a + self.b:
             raise VehicleParamError("body_length_m", f"must exceed the wheelbase a + b = "
                                     f"{self.a + self.b:g} m, got {self.body_length_m:g}")
         return self
 
+    @property
+    def ideal_actuators(self) -> bool:
+        """Whether the plant input follows the command at once (no lag, no rate limit)."""
+        return (self.steer_tau_s == 0.0 and self.torque_tau_s == 0.0
+                and math.isinf(self.steer_rate_limit_radps))  # fmt: skip
+
     def to_dict(self) -> dict[str, float]:
-        return {name: float(getattr(self, name)) for name in FIELDS}
+        """Every field, but the actuator fields only where they differ from ideal (so a car
+        described before they existed keeps its JSON, its hash and its runs' ids)."""
+        return {name: float(getattr(self, name)) for name in FIELDS
+                if not (name in ACTUATOR_FIELDS and getattr(self, name) == IDEAL_ACTUATORS[name])}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "VehicleParams":
@@ -116,6 +136,8 @@ class VehicleParams:
 
 
 FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(VehicleParams))
+ACTUATOR_FIELDS = ("steer_tau_s", "torque_tau_s", "steer_rate_limit_radps")
+IDEAL_ACTUATORS = {name: getattr(VehicleParams(), name) for name in ACTUATOR_FIELDS}
 
 # Physical range of each field: (low, high, low_inclusive). Positive quantities (masses,
 # inertias, lengths, stiffnesses, limits) must be > 0; the drag terms may be 0; shares lie in
@@ -127,6 +149,7 @@ BOUNDS.update({
     "drag_quad": (0.0, math.inf, True), "drag_roll": (0.0, math.inf, True),
     "f_eng": (0.0, 1.0, True), "roll_share_front": (0.0, 1.0, True),
     "delta_max": (0.0, 1.5, False),
+    "steer_tau_s": (0.0, 10.0, True), "torque_tau_s": (0.0, 10.0, True),
 })  # fmt: skip
 
 

@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from drifteval.control.base import Command, Measurement
+import drifteval.control.mpc.latency as latency
 from drifteval.control.mpc.ocp import NP, NX, NZ, OCP, P_EREF, P_VREF
 from drifteval.control.mpc.params import OPTIONS, MPCParams
 from drifteval.control.options import check_all
@@ -92,6 +93,9 @@ class MPCState(NamedTuple):
     consecutive_fallbacks: int = 0
     max_consecutive_fallbacks: int = 0
     log: tuple = ()  # replan records, newest first, as a linked list (record, older log)
+    loop: Any = None  # the scenario's loop (drifteval.scenario.loop), for latency compensation
+    compensator: latency.Compensator | None = None  # the commands sent (from the first step)
+    k: int = 0  # control steps taken
 
 
 def replan_log(state: MPCState) -> dict[str, np.ndarray]:
@@ -124,8 +128,12 @@ class MPCController:
             from drifteval.control.mpc.obstacle import ObstaclePredictor
 
             obstacle = ObstaclePredictor(road, self.mp.N, self.mp.dt_s)
+        loop = getattr(scenario, "loop", None)
+        if loop is not None and loop.latency_s > self.mp.N * self.mp.dt_s:
+            raise ValueError(f"mpc: the loop latency {loop.latency_s:g} s exceeds the horizon "
+                             f"N dt_s = {self.mp.N * self.mp.dt_s:g} s")  # fmt: skip
         return MPCState(solver=SQPSolver(ocp), P=P, period_s=float(scenario.control_period_s),
-                        obstacle=obstacle)  # fmt: skip
+                        obstacle=obstacle, loop=loop if self.mp.compensate_latency else None)  # fmt: skip
 
     def _cold_guess(self, x, u):
         """Hold the measured state and input, advancing ``s`` at the current speed."""
@@ -138,6 +146,14 @@ class MPCController:
         mp = self.mp
         x = np.asarray(meas.x_st, dtype=float)
         u_applied = np.asarray(meas.u_applied, dtype=float)
+        comp = state.compensator
+        if comp is None and state.loop is not None:  # the first step: the initial input acts
+            n_sub = int(round(state.period_s / 1e-3))
+            comp = latency.make(state.loop, self.vp.ideal_actuators, n_sub, u_applied)
+        u_start = u_applied
+        if comp is not None:  # plan from the state and input at the instant the command acts
+            x, u_applied, u_start = latency.predict(comp, self.vp, mp, state.solver.ocp.knots,
+                                                    x, u_applied, state.k)  # fmt: skip
         u_meas = plant_to_st_input(u_applied)
         cold = state.Z is None
         guess = self._cold_guess(x, u_meas) if cold else shift_plan(
@@ -170,12 +186,15 @@ class MPCController:
             consecutive_fallbacks=consecutive,
             max_consecutive_fallbacks=max(state.max_consecutive_fallbacks, consecutive),
             log=log,
+            k=state.k + 1,
         )
         Z = new.Z
         # first-order hold from u^0 = u_meas toward u^1 over one control period
         frac = min(state.period_s / mp.dt_s, 1.0)
         u_end = u_meas + frac * (Z[1, NX:] - u_meas)
-        cmd = Command(u_start=u_applied, u_end=st_to_plant_input(u_end))
+        cmd = Command(u_start=u_start, u_end=st_to_plant_input(u_end))
+        if comp is not None:
+            new = new._replace(compensator=latency.sent(comp, state.k, cmd.u_start, cmd.u_end))
         diag = {
             "mpc_solve_ms": 1e3 * info.t_total_s,
             "mpc_sqp_iters": float(info.sqp_iters),
@@ -183,6 +202,9 @@ class MPCController:
             "mpc_fallback": float(fallback),
             "mpc_cost": info.cost,
         }
+        if state.loop is not None:  # the state planned from (predicted at the command's action)
+            diag.update(mpc_plan_r_radps=x[0], mpc_plan_beta_rad=x[1], mpc_plan_V_mps=x[2],
+                        mpc_plan_s_m=x[6], mpc_plan_e_m=x[8])
         return cmd, new, diag
 
     def summary(self, state: MPCState) -> dict[str, float]:

@@ -1,0 +1,99 @@
+"""Latency compensation of the MPC: plan from where the car will be when the command acts.
+
+With a loop latency ``L`` (``scenario.loop.latency_s``, the nominal one: the controller does not
+know a run's jitter), the command computed from the measurement at ``t`` acts from ``t + L``,
+and the commands already sent act in between. As real-time MPCs do (acados' and others'
+"delay compensation"), the MPC integrates its own model (eq. (1) at the planning friction)
+from the measured state over ``[t, t + L]`` under the inputs those commands will apply
+(through the car's actuator lags and rate limit, which it knows as part of the car), and
+plans from the predicted state and input. The loop's queue semantics are
+:mod:`drifteval.scenario.loop_jax`'s, so the prediction's input is exactly the plant's when the
+loop has no jitter.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drifteval.control.mpc.ocp import dynamics
+from drifteval.scenario import loop_jax
+from drifteval.scenario.loop import PLANT_STEP_S, LoopConfig
+from drifteval.vehicle import actuators
+from drifteval.vehicle.integrators import rk4_step3
+
+
+def plant_to_st(u6):
+    """Single-track input ``(4,)`` of a plant input ``(6,)`` (axle brake = sum of its wheels)."""
+    return jnp.stack([u6[0], u6[1], u6[2] + u6[3], u6[4] + u6[5]])
+
+
+class Compensator(NamedTuple):
+    """What the MPC knows of its loop: the queue's shape, the nominal latency in plant steps,
+    and the commands it has sent (a queue as the loop's, no jitter)."""
+
+    static: loop_jax.LoopStatic
+    data: loop_jax.LoopData
+    steps: int  # plant steps of latency
+    queue: loop_jax.Queue
+
+
+def make(loop: LoopConfig | None, ideal_actuators: bool, n_sub: int, u0) -> Compensator | None:
+    """The compensator of a scenario's loop, or None if its commands act at once."""
+    if loop is None or loop.latency_s <= 0.0:
+        return None
+    nominal = LoopConfig(latency_s=loop.latency_s)
+    static, data = loop_jax.loop_parts(nominal, ideal_actuators, n_sub)
+    return Compensator(static, data, nominal.latency_steps,
+                       loop_jax.initial_queue(static, jnp.asarray(u0, dtype=float)))  # fmt: skip
+
+
+def sent(comp: Compensator, k: int, u_start, u_end) -> Compensator:
+    """The compensator after the command of control step ``k`` was sent."""
+    queue = _push(comp.static, comp.data, comp.queue, float(k),
+                  jnp.asarray(u_start, dtype=float), jnp.asarray(u_end, dtype=float))  # fmt: skip
+    return comp._replace(queue=queue)
+
+
+@partial(jax.jit, static_argnums=0)
+def _push(static, data, queue, k, us, ue):
+    return loop_jax.push(static, data, queue, k, us, ue)
+
+
+def predict(comp: Compensator, vp, mp, knots, x_st, u_applied, k: int):
+    """The state ``(9,)``, the applied plant input ``(6,)`` and the commanded input ``(6,)``
+    predicted at the instant control step ``k``'s command acts, from the measured single-track
+    state ``x_st`` and applied input ``u_applied`` at control step ``k`` (host arrays)."""
+    out = _predict(comp.static, comp.steps, vp, mp, knots, comp.queue,
+                   np.concatenate([np.asarray(x_st, dtype=float), np.asarray(u_applied, dtype=float),
+                                   [float(k)]]))  # fmt: skip
+    out = np.asarray(out)
+    return out[:9], out[9:15], out[15:21]
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _predict(static, steps: int, vp, mp, knots, queue, inp):
+    x, a, k = inp[:9], inp[9:15], inp[15]
+    g0 = k * static.n_sub
+
+    def f(x, u6, _):
+        return dynamics(vp, mp, knots, x, plant_to_st(u6))
+
+    def body(carry, i):
+        x, a = carry
+        c0, ch, c1 = loop_jax.command_on_step(static, queue, g0 + i)
+        if static.actuators:
+            a1 = actuators.follow(vp, a, c0, c1, PLANT_STEP_S)
+            u0, uh, u1 = a, 0.5 * (a + a1), a1
+        else:
+            a1, (u0, uh, u1) = c1, (c0, ch, c1)
+        x = rk4_step3(f, lambda x: None, x, u0, uh, u1, PLANT_STEP_S)
+        return (x, a1), None
+
+    (x, a), _ = jax.lax.scan(body, (x, a), jnp.arange(steps, dtype=jnp.float64))
+    command = loop_jax.command_on_step(static, queue, g0 + steps)[0]
+    return jnp.concatenate([x, a, command])
