@@ -199,15 +199,22 @@ def test_the_steering_rate_limit_and_lag_bound_the_applied_steering():
 # -- the MPC's latency compensation --------------------------------------------------------------
 
 
-def test_the_compensating_mpc_predicts_the_state_where_its_command_acts():
-    sc = make_scenario("s2", 25.0, patches=(), distance_m=150.0, loop=LoopConfig(latency_s=0.02))
+@pytest.mark.parametrize("latency", [0.02, 0.04])
+def test_the_compensating_mpc_predicts_the_state_where_its_command_acts(latency):
+    """Without ice the model is right but for the single-track simplification: the prediction
+    at t + latency meets the plant there within 0.1 mm, 1 mm/s and 0.01 deg."""
+    sc = make_scenario("s2", 25.0, patches=(), distance_m=150.0, loop=LoopConfig(latency_s=latency))
     trace = run(sc, "mpc", trace_every=1).trace
-    # row k planned from the state predicted at t_k + 20 ms = t_{k+1}: compare with row k+1
-    pred, true = trace.iloc[:-2], trace.iloc[1:-1]
-    err_e = np.abs(pred["mpc_plan_e_m"].to_numpy() - true["e_m"].to_numpy())
-    err_v = np.abs(pred["mpc_plan_V_mps"].to_numpy() - true["V_mps"].to_numpy())
-    err_b = np.abs(pred["mpc_plan_beta_rad"].to_numpy() - true["beta_rad"].to_numpy())
-    assert err_e.max() < 2e-3 and err_v.max() < 2e-3 and np.degrees(err_b.max()) < 0.05
+    n = int(round(latency / sc.control_period_s))  # row k planned from the state at row k + n
+    pred, true = trace.iloc[: -1 - n], trace.iloc[n:-1]
+    for planned, actual, tol in (("e_m", "e_m", 1e-4), ("V_mps", "V_mps", 1e-3),
+                                 ("beta_rad", "beta_rad", np.radians(0.01)),
+                                 ("r_radps", "r_radps", 1e-3)):  # fmt: skip
+        err = np.abs(pred[f"mpc_plan_{planned}"].to_numpy() - true[actual].to_numpy())
+        assert err.max() < tol, planned
+    # a prediction, not the measurement: the car moved 0.5 m per 20 ms along s
+    assert np.abs(pred["mpc_plan_s_m"].to_numpy() - true["s_m"].to_numpy()).max() < 1e-3
+    assert np.abs(pred["s_m"].to_numpy() - true["s_m"].to_numpy()).min() > 0.4 * n
 
 
 def test_compensation_keeps_the_mpc_on_the_road_where_the_plain_mpc_spins():

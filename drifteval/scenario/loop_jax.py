@@ -100,11 +100,11 @@ def _key(data: LoopData, stream: int, k):
 # -- the command queue ---------------------------------------------------------------------------
 
 
-def initial_queue(static: LoopStatic, u0) -> Queue:
+def initial_queue(static: LoopStatic, u0, xp=jnp) -> Queue:
     """Every entry the initial input ``u0: (6,)``, acting since before the start."""
     q = static.queue
-    u = jnp.broadcast_to(jnp.asarray(u0, dtype=jnp.float64), (q, dt.NU))
-    return Queue(jnp.full(q, _BEFORE_START), jnp.arange(-q, 0, dtype=jnp.float64), u, u)
+    u = xp.broadcast_to(xp.asarray(u0, dtype=float), (q, dt.NU))
+    return Queue(xp.full(q, _BEFORE_START), xp.arange(-q, 0, dtype=float), u, u)
 
 
 def delay_steps(static: LoopStatic, data: LoopData, k):
@@ -121,14 +121,15 @@ def delay_steps(static: LoopStatic, data: LoopData, k):
     return data.latency_steps + jnp.round(j / PLANT_STEP_S)
 
 
-def push(static: LoopStatic, data: LoopData, queue: Queue, k, us, ue) -> Queue:
+def push(static: LoopStatic, data: LoopData, queue: Queue, k, us, ue, xp=jnp) -> Queue:
     """The queue with the command ``(us, ue)`` of control step ``k`` (measured at the global
-    plant step ``k * n_sub``) added and the oldest entry dropped."""
+    plant step ``k * n_sub``) added and the oldest entry dropped. ``xp=numpy`` keeps a queue
+    without jitter on the host (the MPC's record of its own commands)."""
     act = k * static.n_sub + delay_steps(static, data, k)
-    return Queue(jnp.concatenate([queue.act[1:], act[None]]),
-                 jnp.concatenate([queue.idx[1:], jnp.asarray(k, dtype=jnp.float64)[None]]),
-                 jnp.concatenate([queue.us[1:], us[None]]),
-                 jnp.concatenate([queue.ue[1:], ue[None]]))  # fmt: skip
+    return Queue(xp.concatenate([queue.act[1:], xp.asarray(act, dtype=float)[None]]),
+                 xp.concatenate([queue.idx[1:], xp.asarray(k, dtype=float)[None]]),
+                 xp.concatenate([queue.us[1:], xp.asarray(us, dtype=float)[None]]),
+                 xp.concatenate([queue.ue[1:], xp.asarray(ue, dtype=float)[None]]))  # fmt: skip
 
 
 def command_on_step(static: LoopStatic, queue: Queue, g):

@@ -70,6 +70,11 @@ import pandas as pd
 
 from drifteval._io import atomic_write, json_safe
 from drifteval._jax import xla_on_callers_core
+from drifteval._pytree import SMALL_DOUBLES as _SMALL_DOUBLES  # noqa: F401 (tests)
+from drifteval._pytree import pack as _pack
+from drifteval._pytree import pack_small as _pack_small
+from drifteval._pytree import unpack as _unpack
+from drifteval._pytree import unpack_small as _unpack_small
 from drifteval.control.base import Controller, Measurement, OtherMeasurement
 from drifteval.scenario import loop_jax
 from drifteval.scenario.scenarios import Scenario
@@ -124,64 +129,6 @@ class RunOutcome:
 
 
 # -- the stage and the period (device) -------------------------------------------------------------
-
-
-def _pack(tree) -> tuple[np.ndarray, tuple]:
-    """A pytree of float arrays as one flat vector and its (hashable) layout: one argument to
-    dispatch instead of dozens of leaves (each costs the jitted call about half a microsecond)."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    arrays = [np.asarray(leaf, dtype=np.float64) for leaf in leaves]
-    flat = np.concatenate([a.ravel() for a in arrays]) if arrays else np.zeros(0)
-    return flat, (treedef, tuple(a.shape for a in arrays))
-
-
-def _unpack(flat, layout):
-    treedef, shapes = layout
-    return jax.tree_util.tree_unflatten(treedef, _slices(flat, shapes))
-
-
-def _slices(flat, shapes) -> list:
-    leaves, i = [], 0
-    for shape in shapes:
-        n = math.prod(shape)
-        leaves.append(flat[i : i + n].reshape(shape))
-        i += n
-    return leaves
-
-
-# XLA:CPU runs a compiled program on the calling thread only if it is "sequential": at most 8
-# thunks, or every buffer it touches at most 512 bytes (ThunkExecutor's execute_sequential_*
-# thresholds, compile-time constants of xla::cpu::CpuExecutable; no flag sets them). Anything
-# else goes to XLA's intra-op thread pool and the caller waits, whatever
-# jax_cpu_enable_async_dispatch says. The per-period program of one car touches only small
-# buffers once its data arrives in chunks of at most 64 doubles (and its results leave in two
-# vectors, for S3's two cars): it then runs inline (measured:
-# the caller's CPU time equals the call's wall time, no involuntary context switches; before,
-# two thirds of the call ran on the pool thread), with the same bits.
-_SMALL_DOUBLES = 64
-
-
-def _pack_small(tree) -> tuple[tuple[np.ndarray, ...], tuple]:
-    """:func:`_pack` into several flat vectors of at most :data:`_SMALL_DOUBLES` each (a leaf
-    never straddles two; a larger leaf gets a vector of its own) and their layout."""
-    flat, (treedef, shapes) = _pack(tree)
-    groups: list[list[tuple]] = [[]]
-    sizes = [0]
-    for shape in shapes:
-        n = math.prod(shape)
-        if groups[-1] and sizes[-1] + n > _SMALL_DOUBLES:
-            groups.append([])
-            sizes.append(0)
-        groups[-1].append(shape)
-        sizes[-1] += n
-    flats = tuple(np.split(flat, np.cumsum(sizes)[:-1]))
-    return flats, (treedef, tuple(tuple(g) for g in groups))
-
-
-def _unpack_small(flats, layout):
-    treedef, shapes = layout
-    leaves = [leaf for flat, group in zip(flats, shapes) for leaf in _slices(flat, group)]
-    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def _diverged_jax(x):

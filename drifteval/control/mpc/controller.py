@@ -152,7 +152,7 @@ class MPCController:
             comp = latency.make(state.loop, self.vp.ideal_actuators, n_sub, u_applied)
         u_start = u_applied
         if comp is not None:  # plan from the state and input at the instant the command acts
-            x, u_applied, u_start = latency.predict(comp, self.vp, mp, state.solver.ocp.knots,
+            x, u_applied, u_start = latency.predict(comp, latency.model_of(state.solver.ocp),
                                                     x, u_applied, state.k)  # fmt: skip
         u_meas = plant_to_st_input(u_applied)
         cold = state.Z is None

@@ -13,18 +13,27 @@ loop has no jitter.
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drifteval._pytree import pack_small, unpack_small
 from drifteval.control.mpc.ocp import dynamics
 from drifteval.scenario import loop_jax
 from drifteval.scenario.loop import PLANT_STEP_S, LoopConfig
 from drifteval.vehicle import actuators
-from drifteval.vehicle.integrators import rk4_step3
+
+
+def heun_step(f, x, u0, u1, h: float):
+    """One step of Heun's method (explicit trapezoid), the input ``u0`` at its start and ``u1``
+    at its end: half RK4's model evaluations, and at 1 ms inside its stability region even
+    for the stiff wheel modes at the slip floor (``h |lambda| < 2``; drifteval.sim.plant)."""
+    k1 = f(x, u0, None)
+    k2 = f(x + h * k1, u1, None)
+    return x + 0.5 * h * (k1 + k2)
 
 
 def plant_to_st(u6):
@@ -34,7 +43,7 @@ def plant_to_st(u6):
 
 class Compensator(NamedTuple):
     """What the MPC knows of its loop: the queue's shape, the nominal latency in plant steps,
-    and the commands it has sent (a queue as the loop's, no jitter)."""
+    and the commands it has sent (a queue as the loop's, without jitter, kept on the host)."""
 
     static: loop_jax.LoopStatic
     data: loop_jax.LoopData
@@ -49,35 +58,43 @@ def make(loop: LoopConfig | None, ideal_actuators: bool, n_sub: int, u0) -> Comp
     nominal = LoopConfig(latency_s=loop.latency_s)
     static, data = loop_jax.loop_parts(nominal, ideal_actuators, n_sub)
     return Compensator(static, data, nominal.latency_steps,
-                       loop_jax.initial_queue(static, jnp.asarray(u0, dtype=float)))  # fmt: skip
+                       loop_jax.initial_queue(static, u0, xp=np))  # fmt: skip
 
 
 def sent(comp: Compensator, k: int, u_start, u_end) -> Compensator:
     """The compensator after the command of control step ``k`` was sent."""
-    queue = _push(comp.static, comp.data, comp.queue, float(k),
-                  jnp.asarray(u_start, dtype=float), jnp.asarray(u_end, dtype=float))  # fmt: skip
-    return comp._replace(queue=queue)
+    return comp._replace(queue=loop_jax.push(comp.static, comp.data, comp.queue, float(k),
+                                             u_start, u_end, xp=np))  # fmt: skip
 
 
-@partial(jax.jit, static_argnums=0)
-def _push(static, data, queue, k, us, ue):
-    return loop_jax.push(static, data, queue, k, us, ue)
-
-
-def predict(comp: Compensator, vp, mp, knots, x_st, u_applied, k: int):
+def predict(comp: Compensator, packed, x_st, u_applied, k: int):
     """The state ``(9,)``, the applied plant input ``(6,)`` and the commanded input ``(6,)``
     predicted at the instant control step ``k``'s command acts, from the measured single-track
-    state ``x_st`` and applied input ``u_applied`` at control step ``k`` (host arrays)."""
-    out = _predict(comp.static, comp.steps, vp, mp, knots, comp.queue,
-                   np.concatenate([np.asarray(x_st, dtype=float), np.asarray(u_applied, dtype=float),
-                                   [float(k)]]))  # fmt: skip
-    out = np.asarray(out)
+    state ``x_st`` and applied input ``u_applied`` at control step ``k`` (host arrays);
+    ``packed``: the OCP's car, tuning and road in small vectors (:func:`model_of`)."""
+    data, layout = packed
+    inp = np.concatenate([np.asarray(x_st, dtype=float), np.asarray(u_applied, dtype=float),
+                          [float(k)], comp.queue.act, comp.queue.idx])  # fmt: skip
+    out = np.asarray(_predict(data, inp, comp.queue.us.ravel(), comp.queue.ue.ravel(),
+                              layout=layout, static=comp.static, steps=comp.steps))  # fmt: skip
     return out[:9], out[9:15], out[15:21]
 
 
-@partial(jax.jit, static_argnums=(0, 1))
-def _predict(static, steps: int, vp, mp, knots, queue, inp):
+@lru_cache(maxsize=64)
+def model_of(ocp):
+    """``(data, layout)`` of the prediction's model, the OCP's car, tuning and road: small
+    vectors on the device (:func:`drifteval._pytree.pack_small`), built once per OCP."""
+    flats, layout = pack_small((ocp.vp, ocp.mp, ocp.knots))
+    return tuple(jnp.asarray(f) for f in flats), layout
+
+
+@partial(jax.jit, static_argnames=("layout", "static", "steps"))
+def _predict(data, inp, us, ue, layout, static, steps: int):
+    vp, mp, knots = unpack_small(data, layout)
+    q = static.queue
     x, a, k = inp[:9], inp[9:15], inp[15]
+    queue = loop_jax.Queue(inp[16 : 16 + q], inp[16 + q : 16 + 2 * q], us.reshape(q, 6),
+                           ue.reshape(q, 6))  # fmt: skip
     g0 = k * static.n_sub
 
     def f(x, u6, _):
@@ -91,7 +108,7 @@ def _predict(static, steps: int, vp, mp, knots, queue, inp):
             u0, uh, u1 = a, 0.5 * (a + a1), a1
         else:
             a1, (u0, uh, u1) = c1, (c0, ch, c1)
-        x = rk4_step3(f, lambda x: None, x, u0, uh, u1, PLANT_STEP_S)
+        x = heun_step(f, x, u0, u1, PLANT_STEP_S)
         return (x, a1), None
 
     (x, a), _ = jax.lax.scan(body, (x, a), jnp.arange(steps, dtype=jnp.float64))

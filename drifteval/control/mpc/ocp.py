@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from drifteval._pytree import pack, unpack
 from drifteval.control.mpc.params import MPCParams
 from drifteval.scenario.road import kappa_at
 from drifteval.vehicle import single_track as st
@@ -339,33 +340,20 @@ def pack_data(vp: VehicleParams, mp: MPCParams, knots) -> tuple[np.ndarray, tupl
     """The linearisation's constant arguments as one flat vector and its (hashable) layout:
     one argument to dispatch per replan instead of ~60 leaves. The solver-only static fields
     of ``mp`` are normalised away, so a change of OSQP settings does not recompile."""
-    mp = mp.replace(**_SOLVER_ONLY)
-    leaves, treedef = jax.tree_util.tree_flatten((vp, mp, knots))
-    arrays = [np.asarray(leaf, dtype=np.float64) for leaf in leaves]
-    return np.concatenate([a.ravel() for a in arrays]), (treedef, tuple(a.shape for a in arrays))
+    return pack((vp, mp.replace(**_SOLVER_ONLY), knots))
 
 
 _SOLVER_ONLY = dict(
     sqp_iters=1, sqp_iters_cold=1, sqp_step_tol=1e-3, osqp_eps=1e-3, osqp_warm_duals=True,
     osqp_max_iter=1, osqp_scaling=0, osqp_rho=1.0, osqp_adaptive_rho=True,
-    osqp_check_dualgap=True, osqp_check_termination=10, osqp_alpha=1.6,
+    osqp_check_dualgap=True, osqp_check_termination=10, osqp_alpha=1.6, compensate_latency=True,
 )
-
-
-def _unpack(flat, layout):
-    treedef, shapes = layout
-    leaves, i = [], 0
-    for shape in shapes:
-        n = int(np.prod(shape, dtype=int))
-        leaves.append(flat[i : i + n].reshape(shape))
-        i += n
-    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def linearise_packed(S: dict, data, inp, layout):
     """:func:`linearise` with one input vector ``inp = [Z, P, x_meas, u_meas]`` (ravelled)
     and one output vector ``[Px, q, Ax, l, u, cost, max_defect]``: one transfer each way."""
-    vp, mp, knots = _unpack(data, layout)
+    vp, mp, knots = unpack(data, layout)
     N1 = S["N"] + 1
     Z = inp[: N1 * NZ].reshape(N1, NZ)
     P = inp[N1 * NZ : N1 * (NZ + NP)].reshape(N1, NP)
