@@ -19,7 +19,7 @@ def test_the_documented_spec_parses_and_expands():
     assert campaign.arm_names == ("mpc", "mpc-nodrift", "esc") and campaign.baseline_arm == "esc"
     assert campaign.options_for("mpc-nodrift") == {"W_e": 5.0, "beta_max_deg": 10}
     runs = expand(campaign)
-    assert len(runs) == 20 * 2 * 3 * 2 == campaign.n_runs
+    assert len(runs) == 20 * 2 * 3 * 2 * 3 == campaign.n_runs  # sets, car, arms, speeds, latencies
     s3 = full.replace('kind = "s2"', 'kind = "s3"').replace("distance_m = 800", "distance_m = 380")
     s3 = s3.replace("s0_m, v0_mps,", "v0_mps,").replace("[vehicle]", other + "\n[vehicle]")
     assert parse_campaign(s3).other_grid == [{"ice_s_m": 480.0}, {"ice_s_m": 500.0}]
@@ -35,7 +35,7 @@ def test_the_documented_columns_are_in_a_row():
     cells = [c for c in re.findall(r"^\| (.*?) \|", table, flags=re.M)
              if not c.startswith("the keys")]  # the controller's own: see test_plugins_arms
     names = [n for cell in cells for n in re.findall(r"`([^`]+)`", cell)]
-    concrete = [n.replace("<j>", "0").replace("<field>", "C_r") for n in names
+    concrete = [n.replace("<j>", "0").replace("<field>", "C_r").replace("<channel>", "e_m") for n in names
                 if "<parameter>" not in n and "other_" not in n]
     known = {**row, **dict.fromkeys(METRIC_COLUMNS)}
     for name in concrete:

@@ -384,14 +384,17 @@ def design_point(campaign: Campaign, i: int) -> dict[str, float]:
 
 def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
                   option_kinds: dict[str, dict[str, str]], options):
-    """Split a design point into car fields, base_mu, patches, other-car fields and per-arm
-    options (integer options rounded; ``option_kinds``: arm -> option -> declared kind)."""
-    car, other, base_mu, patches, options = {}, {}, None, [dict(p) for p in patches], {
+    """Split a design point into car fields, base_mu, patches, other-car fields, [loop] values
+    and per-arm options (integer options rounded; ``option_kinds``: arm -> option -> declared
+    kind)."""
+    car, other, loop, base_mu, patches, options = {}, {}, {}, None, [dict(p) for p in patches], {
         k: dict(v) for k, v in options.items()}  # fmt: skip
     for name, value in point.items():
         head, _, tail = name.partition(".")
         if head == "vehicle":
             car[tail] = value
+        elif head == "loop":
+            loop[tail] = value
         elif head == "other":
             other[tail] = value
         elif head == "scenario":
@@ -402,7 +405,7 @@ def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
         elif head in options:  # an option of an arm
             kind = option_kinds[head].get(tail)
             options[head][tail] = int(round(value)) if kind == "int" else value
-    return car, other, base_mu, tuple(patches), options
+    return car, other, loop, base_mu, tuple(patches), options
 
 
 def _option_kinds(campaign: Campaign) -> dict[str, dict[str, str]]:
@@ -552,16 +555,17 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                  f'{canonical_json(options[arm.name])},"ice_set":') for arm in arms]  # fmt: skip
 
     fixed_arms = arm_parts(base_options) if campaign.sensitivity is None else None
+    screen_seed = loop_seed(campaign.seed, 0) if campaign.has_loop else 0
     friction_format = _FrictionFormat([p.axle for p in campaign.patches])
     car_json: dict[tuple, tuple[str, str, bool, dict[str, Any]]] = {}
     for i, drawn in enumerate(iter_set_draws(campaign)):
         if fixed_arms is not None:  # no design: the options are the same for every set
             design_json, arm_info = "", fixed_arms
-            d_car, d_other, d_mu, patches = {}, {}, None, tuple(drawn.patches)
+            d_car, d_other, d_loop, d_mu, patches = {}, {}, {}, None, tuple(drawn.patches)
         else:
             dpoint = design_point(campaign, i)
             design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
-            d_car, d_other, d_mu, patches, options = _apply_design(
+            d_car, d_other, d_loop, d_mu, patches, options = _apply_design(
                 dpoint, drawn.patches, option_kinds, base_options)  # fmt: skip
             arm_info = arm_parts(options)
         drawn_other = {**drawn.other, **d_other}
@@ -589,8 +593,10 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                 runs = []
                 for loop_point in loop_grid:
                     if campaign.has_loop:
-                        loop = loop_config(campaign, {**drawn.loop, **loop_point},
-                                           drawn.loop_seed).to_dict()  # fmt: skip
+                        # a screening's points share one noise stream (paired differences)
+                        seed = drawn.loop_seed if fixed_arms is not None else screen_seed
+                        loop = loop_config(campaign, {**drawn.loop, **loop_point, **d_loop},
+                                           seed).to_dict()  # fmt: skip
                         open_plain["loop"] = dumps(loop, sort_keys=True)
                         open_canon["loop"] = canonical_json(loop)
                     for v, tmpl in speeds:

@@ -92,7 +92,8 @@ LOOP_KEYS = ("latency_s", "jitter_s", "noise", "bias")
 SENSITIVITY_KEYS = ("method", "trajectories", "levels", "parameters")
 SENSITIVITY_METHODS = ("morris",)
 # what a [sensitivity.parameters] name may address: "vehicle.<field>", "<arm>.<option>",
-# "scenario.base_mu", "ice.patches[<j>].<start_m|length_m|mu>", "other.<field>" (S3)
+# "scenario.base_mu", "ice.patches[<j>].<start_m|length_m|mu>", "other.<field>" (S3),
+# "loop.latency_s", "loop.noise.<channel>", "loop.bias.<channel>"
 PATCH_PARAMETER = re.compile(r"ice\.patches\[(\d+)\]\.(start_m|length_m|mu)")
 CAMPAIGN_KEYS = ("name", "seed", "description", "trace_every", "run_timeout_s")
 ARM_KEYS = ("controller", "options", "description")
@@ -288,7 +289,10 @@ class Campaign:
 
     @property
     def has_loop(self) -> bool:
-        return bool(self.loop) or self.loop_jitter is not None
+        """Whether its runs have a [loop] (given, or screened by [sensitivity])."""
+        screened = self.sensitivity is not None and any(
+            n.startswith("loop.") for n, _, _ in self.sensitivity.parameters)  # fmt: skip
+        return bool(self.loop) or self.loop_jitter is not None or screened
 
     @property
     def vehicle_fields(self) -> tuple[str, ...]:
@@ -696,6 +700,19 @@ def _parse_sensitivity(v: _Validator, raw: Any, arms: tuple[Arm, ...], n_patches
                     v.within(key, Uniform(lo, hi), 0.0, friction.MAX_MU, low_open=True)
                 elif lo < 0.0 or (m.group(2) == "length_m" and lo <= 0.0):
                     v.fail(key, f"must be >= 0 m (length > 0), got {_show(bounds)}")
+            elif head == "loop":
+                what, _, channel = tail.partition(".")
+                if tail == "latency_s":
+                    if not (lo >= 0.0 and hi < loop_config.MAX_LATENCY_S):
+                        v.fail(key, f"must lie in [0, {loop_config.MAX_LATENCY_S:g}) s, got "
+                               f"{_show(bounds)}")  # fmt: skip
+                elif what in ("noise", "bias") and channel:
+                    for end in (lo, hi):
+                        _loop_check(v, key, loop_config.check_channel, channel, end,
+                                    noise=what == "noise")  # fmt: skip
+                else:
+                    v.fail(key, "must be loop.latency_s, loop.noise.<channel> or "
+                           f"loop.bias.<channel>; channels: {', '.join(loop_config.CHANNELS)}")
             elif head == "other":
                 if kind != "s3":
                     v.fail(key, "other.* parameters need kind s3")
@@ -712,7 +729,8 @@ def _parse_sensitivity(v: _Validator, raw: Any, arms: tuple[Arm, ...], n_patches
                     declared[tail].check(float(end) if declared[tail].kind == "float" else end)
             else:
                 v.fail(key, "must be vehicle.<field>, <arm>.<option>, scenario.base_mu, "
-                       f"ice.patches[j].<field> or other.<field>; arms: {', '.join(arm_by_name)}")
+                       f"ice.patches[j].<field>, loop.<field> or other.<field>; arms: "
+                       f"{', '.join(arm_by_name)}")
         except (vehicle_params.VehicleParamError, OptionError) as err:
             v.fail(key, f"range {_show(bounds)} leaves what is allowed: {err}")
         out.append((name, lo, hi))

@@ -22,13 +22,19 @@ object is the one side-effecting part, kept inside its state at the edge):
 
 - ``init(scenario) -> state``: once per run.
 - ``step(state, meas) -> (command, state, info)``: every ``scenario.control_period_s``.
-  ``meas`` is a :class:`Measurement`: perfect sensing as in the paper, including, in scenarios
-  with another car (S3), that car's state and accelerations (:class:`OtherMeasurement`);
-  controllers without obstacle awareness ignore ``meas.other``. ``command`` is a
+  ``meas`` is a :class:`Measurement`: perfect sensing as in the paper unless the scenario has
+  a real loop (``scenario.loop``, :mod:`drifteval.scenario.loop`: then ``x_st``, ``x_plant``
+  and ``u_applied`` carry the sensors' noise and bias, consistently), including, in scenarios
+  with another car (S3), that car's state and accelerations (:class:`OtherMeasurement`, always
+  perfect); controllers without obstacle awareness ignore ``meas.other``. ``command`` is a
   :class:`Command`: the plant input ``(6,)`` = ``[delta, tau_eng, tau_brake_fl, tau_brake_fr,
   tau_brake_rl, tau_brake_rr]`` (rad, N m at the wheels; engine >= 0, brakes <= 0) at the start
   and at the end of the coming control period; the plant ramps linearly between them
   (first-order hold; a zero-order hold when equal), clipped to the car's actuator limits.
+  With a loop latency ``L`` the command acts from ``t + L`` instead, ramp and all (the plant
+  keeps following the previous command until then), and the car's actuator lags and steering
+  rate limit (``VehicleParams.steer_tau_s``, ``torque_tau_s``, ``steer_rate_limit_radps``)
+  stand between the command and the plant input.
   ``info`` is a flat ``dict[str, float]`` of diagnostics: each key becomes a column of the
   trace (keys must be stable for a controller).
 - ``summary(state) -> dict[str, float | str]``: per-run diagnostics; each key becomes a column
