@@ -164,24 +164,34 @@ def test_paired_tests_pair_by_ice_set_not_by_row_order():
                         "max_abs_lat_err_m": rng.uniform(0.5, 2.0, 12)})  # fmt: skip
     mpc = esc.assign(controller="mpc", mean_abs_lat_err_m=esc.mean_abs_lat_err_m - 0.05,
                      max_abs_lat_err_m=esc.max_abs_lat_err_m - 0.2)  # fmt: skip
+    # an ended run (counted) of a unit the baseline never drove makes no pair; a lost baseline
+    # run is counted in n_lost_pairs
     failed = mpc.iloc[[0]].assign(ice_set=99, status="diverged")
-    runs = pd.concat([esc, mpc, failed]).sample(frac=1.0, random_state=1)
+    lost = esc.iloc[[0]].assign(ice_set=98, status="timeout", mean_abs_lat_err_m=np.nan,
+                                max_abs_lat_err_m=np.nan)  # fmt: skip
+    runs = pd.concat([esc, mpc, failed, lost]).sample(frac=1.0, random_state=1)
     out = stats.paired_tests(runs).set_index("metric")
     assert out.loc["max_abs_lat_err_m", "median_diff"] == pytest.approx(-0.2)
     assert out.loc["mean_abs_lat_err_m", "n_pairs"] == 12
+    assert (out["n_arm_ended"] == 0).all() and (out["n_lost_pairs"] == 1).all()
     assert out.loc["max_abs_lat_err_m", "n_arm_lower"] == 12
     assert (out["p_value"] < 0.01).all()
 
 
-def test_median_ci_table_uses_ok_runs_only():
-    runs = pd.DataFrame({"controller": ["mpc"] * 4, "v_ref_mps": 20.0, "ice_set": range(4),
-                         "status": ["ok", "ok", "ok", "error"],
-                         "mean_abs_lat_err_m": [0.1, 0.2, 0.3, 99.0],
-                         "max_abs_lat_err_m": [1.0, 2.0, 3.0, 99.0],
-                         "max_abs_beta_deg": [1.0, 2.0, 3.0, 99.0]})  # fmt: skip
+def test_median_ci_table_uses_ok_and_ended_runs_and_leaves_out_lost_ones():
+    # the error run has metrics (the controller ended it): counted; the timeout and the error
+    # without metrics (raised before the run started) are lost, even with a value elsewhere
+    runs = pd.DataFrame({"controller": ["mpc"] * 6, "v_ref_mps": 20.0, "ice_set": range(6),
+                         "status": ["ok", "ok", "ok", "error", "timeout", "error"],
+                         "mean_abs_lat_err_m": [0.1, 0.2, 0.3, 99.0, np.nan, -5.0],
+                         "max_abs_lat_err_m": [1.0, 2.0, 3.0, 99.0, np.nan, np.nan],
+                         "max_abs_beta_deg": [1.0, 2.0, 3.0, 99.0, 0.0, -5.0]})  # fmt: skip
     table = stats.median_ci_table(runs).set_index("metric")
-    assert table.loc["max_abs_lat_err_m", "median"] == 2.0
-    assert (table["n"] == 3).all()
+    assert table.loc["max_abs_lat_err_m", "median"] == 2.5
+    assert table.loc["mean_abs_lat_err_m", "median"] == 0.25
+    assert table.loc["max_abs_lat_err_m", "ci_high"] > 3.0  # above every ok value
+    assert (table["n"] == 4).all() and (table["n_ended"] == 1).all()
+    assert stats.outcome(runs).tolist() == ["ok", "ok", "ok", "ended", "lost", "lost"]
 
 
 @pytest.mark.slow

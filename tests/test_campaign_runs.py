@@ -144,6 +144,11 @@ def test_a_run_that_raises_is_a_row_and_retry_failed_reruns_it(tmp_path, monkeyp
     table = json.loads(run_cli("table", res / "c", "--format", "json").stdout)
     assert [(r["v_ref_mps"], r["n_ok"], r["n_failed"], r["n_done"]) for r in table] == [
         (20.0, 2, 0, 2), (25.0, 0, 2, 2)]
+    # raised before the runs started: no metrics, so lost (left out), not ended
+    assert [(r["n_ended"], r["n_lost"]) for r in table] == [(0, 0), (0, 2)]
+    assert all(r["median_max_abs_lat_err_m"] is None for r in table if r["v_ref_mps"] == 25.0)
+    title = run_cli("table", res / "c").stdout.splitlines()[0]
+    assert "0 ended; 2 lost runs left out (error without metrics 2)" in title
     status = run_cli("status", res / "c").stdout
     assert "4 of 4 runs done (ok 2, error 2), 0 left" in status
 

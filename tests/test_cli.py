@@ -91,7 +91,7 @@ def test_other_car_options_need_s3_and_their_limits():
 
 
 @pytest.mark.parametrize("args, start", [
-    (["simulate", "--bogus"], "Error: No such option: --bogus (see 'drifteval simulate --help')"),
+    (["simulate", "--qqq"], "Error: No such option: --qqq (see 'drifteval simulate --help')"),
     (["simulate", "--ice"], "Error: Option '--ice' requires an argument"),
     (["table"], "Error: FOLDER is missing (see 'drifteval table --help')"),
     (["query", "."], "Error: SQL is missing (see 'drifteval query --help')"),

@@ -100,7 +100,7 @@ def test_every_screened_range_names_its_source():
         comment = " ".join(line for line in block.splitlines() if line.lstrip().startswith("#"))
         assert re.search(r"estimate|Djeumou|DDL|Kapania|paper|Table I|Sec\.", comment), params
         seen += params
-    assert seen == names and len(names) == 21
+    assert seen == names and len(names) == 27
 
 
 @pytest.mark.parametrize("parameter, bounds, expect", [
@@ -156,13 +156,17 @@ def test_morris_recovers_a_linear_effect_and_drops_failed_trajectories():
     assert t.loc["esc.k_lk_radpm", "mu"] == pytest.approx(-0.5)
     assert t.loc["vehicle.C_r", "sigma"] == pytest.approx(0.0, abs=1e-12)
     assert list(table["rank"]) == [1, 2] and not notes
-    # a failed run drops its whole trajectory (k + 1 = 3 points), with a note
+    # a run the controller or plant ended is an outcome: its trajectory stays
     status = np.array(["ok"] * len(out), dtype=object)
     status[4] = "diverged"
     table, notes = sens.analyse(c, _fake_outputs(c, lambda U: U[:, 0], status), columns=["y"])
+    assert set(table["n_trajectories"]) == {6} and not notes
+    # a run the harness lost drops its whole trajectory (k + 1 = 3 points), with a note
+    status[4] = "worker_died"
+    table, notes = sens.analyse(c, _fake_outputs(c, lambda U: U[:, 0], status), columns=["y"])
     assert set(table["n_trajectories"]) == {5} and "trajectories [1]" in notes[0]
-    assert "1 diverged" in notes[0]
-    with pytest.raises(sens.SensitivityError, match="set 4 \\(diverged\\)"):
+    assert "1 worker_died" in notes[0]
+    with pytest.raises(sens.SensitivityError, match="set 4 \\(worker_died\\)"):
         sens.analyse(c, _fake_outputs(c, lambda U: U[:, 0], status), columns=["y"],
                      incomplete="refuse")  # fmt: skip
     # a missing run too

@@ -97,10 +97,11 @@ def test_tables_and_status_count_parts_and_loose_files_alike(filled):
         1 for k in range(5) if k % 7)
     assert list(loose_table.n_expected) == [20, 20] and loose_table.n_done.sum() == 40
     rows = frame(store)
-    ok = rows[rows.status == "ok"]
     got = summary_table(campaign, store).set_index("v_ref_mps")
-    for v, sel in ok.groupby("v_ref_mps"):
-        assert got.loc[v, "n_ok"] == len(sel)
+    for v, sel in rows.groupby("v_ref_mps"):
+        ok = sel[sel.status == "ok"]
+        # fake_result's error rows hold metrics: runs the controller ended, counted in the median
+        assert got.loc[v, "n_ok"] == len(ok) and got.loc[v, "n_ended"] == len(sel) - len(ok)
         assert got.loc[v, "median_max_abs_lat_err_m"] == pytest.approx(sel.max_abs_lat_err_m.median())
 
 

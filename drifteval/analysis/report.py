@@ -6,8 +6,11 @@ collisions with the oncoming car) with exact binomial 95% intervals of its count
 speed, medians with bootstrap 95% confidence intervals, paired Wilcoxon tests of every arm
 against the baseline on the same units with Holm-corrected p-values, the paired and
 patch-length (S3: oncoming-car parameter) figures, the outlier runs with links to their trace
-figures, the failed runs of any status, provenance (manifest and run rows) and the spec. Arms,
-baseline and units are those of :mod:`drifteval.analysis.stats`.
+figures, the failed runs (those the controller or the plant ended, counted, and the lost ones,
+left out), provenance (manifest and run rows) and the spec. Arms, baseline, units and run
+outcomes are those of :mod:`drifteval.analysis.stats`: every statistic is over the ok and the
+ended runs (:func:`drifteval.analysis.stats.counted_runs`), and the page shows per arm the runs
+by status and marks the ended ones wherever they are counted.
 
 Python only gathers plain dicts and lists (:func:`report_context`); the Jinja2 template
 ``templates/report.html.j2`` (autoescaped) holds every word and the layout, and inlines
@@ -30,6 +33,7 @@ from typing import Any
 import pandas as pd
 
 from drifteval.analysis import stats
+from drifteval.campaign.aggregate import ENDED_STATUSES
 
 N_OUTLIERS = 10
 TEMPLATES = Path(__file__).with_name("templates")
@@ -119,6 +123,8 @@ def _by_speed(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def _summary(t1: pd.DataFrame, arms: list[str]) -> dict[str, Any]:
     skip = {"v_ref_mps", "arm", "controller"}
+    if {"n_ended", "n_lost"} <= set(t1.columns):
+        skip.add("n_failed")  # = n_ended + n_lost, both shown
     columns = [c for c in t1.columns
                if c not in skip and not c.endswith(("_ci_low", "_ci_high"))]  # fmt: skip
     rank = {a: i for i, a in enumerate(arms)}
@@ -142,8 +148,9 @@ def _ci_rows(ci: pd.DataFrame, metrics: list[str]) -> list[dict[str, Any]]:
         cells = [{"median": sel.loc[m, "median"], "lo": sel.loc[m, "ci_low"],
                   "hi": sel.loc[m, "ci_high"], "digits": _digits(m)} if m in sel.index else None
                  for m in metrics]  # fmt: skip
+        n_ended = int(sel["n_ended"].max()) if "n_ended" in sel else 0
         rows.append({"v_ref_mps": float(v), "arm": str(arm), "n": int(sel["n"].max()),
-                     "cells": cells})  # fmt: skip
+                     "n_ended": n_ended, "cells": cells})  # fmt: skip
     return _by_speed(rows)
 
 
@@ -151,6 +158,8 @@ def _paired(pt: pd.DataFrame) -> dict[str, Any]:
     reject = f"reject_holm_{stats.ALPHA:g}"
     rows = [{"v_ref_mps": float(r["v_ref_mps"]), "arm": str(r["arm"]), "metric": r["metric"],
              "n_pairs": int(r["n_pairs"]), "n_nonzero": int(r["n_nonzero"]),
+             "n_arm_ended": int(r["n_arm_ended"]), "n_baseline_ended": int(r["n_baseline_ended"]),
+             "n_lost_pairs": int(r["n_lost_pairs"]),
              "median_diff": r["median_diff"], "n_arm_lower": int(r["n_arm_lower"]), "W": r["W"],
              "p": r["p_value"], "p_holm": r["p_holm"], "reject": bool(r[reject]),
              "note": r["note"]} for _, r in pt.iterrows()]  # fmt: skip
@@ -230,27 +239,52 @@ def _outliers(folder: Path, out: Path, runs: pd.DataFrame, kind: str, arms: list
     others = stats.other_columns(runs)
     metrics = [metric] + [m for m in stats.KIND_BOX_METRICS[kind] if m != metric]
     flag = _FLAG_COLUMNS[kind]
+    outcomes = stats.outcome(top).to_numpy()
     rows = []
-    for _, r in top.iterrows():
+    for k, (_, r) in enumerate(top.iterrows()):
         where = (stats.other_summary(r, others) if kind == "s3" else stats.patch_summary(r))
         rows.append({"run_id": str(r["run_id"]), "arm": str(r["arm"]),
                      "v_ref_mps": float(r["v_ref_mps"]), "ice_set": r["ice_set"],
                      "where": [w for w in where.split(", ") if w],
                      "values": [{"value": r.get(m), "digits": _digits(m)} for m in metrics],
                      "flag": bool(r.get(flag)) if _finite(r.get(flag)) is not None else False,
-                     "status": _text(r.get("status")),
+                     "status": _text(r.get("status")), "outcome": outcomes[k],
                      "links": figures.get(str(r["run_id"]), {})})  # fmt: skip
     return {"n": n, "metric": metric, "largest": largest, "metrics": metrics, "flag": flag,
             "rows": rows}
 
 
-def _failed(runs: pd.DataFrame) -> list[dict[str, Any]]:
+def _failed(runs: pd.DataFrame) -> dict[str, list[dict[str, Any]]]:
+    """The finished runs whose status is not ok: ``ended`` (counted in every statistic, with
+    their metrics) and ``lost`` (left out)."""
     bad = runs[runs["status"] != "ok"] if len(runs) else runs
-    return [{"run_id": str(r["run_id"]), "arm": str(r["arm"]),
-             "controller": _text(r.get("controller")), "v_ref_mps": float(r["v_ref_mps"]),
-             "ice_set": r["ice_set"], "status": _text(r["status"]),
-             "message": _text(r.get("message")) or _text(r.get("error"))}
-            for _, r in bad.iterrows()]  # fmt: skip
+    outcomes = stats.outcome(bad).to_numpy()
+    metric = "max_abs_lat_err_m"
+    out: dict[str, list[dict[str, Any]]] = {"ended": [], "lost": []}
+    for k, (_, r) in enumerate(bad.iterrows()):
+        out["ended" if outcomes[k] == "ended" else "lost"].append({
+            "run_id": str(r["run_id"]), "arm": str(r["arm"]),
+            "controller": _text(r.get("controller")), "v_ref_mps": float(r["v_ref_mps"]),
+            "ice_set": r["ice_set"], "status": _text(r["status"]),
+            "max_abs_lat_err_m": r.get(metric),
+            "departed": bool(r.get("departed")) if _finite(r.get("departed")) is not None
+            else None,
+            "message": _text(r.get("message")) or _text(r.get("error"))})  # fmt: skip
+    return out
+
+
+def _by_status(frame: pd.DataFrame, lost: bool = False) -> list[dict[str, Any]]:
+    """``[{"status", "n"}]`` of ``frame``'s rows, most first; ``lost`` rows of a status that
+    ends a run with metrics are ``<status> without metrics`` (as in the Table I title)."""
+    if not len(frame):
+        return []
+    status = frame["status"].fillna("no status")
+    if lost:
+        ended = status.isin(ENDED_STATUSES)
+        status = status.where(~ended, status + " without metrics")
+    counts = status.value_counts()
+    return [{"status": str(k), "n": int(v)}
+            for k, v in sorted(counts.items(), key=lambda kv: (-kv[1], str(kv[0])))]
 
 
 def _provenance(manifest: dict[str, Any], runs: pd.DataFrame) -> list[dict[str, Any]]:
@@ -289,15 +323,24 @@ def _provenance(manifest: dict[str, Any], runs: pd.DataFrame) -> list[dict[str, 
 
 def _arms(arms: list[str], baseline: str, runs: pd.DataFrame,
           t1: pd.DataFrame) -> list[dict[str, Any]]:  # fmt: skip
+    """Per arm its controllers and its finished runs by outcome: ok, ended (by the controller
+    or the plant; counted, by status) and lost (left out, by status)."""
     out = []
+    outcomes = stats.outcome(runs) if len(runs) else pd.Series([], dtype=object)
     for a in arms:
-        mine = runs[runs["arm"] == a] if len(runs) else runs
+        sel = (runs["arm"] == a).to_numpy() if len(runs) else []
+        mine = runs[sel] if len(runs) else runs
+        kinds = outcomes[sel] if len(runs) else outcomes
         refs = sorted({str(c) for c in mine["controller"].dropna()}) if "controller" in mine else []
         if not refs and "controller" in t1:  # nothing finished yet: the table knows the grid
             refs = sorted({str(c) for c in t1.loc[t1["arm"] == a, "controller"].dropna()})
+        ended = mine[(kinds == "ended").to_numpy()] if len(mine) else mine
+        lost = mine[(kinds == "lost").to_numpy()] if len(mine) else mine
         out.append({"name": a, "controllers": refs,
                     "baseline": a == baseline, "n_done": len(mine),
-                    "n_ok": int((mine["status"] == "ok").sum()) if len(mine) else 0})
+                    "n_ok": int((kinds == "ok").sum()) if len(mine) else 0,
+                    "n_ended": len(ended), "ended": _by_status(ended),
+                    "n_lost": len(lost), "lost": _by_status(lost, lost=True)})  # fmt: skip
     return out
 
 
@@ -320,16 +363,17 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
     arms += [a for a in dict.fromkeys(t1["arm"].astype(str)) if a not in arms]
     baseline = stats.baseline_arm(manifest, arms)
     colours = cplots.arm_colours(arms)
-    ok = stats.ok_runs(runs)
+    counted = stats.counted_runs(runs)
     box_metrics = list(stats.KIND_BOX_METRICS[kind])
     paired_metrics = list(stats.KIND_PAIRED_METRICS[kind])
     statuses = runs["status"].value_counts().to_dict() if len(runs) else {}
-    have_ok = set(ok["arm"]) if len(ok) else set()
+    have_counted = set(counted["arm"]) if len(counted) else set()
+    failed = _failed(runs)
 
     figures = [{**info, "src": _png_data_uri(fig)}
                for _, info, fig in cplots.campaign_figures(runs, manifest)]  # fmt: skip
     paired = None
-    if baseline in have_ok and have_ok - {baseline}:
+    if baseline in have_counted and have_counted - {baseline}:
         paired = _paired(stats.paired_tests(runs, baseline, paired_metrics, arms))
     spec = manifest.get("spec") or {}
     return {
@@ -338,6 +382,7 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
         "kind": kind,
         "n_done": int(t1["n_done"].sum()), "n_expected": int(t1["n_expected"].sum()),
         "statuses": [{"status": k, "n": int(v)} for k, v in sorted(statuses.items())],
+        "n_ended": len(failed["ended"]), "n_lost": len(failed["lost"]),
         "arms": _arms(arms, baseline, runs, t1),
         "colours": colours,
         "baseline": baseline,
@@ -353,7 +398,7 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
         "figures": figures,
         "outliers": _outliers(folder, out, runs, kind, arms, n_outliers, trace_figures),
         "files_dir": f"{out.stem}_files",
-        "failed": _failed(runs),
+        "failed": failed,
         "provenance": _provenance(manifest, runs),
         "spec_text": manifest.get("spec_text", ""),
     }  # fmt: skip

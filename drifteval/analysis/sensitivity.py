@@ -50,6 +50,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from drifteval.campaign.aggregate import ENDED_STATUSES
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
@@ -292,12 +294,15 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
         else:
             arm_label = arm
         status = mine["status"].reindex(range(len(X)))
-        bad_points = np.flatnonzero(status.ne("ok").to_numpy() | status.isna().to_numpy())
+        # a run the controller or plant ended is an outcome (its outputs up to its end count);
+        # only a run the harness lost, or a missing one, leaves its trajectory out
+        counted = status.isin(("ok", *ENDED_STATUSES)).to_numpy()
+        bad_points = np.flatnonzero(~counted | status.isna().to_numpy())
         if len(bad_points) and incomplete == "refuse":
             shown = ", ".join(f"set {i} ({status.iloc[i] if isinstance(status.iloc[i], str) else 'missing'})"
                               for i in bad_points[:10])  # fmt: skip
             raise SensitivityError(f"{campaign.name}: arm {arm_label!r} has {len(bad_points)} design "
-                                   f"point(s) without an ok run: {shown}; resume the campaign "
+                                   f"point(s) without an ok or controller-ended run: {shown}; resume the campaign "
                                    "(--retry-failed) or analyse with incomplete='drop'")
         bad_traj = sorted({int(i) // size for i in bad_points})
         if bad_traj:
@@ -355,7 +360,7 @@ def analyse_folder(folder: str | Path, *, columns: list[str] | None = None,
 
     Raises :class:`SensitivityError` for a folder without a [sensitivity] spec, a design that
     does not match its rows, too few complete trajectories, or (``incomplete="refuse"``) any
-    design point without an ok run."""
+    design point without an ok or controller-ended run."""
     from drifteval.campaign.launch import load_folder_campaign
     from drifteval.campaign.store import CampaignStore
 

@@ -14,15 +14,28 @@ Notation, used by the report and the campaign figures as well:
 
 Input is the table of run rows of a campaign folder (:func:`load_runs`, columns of
 :func:`drifteval.campaign.store.run_schema`). As in Table I (:mod:`drifteval.campaign.aggregate`)
-every statistic is over the runs with status ``ok``; failed runs are counted, never averaged.
+a failed controller is an outcome, not a missing row: every row has an :func:`outcome`,
+
+- ``ok``: status ``ok``;
+- ``ended``: the controller or the plant ended the run (status ``solver_failed``, ``diverged``
+  or ``error``, :data:`~drifteval.campaign.aggregate.ENDED_STATUSES`) and the row holds its
+  metrics, computed by the closed loop up to the end (a spun-out MPC that failed its solve off
+  the road is ``departed``);
+- ``lost``: the harness lost the run (``worker_died``, ``timeout``) or its row holds no metrics
+  (``max_abs_lat_err_m`` not finite, e.g. an ``error`` raised before the run started),
+
+and every statistic is over the ok and the ended runs (:func:`counted_runs`), the ended ones
+marked (``n_ended`` columns); lost runs are counted, never averaged, and drop their pair.
 
 - :func:`median_ci`: the sample median with a percentile-bootstrap confidence interval
   (:func:`scipy.stats.bootstrap`, fixed seed, 2000 resamples by default). The percentile
   interval is used rather than BCa because the jackknife acceleration of BCa is unreliable for
   the median of small samples with ties (many runs share a saturated metric).
 - :func:`count_ci`: the exact (Clopper-Pearson) binomial interval of a count of runs (N with
-  ``|beta| > 10 deg``, N departed, N collided) out of the ok runs, as counts.
-- :func:`paired_tests`: every arm against the baseline on the same units, per speed: Wilcoxon
+  ``|beta| > 10 deg``, N departed, N collided) out of the counted (ok and ended) runs, as counts.
+- :func:`paired_tests`: every arm against the baseline on the same units, per speed (a unit
+  pairs when both its runs are counted: an ended run with its metrics; a lost run drops the
+  pair): Wilcoxon
   signed-rank test on the paired differences ``arm - baseline`` (two-sided; zero differences
   dropped, ``zero_method="wilcox"``; :func:`scipy.stats.wilcoxon` chooses the exact or the
   normal distribution). With fewer than :data:`MIN_PAIRS` non-zero differences the smallest
@@ -41,6 +54,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from drifteval.campaign.aggregate import ENDED_STATUSES, METRICS_PRESENT_COLUMN
 from drifteval.campaign.spec import resolve_baseline
 
 # Metric columns of the figures and confidence-interval tables, per campaign kind; the text is
@@ -62,16 +76,17 @@ KIND_PAIRED_METRICS = {"s1": PAIRED_METRICS, "s2": PAIRED_METRICS, "s3": S3_PAIR
 # The outliers of a kind: (metric, largest first?); S3's worst runs came closest to the other car.
 OUTLIER_METRIC = {"s1": ("max_abs_lat_err_m", True), "s2": ("max_abs_lat_err_m", True),
                   "s3": ("min_clearance_m", False)}  # fmt: skip
-# Count columns of the summary tables (aggregate.SUMMARY_SCHEMA, S3_SUMMARY_SCHEMA), out of n_ok.
+# Count columns of the summary tables (aggregate.SUMMARY_SCHEMA, S3_SUMMARY_SCHEMA), out of the
+# counted runs n_ok + n_ended.
 COUNT_COLUMNS = ("n_beta_over_10deg", "n_departed", "n_collided")
 MIN_PAIRS = 6
 ALPHA = 0.05
 N_RESAMPLES = 2000
 SEED = 20250101
 CONFIDENCE = 0.95
-PAIRED_COLUMNS = ["v_ref_mps", "arm", "baseline", "metric", "n_pairs", "n_nonzero",
-                  "median_diff", "n_arm_lower", "W", "p_value", "note", "p_holm",
-                  f"reject_holm_{ALPHA:g}"]  # fmt: skip
+PAIRED_COLUMNS = ["v_ref_mps", "arm", "baseline", "metric", "n_pairs", "n_arm_ended",
+                  "n_baseline_ended", "n_lost_pairs", "n_nonzero", "median_diff", "n_arm_lower",
+                  "W", "p_value", "note", "p_holm", f"reject_holm_{ALPHA:g}"]  # fmt: skip
 
 
 # -- loading (one function each, so the source can be swapped) ----------------------------------
@@ -92,7 +107,8 @@ def load_manifest(folder: str | Path) -> dict[str, Any]:
 
 def table_one(folder: str | Path) -> pd.DataFrame:
     """The campaign's summary table (:func:`drifteval.campaign.aggregate.summary_table`: Table I,
-    or the S3 collision table) per speed and arm, with ``n_ok, n_failed, n_done, n_expected``."""
+    or the S3 collision table) per speed and arm, with ``n_ok, n_ended, n_lost, n_failed, n_done,
+    n_expected``."""
     from drifteval.campaign.aggregate import summary_table
     from drifteval.campaign.launch import load_folder_campaign
     from drifteval.campaign.store import CampaignStore
@@ -101,9 +117,47 @@ def table_one(folder: str | Path) -> pd.DataFrame:
 
 
 def ok_runs(runs: pd.DataFrame) -> pd.DataFrame:
+    """The rows with status ``ok`` (the statistics are over :func:`counted_runs`)."""
     if not len(runs) or "status" not in runs:
         return runs.iloc[0:0]
     return runs[runs["status"] == "ok"]
+
+
+def outcome(runs: pd.DataFrame) -> pd.Series:
+    """Each row's outcome (module docstring): ``ok`` (status ok), ``ended`` (a status of
+    :data:`~drifteval.campaign.aggregate.ENDED_STATUSES` with a finite ``max_abs_lat_err_m``) or
+    ``lost`` (anything else: ``worker_died``, ``timeout``, a row without metrics or status)."""
+    if not len(runs) or "status" not in runs:
+        return pd.Series("lost", index=runs.index, dtype=object)
+    status = runs["status"]
+    present = (pd.to_numeric(runs[METRICS_PRESENT_COLUMN], errors="coerce")
+               if METRICS_PRESENT_COLUMN in runs else pd.Series(np.nan, index=runs.index))
+    has_metrics = np.isfinite(present.to_numpy(dtype=float, na_value=np.nan))
+    is_ok = status.eq("ok").fillna(False).to_numpy(dtype=bool)
+    is_ended = status.isin(ENDED_STATUSES).fillna(False).to_numpy(dtype=bool) & has_metrics
+    out = np.where(is_ok, "ok", np.where(is_ended, "ended", "lost"))
+    return pd.Series(out, index=runs.index, dtype=object)
+
+
+def counted_runs(runs: pd.DataFrame) -> pd.DataFrame:
+    """The rows every statistic is over: the ok and the ended runs (:func:`outcome`)."""
+    if not len(runs) or "status" not in runs:
+        return runs.iloc[0:0]
+    return runs[outcome(runs).isin(("ok", "ended")).to_numpy()]
+
+
+def ended_runs(runs: pd.DataFrame) -> pd.DataFrame:
+    """The rows of runs the controller or the plant ended, with their metrics (counted)."""
+    if not len(runs) or "status" not in runs:
+        return runs.iloc[0:0]
+    return runs[(outcome(runs) == "ended").to_numpy()]
+
+
+def lost_runs(runs: pd.DataFrame) -> pd.DataFrame:
+    """The rows left out of every statistic: harness-lost runs and rows without metrics."""
+    if not len(runs) or "status" not in runs:
+        return runs
+    return runs[(outcome(runs) == "lost").to_numpy()]
 
 
 # -- arms, baseline, campaign kind -------------------------------------------------------------
@@ -209,25 +263,29 @@ def median_ci(values, confidence: float = CONFIDENCE, n_resamples: int = N_RESAM
 
 def median_ci_table(runs: pd.DataFrame, metrics=tuple(BOX_METRICS),
                     arms: Sequence[str] | None = None, **kw) -> pd.DataFrame:  # fmt: skip
-    """Per (speed, arm, metric) over the ok runs, arms in the order ``arms`` (default sorted):
-    ``n``, ``median``, ``ci_low``, ``ci_high`` (95% percentile bootstrap by default; ``kw`` go to
-    :func:`median_ci`)."""
-    ok = with_arm(ok_runs(runs))
-    arms = list(arms) if arms is not None else arm_order(None, ok)
+    """Per (speed, arm, metric) over the counted (ok and ended) runs, arms in the order ``arms``
+    (default sorted): ``n`` (runs with a finite value), ``median``, ``ci_low``, ``ci_high`` (95%
+    percentile bootstrap by default; ``kw`` go to :func:`median_ci`), ``n_ended`` (of the ``n``,
+    the runs the controller or the plant ended)."""
+    counted = with_arm(counted_runs(runs))
+    ended = outcome(counted) == "ended"
+    arms = list(arms) if arms is not None else arm_order(None, counted)
     out = []
-    for v in sorted(ok["v_ref_mps"].unique()) if len(ok) else []:
-        at_v = ok[ok["v_ref_mps"] == v]
+    for v in sorted(counted["v_ref_mps"].unique()) if len(counted) else []:
+        at_v = counted["v_ref_mps"] == v
         for arm in arms:
-            group = at_v[at_v["arm"] == arm]
+            sel = (at_v & (counted["arm"] == arm)).to_numpy()
+            group = counted[sel]
             if not len(group):
                 continue
             for m in metrics:
                 med, lo, hi = median_ci(group[m], **kw)
+                finite = np.isfinite(group[m].to_numpy(float))
                 out.append({"v_ref_mps": float(v), "arm": arm, "metric": m,
-                            "n": int(np.isfinite(group[m].to_numpy(float)).sum()),
-                            "median": med, "ci_low": lo, "ci_high": hi})  # fmt: skip
+                            "n": int(finite.sum()), "median": med, "ci_low": lo, "ci_high": hi,
+                            "n_ended": int((finite & ended[sel].to_numpy()).sum())})  # fmt: skip
     return pd.DataFrame(out, columns=["v_ref_mps", "arm", "metric", "n", "median", "ci_low",
-                                      "ci_high"])  # fmt: skip
+                                      "ci_high", "n_ended"])  # fmt: skip
 
 
 def count_ci(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
@@ -246,10 +304,12 @@ def count_ci(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, flo
 
 def with_count_cis(summary: pd.DataFrame, confidence: float = CONFIDENCE) -> pd.DataFrame:
     """``summary`` (a Table I) with ``<count>_ci_low`` and ``<count>_ci_high`` beside each of its
-    :data:`COUNT_COLUMNS`: :func:`count_ci` of the count out of ``n_ok``."""
+    :data:`COUNT_COLUMNS`: :func:`count_ci` of the count out of the runs it counts,
+    ``n_ok + n_ended`` (``n_ok`` in a table without ``n_ended``)."""
     out = summary.copy()
+    n = summary["n_ok"] + (summary["n_ended"] if "n_ended" in summary else 0)
     for col in (c for c in COUNT_COLUMNS if c in summary):
-        cis = [count_ci(k, n, confidence) for k, n in zip(summary[col], summary["n_ok"])]
+        cis = [count_ci(k, m, confidence) for k, m in zip(summary[col], n)]
         out[f"{col}_ci_low"] = [lo for lo, _ in cis]
         out[f"{col}_ci_high"] = [hi for _, hi in cis]
     return out
@@ -304,30 +364,49 @@ def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED
                  min_pairs: int = MIN_PAIRS) -> pd.DataFrame:  # fmt: skip
     """Every arm of ``arms`` (default: the arms of ``runs``, sorted) other than ``baseline``
     (default :func:`baseline_arm` of ``arms``) against the baseline, per speed and metric,
-    paired by unit (:func:`pair_keys`) over the units where both runs are ok
-    (:func:`wilcoxon_paired`; differences are ``arm - baseline``, ``n_arm_lower`` counts the
-    units where the arm's value is lower). ``p_holm``: Holm-adjusted over every test of the
-    table; ``reject_holm_0.05``: ``p_holm <= 0.05``."""
-    ok = with_arm(ok_runs(runs))
-    arms = list(arms) if arms is not None else arm_order(None, ok)
+    paired by unit (:func:`pair_keys`) over the units where both runs are counted: ok, or ended
+    by the controller or the plant with their metrics (:func:`outcome`); a lost run drops its
+    unit's pair (:func:`wilcoxon_paired`; differences are ``arm - baseline``, ``n_arm_lower``
+    counts the units where the arm's value is lower). ``n_arm_ended``, ``n_baseline_ended``: of
+    the ``n_pairs``, the pairs whose arm's (baseline's) run ended; ``n_lost_pairs``: the units
+    of the speed where the arm's or the baseline's run is lost (no pair there). ``p_holm``: Holm-adjusted over every
+    test of the table; ``reject_holm_0.05``: ``p_holm <= 0.05``."""
+    runs = with_arm(runs)
+    kinds = outcome(runs)
+    keep = kinds.isin(("ok", "ended")).to_numpy()
+    counted = runs[keep].assign(_ended=(kinds[keep] == "ended").to_numpy())
+    lost = runs[(kinds == "lost").to_numpy()]
+    arms = list(arms) if arms is not None else arm_order(None, counted)
     baseline = baseline if baseline is not None else baseline_arm(None, arms)
-    keys = pair_keys(ok)
+    keys = pair_keys(counted)
     out = []
-    for v in sorted(ok["v_ref_mps"].unique()) if len(ok) else []:
-        at_v = ok[ok["v_ref_mps"] == v]
+    for v in sorted(counted["v_ref_mps"].unique()) if len(counted) else []:
+        at_v = counted[counted["v_ref_mps"] == v]
+        lost_v = lost[lost["v_ref_mps"] == v] if len(lost) else lost
 
         def units(arm: str) -> pd.DataFrame:
             return at_v[at_v["arm"] == arm].drop_duplicates(keys).set_index(keys)
 
-        base = units(baseline)
+        def lost_units(arm: str) -> set:
+            mine = lost_v[lost_v["arm"] == arm] if len(lost_v) else lost_v
+            return {tuple(r) for r in mine.reindex(columns=keys).itertuples(index=False)}
+
+        base, base_lost = units(baseline), lost_units(baseline)
         for arm in (a for a in arms if a != baseline):
             rows = units(arm)
             common = rows.index.intersection(base.index).sort_values()
+            n_lost = len(lost_units(arm) | base_lost)
             for m in metrics:
-                res = wilcoxon_paired(rows.loc[common, m], base.loc[common, m], min_pairs)
+                a, b = rows.loc[common, m], base.loc[common, m]
+                used = (np.isfinite(a.to_numpy(float)) & np.isfinite(b.to_numpy(float)))
+                res = wilcoxon_paired(a, b, min_pairs)
                 res["n_arm_lower"] = res.pop("n_a_lower")
                 out.append({"v_ref_mps": float(v), "arm": arm, "baseline": baseline,
-                            "metric": m, **res})  # fmt: skip
+                            "metric": m, **res,
+                            "n_arm_ended": int(rows.loc[common, "_ended"].to_numpy()[used].sum()),
+                            "n_baseline_ended": int(base.loc[common, "_ended"].to_numpy()[used]
+                                                    .sum()),
+                            "n_lost_pairs": n_lost})  # fmt: skip
     table = pd.DataFrame(out, columns=PAIRED_COLUMNS[:-2])
     table["p_holm"] = holm(table["p_value"])
     table[f"reject_holm_{ALPHA:g}"] = table["p_holm"] <= ALPHA

@@ -3,18 +3,33 @@
 Table I (paper Sec. VI-B) per ``(v_ref_mps, arm)`` (an arm is a named controller with its
 options; a spec or rows from before arms: the controller): the median over runs of
 ``mean_abs_lat_err_m`` and of ``max_abs_lat_err_m``, the number of runs with
-``max_abs_beta_deg > 10`` and with ``departed`` (``max |e - e_ref| > 1.85 m``). Medians and counts
-are over the runs with status ``ok`` (a run stopped at 20 m lateral error is ``ok`` and
-``departed``); ``n_failed`` runs (``diverged``, ``solver_failed``, ``error``, ``worker_died``,
-``timeout``) are left out and counted, and ``n_done`` of ``n_expected`` says how complete the
-campaign is, so a partial campaign never passes for a complete one. A table over rows of more
-than one code version (``--allow-code-change``) says "mixed provenance" in its title. Tables are
-derived data: always rebuilt from the rows.
+``max_abs_beta_deg > 10`` and with ``departed`` (``max |e - e_ref| > 1.85 m``).
+
+A failed controller is an outcome, not a missing row. Every run row falls in one of three
+outcomes (:func:`outcome_sql`, and :func:`drifteval.analysis.stats.outcome` for DataFrames):
+
+- ``ok``: status ``ok`` (a run stopped at 20 m lateral error is ``ok`` and ``departed``);
+- **ended**: the controller or the plant ended the run, status in :data:`ENDED_STATUSES`
+  (``solver_failed``, ``diverged``, ``error``), with metrics: the closed loop computes them over
+  the run up to its end, so an MPC that spun off the road and then failed its solve is
+  ``departed`` with its real ``max_abs_lat_err_m``;
+- **lost**: the harness lost the run (``worker_died``, ``timeout``, any other status) or its
+  row holds no metrics (``max_abs_lat_err_m`` not finite: an ``error`` raised before the run
+  started, e.g. a controller that could not be built).
+
+Medians and counts are over the ok and the ended runs; the ended ones are counted apart in
+``n_ended``, the lost ones are left out and counted in ``n_lost``; ``n_failed = n_ended +
+n_lost`` (every finished run whose status is not ``ok``, its meaning before ended runs were
+counted), and ``n_done`` of ``n_expected`` says how complete the campaign is, so a partial
+campaign never passes for a complete one. The title (:func:`table_title`) says how many runs
+ended and how many were left out, by status. A table over rows of more than one code version
+(``--allow-code-change``) says "mixed provenance" in its title. Tables are derived data: always
+rebuilt from the rows.
 
 S3 campaigns (an oncoming car, paper Sec. V-C) get their own summary per ``(v_ref_mps, arm)``:
 the number of runs that ``collided``, the median ``min_clearance_m`` (0 for a collision) and
-``max_off_road_m``, and the runs with ``max_abs_beta_deg > 10``, with the same ``n_ok``,
-``n_failed``, ``n_done``, ``n_expected``.
+``max_off_road_m``, and the runs with ``max_abs_beta_deg > 10``, over the same runs and with the
+same ``n_ok``, ``n_ended``, ``n_lost``, ``n_failed``, ``n_done``, ``n_expected``.
 
 The counting is DuckDB SQL over the columns it needs (read from the compacted parts and the loose
 run files, :meth:`CampaignStore.read_rows`) joined with the expected runs
@@ -36,16 +51,24 @@ import pyarrow as pa
 from drifteval._io import json_safe
 from drifteval.campaign.choices import QUERY_FORMATS, TABLE_FORMATS  # noqa: F401
 from drifteval.campaign.spec import Campaign
-from drifteval.campaign.store import (CampaignStore, StoreError, atomic_write_bytes,
-                                      atomic_write_parquet)  # fmt: skip
+from drifteval.campaign.store import (TIMEOUT, WORKER_DIED, CampaignStore, StoreError,
+                                      atomic_write_bytes, atomic_write_parquet)  # fmt: skip
 
 BETA_THRESHOLD_DEG = 10.0  # Table I: N_{|beta|max > 10 deg}
+# Statuses of a run the controller or the plant ended (drifteval.sim.closed_loop.STATUSES but
+# ok): the closed loop still computes its metrics up to the end, so the run counts.
+ENDED_STATUSES = ("solver_failed", "diverged", "error")
+# Statuses of a run the harness lost (no metrics): left out of every statistic.
+LOST_STATUSES = (WORKER_DIED, TIMEOUT)
+# The metric whose presence says a row holds metrics (every closed-loop run computes it).
+METRICS_PRESENT_COLUMN = "max_abs_lat_err_m"
+OUTCOMES = ("ok", "ended", "lost")
 SUMMARY_SCHEMA = pa.schema([
     ("v_ref_mps", pa.float64()), ("arm", pa.string()), ("controller", pa.string()),
     ("median_mean_abs_lat_err_m", pa.float64()), ("median_max_abs_lat_err_m", pa.float64()),
     ("n_beta_over_10deg", pa.int64()), ("n_departed", pa.int64()),
-    ("n_ok", pa.int64()), ("n_failed", pa.int64()), ("n_done", pa.int64()),
-    ("n_expected", pa.int64()),
+    ("n_ok", pa.int64()), ("n_ended", pa.int64()), ("n_lost", pa.int64()),
+    ("n_failed", pa.int64()), ("n_done", pa.int64()), ("n_expected", pa.int64()),
 ])  # fmt: skip
 
 
@@ -53,14 +76,28 @@ S3_SUMMARY_SCHEMA = pa.schema([
     ("v_ref_mps", pa.float64()), ("arm", pa.string()), ("controller", pa.string()),
     ("n_collided", pa.int64()), ("median_min_clearance_m", pa.float64()),
     ("median_max_off_road_m", pa.float64()), ("n_beta_over_10deg", pa.int64()),
-    ("n_ok", pa.int64()), ("n_failed", pa.int64()), ("n_done", pa.int64()),
-    ("n_expected", pa.int64()),
+    ("n_ok", pa.int64()), ("n_ended", pa.int64()), ("n_lost", pa.int64()),
+    ("n_failed", pa.int64()), ("n_done", pa.int64()), ("n_expected", pa.int64()),
 ])  # fmt: skip
 EXPECTED_SCHEMA = pa.schema([("run_id", pa.string()), ("arm", pa.string()),
                              ("controller", pa.string()), ("v_ref_mps", pa.float64()),
                              ("ice_set", pa.int64())])  # fmt: skip
 _ROW_COLUMNS = ["run_id", "status", "mean_abs_lat_err_m", "max_abs_lat_err_m", "max_abs_beta_deg",
                 "departed", "collided", "min_clearance_m", "max_off_road_m"]  # fmt: skip
+
+
+def _sql_list(values) -> str:
+    return ", ".join("'" + str(v).replace("'", "''") + "'" for v in values)
+
+
+def outcome_sql(alias: str = "r") -> str:
+    """DuckDB expression of the outcome (``ok``, ``ended``, ``lost``) of a row of the table
+    ``alias``: :data:`ENDED_STATUSES` count as ended only with metrics (a finite
+    :data:`METRICS_PRESENT_COLUMN`); any other status but ``ok``, or none, is lost."""
+    status, present = f"{alias}.status", f"{alias}.{METRICS_PRESENT_COLUMN}"
+    return (f"CASE WHEN {status} = 'ok' THEN 'ok' "
+            f"WHEN {status} IN ({_sql_list(ENDED_STATUSES)}) AND {present} IS NOT NULL "
+            f"AND isfinite(CAST({present} AS DOUBLE)) THEN 'ended' ELSE 'lost' END")  # fmt: skip
 
 
 def summary_schema(campaign: Campaign) -> pa.Schema:
@@ -164,36 +201,50 @@ def _n_provenances(con) -> int:
 
 def summary_table(campaign: Campaign, store: CampaignStore, *,
                   expected: pa.Table | None = None) -> pd.DataFrame:  # fmt: skip
-    """Table I of the campaign's finished runs, one row per (speed, arm) of its grid.
-    ``frame.attrs["n_provenances"]``: the number of code versions its rows come from."""
+    """Table I of the campaign's finished runs, one row per (speed, arm) of its grid: medians
+    and counts over the ok and the ended runs, the lost ones counted (module docstring).
+    ``frame.attrs``: ``n_provenances``, the number of code versions its rows come from;
+    ``ended_by_status`` and ``lost_by_status``, ``{status: runs}`` over the whole table (a lost
+    row of an ended status is named ``<status> without metrics``)."""
     expected = expected if expected is not None else expected_runs(campaign, store)
     rows = _rows_for_sql(store)
     con = _connect(expected=expected, rows=rows)
-    ok = "r.status = 'ok'"
+    counted = "r._outcome IN ('ok', 'ended')"  # the runs every median and count is over
 
     def median(column: str) -> str:
-        return f"median(r.{column}) FILTER (WHERE {ok} AND isfinite(r.{column}))"
+        return f"median(r.{column}) FILTER (WHERE {counted} AND isfinite(r.{column}))"
 
     if campaign.kind == "s3":
-        metrics = (f"count(*) FILTER (WHERE {ok} AND r.collided) AS n_collided, "
+        metrics = (f"count(*) FILTER (WHERE {counted} AND r.collided) AS n_collided, "
                    f"{median('min_clearance_m')} AS median_min_clearance_m, "
                    f"{median('max_off_road_m')} AS median_max_off_road_m, ")  # fmt: skip
     else:
         metrics = (f"{median('mean_abs_lat_err_m')} AS median_mean_abs_lat_err_m, "
                    f"{median('max_abs_lat_err_m')} AS median_max_abs_lat_err_m, ")
+    departed = ("" if campaign.kind == "s3"
+                else f"count(*) FILTER (WHERE {counted} AND r.departed) AS n_departed,")
     sql = f"""
+        WITH r AS (SELECT *, {outcome_sql("rows")} AS _outcome FROM rows)
         SELECT e.v_ref_mps, e.arm, first(e.controller) AS controller, {metrics}
-          count(*) FILTER (WHERE {ok} AND r.max_abs_beta_deg > {BETA_THRESHOLD_DEG})
+          count(*) FILTER (WHERE {counted} AND r.max_abs_beta_deg > {BETA_THRESHOLD_DEG})
               AS n_beta_over_10deg,
-          {"" if campaign.kind == "s3" else f"count(*) FILTER (WHERE {ok} AND r.departed) AS n_departed,"}
-          count(*) FILTER (WHERE {ok}) AS n_ok,
-          count(r.run_id) - count(*) FILTER (WHERE {ok}) AS n_failed,
+          {departed}
+          count(*) FILTER (WHERE r._outcome = 'ok') AS n_ok,
+          count(*) FILTER (WHERE r._outcome = 'ended') AS n_ended,
+          count(*) FILTER (WHERE r._outcome = 'lost') AS n_lost,
+          count(r.run_id) - count(*) FILTER (WHERE r._outcome = 'ok') AS n_failed,
           count(r.run_id) AS n_done,
           count(*) AS n_expected
-        FROM expected e LEFT JOIN rows r USING (run_id)
+        FROM expected e LEFT JOIN r USING (run_id)
         GROUP BY e.v_ref_mps, e.arm"""
+    by_status = f"""
+        SELECT {outcome_sql("rows")} AS outcome, rows.status, count(*) AS n
+        FROM rows JOIN expected e USING (run_id)
+        WHERE rows.status IS NULL OR rows.status <> 'ok'
+        GROUP BY 1, 2 ORDER BY 1, 3 DESC, 2"""
     try:
         frame = con.execute(sql).df()
+        statuses = con.execute(by_status).fetchall()
         n_prov = _n_provenances(con)
     finally:
         con.close()
@@ -206,7 +257,21 @@ def summary_table(campaign: Campaign, store: CampaignStore, *,
         elif pa.types.is_floating(field.type):
             frame[field.name] = frame[field.name].astype("float64")
     frame.attrs["n_provenances"] = int(n_prov)
+    for what in ("ended", "lost"):
+        frame.attrs[f"{what}_by_status"] = {
+            _status_label(status, outcome): int(n) for outcome, status, n in statuses
+            if outcome == what}  # fmt: skip
     return frame
+
+
+def _status_label(status: str | None, outcome: str) -> str:
+    """How the title names the runs of ``status``: a lost row of an ended status is one without
+    metrics."""
+    if status is None:
+        return "no status"
+    if outcome == "lost" and status in ENDED_STATUSES:
+        return f"{status} without metrics"
+    return status
 
 
 def write_summary(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
@@ -222,15 +287,31 @@ def write_summary(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
 
 
 def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
+    """The table's title: name, completeness, which runs the medians and counts are over (ok and
+    controller-ended, with the ended runs by status) and how many lost runs were left out (by
+    status), and mixed provenance. The by-status breakdowns come from
+    ``table.attrs`` (:func:`summary_table`); a table without them gives the numbers only."""
     done, expected = int(table.n_done.sum()), int(table.n_expected.sum())
     state = "complete" if done == expected else "PARTIAL"
-    failed = int(table.n_failed.sum())
+    if "n_ended" in table and "n_lost" in table:
+        ended, lost = int(table.n_ended.sum()), int(table.n_lost.sum())
+    else:  # a table of before ended runs counted: every failed run was left out
+        ended, lost = 0, int(table.n_failed.sum())
     what = "S3 collisions" if campaign.kind == "s3" else "Table I"
     n_prov = int(table.attrs.get("n_provenances", 1))
     mixed = (f"; MIXED PROVENANCE: rows of {n_prov} code versions (manifest.json "
              f"provenance_history)" if n_prov > 1 else "")  # fmt: skip
+
+    def breakdown(key: str, n: int) -> str:
+        parts = table.attrs.get(key) or {}
+        if not n or not parts:
+            return ""
+        return " (" + ", ".join(f"{s} {k}" for s, k in parts.items()) + ")"
+
     return (f"{campaign.name}: {what}, {done} of {expected} runs ({state}); medians and counts "
-            f"over ok runs{f', {failed} failed runs left out' if failed else ''}{mixed}")
+            f"over ok and controller-ended runs, {ended} ended"
+            f"{breakdown('ended_by_status', ended)}; {lost} lost run{'s' if lost != 1 else ''} "
+            f"left out{breakdown('lost_by_status', lost)}{mixed}")
 
 
 def status_table(campaign: Campaign, store: CampaignStore, *,

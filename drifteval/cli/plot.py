@@ -129,13 +129,13 @@ def plot_campaign_cmd(
     Carlo figure) and across speeds, each arm against the baseline on the same ice sets, max
     |e - e_ref| against the rear patch length (S3: clearance and off-road against the oncoming
     car's parameters)."""
-    from drifteval.analysis.stats import load_manifest, load_runs, ok_runs
+    from drifteval.analysis.stats import counted_runs, load_manifest, load_runs
     from drifteval.plots.campaign import write_campaign_figures
 
     load_folder(folder)
     runs = load_runs(folder)
-    if not len(ok_runs(runs)):
-        fail("FOLDER", f"{folder} has no finished ok runs yet")
+    if not len(counted_runs(runs)):
+        fail("FOLDER", f"{folder} has no finished runs with metrics yet (ok or ended by the controller)")
     for path in write_campaign_figures(runs, output, tuple(formats.split(",")),
                                        spec=load_manifest(folder)):  # fmt: skip
         typer.echo(f"figure: {path}")

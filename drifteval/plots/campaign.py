@@ -1,9 +1,11 @@
 """Figures of a campaign (paper Fig. "fig_mc_results" and what goes beyond it), for any arms.
 
 Input: the run rows of a campaign (:func:`drifteval.analysis.stats.load_runs`); arms, the
-baseline and the units an arm is paired on are those of :mod:`drifteval.analysis.stats`. Only
-runs with status ``ok`` are drawn (as in Table I). ``arms`` arguments give the arm order (default
-sorted); each arm keeps one colour in every figure (:func:`arm_colours`).
+baseline and the units an arm is paired on are those of :mod:`drifteval.analysis.stats`. The
+runs Table I counts are drawn: the ok runs and the runs the controller or the plant ended, with
+their metrics (:func:`drifteval.analysis.stats.counted_runs`; the titles and legends say how
+many ended); lost runs (``worker_died``, ``timeout``, no metrics) are not. ``arms`` arguments give
+the arm order (default sorted); each arm keeps one colour in every figure (:func:`arm_colours`).
 
 - :func:`plot_boxes`: at one speed, box plots per arm of the kind's metrics (S1, S2: mean and
   max lateral error and max |beta|, the paper's 25 m/s figure; S3: min clearance to the oncoming
@@ -57,8 +59,20 @@ MAX_WIDTH_IN = 7.16  # two paper columns
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
-def _ok(runs: pd.DataFrame) -> pd.DataFrame:
-    return stats.with_arm(stats.ok_runs(runs))
+def _counted(runs: pd.DataFrame) -> pd.DataFrame:
+    """The runs drawn: ok and ended (:func:`drifteval.analysis.stats.counted_runs`)."""
+    return stats.with_arm(stats.counted_runs(runs))
+
+
+def _n_ended(frame: pd.DataFrame) -> int:
+    return int((stats.outcome(frame) == "ended").sum()) if len(frame) else 0
+
+
+def _runs_label(frame: pd.DataFrame) -> str:
+    """``12 runs`` / ``12 runs (2 ended)``: the runs drawn and how many the controller or the
+    plant ended."""
+    n_ended = _n_ended(frame)
+    return f"{len(frame)} runs" + (f" ({n_ended} ended)" if n_ended else "")
 
 
 def _order(ok: pd.DataFrame, arms: Sequence[str] | None) -> list[str]:
@@ -96,11 +110,11 @@ def _label(metric: str) -> str:
 def plot_boxes(runs: pd.DataFrame, v_ref_mps: float,
                metrics: Sequence[str] = tuple(stats.BOX_METRICS),
                arms: Sequence[str] | None = None, title: str | None = None) -> Figure:  # fmt: skip
-    """One box-plot panel per metric at ``v_ref_mps``, one box per arm with ok runs; points
-    beyond the whiskers are the outliers, their count under each box."""
+    """One box-plot panel per metric at ``v_ref_mps``, one box per arm with counted (ok or
+    ended) runs; points beyond the whiskers are the outliers, their count under each box."""
     import matplotlib.pyplot as plt
 
-    ok = _ok(runs)
+    ok = _counted(runs)
     at_v = ok[ok["v_ref_mps"] == v_ref_mps]
     order = _order(ok, arms)
     colours = arm_colours(order)
@@ -122,7 +136,7 @@ def plot_boxes(runs: pd.DataFrame, v_ref_mps: float,
             _maybe_log(ax, np.concatenate(data) if data else np.array([]),
                        LABELS.get(metric, ("", False))[1])
             ax.grid(True, axis="y", linewidth=0.3, color="0.85")
-        fig.suptitle(title or f"$V_\\mathrm{{ref}}$ = {_speed(v_ref_mps)}, {len(at_v)} ok runs")
+        fig.suptitle(title or f"$V_\\mathrm{{ref}}$ = {_speed(v_ref_mps)}, {_runs_label(at_v)}")
     return fig
 
 
@@ -158,7 +172,7 @@ def plot_boxes_by_speed(runs: pd.DataFrame,
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    ok = _ok(runs)
+    ok = _counted(runs)
     speeds = sorted(ok["v_ref_mps"].unique()) if len(ok) else []
     order = _order(ok, arms)
     colours = arm_colours(order)
@@ -197,7 +211,7 @@ def plot_paired(runs: pd.DataFrame, metric: str, a: str, b: str,
     log-log when the values are positive and spread over more than :data:`LOG_RATIO`."""
     import matplotlib.pyplot as plt
 
-    ok = _ok(runs)
+    ok = _counted(runs)
     keys = stats.pair_keys(ok)
     markers = ("o", "s", "^", "D", "v", "P")
     with plt.rc_context(RC):
@@ -213,10 +227,12 @@ def plot_paired(runs: pd.DataFrame, metric: str, a: str, b: str,
             if not len(common):
                 continue
             y, x = xa.loc[common, metric].to_numpy(float), xb.loc[common, metric].to_numpy(float)
+            n_ended = _n_ended(xa.loc[common]) + _n_ended(xb.loc[common])
             ax.scatter(x, y, s=9, marker=markers[i % len(markers)], facecolors="none",
                        edgecolors=f"C{i}", linewidths=0.7,
                        label=f"{_speed(v)} (n = {len(common)}, {a} lower in "
-                             f"{int(np.sum(y < x))})")  # fmt: skip
+                             f"{int(np.sum(y < x))}"
+                             f"{f', {n_ended} ended runs' if n_ended else ''})")  # fmt: skip
             values += [x, y]
         v = np.concatenate(values) if values else np.array([])
         v = v[np.isfinite(v)]
@@ -248,7 +264,7 @@ def plot_vs_patch_length(runs: pd.DataFrame, axle: str = "rear",
     panel per speed, a colour per arm."""
     import matplotlib.pyplot as plt
 
-    ok = _ok(runs)
+    ok = _counted(runs)
     ok = ok.assign(_length=stats.patch_length(ok, axle)) if len(ok) else ok
     speeds = sorted(ok["v_ref_mps"].unique()) if len(ok) else []
     order = _order(ok, arms)
@@ -288,7 +304,7 @@ def plot_vs_other(runs: pd.DataFrame, column: str,
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    ok = _ok(runs)
+    ok = _counted(runs)
     speeds = sorted(ok["v_ref_mps"].unique()) if len(ok) else []
     order = _order(ok, arms)
     colours = arm_colours(order)
@@ -333,7 +349,7 @@ def campaign_figures(runs: pd.DataFrame, spec: Mapping[str, Any] | None = None,
     figure's ``v_ref_mps``, ``arm``, ``baseline``, ``metric``, ``axle`` or ``column``. The caller
     closes each figure."""
     kind = stats.campaign_kind(spec, runs)
-    ok = _ok(runs)
+    ok = _counted(runs)
     arms = stats.arm_order(spec, runs)
     metrics = tuple(stats.KIND_BOX_METRICS[kind])
     speeds = sorted(ok["v_ref_mps"].unique()) if len(ok) else []
