@@ -232,11 +232,18 @@ def other_columns(runs: pd.DataFrame) -> list[str]:
                   if c.startswith("other_") and runs[c].dropna().nunique() > 1)  # fmt: skip
 
 
+def loop_columns(runs: pd.DataFrame) -> list[str]:
+    """The ``loop_*`` setting columns (a real loop: latency, noise, bias) whose value differs
+    between runs: grid axes and per-set draws (the loop seed is the set's, not a setting)."""
+    return sorted(c for c in runs.columns if c.startswith("loop_") and c != "loop_seed"
+                  and runs[c].dropna().nunique() > 1)  # fmt: skip
+
+
 def pair_keys(runs: pd.DataFrame) -> list[str]:
     """Columns that name a unit within one speed: ``ice_set``, ``vehicle_hash`` (when stored;
-    the same car for every arm of a set) and :func:`other_columns`."""
+    the same car for every arm of a set), :func:`other_columns` and :func:`loop_columns`."""
     return (["ice_set"] + (["vehicle_hash"] if "vehicle_hash" in runs else [])
-            + other_columns(runs))  # fmt: skip
+            + other_columns(runs) + loop_columns(runs))  # fmt: skip
 
 
 # -- confidence intervals ------------------------------------------------------------------------

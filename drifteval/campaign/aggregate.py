@@ -81,7 +81,8 @@ S3_SUMMARY_SCHEMA = pa.schema([
 ])  # fmt: skip
 EXPECTED_SCHEMA = pa.schema([("run_id", pa.string()), ("arm", pa.string()),
                              ("controller", pa.string()), ("v_ref_mps", pa.float64()),
-                             ("ice_set", pa.int64())])  # fmt: skip
+                             ("ice_set", pa.int64()), ("grid_point", pa.string())])  # fmt: skip
+GRID_POINT = pa.field("grid_point", pa.string())  # a summary's column with grid axes
 _ROW_COLUMNS = ["run_id", "status", "mean_abs_lat_err_m", "max_abs_lat_err_m", "max_abs_beta_deg",
                 "departed", "collided", "min_clearance_m", "max_off_road_m"]  # fmt: skip
 
@@ -101,7 +102,15 @@ def outcome_sql(alias: str = "r") -> str:
 
 
 def summary_schema(campaign: Campaign) -> pa.Schema:
-    return S3_SUMMARY_SCHEMA if campaign.kind == "s3" else SUMMARY_SCHEMA
+    """The summary's columns: with grid axes ([vehicle], [other] or [loop] lists) a
+    ``grid_point`` column after ``arm``, one row per speed, arm and grid point."""
+    schema = S3_SUMMARY_SCHEMA if campaign.kind == "s3" else SUMMARY_SCHEMA
+    return schema.insert(2, GRID_POINT) if has_grid_points(campaign) else schema
+
+
+def has_grid_points(campaign: Campaign) -> bool:
+    grids = ("vehicle_grid", "other_grid", "loop_grid")
+    return any(len(getattr(campaign, g, [{}])) > 1 for g in grids)
 
 
 def arm_names(campaign: Campaign) -> tuple[str, ...]:
@@ -143,6 +152,7 @@ def expected_runs(campaign: Campaign, store: CampaignStore | None = None, *,
         cols["controller"].append(r.controller)
         cols["v_ref_mps"].append(r.v_ref_mps)
         cols["ice_set"].append(r.ice_set)
+        cols["grid_point"].append(getattr(r, "grid_point", ""))
     table = pa.table(cols, schema=EXPECTED_SCHEMA)
     if expanded and store is not None and store.exists():
         try:
@@ -183,10 +193,16 @@ def _connect(**tables: pa.Table):
 
 
 def _ordered(frame: pd.DataFrame, campaign: Campaign, first: str) -> pd.DataFrame:
-    """Rows in grid order: ``first`` (``v_ref_mps`` or ``arm``) then the other."""
+    """Rows in grid order: the grid point (in expansion order), then ``first`` (``v_ref_mps`` or
+    ``arm``), then the other."""
     arms = {a: k for k, a in enumerate(arm_names(campaign))}
     arm_key = frame["arm"].map(lambda a: arms.get(a, len(arms)))
     keys = [frame["v_ref_mps"], arm_key] if first == "v_ref_mps" else [arm_key, frame["v_ref_mps"]]
+    if "grid_point" in frame:
+        from drifteval.campaign.expand import grid_labels
+
+        points = {p: k for k, p in enumerate(dict.fromkeys(grid_labels(campaign)))}
+        keys.insert(0, frame["grid_point"].map(lambda p: points.get(p, len(points))))
     order = np.lexsort(tuple(reversed([np.asarray(k) for k in keys])))
     return frame.iloc[order].reset_index(drop=True)
 
@@ -225,7 +241,7 @@ def summary_table(campaign: Campaign, store: CampaignStore, *,
                 else f"count(*) FILTER (WHERE {counted} AND r.departed) AS n_departed,")
     sql = f"""
         WITH r AS (SELECT *, {outcome_sql("rows")} AS _outcome FROM rows)
-        SELECT e.v_ref_mps, e.arm, first(e.controller) AS controller, {metrics}
+        SELECT e.v_ref_mps, e.arm, e.grid_point, first(e.controller) AS controller, {metrics}
           count(*) FILTER (WHERE {counted} AND r.max_abs_beta_deg > {BETA_THRESHOLD_DEG})
               AS n_beta_over_10deg,
           {departed}
@@ -236,7 +252,7 @@ def summary_table(campaign: Campaign, store: CampaignStore, *,
           count(r.run_id) AS n_done,
           count(*) AS n_expected
         FROM expected e LEFT JOIN r USING (run_id)
-        GROUP BY e.v_ref_mps, e.arm"""
+        GROUP BY e.v_ref_mps, e.arm, e.grid_point"""
     by_status = f"""
         SELECT {outcome_sql("rows")} AS outcome, rows.status, count(*) AS n
         FROM rows JOIN expected e USING (run_id)

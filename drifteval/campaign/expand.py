@@ -62,6 +62,7 @@ class RunSpec:
     vehicle_preset: str = "lc500"
     vehicle_fields: tuple[str, ...] = ()  # car fields the campaign sets (row columns)
     design_json: str = ""  # a [sensitivity] design point, {parameter: value}; "" if none
+    grid_point: str = ""  # its point on the [vehicle], [other] and [loop] grid axes (grid_label)
 
     @property
     def scenario(self) -> Scenario:
@@ -96,7 +97,7 @@ class RunSpec:
             "controller_options": json.loads(self.controller_options_json),
             "trace_every": self.trace_every, "arm": self.arm_name,
             "vehicle_preset": self.vehicle_preset, "vehicle_fields": list(self.vehicle_fields),
-            "design_json": self.design_json,
+            "design_json": self.design_json, "grid_point": self.grid_point,
         }  # fmt: skip
 
     @classmethod
@@ -491,10 +492,26 @@ class RunKey(NamedTuple):
     controller: str
     v_ref_mps: float
     ice_set: int
+    grid_point: str = ""
 
     @property
     def arm_name(self) -> str:
         return self.arm
+
+
+def grid_label(campaign: Campaign, car: dict, other: dict, loop: dict) -> str:
+    """A grid point's label, ``"loop.latency_s=0.02"`` (axes in spec order: [vehicle], [other],
+    [loop]), "" for a campaign without grid axes: the summary's ``grid_point`` column."""
+    parts = [(f"vehicle.{k}", v) for k, v in car.items()]
+    parts += [(f"other.{k}", v) for k, v in other.items()]
+    parts += [(f"loop.{k}", v) for k, v in loop.items()]
+    return ", ".join(f"{k}={v:g}" for k, v in parts)
+
+
+def grid_labels(campaign: Campaign) -> list[str]:
+    """Every grid point's label, in expansion order."""
+    return [grid_label(campaign, car, other, loop) for car in campaign.vehicle_grid
+            for other in campaign.other_grid for loop in campaign.loop_grid]  # fmt: skip
 
 
 class RunGroup(NamedTuple):
@@ -592,6 +609,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                     open_plain["other"] = open_canon["other"] = "null"
                 runs = []
                 for loop_point in loop_grid:
+                    label = grid_label(campaign, car_point, point, loop_point)
                     if campaign.has_loop:
                         # a screening's points share one noise stream (paired differences)
                         seed = drawn.loop_seed if fixed_arms is not None else screen_seed
@@ -605,7 +623,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                         tail = f'{set_json}{canon},"seed":{seed_json}}}'
                         if not specs:
                             runs += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
-                                            arm.name, arm.controller, v, i)
+                                            arm.name, arm.controller, v, i, label)
                                      for arm, _, head in arm_info]  # fmt: skip
                             continue
                         scenario_json = tmpl.plain.format_map(open_plain)
@@ -617,7 +635,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                                 scenario_json=scenario_json, controller_options_json=options_plain,
                                 trace_every=campaign.trace_every, arm=arm.name,
                                 vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
-                                design_json=design_json,
+                                design_json=design_json, grid_point=label,
                             ))  # fmt: skip
                 yield RunGroup(i, patches, base_mu, car, runs)
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
 from drifteval.cli._common import App
 from drifteval.cli._inputs import (FolderArg, JsonOpt, SRange, ending_in, figure_path, load_folder,
-                                   read_runs, s_range, trace_file)  # fmt: skip
+                                   read_runs, read_store, s_range, trace_file)  # fmt: skip
 
 app = App(help="Analyses of stored runs.")
 report_app = App()  # 'drifteval report', a command of its own
@@ -84,3 +84,65 @@ def report_cmd(
     load_folder(folder)
     path = build_report(folder, output, n_outliers=outliers, trace_figures=trace_figures)
     typer.echo(f"report: {path}")
+
+
+@app.command("grid")
+def analyze_grid_cmd(
+    folder: FolderArg,
+    axis: Annotated[Optional[str], typer.Option(
+        metavar="AXIS", help="The grid axis of the figure, e.g. loop.latency_s; default: the "
+        "campaign's only numeric axis.")] = None,
+    plot: Annotated[Optional[Path], typer.Option(
+        metavar="FILE", parser=figure_path, help="Figure of each arm's median max lateral "
+        "error and departures along AXIS (.png or .svg).")] = None,
+    baseline: Annotated[Optional[str], typer.Option(
+        metavar="ARM", help="The arm every other is tested against; default: the spec's "
+        "[report] baseline (esc).")] = None,
+    fmt: Annotated[Literal["text", "md", "csv"], typer.Option(
+        "--format", help="Output format.")] = "text",
+) -> None:
+    """Table I and the paired tests per grid point of a campaign with grid axes.
+
+    For a campaign whose [loop], [vehicle] or [other] section has lists (every set run at every
+    point, e.g. latency_s = [0, 0.02, 0.04]): the summary per speed, arm and grid point, and
+    per grid point and speed each arm against the baseline on the same ice sets (Wilcoxon
+    signed-rank, Holm-corrected over the whole table). Runs the controller ended count with
+    their metrics; runs the harness lost are left out."""
+    from drifteval.analysis import grid
+    from drifteval.analysis.stats import load_runs
+    from drifteval.campaign.aggregate import format_frame, table_title
+    from drifteval.campaign.store import CampaignStore
+    from drifteval.cli._common import fail
+
+    campaign = load_folder(folder, check_controllers=False)
+    runs = read_store(folder, lambda: load_runs(folder))
+    try:
+        result = read_store(folder, lambda: grid.study(campaign, CampaignStore(folder), runs,
+                                                       baseline))  # fmt: skip
+    except ValueError as err:
+        fail("--baseline" if "baseline" in str(err) else "FOLDER", str(err))
+    summary, paired = result["summary"], result["paired"]
+    axes = grid.axes_of(summary["grid_point"])
+    if axis is None and plot is not None:
+        if len(axes) != 1:
+            fail("--axis", f"the campaign has grid axes {', '.join(axes)}: name one")
+        axis = next(iter(axes))
+    if axis is not None and axis not in axes:
+        fail("--axis", f"{axis!r} is not a grid axis of {campaign.name}; axes: {', '.join(axes)}")
+    title = table_title(campaign, summary) if fmt != "csv" else None
+    typer.echo(format_frame(summary, fmt, title=title))
+    shown = paired[["grid_point", "v_ref_mps", "arm", "metric", "n_pairs", "n_arm_ended",
+                    "n_baseline_ended", "median_diff", "n_arm_lower", "p_value", "p_holm",
+                    "reject_holm_0.05"]]  # fmt: skip
+    typer.echo("")
+    typer.echo(format_frame(shown, fmt, title=f"paired against {result['baseline']}, per grid "
+                            "point and speed (Wilcoxon, Holm over the table)"
+                            if fmt != "csv" else None))  # fmt: skip
+    if plot is not None:
+        from drifteval.plots.grid import plot_along_axis
+        from drifteval.plots.road import save_figure
+
+        done, expected = int(summary.n_done.sum()), int(summary.n_expected.sum())
+        short = f"{campaign.name}: {done} of {expected} runs; ended runs counted"
+        save_figure(plot_along_axis(summary, axis, title=short), plot)
+        typer.echo(f"figure: {plot}")
