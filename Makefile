@@ -29,6 +29,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/drifteval bench plant
 	$(BIN)/drifteval bench mpc
+	$(BIN)/drifteval bench loop
 	$(BIN)/drifteval bench store 100000
 
 # Re-resolve the lock after a change of pyproject.toml's dependencies (uv in a throwaway venv).

@@ -1,4 +1,4 @@
-"""``drifteval bench plant | mpc | store``: thin wrappers of :mod:`drifteval.bench`."""
+"""``drifteval bench plant | mpc | loop | store``: thin wrappers of :mod:`drifteval.bench`."""
 
 from __future__ import annotations
 
@@ -47,6 +47,19 @@ def bench_mpc_cmd(
 
     d = run_mpc_bench(speed_mps=speed, tight=tight, compile_times=compile_times, s1=s1)
     typer.echo(json.dumps(d, indent=2) if as_json else format_mpc_bench(d))
+
+
+@app.command("loop")
+def bench_loop_cmd(
+    as_json: JsonOpt = False,
+    repeats: Annotated[int, typer.Option(metavar="N", min=1, help="Rounds of each condition.")] = 3,
+) -> None:
+    """What the real loop costs per control period: the MPC, a host loop and the ESC's batch
+    with 20 ms latency and sensor noise against the ideal loop, and the MPC's prediction."""
+    from drifteval.bench.loop import format_loop_bench, run_loop_bench
+
+    d = run_loop_bench(repeats=repeats)
+    typer.echo(json.dumps(d, indent=2) if as_json else format_loop_bench(d))
 
 
 @app.command("store")
