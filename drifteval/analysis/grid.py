@@ -1,7 +1,7 @@
-"""A campaign's grid points compared: Table I and the paired tests per point of its grid axes.
+"""A campaign's grid points compared: Table I and the paired tests per point of its [loop] axes.
 
-A campaign with grid axes (lists in ``[vehicle]``, ``[other]`` or ``[loop]``, e.g.
-``[loop] latency_s = [0, 0.02, 0.04]``) runs every set at every point; its summary
+A campaign with [loop] grid axes (lists, e.g. ``[loop] latency_s = [0, 0.02, 0.04]``) runs
+every set at every point; its summary
 (:func:`drifteval.campaign.aggregate.summary_table`) has a row per speed, arm and
 ``grid_point``. Here the paired tests against the baseline arm are made per grid point and
 speed (:func:`drifteval.analysis.stats.paired_tests` on that point's runs), Holm-corrected over
@@ -85,8 +85,8 @@ def study(campaign, store, runs: pd.DataFrame, baseline: str | None = None) -> d
 
     summary = summary_table(campaign, store)
     if "grid_point" not in summary:
-        raise ValueError(f"{campaign.name} has no grid axes ([vehicle], [other] or [loop] "
-                         "lists): 'drifteval table' and 'drifteval report' compare its arms")
+        raise ValueError(f"{campaign.name} has no [loop] grid axes (lists): 'drifteval table' "
+                         "and 'drifteval report' compare its arms")
     arms = list(dict.fromkeys(summary["arm"]))
     base = baseline or campaign.baseline_arm
     if base not in arms:

@@ -102,15 +102,14 @@ def outcome_sql(alias: str = "r") -> str:
 
 
 def summary_schema(campaign: Campaign) -> pa.Schema:
-    """The summary's columns: with grid axes ([vehicle], [other] or [loop] lists) a
-    ``grid_point`` column after ``arm``, one row per speed, arm and grid point."""
+    """The summary's columns: with [loop] grid axes (lists) a ``grid_point`` column after
+    ``arm``, one row per speed, arm and grid point."""
     schema = S3_SUMMARY_SCHEMA if campaign.kind == "s3" else SUMMARY_SCHEMA
     return schema.insert(2, GRID_POINT) if has_grid_points(campaign) else schema
 
 
 def has_grid_points(campaign: Campaign) -> bool:
-    grids = ("vehicle_grid", "other_grid", "loop_grid")
-    return any(len(getattr(campaign, g, [{}])) > 1 for g in grids)
+    return len(getattr(campaign, "loop_grid", [{}])) > 1
 
 
 def arm_names(campaign: Campaign) -> tuple[str, ...]:

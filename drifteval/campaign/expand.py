@@ -62,7 +62,7 @@ class RunSpec:
     vehicle_preset: str = "lc500"
     vehicle_fields: tuple[str, ...] = ()  # car fields the campaign sets (row columns)
     design_json: str = ""  # a [sensitivity] design point, {parameter: value}; "" if none
-    grid_point: str = ""  # its point on the [vehicle], [other] and [loop] grid axes (grid_label)
+    grid_point: str = ""  # its point on the [loop] grid axes (grid_label)
 
     @property
     def scenario(self) -> Scenario:
@@ -499,19 +499,17 @@ class RunKey(NamedTuple):
         return self.arm
 
 
-def grid_label(campaign: Campaign, car: dict, other: dict, loop: dict) -> str:
-    """A grid point's label, ``"loop.latency_s=0.02"`` (axes in spec order: [vehicle], [other],
-    [loop]), "" for a campaign without grid axes: the summary's ``grid_point`` column."""
-    parts = [(f"vehicle.{k}", v) for k, v in car.items()]
-    parts += [(f"other.{k}", v) for k, v in other.items()]
-    parts += [(f"loop.{k}", v) for k, v in loop.items()]
-    return ", ".join(f"{k}={v:g}" for k, v in parts)
+def grid_label(loop: dict) -> str:
+    """A [loop] grid point's label, ``"loop.latency_s=0.02"``, "" for a campaign without [loop]
+    grid axes: the summary's ``grid_point`` column. The loop's settings are conditions of the
+    study, each with its own table rows; [vehicle] and [other] grid points are pooled in the
+    summary (their values are row columns: ``drifteval query`` splits them)."""
+    return ", ".join(f"loop.{k}={v:g}" for k, v in loop.items())
 
 
 def grid_labels(campaign: Campaign) -> list[str]:
     """Every grid point's label, in expansion order."""
-    return [grid_label(campaign, car, other, loop) for car in campaign.vehicle_grid
-            for other in campaign.other_grid for loop in campaign.loop_grid]  # fmt: skip
+    return [grid_label(loop) for loop in campaign.loop_grid]
 
 
 class RunGroup(NamedTuple):
@@ -609,7 +607,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                     open_plain["other"] = open_canon["other"] = "null"
                 runs = []
                 for loop_point in loop_grid:
-                    label = grid_label(campaign, car_point, point, loop_point)
+                    label = grid_label(loop_point)
                     if campaign.has_loop:
                         # a screening's points share one noise stream (paired differences)
                         seed = drawn.loop_seed if fixed_arms is not None else screen_seed

@@ -101,10 +101,10 @@ def analyze_grid_cmd(
     fmt: Annotated[Literal["text", "md", "csv"], typer.Option(
         "--format", help="Output format.")] = "text",
 ) -> None:
-    """Table I and the paired tests per grid point of a campaign with grid axes.
+    """Table I and the paired tests per grid point of a campaign with [loop] grid axes.
 
-    For a campaign whose [loop], [vehicle] or [other] section has lists (every set run at every
-    point, e.g. latency_s = [0, 0.02, 0.04]): the summary per speed, arm and grid point, and
+    For a campaign whose [loop] section has lists (every set run at every point, e.g.
+    latency_s = [0, 0.02, 0.04]): the summary per speed, arm and grid point, and
     per grid point and speed each arm against the baseline on the same ice sets (Wilcoxon
     signed-rank, Holm-corrected over the whole table). Runs the controller ended count with
     their metrics; runs the harness lost are left out."""
