@@ -250,3 +250,42 @@ def test_bad_loop_and_actuator_values_name_the_key_and_what_is_allowed(section, 
         parse_campaign(SPEC + section, "x.toml")
     assert str(err.value).startswith(f"x.toml: {key}: ") and fragment in str(err.value)
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--latency", "-0.01"], "Error: --latency "),
+    (["--latency", "0.0105"], "whole number of 1 ms plant steps"),
+    (["--latency", "1.5"], "in [0, 1)"),
+    (["--jitter", "uniform:-0.001:0.002"], "must not reach below 0 s"),
+    (["--jitter", "gauss:1:2"], "uniform:LOW:HIGH or normal:MEAN:SD"),
+    (["--noise", "yaw=0.1"], "unknown channel 'yaw'; allowed: beta_deg"),
+    (["--noise", "beta_deg=-0.3"], "Error: --noise "),
+    (["--bias", "e_m=nan"], "Error: --bias "),
+    (["--vehicle", "steer_rate_limit_radps=inf"], "must be finite"),
+    (["--vehicle", "steer_tau_s=-1"], "in [0, 10]"),
+])  # fmt: skip
+def test_simulate_refuses_bad_loop_options_in_one_line(args, fragment):
+    from typer.testing import CliRunner
+
+    from drifteval.cli import app
+
+    res = CliRunner().invoke(app, ["simulate", "--controller", "esc", *args])
+    assert res.exit_code == 2 and fragment in res.output
+    assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+
+
+def test_simulate_with_latency_and_noise_writes_the_loop_into_the_trace(tmp_path):
+    from typer.testing import CliRunner
+
+    from drifteval.cli import app
+    from drifteval.sim.closed_loop import read_trace
+
+    trace = tmp_path / "t.parquet"
+    res = CliRunner().invoke(app, ["simulate", "--controller", "esc", "--speed", "20",
+                                   "--no-ice", "--latency", "0.02", "--noise", "e_m=0.03",
+                                   "--loop-seed", "4", "--trace", str(trace), "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    frame, scenario = read_trace(trace)
+    assert scenario.loop == LoopConfig(latency_s=0.02, noise={"e_m": 0.03}, seed=4)
+    assert {"cmd_delta_rad", "meas_e_m"} <= set(frame.columns)
+    assert 0.0 < np.std(frame["meas_e_m"] - frame["e_m"]) < 0.06
