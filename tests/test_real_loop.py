@@ -289,3 +289,29 @@ def test_simulate_with_latency_and_noise_writes_the_loop_into_the_trace(tmp_path
     assert scenario.loop == LoopConfig(latency_s=0.02, noise={"e_m": 0.03}, seed=4)
     assert {"cmd_delta_rad", "meas_e_m"} <= set(frame.columns)
     assert 0.0 < np.std(frame["meas_e_m"] - frame["e_m"]) < 0.06
+
+
+def test_the_held_command_brings_the_lagged_actuators_to_the_target_in_one_period():
+    import jax.numpy as jnp
+
+    from drifteval.vehicle.actuators import follow, held_command_for
+
+    car = make_scenario("s2").vehicle.replace(steer_tau_s=0.08, torque_tau_s=0.12)
+    a = np.array([0.01, 300.0, -10.0, -10.0, 0.0, 0.0])
+    target = np.array([0.03, 500.0, -200.0, -200.0, -50.0, -50.0])
+    c = held_command_for(car, a, target, 0.02)
+    x = jnp.asarray(a)
+    for _ in range(20):  # one 20 ms period of 1 ms plant steps under the held command
+        x = follow(car, x, jnp.asarray(c), jnp.asarray(c), 1e-3)
+    assert np.allclose(np.asarray(x), target, rtol=1e-9, atol=1e-9)
+    ideal = held_command_for(make_scenario("s2").vehicle, a, target, 0.02)
+    assert np.array_equal(ideal, target)
+
+
+def test_the_mpc_inverts_a_known_steering_lag_where_planning_through_it_spins():
+    car = make_scenario("s2").vehicle.replace(steer_tau_s=0.1)
+    sc = make_scenario("s2", 25.0, distance_m=520.0, vehicle=car)
+    comp = run(sc, "mpc")
+    assert comp.status == "ok" and comp.metrics["max_abs_lat_err_m"] < 1.0
+    plain = run(sc, "mpc", compensate_actuators=False)
+    assert plain.metrics["max_abs_beta_deg"] > 90.0 or plain.metrics["max_abs_lat_err_m"] > 1.85

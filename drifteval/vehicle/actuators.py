@@ -12,6 +12,7 @@ the step is clipped to the rate limit.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from drifteval.vehicle.params import VehicleParams
 
@@ -35,3 +36,14 @@ def follow(p: VehicleParams, a, c_start, c_end, h: float):
     max_step = p.steer_rate_limit_radps * h
     steer = a[0] + jnp.clip(a_next[0] - a[0], -max_step, max_step)
     return a_next.at[0].set(steer)
+
+
+def held_command_for(p: VehicleParams, a, target, period_s: float) -> np.ndarray:
+    """The command ``(6,)``, held over ``period_s``, that brings the lagged actuators from the
+    applied input ``a`` to ``target`` at the period's end (the lag's exact inverse:
+    ``a(T) = c + (a - c) exp(-T / tau)``; ``tau = 0`` gives ``c = target``). Host-side numpy;
+    the rate limit is not inverted (a target beyond it is reached later)."""
+    tau = np.array([p.steer_tau_s] + [p.torque_tau_s] * 5, dtype=float)
+    with np.errstate(divide="ignore"):
+        decay = np.exp(-period_s / tau)
+    return (np.asarray(target, dtype=float) - decay * np.asarray(a, dtype=float)) / (1.0 - decay)

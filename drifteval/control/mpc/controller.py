@@ -23,6 +23,7 @@ from drifteval.control.mpc.ocp import NP, NX, NZ, OCP, P_EREF, P_VREF
 from drifteval.control.mpc.params import OPTIONS, MPCParams
 from drifteval.control.options import check_all
 from drifteval.control.mpc.sqp import STATUS_OK, SQPSolver
+from drifteval.vehicle.actuators import held_command_for
 from drifteval.vehicle.params import LC500, VehicleParams
 
 _OCP_CACHE: dict[tuple, OCP] = {}
@@ -191,8 +192,12 @@ class MPCController:
         Z = new.Z
         # first-order hold from u^0 = u_meas toward u^1 over one control period
         frac = min(state.period_s / mp.dt_s, 1.0)
-        u_end = u_meas + frac * (Z[1, NX:] - u_meas)
-        cmd = Command(u_start=u_start, u_end=st_to_plant_input(u_end))
+        u_end = st_to_plant_input(u_meas + frac * (Z[1, NX:] - u_meas))
+        if mp.compensate_actuators and not self.vp.ideal_actuators:
+            held = held_command_for(self.vp, u_applied, u_end, state.period_s)
+            cmd = Command(u_start=held, u_end=held)
+        else:
+            cmd = Command(u_start=u_start, u_end=u_end)
         if comp is not None:
             new = new._replace(compensator=latency.sent(comp, state.k, cmd.u_start, cmd.u_end))
         diag = {

@@ -347,6 +347,7 @@ _SOLVER_ONLY = dict(
     sqp_iters=1, sqp_iters_cold=1, sqp_step_tol=1e-3, osqp_eps=1e-3, osqp_warm_duals=True,
     osqp_max_iter=1, osqp_scaling=0, osqp_rho=1.0, osqp_adaptive_rho=True,
     osqp_check_dualgap=True, osqp_check_termination=10, osqp_alpha=1.6, compensate_latency=True,
+    compensate_actuators=True,
 )
 
 

@@ -48,6 +48,10 @@ class MPCParams:
     # it with the model and the commands already sent, and plan from there (latency.py). Off:
     # plan from the measurement as if the command acted at once.
     compensate_latency: bool = static_field(True)
+    # Actuator lags (the car's steer_tau_s, torque_tau_s): send the held command that brings
+    # the lagged input to the plan's value at the period's end (the lag's exact inverse), so
+    # the plan's first input move happens in the car. Off: send the plan's input as it is.
+    compensate_actuators: bool = static_field(True)
     # The car as two circles (design.md, from the 4.76 m x 1.92 m body).
     circle_radius_m: float = 1.53
     circle_offset_m: float = 1.19  # m, circle centres ahead of and behind the CoM
@@ -110,7 +114,7 @@ OPTIONS = options.from_dataclass(MPCParams, {
     "osqp_max_iter": {"low": 1, "high": 100_000}, "osqp_scaling": {"low": 0, "high": 100},
     "max_consecutive_fallbacks": {"low": 1, "high": 1_000_000},
     "osqp_rho": {"low": 0.0, "low_open": True}, "osqp_adaptive_rho": {},
-    "osqp_check_dualgap": {}, "compensate_latency": {}, "osqp_check_termination": {"low": 1, "high": 1000},
+    "osqp_check_dualgap": {}, "compensate_latency": {}, "compensate_actuators": {}, "osqp_check_termination": {"low": 1, "high": 1000},
     "osqp_alpha": {"low": 0.0, "high": 2.0, "low_open": True, "high_open": True},
 })  # fmt: skip
 """The MPC's options (:mod:`drifteval.control.options`), from :class:`MPCParams`."""
