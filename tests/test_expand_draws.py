@@ -123,9 +123,13 @@ GOLDEN = {
     "paper-table1": (600, "a983b7d7b6aef08615e45cd3", "d8ec658963eb0f1a7686634a"),
     "s2-lc500-paper": (2, "2a6be9aa66595fb8eb8c64a1", "62e5d55f1bf576392d59baea"),
     "s3-oncoming": (54, "34d89d613d467f21dfde8f48", "c7923f6ae5b57e5281675d95"),
-    "sensitivity-s2": (352, "a634d786ef3791e71df9c76e", "19df798ea0c4c1e10fc9b71c"),
+    # sensitivity-s2 with its 27 parameters (the real loop's six added), real-loop and the docs'
+    # spec with its [loop] section: from the expansion of the commit that added [loop] (the
+    # docs' spec without [loop] still gives the 240-run digests of d450c71, checked then)
+    "sensitivity-s2": (448, "dfd5e79f3c6385c3491372ca", "d3d274821a8b1de09d8039f0"),
+    "real-loop": (2400, "38e717319388436b8ccf4529", "38bae10e126c67512233bd5e"),
     "smoke": (16, "460016357620eaf93da96180", "a81aacc3dfd3f4ee2ba729e4"),
-    "docs": (240, "0deefecaa5364b8903bbc21e", "1c0909efb51a8749efb823c4"),
+    "docs": (720, "c68917b27ddeb45f53ed4ddf", "9302b78d624a0c5a4ab41263"),
     "vehicle-dists": (320, "d3100f1e0fa2d0edb08a9787", "c1a25c424573136119b4c094"),
     "normal-mu-big-seed": (30, "69db24ca61ee0f3ce3215d57", "9c757ffc6a68a4b7c76bd7ed"),
     "seed-2-words": (120, "f6c9a88d31f14962d9913d83", "08b2416e5e586d9471378a1c"),
@@ -265,7 +269,7 @@ def test_run_keys_are_the_runs_ids_and_grid_points(name):
     from drifteval.campaign.expand import iter_run_keys
 
     campaign = CAMPAIGNS[name]
-    want = [(r.run_id, r.arm_name, r.controller, r.v_ref_mps, r.ice_set)
+    want = [(r.run_id, r.arm_name, r.controller, r.v_ref_mps, r.ice_set, r.grid_point)
             for r in iter_runs(campaign)]
     assert [tuple(k) for k in iter_run_keys(campaign)] == want
     table = expected_runs(campaign)  # from the keys

@@ -31,7 +31,7 @@ def test_the_documented_spec_parses_and_expands():
 def test_the_documented_columns_are_in_a_row():
     campaign = parse_campaign(BLOCKS[0])
     row = config_columns(expand(campaign)[0])
-    table = DOC.split("## 3. The columns of a run row")[1]
+    table = DOC.split("## 3. The columns of a run row")[1].split("\n## ")[0]
     cells = [c for c in re.findall(r"^\| (.*?) \|", table, flags=re.M)
              if not c.startswith("the keys")]  # the controller's own: see test_plugins_arms
     names = [n for cell in cells for n in re.findall(r"`([^`]+)`", cell)]

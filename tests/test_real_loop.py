@@ -315,3 +315,13 @@ def test_the_mpc_inverts_a_known_steering_lag_where_planning_through_it_spins():
     assert comp.status == "ok" and comp.metrics["max_abs_lat_err_m"] < 1.0
     plain = run(sc, "mpc", compensate_actuators=False)
     assert plain.metrics["max_abs_beta_deg"] > 90.0 or plain.metrics["max_abs_lat_err_m"] > 1.85
+
+
+def test_the_docs_spec_without_its_loop_keeps_the_ids_it_had_before_the_loop_existed():
+    from tests.test_expand_draws import digests
+
+    doc = (__import__("pathlib").Path(__file__).parent.parent / "docs" / "interfaces.md")
+    spec = doc.read_text().split("```toml\n")[1].split("```")[0]
+    without = spec[: spec.index("[loop]")] + spec[spec.index("[arms.mpc-nodrift]"):]
+    assert digests(parse_campaign(without)) == (240, "0deefecaa5364b8903bbc21e",
+                                                "1c0909efb51a8749efb823c4")  # fmt: skip
