@@ -25,7 +25,7 @@ Channel names carry their unit, as the spec's keys do (degrees where a person re
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 PLANT_STEP_S = 0.001  # the plant's RK4 step (drifteval.sim.plant.DT_PLANT_S)
@@ -97,7 +97,6 @@ class LoopConfig:
     noise: tuple[tuple[str, float], ...] = ()  # sorted (channel, standard deviation) pairs
     bias: tuple[tuple[str, float], ...] = ()  # sorted (channel, offset) pairs
     seed: int = 0  # noise and jitter stream (drifteval.campaign.expand: from seed and set)
-    _checked: bool = field(default=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if isinstance(self.noise, dict):
