@@ -290,11 +290,6 @@ class Scenario:
         return self.s0_m + self.distance_m
 
     @property
-    def loop_timing(self) -> bool:
-        """Whether a command acts later than at once (a loop with latency or jitter)."""
-        return self.loop is not None and self.loop.has_timing
-
-    @property
     def lane_half_width_m(self) -> float:
         return 0.5 * self.road.lane_width_m
 

@@ -285,7 +285,7 @@ def _split_loop_state(static: loop_jax.LoopStatic, vec):
 @partial(jax.jit, static_argnames=("layout", "n_steps", "static"))
 def _period_loop(data, inp, lin, layout, n_steps: int, static: loop_jax.LoopStatic):
     """:func:`_period` with the ego's real loop: ``data`` also holds the loop's numbers, ``lin``
-    = ``[loop state (:func:`_loop_state_vector`), k]`` with ``k`` the control step whose command
+    = ``[loop state (:func:`_loop_state_jax`), k]`` with ``k`` the control step whose command
     ``inp`` carries. Returns :func:`_period`'s two vectors, the new loop state and ``[x_plant,
     x_st, u_applied]`` as the controller measures them at the period's end (control step
     ``k + 1``), followed by the ego's input at the end of the last step taken and at the

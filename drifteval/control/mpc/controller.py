@@ -23,6 +23,7 @@ from drifteval.control.mpc.ocp import NP, NX, NZ, OCP, P_EREF, P_VREF
 from drifteval.control.mpc.params import OPTIONS, MPCParams
 from drifteval.control.options import check_all
 from drifteval.control.mpc.sqp import STATUS_OK, SQPSolver
+from drifteval.scenario.loop import PLANT_STEP_S
 from drifteval.vehicle.actuators import held_command_for
 from drifteval.vehicle.params import LC500, VehicleParams
 
@@ -41,7 +42,7 @@ def get_ocp(vp: VehicleParams, mp: MPCParams, knots_s, knots_kappa) -> OCP:
 
 def plant_to_st_input(u6):
     """Single-track input ``(4,)`` of a plant input ``(6,)``: axle brake = sum of its wheels."""
-    return np.array([u6[0], u6[1], u6[2] + u6[3], u6[4] + u6[5]])
+    return latency.plant_to_st(u6, xp=np)
 
 
 def st_to_plant_input(u4):
@@ -149,7 +150,7 @@ class MPCController:
         u_applied = np.asarray(meas.u_applied, dtype=float)
         comp = state.compensator
         if comp is None and state.loop is not None:  # the first step: the initial input acts
-            n_sub = int(round(state.period_s / 1e-3))
+            n_sub = int(round(state.period_s / PLANT_STEP_S))
             comp = latency.make(state.loop, self.vp.ideal_actuators, n_sub, u_applied)
         u_start = u_applied
         if comp is not None:  # plan from the state and input at the instant the command acts

@@ -36,9 +36,10 @@ def heun_step(f, x, u0, u1, h: float):
     return x + 0.5 * h * (k1 + k2)
 
 
-def plant_to_st(u6):
-    """Single-track input ``(4,)`` of a plant input ``(6,)`` (axle brake = sum of its wheels)."""
-    return jnp.stack([u6[0], u6[1], u6[2] + u6[3], u6[4] + u6[5]])
+def plant_to_st(u6, xp=jnp):
+    """Single-track input ``(4,)`` of a plant input ``(6,)`` (axle brake = sum of its wheels);
+    ``xp=numpy`` on the host."""
+    return xp.stack([u6[0], u6[1], u6[2] + u6[3], u6[4] + u6[5]])
 
 
 class Compensator(NamedTuple):
