@@ -1,5 +1,6 @@
 """The layering of docs/architecture.md holds: each layer imports only the layers below it (or
-its own), and no two modules import each other at module level, directly or in a circle."""
+its own), and no modules import each other in a circle, directly or through others. Both checks
+count every import statement: at module level, inside functions and under ``TYPE_CHECKING``."""
 
 import ast
 from pathlib import Path
@@ -10,17 +11,31 @@ ROOT = Path(__file__).resolve().parent.parent / "drifteval"
 # docs/architecture.md, "Layers": a module may import its own layer and the layers listed.
 ALLOWED = {
     "_pytree": set(), "_jax": set(), "_io": set(), "__init__": {"_jax"},
+    "_precompiled": {"_io", "_jax"},  # the store of compiled programs
     "vehicle": {"_io", "_pytree"},
     "scenario": {"_io", "vehicle", "_pytree"},
-    "control": {"_io", "scenario", "vehicle", "_pytree"},
-    "sim": {"_io", "control", "scenario", "vehicle", "_pytree", "_jax"},
+    "control": {"_io", "scenario", "vehicle", "_pytree", "_precompiled"},
+    "sim": {"_io", "control", "scenario", "vehicle", "_pytree", "_jax", "_precompiled"},
     "campaign": {"_io", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__"},
-    "analysis": {"_io", "plots", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
+    "analysis": {"_io", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
+    # figures of the numbers: plots/campaign.py draws analysis.stats' tables, plots/grid.py and
+    # plots/compare.py analysis.grid's and analysis.stability's; analysis never imports plots
     "plots": {"_io", "analysis", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
-    "bench": {"_io", "campaign", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__"},
-    "cli": {"_io", "bench", "analysis", "plots", "campaign", "sim", "control", "scenario", "vehicle",
-            "_pytree", "_jax", "__init__"},
+    # what composes the numbers and the figures into pages (the report, the screening's output)
+    "pages": {"_io", "plots", "analysis", "campaign", "sim", "control", "scenario", "vehicle",
+              "_pytree"},
+    "bench": {"_io", "campaign", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__",
+              "_precompiled"},
+    "cli": {"_io", "bench", "pages", "analysis", "plots", "campaign", "sim", "control", "scenario",
+            "vehicle", "_pytree", "_jax", "__init__"},
 }  # fmt: skip
+# Imports against the table that are known, each with where it goes; an entry goes when its
+# import does (test_known_exceptions_are_still_there says when).
+KNOWN_EXCEPTIONS = {
+    # plot_costs is a figure of the escape sides' costs (it takes the figures' rc settings): it
+    # moves to plots, beside the other figures of analysis' numbers
+    ("drifteval.analysis.s3_sides", "drifteval.plots.compare"),
+}
 
 
 def _layer(module: str) -> str:
@@ -36,7 +51,9 @@ def _module_name(path: Path, root: Path) -> str:
     return ".".join(parts)
 
 
-def imports(tree: ast.AST, here: str, top_level_only: bool) -> set[str]:
+def imports(tree: ast.AST, top_level_only: bool) -> set[str]:
+    """The drifteval modules (and the names imported from them, which may be submodules) that
+    ``tree`` imports: every import statement, or with ``top_level_only`` the module body's."""
     out = set()
     nodes = tree.body if top_level_only else ast.walk(tree)
     for node in nodes:
@@ -53,17 +70,19 @@ def graph(root: Path = ROOT, top_level_only: bool = False) -> dict[str, set[str]
     modules = {_module_name(p, root): p for p in root.rglob("*.py")}
     g = {}
     for name, path in modules.items():
-        found = imports(ast.parse(path.read_text()), name, top_level_only)
+        found = imports(ast.parse(path.read_text()), top_level_only)
         g[name] = {m for m in found if m in modules and m != name}
     return g
 
 
-def violations(g: dict[str, set[str]]) -> list[str]:
+def violations(g: dict[str, set[str]], known: set[tuple[str, str]] = frozenset()) -> list[str]:
+    """Every import of ``g`` against :data:`ALLOWED`, but the ``(importer, imported)`` pairs of
+    ``known``."""
     bad = []
     for mod, targets in g.items():
         for t in targets:
             src, dst = _layer(mod), _layer(t)
-            if src != dst and dst not in ALLOWED.get(src, set()):
+            if src != dst and dst not in ALLOWED.get(src, set()) and (mod, t) not in known:
                 bad.append(f"{mod} imports {t} ({src} may import {sorted(ALLOWED.get(src, ()))})")
     return bad
 
@@ -89,16 +108,26 @@ def cycles(g: dict[str, set[str]]) -> list[list[str]]:
 
 
 def test_layers_import_only_downward():
-    assert violations(graph()) == []
+    assert violations(graph(), KNOWN_EXCEPTIONS) == []
 
 
-def test_no_import_circles_at_module_level():
-    assert cycles(graph(top_level_only=True)) == []
+def test_known_exceptions_are_still_there():
+    g = graph()
+    gone = [pair for pair in KNOWN_EXCEPTIONS if pair[1] not in g.get(pair[0], ())]
+    assert gone == [], "these imports have moved: drop them from KNOWN_EXCEPTIONS"
+
+
+def test_no_import_circles_at_any_depth():
+    # an import inside a function still ties the two modules together: each needs the other
+    # to be understood, tested or moved, and the circle shows once the function runs
+    assert cycles(graph()) == []
 
 
 @pytest.mark.parametrize("source, expect", [
     ("from drifteval.campaign import spec\n", "drifteval.vehicle.params imports drifteval.campaign"),
     ("import drifteval.cli\n", "drifteval.vehicle.params imports drifteval.cli"),
+    ("def f():\n    from drifteval.pages import report\n",
+     "drifteval.vehicle.params imports drifteval.pages"),
 ])  # fmt: skip
 def test_a_forbidden_import_is_caught(tmp_path, source, expect):
     tree = tmp_path / "drifteval"
@@ -119,3 +148,17 @@ def test_a_circle_is_caught(tmp_path):
     (pkg / "vehicle" / "a.py").write_text("from drifteval.vehicle import b\n")
     (pkg / "vehicle" / "b.py").write_text("import drifteval.vehicle.a\n")
     assert cycles(graph(pkg, top_level_only=True))
+
+
+def test_a_circle_through_imports_inside_functions_is_caught(tmp_path):
+    pkg = tmp_path / "drifteval"
+    (pkg / "vehicle").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "vehicle" / "__init__.py").write_text("")
+    (pkg / "vehicle" / "a.py").write_text(
+        "def f():\n    from drifteval.vehicle.b import g\n\n    return g\n")
+    (pkg / "vehicle" / "b.py").write_text(
+        "def g():\n    import drifteval.vehicle.a\n\n    return drifteval.vehicle.a.f\n")
+    assert cycles(graph(pkg, top_level_only=True)) == []  # invisible at module level
+    assert cycles(graph(pkg)) == [["drifteval.vehicle.a", "drifteval.vehicle.b",
+                                   "drifteval.vehicle.a"]]

@@ -12,11 +12,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from drifteval.analysis import report, stats
+from drifteval.analysis import stats
 from drifteval.campaign.expand import expand
 from drifteval.campaign.runner import config_columns
 from drifteval.campaign.spec import parse_campaign
 from drifteval.campaign.store import metric_fields
+from drifteval.pages import report
 from drifteval.plots import campaign as cplots
 
 THREE_ARMS = """

@@ -210,8 +210,8 @@ def test_help_paragraphs_are_single_lines():
 def test_the_report_default_is_the_report_module_s():
     import inspect
 
-    from drifteval.analysis.report import N_OUTLIERS
     from drifteval.cli.analyze import report_cmd
+    from drifteval.pages.report import N_OUTLIERS
 
     assert inspect.signature(report_cmd).parameters["outliers"].default == N_OUTLIERS
 

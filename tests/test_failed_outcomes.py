@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from drifteval.analysis import report, stats
+from drifteval.analysis import stats
 from drifteval.campaign.aggregate import summary_table, table_title
 from drifteval.campaign.expand import expand
 from drifteval.campaign.launch import load_folder_campaign
@@ -22,6 +22,7 @@ from drifteval.campaign.runner import config_columns
 from drifteval.campaign.spec import parse_campaign
 from drifteval.campaign.store import TIMEOUT, WORKER_DIED, CampaignStore, metric_fields
 from drifteval.cli import app
+from drifteval.pages import report
 
 runner = CliRunner()
 SPEC = """

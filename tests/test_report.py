@@ -12,11 +12,12 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from drifteval.analysis import report, stats
+from drifteval.analysis import stats
 from drifteval.campaign.expand import expand
 from drifteval.campaign.runner import config_columns
 from drifteval.campaign.spec import parse_campaign
 from drifteval.cli import app
+from drifteval.pages import report
 from drifteval.sim.closed_loop import write_trace
 
 runner = CliRunner()

@@ -1,4 +1,4 @@
-"""Morris screening of a finished ``[sensitivity]`` campaign (issue 13).
+"""Morris screening of a finished ``[sensitivity]`` campaign.
 
 A sensitivity study is an ordinary campaign (:mod:`drifteval.campaign.spec`, ``[sensitivity]``):
 design point ``i`` of a seeded SALib Morris design is ice set ``i``, and every arm runs it. This
@@ -53,15 +53,14 @@ import pandas as pd
 from drifteval.campaign.aggregate import ENDED_STATUSES
 
 if TYPE_CHECKING:
-    from matplotlib.figure import Figure
-
     from drifteval.campaign.spec import Campaign
 
 INCOMPLETE_POLICIES = ("drop", "refuse")
 WHOLE_RUN_OUTPUTS = ("max_abs_lat_err_m", "max_abs_beta_deg", "max_off_road_m", "departed")
 REGION_METRICS = ("max_abs_beta_deg", "max_abs_lat_err_m", "max_off_road_m")
-# The paper's S2 headline numbers (Sec. V-B, VI-A; issue 13's table): (arm, output, paper value
-# or None when the paper only says "slight"/"nothing off the road").
+# The paper's S2 headline numbers (Sec. V-B, VI-A): (arm, output, paper value or None when the
+# paper only says "slight"/"nothing off the road"). The headline figures are drawn from it,
+# given to them as data.
 HEADLINE = (
     ("mpc", "rear_max_abs_beta_deg", 40.0),
     ("mpc", "rear_max_abs_lat_err_m", 0.37),
@@ -413,56 +412,7 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-# -- for the report ---------------------------------------------------------------------------
-
-
-@dataclass
-class ReportSection:
-    """What the report embeds: ``figures`` (name -> matplotlib Figure: one tornado and one
-    mu*-sigma panel per headline output), ``table`` (:meth:`SensitivityResult.headline`) and
-    ``notes``."""
-
-    figures: dict[str, Figure]
-    table: pd.DataFrame
-    notes: list[str]
-
-
-def report_section(folder: str | Path, *, top: int = 8,
-                   result: SensitivityResult | None = None) -> ReportSection:  # fmt: skip
-    """The screening's figures and headline table for the HTML report
-    (:mod:`drifteval.analysis.report`)."""
-    from drifteval.plots.sensitivity import headline_figures
-
-    result = result or analyse_folder(folder)
-    return ReportSection(figures=headline_figures(result, top=top),
-                         table=result.headline(n=min(top, 5)), notes=list(result.notes))
-
-
 def to_json(result: SensitivityResult) -> str:
     """The table and notes as JSON (for ``drifteval sensitivity --json``)."""
     return json.dumps({"campaign": result.campaign, "notes": result.notes,
                        "table": result.table.to_dict("records")}, indent=1)
-
-
-def write_sensitivity(folder: str | Path, *, incomplete: str = "drop", figures: bool = True,
-                      top: int = 8) -> tuple[SensitivityResult, list[Path]]:  # fmt: skip
-    """Analyse the [sensitivity] campaign in ``folder`` and write its tables
-    (``tables/sensitivity.{parquet,csv,md}``, ``tables/sensitivity_headline.md``) and, with
-    ``figures``, the tornado and mu*-sigma figures of the headline outputs plus the
-    reachability figure (``figures/*.png``). Returns the result and the paths written. For
-    ``drifteval sensitivity FOLDER``."""
-    folder = Path(folder)
-    result = analyse_folder(folder, incomplete=incomplete)
-    paths = write_tables(result, folder / "tables")
-    if figures:
-        import matplotlib.pyplot as plt
-
-        from drifteval.plots.road import save_figure
-        from drifteval.plots.sensitivity import plot_reachable, write_figures
-
-        paths += write_figures(result, folder / "figures", top=top)
-        if {"rear_max_abs_beta_deg", "rear_max_abs_lat_err_m"} <= set(result.outputs.columns):
-            fig = plot_reachable(result.outputs)
-            paths.append(save_figure(fig, folder / "figures" / "reachable.png"))
-            plt.close(fig)
-    return result, paths

@@ -48,7 +48,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from drifteval.campaign.launch import CampaignError
+from drifteval.campaign.errors import DaskBackendError
 
 CONNECT_TIMEOUT_S = 20.0
 WAIT_FOR_WORKERS_S = 300.0  # an adaptive or batch-queued cluster (dask-jobqueue) starts slowly
@@ -57,10 +57,6 @@ PLUGIN_NAME = "drifteval-setup"
 NUMERIC_PACKAGES = ("jax", "jaxlib", "numpy", "scipy", "osqp")
 
 _WORKER_ENVIRONMENT: dict[str, Any] | None = None  # a worker's, taken at its set-up
-
-
-class DaskBackendError(CampaignError):
-    """The Dask cluster cannot be used (unreachable, no workers, other code) or failed."""
 
 
 def _worker_plugin_base():

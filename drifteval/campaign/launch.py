@@ -32,6 +32,7 @@ from typing import Any, Callable, Iterator
 
 from drifteval.campaign import provenance
 from drifteval.campaign.choices import BACKENDS
+from drifteval.campaign.errors import CampaignError, LaunchArgumentError
 from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.spec import Campaign, parse_campaign
 from drifteval.campaign.store import MANIFEST_FORMAT, CampaignStore, LockError, StoreError  # noqa: F401
@@ -39,18 +40,6 @@ from drifteval.campaign.store import MANIFEST_FORMAT, CampaignStore, LockError, 
 DEFAULT_RESULTS = Path("results")
 # A Dask scheduler's address: protocol://host:port (distributed's comm protocols).
 _SCHEDULER_ADDRESS = re.compile(r"(tcp|tls|inproc|ucx|ws|wss)://\S+")
-
-
-class CampaignError(RuntimeError):
-    """The campaign cannot go ahead (spec changed, folder not a campaign); nothing was run."""
-
-
-class LaunchArgumentError(ValueError):
-    """An argument of :func:`launch` that does not fit; ``argument`` names it."""
-
-    def __init__(self, argument: str, message: str) -> None:
-        self.argument = argument
-        super().__init__(message)
 
 
 def check_launch_arguments(backend: str = "loky", scheduler: str | None = None,

@@ -187,7 +187,8 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of tex
 def load_folder(path: Path, *, check_controllers: bool = True):
     """The campaign of a results folder (the spec in its manifest); bad input otherwise.
     ``check_controllers=False`` for commands that only read its rows (``status``, ``table``)."""
-    from drifteval.campaign.launch import CampaignError, load_folder_campaign
+    from drifteval.campaign.errors import CampaignError
+    from drifteval.campaign.launch import load_folder_campaign
     from drifteval.campaign.spec import SpecError
     from drifteval.campaign.store import StoreError
 

@@ -83,7 +83,7 @@ def report_cmd(
     binomial CIs of the counts, Wilcoxon signed-rank tests of every arm against the baseline on
     the same ice sets (Holm-corrected), the outlier runs with their trace figures, the failed
     runs."""
-    from drifteval.analysis.report import build_report
+    from drifteval.pages.report import build_report
     from drifteval.control.registry import ControllerError
 
     load_folder(folder, check_controllers=False)  # read only: its import paths stay unimported

@@ -104,8 +104,8 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
     """Launch (:func:`drifteval.campaign.launch.launch`), then print Table I and the rate;
     ``folder``: resume that folder (whatever its name)."""
     from drifteval.campaign.aggregate import format_frame, table_title
-    from drifteval.campaign.launch import (CampaignError, LaunchArgumentError, campaign_folder,
-                                           launch)  # fmt: skip
+    from drifteval.campaign.errors import CampaignError, LaunchArgumentError
+    from drifteval.campaign.launch import campaign_folder, launch
     from drifteval.campaign.pool import default_jobs
     from drifteval.campaign.store import LockError, StoreError
 

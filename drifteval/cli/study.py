@@ -32,8 +32,8 @@ def sensitivity_cmd(
     """Morris elementary effects (SALib) of a finished [sensitivity] campaign: for every arm and
     headline output, mu* (mean absolute effect over the parameter's whole range), its
     confidence interval and sigma. Writes tables/sensitivity.* and figures/ in the folder."""
-    from drifteval.analysis import sensitivity
-    from drifteval.campaign.launch import CampaignError
+    from drifteval.pages import sensitivity
+    from drifteval.campaign.errors import CampaignError
     from drifteval.campaign.store import StoreError
 
     from drifteval.campaign.spec import code_arms_of_spec, code_note
@@ -74,7 +74,7 @@ def calibrate_cmd(
     """Calibrate parameters against the paper's single-run numbers (optuna TPE, seeded,
     resumable); every trial's runs are stored as campaigns under results/calibration-<name>/."""
     from drifteval.analysis import calibration
-    from drifteval.campaign.launch import CampaignError
+    from drifteval.campaign.errors import CampaignError
 
     errors = (calibration.CalibrationError, CampaignError, FileNotFoundError)
     with bad_input("SPEC", *errors):

@@ -9,8 +9,8 @@ the ACC envelope, the yaw-rate ESC filter, steering and engine-restore rate limi
 with ``c`` an :class:`ESCData` (the car, the gains' numbers and the scenario's numbers, all
 traced: a new car, gain or speed never recompiles) and the switches of :class:`ESCPolicy`
 static. ``x_plant: (15,)`` the plant state, ``u_applied: (6,)`` the input applied now,
-``info: (9,)`` in the order of :data:`drifteval.control.esc.INFO_KEYS`. The closed loop runs a
-whole ESC run as one compiled loop and a batch of runs as one call
+``info: (9,)`` in the order of :data:`drifteval.control.esc_gains.INFO_KEYS`. The closed loop
+runs a whole ESC run as one compiled loop and a batch of runs as one call
 (:func:`drifteval.sim.closed_loop.run_batch`).
 
 Round-off: ``np.interp`` becomes ``jnp.interp`` and numpy's ``tanh``/``**`` XLA's, so a step
@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from drifteval.control.esc import FL, FR, INFO_KEYS, RL, RR, ESCGains
+from drifteval.control.esc_gains import FL, FR, INFO_KEYS, RL, RR, ESCGains
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle.single_track import drag_force
 from drifteval.vehicle.params import VehicleParams

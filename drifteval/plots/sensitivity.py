@@ -6,9 +6,9 @@
   one way, the sign is written next to it) and hatched when it changes sign;
 - :func:`plot_mu_star_sigma`: ``sigma`` against ``mu_star`` (Morris's own diagram): far right =
   important; above the line ``sigma = mu_star`` = non-linear or interacting;
-- :func:`headline_figures`: both for every headline output of the paper's S2 run
-  (:data:`drifteval.analysis.sensitivity.HEADLINE`), named ``tornado_<arm>_<output>`` and
-  ``mustar_sigma_<arm>_<output>``.
+- :func:`headline_figures`: both for every headline output it is given (the paper's S2 run:
+  :data:`drifteval.analysis.sensitivity.HEADLINE`, passed in by the caller), named
+  ``tornado_<arm>_<output>`` and ``mustar_sigma_<arm>_<output>``.
 
 Sizes and fonts as :mod:`drifteval.plots.compare` (one paper column, 3.5 in wide, 8 pt); pyplot
 is imported inside the functions (headless).
@@ -23,6 +23,8 @@ import numpy as np
 from drifteval.plots.compare import RC
 
 if TYPE_CHECKING:
+    from collections.abc import Iterable
+
     from matplotlib.figure import Figure
 
     from drifteval.analysis.sensitivity import SensitivityResult
@@ -119,12 +121,14 @@ def plot_mu_star_sigma(result: SensitivityResult, arm: str, output: str, *, labe
     return fig
 
 
-def headline_figures(result: SensitivityResult, *, top: int = 8) -> dict[str, Figure]:
-    """A tornado and a mu*-sigma figure per headline output present in ``result``."""
-    from drifteval.analysis.sensitivity import HEADLINE
-
+def headline_figures(result: SensitivityResult,
+                     headline: Iterable[tuple[str, str, float | None]], *,
+                     top: int = 8) -> dict[str, Figure]:
+    """A tornado and a mu*-sigma figure per output of ``headline`` present in ``result``:
+    ``(arm, output, paper value or None)`` triples, the paper's value written in the tornado's
+    title."""
     figures = {}
-    for arm, output, paper in HEADLINE:
+    for arm, output, paper in headline:
         if not len(result.top(arm, output, 1)):
             continue
         figures[f"tornado_{arm}_{output}"] = plot_tornado(result, arm, output, top=top,
@@ -133,8 +137,9 @@ def headline_figures(result: SensitivityResult, *, top: int = 8) -> dict[str, Fi
     return figures
 
 
-def write_figures(result: SensitivityResult, out_dir, *, top: int = 8,
-                  suffixes: tuple[str, ...] = (".png",)) -> list:  # fmt: skip
+def write_figures(result: SensitivityResult, out_dir,
+                  headline: Iterable[tuple[str, str, float | None]], *, top: int = 8,
+                  suffixes: tuple[str, ...] = (".png",)) -> list:
     """:func:`headline_figures` into ``out_dir`` (one file per figure and suffix); the paths."""
     from pathlib import Path
 
@@ -143,7 +148,7 @@ def write_figures(result: SensitivityResult, out_dir, *, top: int = 8,
     from drifteval.plots.road import save_figure
 
     paths = []
-    for name, fig in headline_figures(result, top=top).items():
+    for name, fig in headline_figures(result, headline, top=top).items():
         for suffix in suffixes:
             paths.append(save_figure(fig, Path(out_dir) / f"{name}{suffix}"))
         plt.close(fig)
