@@ -418,6 +418,10 @@ def launch(
 
     from drifteval.campaign.aggregate import write_expected, write_summary
     from drifteval.campaign.pool import PoolOutcome, defer_interrupts, run_pool
+    from drifteval.campaign.pool import discard_prestarted, prestart
+
+    if backend != "dask" and (max_runs is None or max_runs > 1):
+        prestart(jobs)  # the workers import while the folder is read and the spec expanded
 
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
@@ -517,6 +521,7 @@ def launch(
             table = write_summary(campaign, store)
         ok = True
     finally:
+        discard_prestarted()  # those no pool took (nothing to run, or an error before)
         store.release_lock()
         if not ok and created:
             _remove_if_empty(store.folder)

@@ -373,6 +373,7 @@ def _worker_main(conn, controllers: dict[str, str]) -> None:
     die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     CONTROLLERS.update(controllers)
+    warm_up()
     while True:
         try:
             task = conn.recv()
@@ -380,8 +381,59 @@ def _worker_main(conn, controllers: dict[str, str]) -> None:
             return
         if task is None:
             return
+        if isinstance(task, tuple) and task[0] == "controllers":  # a worker started early
+            CONTROLLERS.update(task[1])
+            continue
         conn.send(("started", [spec.run_id for spec in task]))
         conn.send(("result", run_task(task, worker=True)))
+
+
+def warm_up() -> None:
+    """What every worker needs before its first run, done while it waits for it: the simulator
+    and the built-in controllers imported (JAX configured with them)."""
+    import drifteval.campaign.runner  # noqa: F401
+    import drifteval.control.esc  # noqa: F401
+    import drifteval.control.mpc.controller  # noqa: F401
+
+
+# Workers started before the pool that uses them (:func:`prestart`): they import while the
+# parent reads the folder and expands the spec.
+_EARLY: list[_Worker] = []
+
+
+def prestart(jobs: int) -> None:
+    """Start ``jobs`` local workers now, for the next local pool of this process; a no-op for
+    one job (runs then go inline) or another joblib backend. :func:`discard_prestarted` ends
+    those no pool took."""
+    if jobs < 2 or _backend()[0] != "local" or _EARLY:
+        return
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    for _ in range(jobs):
+        _EARLY.append(_start_worker(ctx, {}))
+
+
+def discard_prestarted() -> None:
+    while _EARLY:
+        w = _EARLY.pop()
+        try:
+            w.conn.send(None)
+            w.conn.close()
+        except OSError:
+            pass
+        w.process.join(timeout=5)
+        if w.process.is_alive():
+            w.process.kill()
+
+
+def _start_worker(ctx, controllers: dict[str, str]) -> _Worker:
+    parent, child = ctx.Pipe()
+    process = ctx.Process(target=_worker_main, args=(child, controllers),
+                          name="drifteval-worker", daemon=True)  # fmt: skip
+    process.start()
+    child.close()
+    return _Worker(process, parent)
 
 
 @dataclass
@@ -429,12 +481,15 @@ class _LocalPool:
     def _spawn(self) -> _Worker:
         from drifteval.control.registry import CONTROLLERS
 
-        parent, child = self.ctx.Pipe()
-        process = self.ctx.Process(target=_worker_main, args=(child, dict(CONTROLLERS)),
-                                   name="drifteval-worker", daemon=True)  # fmt: skip
-        process.start()
-        child.close()
-        worker = _Worker(process, parent)
+        while _EARLY:  # one started early, told the controllers registered since
+            worker = _EARLY.pop(0)
+            try:
+                worker.conn.send(("controllers", dict(CONTROLLERS)))
+            except OSError:
+                continue  # it died waiting
+            self.workers.append(worker)
+            return worker
+        worker = _start_worker(self.ctx, dict(CONTROLLERS))
         self.workers.append(worker)
         return worker
 

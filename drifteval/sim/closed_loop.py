@@ -70,6 +70,7 @@ import pandas as pd
 
 from drifteval._io import atomic_write, json_safe
 from drifteval._jax import xla_on_callers_core
+from drifteval._precompiled import precompiled
 from drifteval._pytree import SMALL_DOUBLES as _SMALL_DOUBLES  # noqa: F401 (tests)
 from drifteval._pytree import pack as _pack
 from drifteval._pytree import pack_small as _pack_small
@@ -245,7 +246,7 @@ def _sensed(p: VehicleParams, envs: plant.Env, x, u_other):
     return jnp.concatenate(parts)
 
 
-@partial(jax.jit, static_argnames=("layout", "n_steps"))
+@precompiled(static_argnames=("layout", "n_steps"))
 def _period(data, inp, layout, n_steps: int):
     """One control period, one dispatch: ``data`` = ``(params, envs, lim)`` in small vectors
     (:func:`_pack_small`), ``inp`` = ``[x (C*15), u0 (C*6), u1 (C*6), acc (N_ACC)]``. Returns
@@ -262,7 +263,7 @@ def _period(data, inp, layout, n_steps: int):
             jnp.concatenate([sensed, acc]))  # fmt: skip
 
 
-@partial(jax.jit, static_argnames=("layout",))
+@precompiled(static_argnames=("layout",))
 def _start(data, x, u_other, layout):
     """At the initial states ``x: (C, 15)``: ``[sensed, acc]`` (see :func:`_period`)."""
     p, envs, lim = _unpack_small(data, layout)
@@ -283,7 +284,7 @@ def _split_loop_state(static: loop_jax.LoopStatic, vec):
     return queue, vec[-_NU:]
 
 
-@partial(jax.jit, static_argnames=("layout", "n_steps", "static"))
+@precompiled(static_argnames=("layout", "n_steps", "static"))
 def _period_loop(data, inp, lin, layout, n_steps: int, static: loop_jax.LoopStatic):
     """:func:`_period` with the ego's real loop: ``data`` also holds the loop's numbers, ``lin``
     = ``[loop state (:func:`_loop_state_jax`), k]`` with ``k`` the control step whose command
@@ -316,7 +317,7 @@ def _loop_state_jax(queue, a):
     return jnp.concatenate([*parts, a])
 
 
-@partial(jax.jit, static_argnames=("layout", "static"))
+@precompiled(static_argnames=("layout", "static"))
 def _start_loop(data, x, u, layout, static: loop_jax.LoopStatic):
     """:func:`_start` with the ego's real loop (``u: (C, 6)`` the initial inputs): ``[sensed,
     acc]`` and the ego's measurement at control step 0, ``[x_plant, x_st, u_applied]``."""
@@ -685,6 +686,10 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
     drivers = [_ControllerDriver(ctrl, scenario), *others]  # car order: the ego first
     x_first = cars.x[0]
 
+    if loop is None:
+        period = _period.bind(layout=layout, n_steps=n_sub)
+    else:
+        period_loop = _period_loop.bind(layout=layout, n_steps=n_sub, static=static)
     rows = _Rows()
     infos: list[dict[str, float]] = [{} for _ in drivers]
     status, message = "ok", ""
@@ -716,10 +721,9 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
 
         inp = np.concatenate([cars.x.ravel(), U.ravel(), acc])
         if loop is None:
-            moved, sensed = _period(data, inp, layout, n_sub)
+            moved, sensed = period(data, inp)
         else:
-            moved, sensed, loop_state, meas = _period_loop(data, inp, np.append(loop_state, k),
-                                                           layout, n_sub, static)  # fmt: skip
+            moved, sensed, loop_state, meas = period_loop(data, inp, np.append(loop_state, k))
             loop_state, meas = np.asarray(loop_state), np.asarray(meas)
             u_stop, u_now = meas[-2 * _NU : -_NU], meas[-_NU:]
             if recorded:  # the input applied at the instant, not the command's start
@@ -895,8 +899,7 @@ def _rows_bucket(n: int) -> int:
     return max(4096, 1 << (int(n) - 1).bit_length())
 
 
-@partial(jax.jit, static_argnames=("layout", "policy", "n_steps", "max_rows", "trace_every",
-                                   "loop"))  # fmt: skip
+@precompiled(static_argnames=("layout", "policy", "n_steps", "max_rows", "trace_every", "loop"))
 def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
                 trace_every: int, loop: loop_jax.LoopStatic | None = None):  # fmt: skip
     """Whole runs of a device controller ``policy`` (see :mod:`drifteval.control.esc_jax`),

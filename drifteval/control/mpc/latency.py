@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drifteval._precompiled import precompiled
 from drifteval._pytree import pack_small, unpack_small
 from drifteval.control.mpc.ocp import dynamics
 from drifteval.scenario import loop_jax
@@ -89,7 +90,7 @@ def model_of(ocp):
     return tuple(jnp.asarray(f) for f in flats), layout
 
 
-@partial(jax.jit, static_argnames=("layout", "static", "steps"))
+@precompiled(static_argnames=("layout", "static", "steps"))
 def _predict(data, inp, us, ue, layout, static, steps: int):
     vp, mp, knots = unpack_small(data, layout)
     q = static.queue

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from drifteval._precompiled import precompiled
 from drifteval._pytree import pack, unpack
 from drifteval.control.mpc.params import MPCParams
 from drifteval.scenario.road import LANE_WIDTH_M, kappa_at
@@ -173,7 +174,7 @@ def model_patterns() -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(model), np.asarray(residual)
 
 
-@jax.jit
+@precompiled
 def _model_patterns():
     from drifteval.scenario.road import paper_road
     from drifteval.vehicle.params import LC500
@@ -388,7 +389,10 @@ def _compiled(N: int, lm_reg: float) -> dict:
     weight set and road of that length (the knots are data too)."""
     S = structure(N, lm_reg)
     return {
-        "linearise": jax.jit(partial(linearise_packed, S), static_argnames=("layout",)),
+        # S is fixed by the source and (N, lm_reg): the tag keys the stored programs by them
+        "linearise": precompiled(partial(linearise_packed, S), static_argnames=("layout",),
+                                 tag=f"N={N},lm_reg={float(lm_reg).hex()}",
+                                 name=f"{__name__}.linearise_packed"),
         "cost": jax.jit(cost),
         "defects": jax.jit(defects),
     }
@@ -447,10 +451,13 @@ class OCP:
         flat, layout = pack_data(self.vp, self.mp, self.knots, self.edges_m)
         return jnp.asarray(flat), layout
 
+    @cached_property
+    def _linearise(self):
+        return self._fns["linearise"].bind(layout=self.packed[1])
+
     def linearise_vector(self, inp: np.ndarray) -> np.ndarray:
         """:func:`linearise_packed` on ``inp = [Z, P, x_meas, u_meas]``, as a host array."""
-        data, layout = self.packed
-        return np.asarray(self._fns["linearise"](data, inp, layout=layout))
+        return np.asarray(self._linearise(self.packed[0], inp))
 
     def jitted_linearise(self, Z, P, x_meas, u_meas):
         """``(Px, q, Ax, l, u, cost, max_defect)`` at ``Z`` (host arrays)."""
