@@ -1,4 +1,10 @@
-"""JAX settings every process of drifteval uses.
+"""JAX settings every process of drifteval uses, made where JAX is first needed.
+
+Every module of drifteval that computes with JAX takes it from here,
+``from drifteval._jax import jax, jnp`` (or ``lax``): JAX is imported and configured
+(:func:`configure_jax`) at the first use of one of their names, so a command that simulates
+nothing (``--help``, ``status``, ``table``, ``query``, ``controllers``) never imports it, and
+no model is traced before float64 is on.
 
 - float64 everywhere: without ``jax_enable_x64`` JAX silently downcasts and the tyre and MPC
   derivatives lose the precision the SQP needs (design.md, pitfalls).
@@ -29,6 +35,7 @@ import threading
 from pathlib import Path
 
 _CONFIGURED = False
+_ON_CONFIGURE: list = []  # on_configure's hooks
 _BACKEND_STARTED = False
 _XLA_THREADS: tuple[int, ...] = ()  # the threads XLA's CPU client started (start_cpu_backend)
 # xla_on_callers_core's state: the live scopes by calling thread (core, nesting depth, the
@@ -36,6 +43,30 @@ _XLA_THREADS: tuple[int, ...] = ()  # the threads XLA's CPU client started (star
 _SCOPES: dict[int, dict] = {}
 _XLA_SAVED: dict[int, set[int]] = {}
 _SCOPES_LOCK = threading.Lock()
+
+
+class _Configured:
+    """A JAX module that is imported, JAX configured first, at the first use of one of its
+    names (each name then kept on the instance: later uses cost a plain attribute lookup)."""
+
+    def __init__(self, module: str) -> None:
+        self._module = module
+
+    def __getattr__(self, name: str):
+        import importlib
+
+        configure_jax()
+        value = getattr(importlib.import_module(self._module), name)
+        setattr(self, name, value)
+        return value
+
+    def __repr__(self) -> str:
+        return f"<{self._module}, configured by drifteval at its first use>"
+
+
+jax = _Configured("jax")
+jnp = _Configured("jax.numpy")
+lax = _Configured("jax.lax")
 
 
 def cache_dir() -> Path:
@@ -62,7 +93,17 @@ def configure_jax() -> None:
     except OSError:
         pass  # a read-only home: run without the persistent cache rather than fail
     _CONFIGURED = True
+    for hook in _ON_CONFIGURE:
+        hook()
     start_cpu_backend()  # ~10 ms
+
+
+def on_configure(hook) -> None:
+    """Call ``hook()`` once JAX is configured (now, if it is): the pytree classes defined
+    before JAX was imported register themselves so."""
+    _ON_CONFIGURE.append(hook)
+    if _CONFIGURED:
+        hook()
 
 
 def start_cpu_backend() -> None:

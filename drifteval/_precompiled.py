@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import hashlib
 import os
 import pickle
@@ -79,16 +80,13 @@ def precompiled(fun: Callable | None = None, *, static_argnames: tuple[str, ...]
 
 
 class Precompiled:
-    """See :func:`precompiled`. ``.jit`` is the plain jitted function."""
+    """See :func:`precompiled`."""
 
     def __init__(self, fun: Callable, static_argnames: tuple[str, ...], tag: str,
                  name: str | None):  # fmt: skip
-        import jax
-
         import inspect
 
         self.fun = fun
-        self.jit = jax.jit(fun, static_argnames=static_argnames)
         # the positions of the parameters, so a static argument given by position is found
         params = list(inspect.signature(fun).parameters)
         self._names = tuple(params)
@@ -99,6 +97,14 @@ class Precompiled:
         self._memo: dict[Any, Callable] = {}
         self.loaded = 0  # executables loaded from disk, compiled and stored (for tests, bench)
         self.stored = 0
+
+    @functools.cached_property
+    def jit(self):
+        """The plain ``jax.jit`` of the function (made at the first call: importing a module of
+        precompiled functions does not import JAX)."""
+        from drifteval._jax import jax
+
+        return jax.jit(self.fun, static_argnames=self.static_argnames)
 
     def __call__(self, *args, **kwargs):
         if len(args) > self._first_static:  # statics by position: as keywords
@@ -114,6 +120,10 @@ class Precompiled:
         if fn is None:
             fn = self._resolve(sig, args, kwargs, statics)
         return fn(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        """The signatures met so far, each a program of its own (as ``jax.jit``'s)."""
+        return len(self._memo)
 
     def bind(self, **statics) -> Callable:
         """The function with its static arguments fixed, for a hot loop: after the first call
@@ -142,7 +152,7 @@ class Precompiled:
         return call
 
     def _signature(self, args, kwargs, statics):
-        import jax
+        from drifteval._jax import jax
 
         leaves, tree = jax.tree_util.tree_flatten((args, kwargs))
         return statics, tree, tuple(_aval(x) for x in leaves)
@@ -197,7 +207,7 @@ class Precompiled:
         loaded executable cannot run."""
 
         def first(*a, **k):
-            import jax
+            from drifteval._jax import jax
 
             try:
                 out = compiled(*a, **k)
@@ -221,7 +231,7 @@ def _compile_uncached(lowered):
     programs this process compiled before are passed by too (they may hold such an executable):
     the lowering's own (``compiler_options`` given, though empty: the same options) and the
     compile's (cleared)."""
-    import jax
+    from drifteval._jax import jax
     from jax.experimental.compilation_cache import compilation_cache
 
     with _lock:
@@ -292,7 +302,7 @@ def _exact(value: Any) -> str:
         return f"{value.dtype}{value.shape}:{np.ascontiguousarray(value).tobytes().hex()}"
     if isinstance(value, np.dtype):
         return f"dtype:{value}"
-    import jax
+    from drifteval._jax import jax
 
     if isinstance(value, jax.tree_util.PyTreeDef):
         return _tree_exact(value)
@@ -327,7 +337,7 @@ def code_key() -> str:
     global _code_key
     if _code_key is None:
         configure_jax()
-        import jax
+        from drifteval._jax import jax
         import jaxlib
         import numpy as np
 

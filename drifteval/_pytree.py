@@ -2,16 +2,25 @@
 
 Follows mjx/_src/dataclasses.py: a parameter object can be passed straight into a jitted
 function, and a change of a number does not retrace, while a change of a static field does.
+
+A class is registered with JAX when JAX is configured (:func:`drifteval._jax.configure_jax`,
+at the first use of JAX by drifteval), or at once if JAX is imported already: so the parameter
+classes can be imported, read and written without importing JAX.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from typing import Any
 
-import jax
 import numpy as np
+
+from drifteval._jax import configure_jax, jax, on_configure
+
+_PENDING: list[tuple[type, list[str], list[str]]] = []  # classes to register once JAX is there
+_REGISTERED = False
 
 
 def static_field(default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:
@@ -25,7 +34,23 @@ def pytree_dataclass(cls: type) -> type:
     fields = dataclasses.fields(cls)
     meta = [f.name for f in fields if f.metadata.get("static", False)]
     data = [f.name for f in fields if not f.metadata.get("static", False)]
-    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+    _PENDING.append((cls, data, meta))
+    if _REGISTERED or "jax" in sys.modules:  # JAX is there already: register now
+        configure_jax()
+        register_pending()
+    return cls
+
+
+def register_pending() -> None:
+    """Register every pytree dataclass defined so far with JAX (once JAX is configured)."""
+    global _REGISTERED
+    _REGISTERED = True
+    while _PENDING:
+        cls, data, meta = _PENDING.pop(0)
+        jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+
+on_configure(register_pending)
 
 
 # -- one flat vector per pytree: what a jitted call of the hot loops takes --------------------------

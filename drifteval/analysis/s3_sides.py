@@ -120,7 +120,7 @@ def record(scenario, **mpc_options: Any) -> tuple[Any, RecordingMPC]:
 def term_costs(mp, Z: np.ndarray, P: np.ndarray, edges=None) -> dict[str, float]:
     """The cost of eq. (5) of plan ``Z`` split by term (module docstring); their sum is
     ``ocp.cost(mp, Z, P)``. ``edges``: the road's ``(left, right)`` [m] (None: the paper's)."""
-    import jax
+    from drifteval._jax import jax
 
     from drifteval.control.mpc import ocp
 

@@ -34,11 +34,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from drifteval._jax import jax, jnp
 from drifteval.vehicle import single_track as st
 from drifteval.vehicle.params import VehicleParams
 

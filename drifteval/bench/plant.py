@@ -52,6 +52,7 @@ from statistics import median
 
 import numpy as np
 
+from drifteval._jax import jax, jnp
 from drifteval._jax import pinned_to_one_core
 
 CHUNK_STEPS = 20  # plant steps per advance call: the closed loop's 20 ms at 1 ms
@@ -67,7 +68,7 @@ SPEED_GAIN = 3000.0  # N m per m/s of speed error (total engine torque at the wh
 def bench_scenario():
     """``(params, road, env, x0)``: the paper road with scenario S2's three ice patches, the car
     in the right lane at s = 0 and 25 m/s, wheels rolling."""
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     from drifteval.scenario.friction import FrictionMap, paper_s2_patches
     from drifteval.scenario.road import paper_road
@@ -105,8 +106,8 @@ def _lane_keeping_input(p, road, x: np.ndarray) -> np.ndarray:
 
 def measure_throughput(seconds: float = 20.0, repeats: int = 5, core: int | None = None) -> dict:
     """Simulated seconds per wall second of the plant in 20 ms chunks, pinned to one core."""
-    import jax
-    import jax.numpy as jnp
+    from drifteval._jax import jax
+    from drifteval._jax import jnp
 
     from drifteval.sim import plant as sim_plant
     from drifteval.vehicle import double_track as dtk
@@ -182,7 +183,7 @@ def measure_throughput(seconds: float = 20.0, repeats: int = 5, core: int | None
 def _advance_by_s():
     """``plant.advance`` with each wheel's friction read by its ``s`` alone
     (``plant.wheel_mu_by_s``): the same integrator, dynamics and chunking."""
-    import jax
+    from drifteval._jax import jax
 
     from drifteval.sim import plant as sim_plant
     from drifteval.vehicle.integrators import rk4_foh
@@ -201,7 +202,7 @@ def measure_friction_read(seconds: float = 20.0, repeats: int = 5, core: int | N
     inputs replayed on the device (no host round trip), the two variants back to back in each
     repeat so that load drifts hit both; medians of ``repeats``, and of the per-repeat
     difference and ratio (on a shared machine: short and many, e.g. 2 s and 51 repeats)."""
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     from drifteval.sim import plant as sim_plant
 
@@ -360,11 +361,9 @@ core = int(sys.argv[1])
 if core >= 0:
     os.sched_setaffinity(0, {core})  # before JAX starts any thread: all of them inherit it
 import drifteval
-import jax
 from drifteval.bench.plant import CHUNK_STEPS, bench_scenario, _lane_keeping_input
 from drifteval.sim import plant
 p, road, env, x0 = bench_scenario()
-import jax.numpy as jnp
 import numpy as np
 u = jnp.asarray(_lane_keeping_input(p, road, np.asarray(x0)))
 jax.block_until_ready((env, x0, u))
@@ -425,7 +424,7 @@ def measure_compile(core: int | None = None) -> dict:
 
 def run_plant_bench(seconds: float = 20.0, repeats: int = 5) -> dict:
     """Throughput (``seconds`` simulated per repeat, median of ``repeats``) and compile times."""
-    import jax
+    from drifteval._jax import jax
 
     import drifteval
 

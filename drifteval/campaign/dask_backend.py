@@ -105,13 +105,15 @@ class WorkerSetup(_worker_plugin_base()):
 
 def use_jax_cache(path: Path) -> None:
     """Make ``path`` JAX's persistent compilation cache. Only before the worker's first
-    compilation: JAX opens its cache then and keeps that folder."""
-    import jax
+    compilation: JAX opens its cache then and keeps that folder. The stored executables
+    (:mod:`drifteval._precompiled`) go beside it."""
+    from drifteval._jax import jax  # configured first, so its default folder is replaced
 
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:
         return  # unwritable: the worker runs without that cache rather than fail
+    os.environ["DRIFTEVAL_JAX_CACHE"] = str(path)
     jax.config.update("jax_compilation_cache_dir", str(path))
 
 
@@ -152,7 +154,7 @@ def environment() -> dict[str, Any]:
 def worker_info() -> dict[str, Any]:
     """Run on each worker by :func:`dask_parallel`: its environment, host, pid, core, cache and
     CPU model."""
-    import jax
+    from drifteval._jax import jax
 
     from drifteval.campaign.runner import _CORE
 

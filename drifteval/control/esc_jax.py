@@ -23,10 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from drifteval._jax import jax, jnp
 from drifteval.control.esc_gains import FL, FR, INFO_KEYS, RL, RR, ESCGains
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle.single_track import drag_force

@@ -227,7 +227,7 @@ class FrictionMap:
         """Pack into fixed-size jax arrays, padded with inert patches; at most ``max_patches``.
         Sides become bands of the ego lane centred at ``e_ref_m``, ``lane_width_m`` wide (needed
         only when a patch has a side)."""
-        import jax.numpy as jnp
+        from drifteval._jax import jnp
 
         n = len(self.patches)
         if n > max_patches:
@@ -267,7 +267,7 @@ def mu_at_jax(arrays: FrictionArrays, s, front, e=None):
     and a full-width patch's band excludes no ``e``, NaN included: with full-width patches the
     result is the by-``s`` result bit for bit.
     """
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     front = jnp.asarray(front, dtype=jnp.float64)
     acts = front * arrays.on_front + (1.0 - front) * arrays.on_rear > 0.5  # (P,)

@@ -19,10 +19,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from drifteval._jax import jax, jnp
 from drifteval.scenario.loop import CHANNELS, PLANT_STEP_S, LoopConfig
 from drifteval.vehicle import double_track as dt
 

@@ -177,7 +177,7 @@ def kappa_at(knots_s, knots_kappa, s):
     Clamps to the end values outside ``[knots_s[0], knots_s[-1]]``. ``s`` may be a scalar or an
     array of any shape; the knots are 1-D arrays (close over them as ``jnp`` constants).
     """
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     # Sum of clipped ramps instead of jnp.interp: the same piecewise-linear function, but a
     # few fused vector ops with no search, about 3x cheaper inside the plant's RK4 loop, and
@@ -336,7 +336,7 @@ class Road:
 
     def kappa(self, s):
         """Curvature [1/m] at ``s``: numpy in, numpy out; jax array or tracer in, jax out."""
-        import jax
+        from drifteval._jax import jax
 
         if isinstance(s, jax.Array):
             return kappa_at(self._knots_jnp()[0], self._knots_jnp()[1], s)
@@ -348,7 +348,7 @@ class Road:
         return functools.partial(kappa_at, knots_s, knots_kappa)
 
     def _knots_jnp(self):
-        import jax.numpy as jnp
+        from drifteval._jax import jnp
 
         return (
             jnp.asarray(self.knots_s, dtype=jnp.float64),

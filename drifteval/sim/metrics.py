@@ -199,7 +199,7 @@ def limits_array(e_ref_m: float, left_edge_m: float, right_edge_m: float):
 
 def _state_terms(x, lim, params: VehicleParams):
     """Per-state terms ``(l, |beta|, |e|, beyond, V)`` of one plant state ``x: (15,)``, JAX."""
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     e, th = x[dt.IE], x[dt.ITHETA]
     half_l, half_w = 0.5 * params.body_length_m, 0.5 * params.body_width_m
@@ -219,7 +219,7 @@ def _state_terms(x, lim, params: VehicleParams):
 def init_accumulators(x, lim, params: VehicleParams, gap=None):
     """Accumulators ``(N_ACC,)`` holding the initial state ``x: (15,)`` (and the initial body
     clearance ``gap`` to another car, None: alone). JAX."""
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     lat, beta, abs_e, beyond, speed = _state_terms(x, lim, params)
     gap = jnp.inf if gap is None else gap
@@ -229,7 +229,7 @@ def init_accumulators(x, lim, params: VehicleParams, gap=None):
 
 def accumulate(acc, x, lim, params: VehicleParams, gap=None):
     """``acc`` after one more state ``x: (15,)`` (clearance ``gap`` to the other car). JAX."""
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     lat, beta, abs_e, beyond, speed = _state_terms(x, lim, params)
     gap = jnp.inf if gap is None else gap
@@ -275,7 +275,7 @@ def from_accumulators(
 
 def body_rectangle_jax(x, params: VehicleParams):
     """:func:`body_rectangle` of one state ``x: (15,)``: corners ``(4, 2)``. JAX."""
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     half_l, half_w = 0.5 * params.body_length_m, 0.5 * params.body_width_m
     xc = jnp.stack([half_l, -half_l, -half_l, half_l])
@@ -287,7 +287,7 @@ def body_rectangle_jax(x, params: VehicleParams):
 def rectangle_clearance_jax(A, B):
     """:func:`rectangle_clearance` of two quadrilaterals ``A, B: (4, 2)``: ``(gap, overlap)``,
     gap 0 where they overlap. JAX."""
-    import jax.numpy as jnp
+    from drifteval._jax import jnp
 
     def separated(poly):
         edges = jnp.roll(poly, -1, axis=0) - poly

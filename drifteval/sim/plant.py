@@ -15,9 +15,8 @@ from __future__ import annotations
 from functools import partial
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 
+from drifteval._jax import jax, jnp
 from drifteval.scenario.friction import FrictionArrays, FrictionMap, mu_at_jax
 from drifteval.scenario.road import Road
 from drifteval.scenario.road import kappa_at as road_kappa_at

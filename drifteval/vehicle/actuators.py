@@ -11,9 +11,9 @@ the step is clipped to the rate limit.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from drifteval._jax import jnp
 from drifteval.vehicle.params import VehicleParams
 
 

@@ -21,8 +21,8 @@ longitudinal and lateral, is a first-order lag toward its quasi-static value (as
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 
+from drifteval._jax import jnp
 from drifteval.vehicle import single_track
 from drifteval.vehicle.params import G, VehicleParams
 

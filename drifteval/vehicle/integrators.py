@@ -7,8 +7,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-import jax
-import jax.numpy as jnp
+from drifteval._jax import jax, jnp
 
 
 def rk4(f: Callable, dt: float) -> Callable:

@@ -15,8 +15,8 @@ total engine torque at the wheels (N m, >= 0, split ``f_eng`` to the front), axl
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 
+from drifteval._jax import jnp
 from drifteval.vehicle import tire
 from drifteval.vehicle.params import G, VehicleParams
 

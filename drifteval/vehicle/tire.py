@@ -11,7 +11,7 @@ eq. (2) reaches ``mu Fz`` with zero slope and zero curvature at ``sigma_sl = 3 m
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+from drifteval._jax import jnp
 
 
 def total_force(sigma, mu, Fz, C):

@@ -16,10 +16,9 @@ from __future__ import annotations
 from functools import lru_cache, partial
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from drifteval._jax import jax, jnp
 from drifteval._precompiled import precompiled
 from drifteval._pytree import pack_small, unpack_small
 from drifteval.control.mpc.ocp import dynamics

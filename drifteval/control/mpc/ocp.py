@@ -29,11 +29,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property, lru_cache, partial
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from drifteval._jax import jax, jnp
 from drifteval._precompiled import precompiled
 from drifteval._pytree import pack, unpack
 from drifteval.control.mpc.params import MPCParams
