@@ -89,7 +89,7 @@ def test_sparsity_pattern_does_not_depend_on_the_linearisation_point(ocp):
     Z, P = _trajectory(ocp)
     Z[:, st.IDPHI] = 0.0
     Ax = np.asarray(ocp.jitted_linearise(Z, P, Z[0, :NX], Z[0, NX:])[2])
-    assert Ax.shape == S["A_perm"].shape
+    assert Ax.shape == S.A_perm.shape
     # d(sdot)/d(dphi) of the first node is structurally present (its value is zero here)
     A = ocp.csc("A", Ax)
     row = st.IS  # the s-defect row of stage 0
@@ -197,9 +197,9 @@ def test_sparse_one_pass_linearisation_equals_the_dense_reference(ocp):
     np.testing.assert_allclose(A[:n_dyn], A_ref, rtol=1e-12, atol=1e-12 * np.abs(A_ref).max())
     Pm = ocp.csc("P", Px).toarray()
     S = ocp.structure
-    rate_and_lm = ocp.csc("P", S["P_lm"] + np.asarray(
+    rate_and_lm = ocp.csc("P", S.P_lm + np.asarray(
         2.0 * np.asarray([ocp.mp.S_delta, *[ocp.mp.S_tau] * 3]) / ocp.mp.dt_s**2
-        * D_STAGE[NX:] ** 2) @ S["P_rate_unit"]).toarray()  # fmt: skip
+        * D_STAGE[NX:] ** 2) @ S.P_rate_unit).toarray()  # fmt: skip
     H = np.triu(Pm - rate_and_lm)
     np.testing.assert_allclose(H, np.triu(H_ref), rtol=1e-10, atol=1e-10 * np.abs(H_ref).max())
     np.testing.assert_allclose(q, q_ref, rtol=1e-9, atol=1e-9 * np.abs(q_ref).max())

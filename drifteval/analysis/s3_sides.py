@@ -226,7 +226,7 @@ def _sqp(ocp_obj, Z, P, x, u, side: str | None, iters: int, merit_search: bool =
         u_all = np.concatenate([hi, b_hi - Z[rows, 8]])
         accepted, step, h_max = False, np.inf, np.inf
         for _ in range(16):
-            Pv = Px + (lam / lm_base - 1.0) * S["P_lm"]
+            Pv = Px + (lam / lm_base - 1.0) * S.P_lm
             qp = osqp.OSQP()
             qp.setup(P=ocp_obj.csc("P", Pv), q=q, A=A, l=l_all, u=u_all, **OSQP_SETTINGS)
             res = qp.solve(raise_error=False)

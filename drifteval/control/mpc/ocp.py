@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property, lru_cache, partial
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -193,8 +194,33 @@ def _model_patterns():
     return model, residual
 
 
+class Structure(NamedTuple):
+    """The fixed sparsity of the QP of ``N`` stages (:func:`structure`): sizes, the CSC patterns
+    of P (upper triangle) and A with their COO->CSC permutations, and the constant parts."""
+
+    N: int
+    n_var: int  # QP variables, (N + 1) * 13
+    n_con: int  # QP constraints
+    A_perm: np.ndarray  # COO -> CSC order of A's values
+    A_ind: np.ndarray  # CSC row indices and column pointers of A
+    A_ptr: np.ndarray
+    blk: tuple[np.ndarray, np.ndarray]  # (rows, cols) of a defect block's nonzeros in (9, 26)
+    n_ident: int  # identity rows of A (z_0 fixed, input and wheel-speed bounds)
+    P_perm: np.ndarray  # COO -> CSC order of P's values
+    P_ind: np.ndarray
+    P_ptr: np.ndarray
+    P_lm: np.ndarray  # the Levenberg-Marquardt diagonal, in P's CSC order
+    P_rate_unit: np.ndarray  # (4, nnz) input-rate Hessian per unit weight, in P's CSC order
+    n_stage: int  # P's stage-block entries (before the rate coupling)
+    n_cross: int  # P's (u_k, u_k+1) rate-coupling entries
+    triu: tuple[np.ndarray, np.ndarray]  # (a, b) of a stage block's upper-triangle entries
+    res_cols: np.ndarray  # the stage variables the cost reads
+    hess_on_used: np.ndarray  # which stage entries lie in the Gauss-Newton block of res_cols
+    hess_ab: tuple[np.ndarray, np.ndarray]  # their positions in that (used x used) block
+
+
 @lru_cache(maxsize=None)
-def structure(N: int, lm_reg: float) -> dict:
+def structure(N: int, lm_reg: float) -> Structure:
     """Fixed CSC patterns of P (upper triangle) and A for ``N`` stages, the COO->CSC
     permutations, and the constant parts: the identity rows of A, the Levenberg-Marquardt
     diagonal, and the input-rate Hessian pattern per unit weight (its weights are data).
@@ -258,17 +284,17 @@ def structure(N: int, lm_reg: float) -> dict:
     where_used = -np.ones(NZ, dtype=int)
     where_used[res_cols] = np.arange(len(res_cols))
     on_used = gauss_newton[a, b]
-    return dict(
+    return Structure(
         N=N, n_var=n_var, n_con=n_con,
         A_perm=A_perm, A_ind=A_ind, A_ptr=A_ptr, blk=(blk_r, blk_c),
         n_ident=len(ident_cols), P_perm=P_perm, P_ind=P_ind, P_ptr=P_ptr,
         P_lm=lm[P_perm], P_rate_unit=rate_unit[:, P_perm], n_stage=n_stage, n_cross=N * NU,
         triu=(a, b), res_cols=res_cols,
         hess_on_used=on_used, hess_ab=(where_used[a[on_used]], where_used[b[on_used]]),
-    )  # fmt: skip
+    )
 
 
-def linearise(S: dict, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_meas, u_meas,
+def linearise(S: Structure, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_meas, u_meas,
               edges=PAPER_EDGES_M):  # fmt: skip
     """QP data at the trajectory ``Z``: ``(Px, q, Ax, l, u, cost, max_defect)``, with ``Px``
     and ``Ax`` in CSC value order of the structure ``S``. Pure JAX in the vehicle ``vp``, the
@@ -294,12 +320,12 @@ def linearise(S: dict, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_meas, u_
     blk1 = E[None] - 0.5 * dt * J[1:]
     blk = jnp.concatenate([blk0, blk1], axis=2)  # (N, 9, 26)
     blk = blk * jnp.tile(Dz, 2)[None, None, :] / Dx[None, :, None]
-    br, bc = S["blk"]
-    A_coo = jnp.concatenate([blk[:, br, bc].reshape(-1), jnp.ones(S["n_ident"])])
-    Ax = A_coo[S["A_perm"]]
+    br, bc = S.blk
+    A_coo = jnp.concatenate([blk[:, br, bc].reshape(-1), jnp.ones(S.n_ident)])
+    Ax = A_coo[S.A_perm]
 
     # cost: stage residuals and their Jacobian along the variables the cost reads
-    cols = S["res_cols"]
+    cols = S.res_cols
 
     def r(z_used, z, p):
         y = stage_residual(mp, z.at[cols].set(z_used), p, edges)
@@ -308,13 +334,13 @@ def linearise(S: dict, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_meas, u_
     Jr, R = jax.vmap(jax.jacfwd(r, has_aux=True))(Z[:, cols], Z, P)  # (N+1, n_res, n_used)
     Jr = Jr * Dz[cols][None, None, :]
     H = 2.0 * jnp.einsum("kra,krb->kab", Jr, Jr)  # Gauss-Newton, (N+1, n_used, n_used)
-    ha, hb = S["hess_ab"]
-    a, _ = S["triu"]
-    on_used = np.nonzero(S["hess_on_used"])[0]
+    ha, hb = S.hess_ab
+    a, _ = S.triu
+    on_used = np.nonzero(S.hess_on_used)[0]
     stage = jnp.zeros((Z.shape[0], len(a))).at[:, on_used].set(H[:, ha, hb])
-    P_coo = jnp.concatenate([stage.reshape(-1), jnp.zeros(S["n_cross"])])
+    P_coo = jnp.concatenate([stage.reshape(-1), jnp.zeros(S.n_cross)])
     w_rate = 2.0 * rate_weights(mp) / dt**2 * Dz[NX:] ** 2
-    Px = P_coo[S["P_perm"]] + S["P_lm"] + w_rate @ S["P_rate_unit"]
+    Px = P_coo[S.P_perm] + S.P_lm + w_rate @ S.P_rate_unit
     U = Z[:, NX:]
     rate_cost, rate_grad = jax.value_and_grad(
         lambda U: jnp.sum(rate_weights(mp) * (jnp.diff(U, axis=0) / dt) ** 2)
@@ -359,11 +385,11 @@ _SOLVER_ONLY = dict(
 )
 
 
-def linearise_packed(S: dict, data, inp, layout):
+def linearise_packed(S: Structure, data, inp, layout):
     """:func:`linearise` with one input vector ``inp = [Z, P, x_meas, u_meas]`` (ravelled)
     and one output vector ``[Px, q, Ax, l, u, cost, max_defect]``: one transfer each way."""
     vp, mp, knots, edges = unpack(data, layout)
-    N1 = S["N"] + 1
+    N1 = S.N + 1
     Z = inp[: N1 * NZ].reshape(N1, NZ)
     P = inp[N1 * NZ : N1 * (NZ + NP)].reshape(N1, NP)
     x_meas = inp[N1 * (NZ + NP) : N1 * (NZ + NP) + NX]
@@ -372,9 +398,9 @@ def linearise_packed(S: dict, data, inp, layout):
     return jnp.concatenate([Px, q, Ax, l, u, jnp.stack([c, dmax])])
 
 
-def split_packed(S: dict, out: np.ndarray):
+def split_packed(S: Structure, out: np.ndarray):
     """The seven parts of :func:`linearise_packed`'s output (views)."""
-    sizes = [len(S["P_perm"]), S["n_var"], len(S["A_perm"]), S["n_con"], S["n_con"], 1, 1]
+    sizes = [len(S.P_perm), S.n_var, len(S.A_perm), S.n_con, S.n_con, 1, 1]
     parts, i = [], 0
     for n in sizes:
         parts.append(out[i : i + n])
@@ -423,22 +449,22 @@ class OCP:
         return dynamics(self.vp, self.mp, self.knots, x, u)
 
     @property
-    def structure(self) -> dict:
+    def structure(self) -> Structure:
         return structure(self.mp.N, self.mp.sqp_lm_reg)
 
     @property
     def n_var(self) -> int:
-        return self.structure["n_var"]
+        return self.structure.n_var
 
     @property
     def n_con(self) -> int:
-        return self.structure["n_con"]
+        return self.structure.n_con
 
     def csc(self, which: str, values) -> sp.csc_matrix:
         S = self.structure
         if which == "P":
-            return sp.csc_matrix((values, S["P_ind"], S["P_ptr"]), shape=(self.n_var, self.n_var))
-        return sp.csc_matrix((values, S["A_ind"], S["A_ptr"]), shape=(self.n_con, self.n_var))
+            return sp.csc_matrix((values, S.P_ind, S.P_ptr), shape=(self.n_var, self.n_var))
+        return sp.csc_matrix((values, S.A_ind, S.A_ptr), shape=(self.n_con, self.n_var))
 
     @property
     def _fns(self) -> dict:
