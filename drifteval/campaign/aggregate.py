@@ -44,11 +44,15 @@ import json
 import math
 from typing import Any, Callable, Iterator
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 
 from drifteval._io import json_exact, json_safe
+
+if TYPE_CHECKING:  # pandas is imported where a frame is made: `status` needs none
+    import pandas as pd
 from drifteval.campaign.choices import QUERY_FORMATS, TABLE_FORMATS  # noqa: F401
 from drifteval.campaign.spec import Campaign
 from drifteval.campaign.store import (TIMEOUT, WORKER_DIED, CampaignStore, StoreError,
@@ -191,18 +195,29 @@ def _connect(**tables: pa.Table):
     return con
 
 
-def _ordered(frame: pd.DataFrame, campaign: Campaign, first: str) -> pd.DataFrame:
-    """Rows in grid order: the grid point (in expansion order), then ``first`` (``v_ref_mps`` or
+def _grid_order(campaign: Campaign, first: str, records: list[dict[str, Any]]) -> list[int]:
+    """The order of ``records`` (dicts with ``arm``, ``v_ref_mps`` and maybe ``grid_point``)
+    in grid order: the grid point (in expansion order), then ``first`` (``v_ref_mps`` or
     ``arm``), then the other."""
     arms = {a: k for k, a in enumerate(arm_names(campaign))}
-    arm_key = frame["arm"].map(lambda a: arms.get(a, len(arms)))
-    keys = [frame["v_ref_mps"], arm_key] if first == "v_ref_mps" else [arm_key, frame["v_ref_mps"]]
-    if "grid_point" in frame:
+    points: dict[Any, int] = {}
+    if records and "grid_point" in records[0]:
         from drifteval.campaign.expand import grid_labels
 
         points = {p: k for k, p in enumerate(dict.fromkeys(grid_labels(campaign)))}
-        keys.insert(0, frame["grid_point"].map(lambda p: points.get(p, len(points))))
-    order = np.lexsort(tuple(reversed([np.asarray(k) for k in keys])))
+
+    def key(i: int) -> tuple:
+        r = records[i]
+        arm = arms.get(r["arm"], len(arms))
+        pair = (r["v_ref_mps"], arm) if first == "v_ref_mps" else (arm, r["v_ref_mps"])
+        return (points.get(r.get("grid_point"), len(points)), *pair)
+
+    return sorted(range(len(records)), key=key)
+
+
+def _ordered(frame: pd.DataFrame, campaign: Campaign, first: str) -> pd.DataFrame:
+    """``frame``'s rows in grid order (:func:`_grid_order`)."""
+    order = _grid_order(campaign, first, frame.to_dict(orient="records"))
     return frame.iloc[order].reset_index(drop=True)
 
 
@@ -329,10 +344,9 @@ def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
             f"left out{breakdown('lost_by_status', lost)}{mixed}")
 
 
-def status_table(campaign: Campaign, store: CampaignStore, *,
-                 expected: pa.Table | None = None) -> pd.DataFrame:  # fmt: skip
-    """Per (arm, speed): expected, done by status, left to run."""
-    expected = expected if expected is not None else expected_runs(campaign, store)
+def _status_counts(campaign: Campaign, store: CampaignStore,
+                   expected: pa.Table) -> tuple[list[str], list[tuple]]:  # fmt: skip
+    """:func:`status_table`'s columns and rows (in grid order), without pandas."""
     rows = store.read_rows(columns=["run_id", "status"])
     con = _connect(expected=expected, rows=rows)
     try:
@@ -342,14 +356,27 @@ def status_table(campaign: Campaign, store: CampaignStore, *,
         statuses = ["ok"] + [s for s in statuses if s != "ok"]
         counts = ", ".join(f"count(*) FILTER (WHERE r.status = '{s.replace(chr(39), chr(39) * 2)}')"
                            f" AS \"{s}\"" for s in statuses)  # fmt: skip
-        frame = con.execute(f"""
+        result = con.execute(f"""
             SELECT e.arm, first(e.controller) AS controller, e.v_ref_mps,
                    count(*) AS n_expected, {counts}, count(*) - count(r.run_id) AS "left"
             FROM expected e LEFT JOIN rows r USING (run_id)
-            GROUP BY e.arm, e.v_ref_mps""").df()
+            GROUP BY e.arm, e.v_ref_mps""")  # fmt: skip
+        columns = [d[0] for d in result.description]
+        records = result.fetchall()
     finally:
         con.close()
-    frame = _ordered(frame, campaign, "arm")
+    order = _grid_order(campaign, "arm", [dict(zip(columns, r)) for r in records])
+    return columns, [records[i] for i in order]
+
+
+def status_table(campaign: Campaign, store: CampaignStore, *,
+                 expected: pa.Table | None = None) -> pd.DataFrame:  # fmt: skip
+    """Per (arm, speed): expected, done by status, left to run."""
+    import pandas as pd
+
+    expected = expected if expected is not None else expected_runs(campaign, store)
+    columns, records = _status_counts(campaign, store, expected)
+    frame = pd.DataFrame.from_records(records, columns=columns)
     for column in frame.columns:
         if column not in ("arm", "controller", "v_ref_mps"):
             frame[column] = frame[column].astype("int64")
@@ -361,16 +388,22 @@ def status_lines(campaign: Campaign, store: CampaignStore) -> list[str]:
     running, the :func:`status_table`, damaged, quarantined and stray run files, and how to
     resume."""
     expected = expected_runs(campaign, store)
-    frame = status_table(campaign, store, expected=expected)
+    columns, records = _status_counts(campaign, store, expected)
     holder = store.lock_holder()
     state = (f"running (pid {holder.get('pid')} on {holder.get('host')} since "
              f"{holder.get('started_at')})" if holder else "not running")  # fmt: skip
-    n_expected, left = int(frame.n_expected.sum()), int(frame.left.sum())
-    statuses = [c for c in frame.columns
-                if c not in ("arm", "controller", "v_ref_mps", "n_expected", "left")]
-    by_status = ", ".join(f"{s} {int(frame[s].sum())}" for s in statuses)
+
+    def total(column: str) -> int:
+        k = columns.index(column)
+        return sum(int(r[k]) for r in records)
+
+    n_expected, left = total("n_expected"), total("left")
+    statuses = [c for c in columns if c not in ("arm", "controller", "v_ref_mps", "n_expected",
+                                                "left")]  # fmt: skip
+    by_status = ", ".join(f"{s} {total(s)}" for s in statuses)
+    numeric = [c not in ("arm", "controller") for c in columns]
     lines = [f"{campaign.name}: {n_expected - left} of {n_expected} runs done ({by_status}), "
-             f"{left} left; {state}", format_frame(frame, "text")]  # fmt: skip
+             f"{left} left; {state}", format_cells(columns, records, numeric, "text")]  # fmt: skip
     scan = store.scan()
     if scan.damaged:
         misfits = sum("does not fit" in why for _, why in scan.damaged)
@@ -421,10 +454,20 @@ def format_frame(frame: pd.DataFrame, fmt: str, *, title: str | None = None,
         return json.dumps(records, indent=1, allow_nan=False)
     if fmt not in ("text", "md"):
         raise ValueError(f"format must be one of {', '.join(TABLE_FORMATS)}, got {fmt!r}")
-    header = [str(c) for c in frame.columns]
-    body = [[_cell(v, digits) for v in rec] for rec in frame.itertuples(index=False)]
+    import pandas as pd
+
     numeric = [pd.api.types.is_numeric_dtype(frame[c]) and not pd.api.types.is_bool_dtype(frame[c])
                for c in frame.columns]  # fmt: skip
+    return format_cells(list(frame.columns), frame.itertuples(index=False), numeric, fmt,
+                        title=title, digits=digits)  # fmt: skip
+
+
+def format_cells(columns: list, records, numeric: list[bool], fmt: str, *,
+                 title: str | None = None, digits: int | None = 3) -> str:
+    """Rows ``records`` of ``columns`` as ``text`` (aligned, ``numeric`` columns to the right)
+    or ``md`` (a pipe table); cells as :func:`format_frame` writes them."""
+    header = [str(c) for c in columns]
+    body = [[_cell(v, digits) for v in rec] for rec in records]
     widths = [max([len(h)] + [len(r[k]) for r in body]) for k, h in enumerate(header)]
 
     def line(cells, sep):
