@@ -22,9 +22,10 @@ A calibration spec (TOML)::
 
     [calibration.fixed]         # optional constants of the same names
 
-Each trial is three ordinary campaigns under ``results/calibration-<name>/trials/`` (launched
-with :func:`drifteval.campaign.launch.launch`, so their rows and traces are stored, resumable
-and queryable): ``s2-<hash>`` (S2 at 25 m/s, the paper's patch positions, mpc and esc),
+Each trial is three ordinary campaigns under ``results/calibration-<name>/trials/``, built as
+data (:func:`trial_specs`) and validated like any campaign spec, then launched with
+:func:`drifteval.campaign.launch.launch`, so their rows and traces are stored, resumable and
+queryable: ``s2-<hash>`` (S2 at 25 m/s, the paper's patch positions, mpc and esc),
 ``s1-<hash>`` (S1 at 32 m/s, mpc) and ``s3-<hash>`` (S3 at 25 m/s, mpc), ``<hash>`` a hash of
 the trial's values. The optuna study lives in ``optuna.journal`` (a journal file: appends only,
 so a killed process loses at most the trial it was running); ``trials.parquet`` / ``trials.md``
@@ -64,14 +65,17 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Annotated, Any, Callable, Literal, Union
 
 import numpy as np
+from pydantic import AfterValidator, Discriminator, Field, Tag, ValidationError
 
 from drifteval._io import json_safe
 from drifteval.campaign.hashing import canonical_hash
+from drifteval.campaign.spec_models import TAG, Number, Table, Text, integer, refuse, translate
+from drifteval.campaign.spec_types import show, spec_key
+from drifteval.vehicle import params as vehicle_params
 
-KEYS = ("name", "seed", "trials", "startup_trials", "preset", "description", "jobs")
 _PATCH = re.compile(r"s2\.patches\[(\d)\]\.length_m")
 S2_PATCHES = (("front", 147.0), ("rear", 415.0), ("both", 600.0))  # paper Sec. V-B
 S2_DEFAULT_LENGTH_M = 10.0
@@ -150,73 +154,31 @@ def load_calibration(path: str | Path) -> CalibrationSpec:
 
 
 def parse_calibration(text: str, source: str = "<calibration>") -> CalibrationSpec:
-    """Validate a calibration spec (module docstring): names, ranges and that every trial's
-    campaigns are valid specs at every corner of the ranges."""
-    from drifteval.vehicle import params as vehicle_params
-
-    def fail(key: str, message: str):
-        raise CalibrationError(f"{source}: {key}: {message}")
-
+    """Validate a calibration spec (module docstring): its shape by the models below, then the
+    parameter names, and that every trial's campaigns are valid specs at every corner of the
+    ranges."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise CalibrationError(f"{source}: TOML syntax error: {err}") from None
-    if set(data) != {"calibration"}:
-        fail("", "must hold one [calibration] table (with .parameters and .fixed)")
-    cal = dict(data["calibration"])
-    params_raw = cal.pop("parameters", None)
-    fixed_raw = cal.pop("fixed", {})
-    for key in cal:
-        if key not in KEYS:
-            fail(f"[calibration].{key}", f"unknown key; allowed: {', '.join(KEYS)}, parameters, "
-                 "fixed")  # fmt: skip
-    for key in ("name", "seed", "trials"):
-        if key not in cal:
-            fail(f"[calibration].{key}", "is required")
-    name = cal["name"]
-    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,80}", name):
-        fail("[calibration].name", f"must be a folder name, got {name!r}")
-    ints = {}
-    for key, low, high in (("seed", 0, 2**63 - 1), ("trials", 1, MAX_TRIALS),
-                           ("startup_trials", 1, MAX_TRIALS), ("jobs", 1, 256)):  # fmt: skip
-        value = cal.get(key, {"startup_trials": 10, "jobs": 1}.get(key))
-        if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-            fail(f"[calibration].{key}", f"must be an integer in [{low}, {high}], got {value!r}")
-        ints[key] = value
-    preset = cal.get("preset", vehicle_params.DEFAULT_PRESET)
-    if preset not in vehicle_params.PRESETS:
-        fail("[calibration].preset", f"must be one of {', '.join(vehicle_params.PRESETS)}, "
-             f"got {preset!r}")  # fmt: skip
-    if not isinstance(params_raw, dict) or not params_raw:
-        fail("[calibration.parameters]", "must name at least one parameter")
-    parameters = []
-    for pname, value in params_raw.items():
-        key = f"[calibration.parameters].{pname!r}"
-        ok = isinstance(value, list) and len(value) in (2, 3) and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            for v in value[:2]) and (len(value) == 2 or value[2] == "log")  # fmt: skip
-        if not ok or not value[0] < value[1]:
-            fail(key, f"must be [low, high] or [low, high, \"log\"] with low < high, got {value!r}")
-        if len(value) == 3 and value[0] <= 0:
-            fail(key, f"a log range needs low > 0, got {value!r}")
-        _check_name(pname, fail, key)
-        parameters.append(Parameter(pname, float(value[0]), float(value[1]), len(value) == 3))
-    if not isinstance(fixed_raw, dict):
-        fail("[calibration.fixed]", "must be a table")
-    fixed = []
-    for pname, value in fixed_raw.items():
-        key = f"[calibration.fixed].{pname!r}"
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            fail(key, f"must be a number, got {value!r}")
-        if pname in params_raw:
-            fail(key, "is also a parameter")
-        _check_name(pname, fail, key)
-        fixed.append((pname, float(value)))
-    spec = CalibrationSpec(name=name, seed=ints["seed"], trials=ints["trials"],
-                           startup_trials=ints["startup_trials"], preset=preset,
-                           parameters=tuple(parameters), fixed=tuple(sorted(fixed)),
-                           description=str(cal.get("description", "")), jobs=ints["jobs"],
-                           source=source, text=text)  # fmt: skip
+    try:
+        cal = _CalibrationFile.model_validate(data).calibration
+    except ValidationError as err:
+        key, message = translate(err.errors(include_url=False)[0], data, root=_CalibrationFile,
+                                 tables=_TABLES)
+        raise CalibrationError(f"{source}: {key}: {message}") from None
+    for name in cal.parameters:
+        _check_name(name, source, ("calibration", "parameters", name))
+    for name in cal.fixed:
+        if name in cal.parameters:
+            _fail(source, ("calibration", "fixed", name), "is also a parameter")
+        _check_name(name, source, ("calibration", "fixed", name))
+    parameters = tuple(Parameter(name, *bounds[:2], len(bounds) == 3)
+                       for name, bounds in cal.parameters.items())
+    spec = CalibrationSpec(name=cal.name, seed=cal.seed, trials=cal.trials,
+                           startup_trials=cal.startup_trials, preset=cal.preset,
+                           parameters=parameters, fixed=tuple(sorted(cal.fixed.items())),
+                           description=cal.description, jobs=cal.jobs, source=source, text=text)
     # every corner must make valid campaigns (car bounds, option ranges, patches on the road)
     from drifteval.campaign.spec import SpecError
 
@@ -224,29 +186,86 @@ def parse_calibration(text: str, source: str = "<calibration>") -> CalibrationSp
         try:
             trial_campaigns(spec, corner)
         except SpecError as err:
-            fail("[calibration.parameters]", f"a range leaves what is allowed: {err}")
+            _fail(source, ("calibration", "parameters"), f"a range leaves what is allowed: {err}")
     return spec
 
 
-def _check_name(name: str, fail, key: str) -> None:
-    from drifteval.vehicle import params as vehicle_params
+# The spec's shape (pydantic models; their errors are worded by the campaign spec's translator).
+_TABLES = (("calibration", "parameters"), ("calibration", "fixed"))
+_RANGE_FORMS = '[low, high] or [low, high, "log"]'
 
+
+def _range_form(value: Any) -> str | None:
+    return TAG + ("log" if len(value) == 3 else "linear") if isinstance(value, list) else None
+
+
+def _increasing(bounds: Any) -> tuple:
+    """A range's low end is below its high end, and above 0 on a log scale."""
+    if not bounds[0] < bounds[1]:
+        raise refuse(f"must be {_RANGE_FORMS} with low < high, got {show(list(bounds))}")
+    if len(bounds) == 3 and bounds[0] <= 0.0:
+        raise refuse(f"a log range needs low > 0, got {show(list(bounds))}")
+    return tuple(bounds)
+
+
+Range = Annotated[
+    Union[Annotated[list[Number], Field(min_length=2, max_length=2,
+                                        description=f"{_RANGE_FORMS} with low < high"),
+                    Tag(TAG + "linear")],
+          Annotated[tuple[Number, Number, Literal["log"]], Tag(TAG + "log")]],
+    Discriminator(_range_form, custom_error_type="value_form",
+                  custom_error_message=f"must be {_RANGE_FORMS}",
+                  custom_error_context={"forms": _RANGE_FORMS}),
+    AfterValidator(_increasing)]
+Preset = Literal[tuple(vehicle_params.PRESETS)]
+FolderName = Annotated[str, Field(strict=True, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,80}$",
+                                  description="a folder name of letters, digits, '.', '_' and "
+                                              "'-' (at most 81, not starting with '.', '_' or "
+                                              "'-')")]
+Parameters = Annotated[dict[str, Range], Field(
+    min_length=1, description=f"a table naming at least one parameter: name = {_RANGE_FORMS}")]
+
+
+class _Calibration(Table):
+    name: FolderName  # results/calibration-<name>/
+    seed: integer(0, 2**63 - 1)
+    trials: integer(1, MAX_TRIALS)
+    startup_trials: integer(1, MAX_TRIALS) = 10
+    preset: Preset = vehicle_params.DEFAULT_PRESET
+    description: Text = ""
+    jobs: integer(1, 256) = 1
+    parameters: Parameters
+    fixed: dict[str, Number] = {}
+
+
+class _CalibrationFile(Table):
+    calibration: _Calibration
+
+
+def _fail(source: str, loc: tuple, message: str):
+    raise CalibrationError(f"{source}: {spec_key(loc, _TABLES)}: {message}")
+
+
+def _check_name(name: str, source: str, loc: tuple) -> None:
     head, _, tail = name.partition(".")
     if head == "vehicle":
         if tail not in vehicle_params.FIELDS:
-            fail(key, f"unknown vehicle field; allowed: {', '.join(vehicle_params.FIELDS)}")
+            _fail(source, loc, "unknown vehicle field; allowed: "
+                  f"{', '.join(vehicle_params.FIELDS)}")
     elif head in ("mpc", "esc"):
         from drifteval.control.registry import resolve
 
         declared = {o.name: o for o in resolve(head).options}
         if tail not in declared or declared[tail].kind not in ("float", "int"):
-            fail(key, f"unknown numeric option of {head}")
+            _fail(source, loc, f"unknown numeric option of {head}")
     elif head == "s2":
         m = _PATCH.fullmatch(name)
         if not m or int(m.group(1)) >= len(S2_PATCHES):
-            fail(key, "must be s2.patches[j].length_m with j in 0, 1, 2 (front, rear, both)")
+            _fail(source, loc, "must be s2.patches[j].length_m with j in 0, 1, 2 (front, rear, "
+                  "both)")
     else:
-        fail(key, "must be vehicle.<field>, mpc.<option>, esc.<option> or s2.patches[j].length_m")
+        _fail(source, loc, "must be vehicle.<field>, mpc.<option>, esc.<option> or "
+              "s2.patches[j].length_m")
 
 
 # -- one trial: three campaigns ---------------------------------------------------------------
@@ -268,12 +287,6 @@ def split_values(values: dict[str, float]) -> tuple[dict, dict, dict, dict]:
     return car, mpc, esc, lengths
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ("inf" if value > 0 else "-inf")
-    return json.dumps(value)
-
-
 def _options(opts: dict[str, float], controller: str) -> dict[str, Any]:
     from drifteval.control.registry import resolve
 
@@ -281,109 +294,52 @@ def _options(opts: dict[str, float], controller: str) -> dict[str, Any]:
     return {k: int(round(v)) if kinds.get(k) == "int" else float(v) for k, v in opts.items()}
 
 
-def trial_spec_texts(spec: CalibrationSpec, values: dict[str, float]) -> dict[str, str]:
-    """The campaign specs (TOML) of a trial with ``values`` (fixed ones added): kind -> text."""
+def trial_specs(spec: CalibrationSpec, values: dict[str, float]) -> dict[str, dict[str, Any]]:
+    """The campaign specs of a trial with ``values`` (fixed ones added), as the tables a TOML
+    spec reads as (:func:`drifteval.campaign.spec.campaign_from_data`): kind -> spec."""
     values = {**dict(spec.fixed), **values}
     car, mpc, esc, lengths = split_values(values)
     tag = canonical_hash({"preset": spec.preset, "values": values})[:10]
-    vehicle = "\n".join([f'preset = "{spec.preset}"'] +
-                        [f"{k} = {_toml_value(float(v))}" for k, v in sorted(car.items())])
-    mpc_opts = _options(mpc, "mpc")
-    esc_opts = _options(esc, "esc")
+    vehicle = {"preset": spec.preset, **{k: float(v) for k, v in sorted(car.items())}}
+    arms = {"mpc": {"controller": "mpc", "options": dict(sorted(_options(mpc, "mpc").items()))},
+            "esc": {"controller": "esc", "options": dict(sorted(_options(esc, "esc").items()))}}
 
-    def arms(with_esc: bool) -> str:
-        out = ["[arms.mpc]", 'controller = "mpc"',
-               "options = { " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in
-                                          sorted(mpc_opts.items())) + " }"]  # fmt: skip
-        if with_esc:
-            out += ["[arms.esc]", 'controller = "esc"',
-                    "options = { " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in
-                                               sorted(esc_opts.items())) + " }"]  # fmt: skip
-        return "\n".join(out)
+    def campaign(kind: str, v_ref: float, trace_every: int, what: str) -> dict[str, Any]:
+        return {"campaign": {"name": f"{kind}-{tag}", "seed": spec.seed,
+                             "trace_every": trace_every,
+                             "description": f"calibration {spec.name}: {what}"},
+                "scenario": {"kind": kind}, "ice": {"sets": 1},
+                "grid": {"controller": ["mpc"], "v_ref_mps": [v_ref]},
+                "vehicle": vehicle, "arms": {"mpc": arms["mpc"]}}
 
-    head = (f"# calibration {spec.name}: trial values {json.dumps(values, sort_keys=True)}\n")
-    patches = ",\n  ".join(
-        f'{{ axle = "{axle}", start_m = {start!r}, length_m = '
-        f"{_toml_value(float(lengths.get(j, S2_DEFAULT_LENGTH_M)))} }}"
-        for j, (axle, start) in enumerate(S2_PATCHES))  # fmt: skip
-    s2 = f"""{head}[campaign]
-name = "s2-{tag}"
-seed = {spec.seed}
-trace_every = 1
-description = "calibration {spec.name}: S2 at 25 m/s, paper patch positions"
+    s2 = campaign("s2", 25.0, 1, "S2 at 25 m/s, paper patch positions")
+    s2["scenario"].update(distance_m=800.0, abort_lat_err_m=20.0)
+    s2["ice"].update(mu=0.1, patches=[
+        {"axle": axle, "start_m": start, "length_m": float(lengths.get(j, S2_DEFAULT_LENGTH_M))}
+        for j, (axle, start) in enumerate(S2_PATCHES)])
+    s2["grid"]["controller"].append("esc")
+    s2["arms"]["esc"] = arms["esc"]
+    return {"s2": s2, "s1": campaign("s1", 32.0, 5, "S1 at 32 m/s"),
+            "s3": campaign("s3", 25.0, 1, "S3 at 25 m/s")}
 
-[scenario]
-kind = "s2"
-distance_m = 800
-abort_lat_err_m = 20
 
-[ice]
-sets = 1
-mu = 0.1
-patches = [
-  {patches},
-]
+def trial_spec_texts(spec: CalibrationSpec, values: dict[str, float]) -> dict[str, str]:
+    """The campaign specs (TOML) of a trial with ``values``: kind -> text, what each trial
+    folder's manifest stores."""
+    from drifteval.campaign.spec import to_toml
 
-[grid]
-controller = ["mpc", "esc"]
-v_ref_mps = [25]
-
-[vehicle]
-{vehicle}
-
-{arms(True)}
-"""
-    s1 = f"""{head}[campaign]
-name = "s1-{tag}"
-seed = {spec.seed}
-trace_every = 5
-description = "calibration {spec.name}: S1 at 32 m/s"
-
-[scenario]
-kind = "s1"
-
-[ice]
-sets = 1
-
-[grid]
-controller = ["mpc"]
-v_ref_mps = [32]
-
-[vehicle]
-{vehicle}
-
-{arms(False)}
-"""
-    s3 = f"""{head}[campaign]
-name = "s3-{tag}"
-seed = {spec.seed}
-trace_every = 1
-description = "calibration {spec.name}: S3 at 25 m/s"
-
-[scenario]
-kind = "s3"
-
-[ice]
-sets = 1
-
-[grid]
-controller = ["mpc"]
-v_ref_mps = [25]
-
-[vehicle]
-{vehicle}
-
-{arms(False)}
-"""
-    return {"s2": s2, "s1": s1, "s3": s3}
+    head = (f"# calibration {spec.name}: trial values "
+            f"{json.dumps({**dict(spec.fixed), **values}, sort_keys=True)}\n")
+    return {kind: head + to_toml(data) for kind, data in trial_specs(spec, values).items()}
 
 
 def trial_campaigns(spec: CalibrationSpec, values: dict[str, float]) -> dict[str, Any]:
     """The trial's campaigns (validated :class:`~drifteval.campaign.spec.Campaign`), by kind."""
-    from drifteval.campaign.spec import parse_campaign
+    from drifteval.campaign.spec import campaign_from_data
 
-    return {kind: parse_campaign(text, f"<calibration {spec.name} {kind}>")
-            for kind, text in trial_spec_texts(spec, values).items()}  # fmt: skip
+    texts = trial_spec_texts(spec, values)
+    return {kind: campaign_from_data(data, f"<calibration {spec.name} {kind}>", text=texts[kind])
+            for kind, data in trial_specs(spec, values).items()}
 
 
 # -- outputs and objective ----------------------------------------------------------------------
