@@ -26,6 +26,10 @@ executable whose fingerprint differs (the tests run closed loops so, and compare
 ``=0``, which turns the store off: same bits). A file whose checksum does not match its contents
 is a miss, removed and written again. The folder of one code key holds one file per signature;
 the oldest folders are removed beyond :data:`KEEP_CODE_VERSIONS`.
+
+What the key cannot see: a function of the package patched at run time (a test's
+``monkeypatch``) changes the trace but not the source. Such code turns the store off
+(``DRIFTEVAL_PRECOMPILED=0``) and calls :func:`clear`.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ import platform
 import shutil
 import sys
 import threading
+import weakref
 from pathlib import Path
 from typing import Any, Callable
 
@@ -57,6 +62,7 @@ _JAX_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_ran
 _code_key: str | None = None
 _pruned = False
 _lock = threading.Lock()
+_ALL: weakref.WeakSet = weakref.WeakSet()  # every Precompiled, for clear()
 
 
 class _NotExact(Exception):
@@ -97,6 +103,7 @@ class Precompiled:
         self._memo: dict[Any, Callable] = {}
         self.loaded = 0  # executables loaded from disk, compiled and stored (for tests, bench)
         self.stored = 0
+        _ALL.add(self)
 
     @functools.cached_property
     def jit(self):
@@ -222,6 +229,15 @@ class Precompiled:
 
     def _fingerprint(self, args, kwargs, statics) -> str:
         return _fingerprint_of(self.jit.lower(*args, **kwargs, **dict(statics)))
+
+
+def clear() -> None:
+    """Forget every precompiled function's programs in this process (as ``jax.clear_caches``
+    does for jitted ones): their next calls look them up again. A test that patches a function
+    the programs call (which no key sees) clears, and turns the store off (``ENV=0``)."""
+    for fn in list(_ALL):
+        fn._memo.clear()
+        fn.__dict__.pop("jit", None)
 
 
 def _compile_uncached(lowered):

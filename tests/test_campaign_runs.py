@@ -273,11 +273,12 @@ def test_ctrl_c_dropped_in_a_finalizer_still_stops_the_pool(tmp_path, monkeypatc
     import io
 
     import drifteval.campaign.pool as pool
+    import drifteval.campaign.pool.inline as inline
     from drifteval.campaign.runner import RunResult
 
     spec = write_spec(tmp_path / "c.toml", sets=4, speeds=(15, 20, 25))
     specs = list(expand(load_campaign(spec)))
-    monkeypatch.setattr(pool, "run_task", lambda task, worker=False: [
+    monkeypatch.setattr(inline, "run_task", lambda task, worker=False: [
         RunResult(run_id=s.run_id, row={"status": "ok"}, trace=None) for s in task])
     stored = []
 

@@ -219,7 +219,7 @@ def test_bad_backend_options_are_one_line_errors(tmp_path, monkeypatch):
     spec = write_spec(tmp_path / "c.toml", sets=1, speeds=(20,))
     res = tmp_path / "results"
     cases = [
-        (["--backend", "spark"], "--backend must be one of loky, dask"),
+        (["--backend", "spark"], "--backend must be one of local, dask"),
         (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler needs the backend dask"),
         (["--jax-cache", tmp_path], "--jax-cache needs the backend dask"),
         (["--backend", "dask", "--scheduler", "127.0.0.1:8786"], "like tcp://HOST:PORT"),

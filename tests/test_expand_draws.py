@@ -266,12 +266,17 @@ CHECK = ("import jax, jax.numpy as jnp; from drifteval._jax import cache_dir; "
          "jax.config.jax_persistent_cache_min_entry_size_bytes)")  # fmt: skip
 
 
-@pytest.mark.parametrize("first", ["import drifteval", "import drifteval.vehicle.params",
-                                   "import jax; import drifteval",
-                                   "import drifteval; import jax._src.config"])
+@pytest.mark.parametrize("first", [
+    "from drifteval.vehicle.params import LC500; from drifteval.vehicle import single_track; "
+    "single_track.steady_state(LC500, 20.0)",  # the first use of a model
+    "import drifteval.sim.plant",  # a module that jits at import
+    "import jax; from drifteval.sim import closed_loop",  # JAX before drifteval
+    "import drifteval; drifteval.configure_jax(); import jax._src.config",  # a user's own JAX
+])  # fmt: skip
 def test_jax_is_configured_before_it_can_trace(first):
-    """However JAX comes in (with drifteval, through a model module, before drifteval), it is
-    float64 on the CPU with the persistent cache before anything is traced."""
+    """However JAX comes in (at drifteval's first use of it, through a module that jits at
+    import, before drifteval, or for a user's own JAX code), it is float64 on the CPU with the
+    persistent cache before anything is traced."""
     assert python(f"{first}; {CHECK}") == "True cpu float64 True -1"
 
 

@@ -312,18 +312,18 @@ def test_a_run_timeout_of_a_microsecond_gives_timeout_rows(tmp_path):
 
 
 def test_the_alarm_raises_only_inside_the_task(monkeypatch):
-    from drifteval.campaign import pool
+    from drifteval.campaign.pool import inline
 
     previous = signal.signal(signal.SIGALRM, signal.SIG_IGN)  # the alarm _raise_timeout re-arms
-    alarm = pool._Alarm.__new__(pool._Alarm)  # its handler, without installing it
+    alarm = inline._Alarm.__new__(inline._Alarm)  # its handler, without installing it
     alarm.fired = False
     try:
         alarm._handler(signal.SIGALRM, sys._getframe())  # a late alarm here: nothing raised
         assert not alarm.fired
-        monkeypatch.setattr(pool, "run_task", lambda task, worker=False: alarm._handler(
+        monkeypatch.setattr(inline, "run_task", lambda task, worker=False: alarm._handler(
             signal.SIGALRM, sys._getframe()))  # an alarm in the middle of a run
-        with pytest.raises(pool.RunTimeout):
-            pool._in_limit([])
+        with pytest.raises(inline.RunTimeout):
+            inline._in_limit([])
         assert alarm.fired
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
@@ -335,21 +335,21 @@ def test_a_timeout_the_task_turned_into_an_error_is_still_a_timeout(monkeypatch)
     task then returns error rows past its limit, which are a timeout, not its results."""
     import time
 
-    from drifteval.campaign import pool
+    from drifteval.campaign.pool import inline
 
     def swallowing(task, worker=False):
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < 0.3:
             try:
                 time.sleep(0.01)
-            except pool.RunTimeout:  # as if converted: the task goes on and returns
+            except inline.RunTimeout:  # as if converted: the task goes on and returns
                 pass
         return ["its own result"]
 
-    monkeypatch.setattr(pool, "run_task", swallowing)
-    alarm = pool._Alarm()
+    monkeypatch.setattr(inline, "run_task", swallowing)
+    alarm = inline._Alarm()
     try:
-        with pytest.raises(pool.RunTimeout):
+        with pytest.raises(inline.RunTimeout):
             alarm.run([], 0.01)
         assert alarm.run([], 5.0) == ["its own result"]  # within its limit: its own result
     finally:

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import drifteval  # noqa: F401  (float64 for jax)
+from drifteval import _precompiled
 from drifteval.bench import plant as bench_plant
 from drifteval.scenario.friction import (
     FULL_WIDTH_E_M,
@@ -155,13 +155,16 @@ def test_full_width_closed_loop_is_bit_identical_to_the_by_s_reading(monkeypatch
     try:
         with monkeypatch.context() as m:
             m.setattr(plant, "wheel_mu", plant.wheel_mu_by_s)
+            m.setenv(_precompiled.ENV, "0")  # a stored program would not see the patch
             jax.clear_caches()  # retrace every jitted loop with the by-s reading
+            _precompiled.clear()
             by_s = runs()
             # the by-s reading was live: it ignores the side, all four wheels are on the ice
             on = _on_patch_rows(closed_loop.run(left, "esc").trace)
             assert (on[MU_COLUMNS] == 0.1).all().all()
     finally:
         jax.clear_caches()
+        _precompiled.clear()
     for a, b in zip(by_se, by_s):
         _assert_traces_bit_equal(a, b)
     assert (by_se[0][MU_COLUMNS] == 0.1).any().all()  # the ice did act on every wheel

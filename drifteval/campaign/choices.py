@@ -7,4 +7,14 @@ pandas, pyarrow or DuckDB.
 
 TABLE_FORMATS = ("text", "md", "csv", "json")  # campaign.aggregate.format_frame
 QUERY_FORMATS = ("text", "csv", "json")
-BACKENDS = ("loky", "dask")  # campaign.launch.launch: local worker processes or a Dask cluster
+# campaign.launch.launch: worker processes on this machine, or a Dask cluster
+BACKENDS = ("local", "dask")
+# Other names accepted for a backend: "loky", the local backend's former name (it never used
+# joblib's loky: its workers are spawned multiprocessing processes).
+BACKEND_ALIASES = {"loky": "local"}
+
+
+def backend_name(name: str) -> str | None:
+    """The backend of :data:`BACKENDS` that ``name`` names (an alias resolved), else None."""
+    name = BACKEND_ALIASES.get(name, name)
+    return name if name in BACKENDS else None

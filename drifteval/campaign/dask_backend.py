@@ -4,9 +4,10 @@ drifteval does not grow its own distributed system: :func:`dask_parallel` connec
 ``distributed.Client`` to an existing scheduler (or starts a ``LocalCluster`` on loopback when no
 address is given), sets the workers up with :class:`WorkerSetup`, and makes joblib's ``dask``
 backend the active one. :func:`drifteval.campaign.pool.run_pool` finds that backend's client and
-submits every task at once as its own future (:func:`drifteval.campaign.pool.run_on_dask_worker`,
-the same top-level :func:`~drifteval.campaign.runner.run_task` as a local worker's, with the same
-tasks: a batch of device runs of one key, or one host run; :class:`drifteval.campaign.pool.Tasks`),
+submits every task at once as its own future (:class:`drifteval.campaign.pool.remote.DaskBackend`:
+:func:`~drifteval.campaign.pool.remote.run_task_remotely`, the same top-level
+:func:`~drifteval.campaign.runner.run_task` as a local worker's, with the same tasks: a batch of
+device runs of one key, or one host run; :class:`drifteval.campaign.pool.tasks.Tasks`),
 so results stream back to this process, the only writer of the store, as they finish, and one
 task's failure is that task's alone; the scheduler hands the tasks out as workers free up or join,
 which a batch-queued cluster needs.

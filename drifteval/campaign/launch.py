@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from drifteval.campaign import provenance
-from drifteval.campaign.choices import BACKENDS
+from drifteval.campaign.choices import BACKENDS, backend_name
 from drifteval.campaign.errors import CampaignError, LaunchArgumentError
 from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.spec import Campaign, parse_campaign
@@ -42,15 +42,18 @@ DEFAULT_RESULTS = Path("results")
 _SCHEDULER_ADDRESS = re.compile(r"(tcp|tls|inproc|ucx|ws|wss)://\S+")
 
 
-def check_launch_arguments(backend: str = "loky", scheduler: str | None = None,
+def check_launch_arguments(backend: str = "local", scheduler: str | None = None,
                            jax_cache: str | Path | None = None,
-                           run_timeout_s: float | None = None) -> None:  # fmt: skip
-    """:class:`LaunchArgumentError` unless ``backend`` is one of :data:`BACKENDS`,
+                           run_timeout_s: float | None = None) -> str:  # fmt: skip
+    """``backend``'s name in :data:`BACKENDS` (``local`` for its former name ``loky``);
+    :class:`LaunchArgumentError` unless ``backend`` is one of them or an alias of one,
     ``scheduler`` and ``jax_cache`` come only with ``dask``, ``scheduler`` is an address like
     ``tcp://HOST:PORT`` and ``run_timeout_s`` is a number of seconds > 0."""
-    if backend not in BACKENDS:
+    name = backend_name(backend)
+    if name is None:
         raise LaunchArgumentError("backend", f"must be one of {', '.join(BACKENDS)} "
                                              f"(got {backend!r})")  # fmt: skip
+    backend = name
     for argument, value in (("scheduler", scheduler), ("jax_cache", jax_cache)):
         if value is not None and backend != "dask":
             raise LaunchArgumentError(argument, "needs the backend dask")
@@ -60,6 +63,7 @@ def check_launch_arguments(backend: str = "loky", scheduler: str | None = None,
     if run_timeout_s is not None and not (math.isfinite(run_timeout_s) and run_timeout_s > 0):
         raise LaunchArgumentError("run_timeout_s", f"must be a number of seconds > 0 "
                                                    f"(got {run_timeout_s:g})")  # fmt: skip
+    return backend
 
 
 @dataclass
@@ -385,7 +389,7 @@ def launch(
     max_runs: int | None = None,
     progress=None,
     log: Callable[[str], None] | None = None,
-    backend: str = "loky",
+    backend: str = "local",
     scheduler: str | None = None,
     jax_cache: str | Path | None = None,
     run_timeout_s: float | None = None,
@@ -395,10 +399,11 @@ def launch(
     """Run the campaign's missing runs into ``results/<name>/``, or into ``folder`` (a resume
     of that folder, whatever its name: ``campaign`` is then its manifest's).
 
-    ``backend``: ``loky`` (``jobs`` worker processes on this machine) or ``dask`` (the Dask
-    cluster at ``scheduler``, or a local one of ``jobs`` processes if None; ``jax_cache``: the
-    workers' compilation cache; :mod:`drifteval.campaign.dask_backend`). ``run_timeout_s``: the
-    wall-clock limit of one run (default: :func:`run_timeout`).
+    ``backend``: ``local`` (``jobs`` worker processes on this machine; ``loky``, its former
+    name, is an alias) or ``dask`` (the Dask cluster at ``scheduler``, or a local one of
+    ``jobs`` processes if None; ``jax_cache``: the workers' compilation cache;
+    :mod:`drifteval.campaign.dask_backend`). ``run_timeout_s``: the wall-clock limit of one run
+    (default: :func:`run_timeout`).
 
     Raises :class:`LaunchArgumentError` for arguments that do not fit
     (:func:`check_launch_arguments`),
@@ -406,7 +411,7 @@ def launch(
     spec or the code conflicts with the folder's and :class:`StoreError` if the folder cannot be
     read or written; in these cases nothing was run, and nothing stored was changed.
     """
-    check_launch_arguments(backend, scheduler, jax_cache, run_timeout_s)
+    backend = check_launch_arguments(backend, scheduler, jax_cache, run_timeout_s)
     from itertools import islice
 
     from drifteval.campaign.spec import SpecError, check_code

@@ -20,7 +20,7 @@ from typing import Annotated, Iterator, Literal, Optional
 
 import typer
 
-from drifteval.campaign.choices import BACKENDS, QUERY_FORMATS, TABLE_FORMATS
+from drifteval.campaign.choices import BACKENDS, QUERY_FORMATS, TABLE_FORMATS, backend_name
 from drifteval.cli._common import App, bad_input, fail, one_line
 from drifteval.cli._inputs import FolderArg, load_folder, not_a_file, read_store
 
@@ -35,9 +35,20 @@ RetryOpt = Annotated[bool, typer.Option(
     "--retry-failed", help="Also rerun finished runs whose status is not ok.")]
 MaxRunsOpt = Annotated[Optional[int], typer.Option(
     "--max-runs", metavar="N", min=0, help="Run at most N of the remaining runs, then stop.")]
-BackendOpt = Annotated[Literal[BACKENDS], typer.Option(
-    "--backend", help="loky: worker processes on this machine; dask: a Dask cluster (extra "
-    "'dask', see --scheduler), this process still the only writer of the results.")]
+
+
+def backend_choice(text: str) -> str:
+    """A backend's name, ``loky`` (the local backend's former name) read as ``local``."""
+    name = backend_name(text)
+    if name is None:
+        raise ValueError(f"must be one of {', '.join(BACKENDS)} (got {text!r})")
+    return name
+
+
+BackendOpt = Annotated[str, typer.Option(
+    "--backend", metavar=f"<{'|'.join(BACKENDS)}>", parser=backend_choice, help="local: worker "
+    "processes on this machine (also accepted as loky, its former name); dask: a Dask cluster "
+    "(extra 'dask', see --scheduler), this process still the only writer of the results.")]
 SchedulerOpt = Annotated[Optional[str], typer.Option(
     "--scheduler", metavar="tcp://HOST:PORT", help="With --backend dask: the Dask scheduler's "
     "address; default: a local cluster of --jobs worker processes on 127.0.0.1.")]
@@ -97,7 +108,7 @@ def without_code(campaign, *, listing: bool = False) -> Iterator[None]:
 
 def launch_and_report(campaign, results: Path, *, jobs: int | None = None, extend: bool = False,
                       retry_failed: bool = False, max_runs: int | None = None,
-                      backend: str = "loky", scheduler: str | None = None,
+                      backend: str = "local", scheduler: str | None = None,
                       jax_cache: Path | None = None, run_timeout: float | None = None,
                       allow_code_change: bool = False,
                       folder: Path | None = None) -> None:  # fmt: skip
@@ -110,7 +121,7 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
     from drifteval.campaign.store import LockError, StoreError
 
     n_jobs = jobs or default_jobs()
-    again = "" if backend == "loky" else (
+    again = "" if backend == "local" else (
         f" --backend {backend}" + (f" --scheduler {scheduler}" if scheduler else ""))
     try:
         report = launch(campaign, results, jobs=n_jobs, extend=extend,
@@ -165,7 +176,7 @@ def run_cmd(
         "the folder's.")] = False,
     retry_failed: RetryOpt = False,
     max_runs: MaxRunsOpt = None,
-    backend: BackendOpt = "loky",
+    backend: BackendOpt = "local",
     scheduler: SchedulerOpt = None,
     jax_cache: JaxCacheOpt = None,
     run_timeout: RunTimeoutOpt = None,
@@ -197,7 +208,7 @@ def resume(
     jobs: JobsOpt = None,
     retry_failed: RetryOpt = False,
     max_runs: MaxRunsOpt = None,
-    backend: BackendOpt = "loky",
+    backend: BackendOpt = "local",
     scheduler: SchedulerOpt = None,
     jax_cache: JaxCacheOpt = None,
     run_timeout: RunTimeoutOpt = None,
