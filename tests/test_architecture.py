@@ -12,12 +12,15 @@ ROOT = Path(__file__).resolve().parent.parent / "drifteval"
 ALLOWED = {
     "_pytree": {"_jax"}, "_jax": set(), "_io": set(), "__init__": {"_jax"},
     "_precompiled": {"_io", "_jax"},  # the store of compiled programs
+    "_lock": set(),
     "vehicle": {"_io", "_pytree", "_jax"},
     "scenario": {"_io", "vehicle", "_pytree", "_jax"},
     "control": {"_io", "scenario", "vehicle", "_pytree", "_jax", "_precompiled"},
     "sim": {"_io", "control", "scenario", "vehicle", "_pytree", "_jax", "_precompiled"},
-    "campaign": {"_io", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__"},
-    "analysis": {"_io", "campaign", "sim", "control", "scenario", "vehicle", "_pytree", "_jax"},
+    "campaign": {"_io", "_lock", "sim", "control", "scenario", "vehicle", "_pytree", "_jax",
+                 "__init__"},
+    "analysis": {"_io", "_lock", "campaign", "sim", "control", "scenario", "vehicle", "_pytree",
+                 "_jax"},
     # figures of the numbers: plots/campaign.py draws analysis.stats' tables, plots/grid.py and
     # plots/compare.py analysis.grid's and analysis.stability's; analysis never imports plots
     "plots": {"_io", "analysis", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},

@@ -55,7 +55,6 @@ A run that does not end ``ok`` adds :data:`FAILED_RUN_PENALTY`.
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import json
 import math
 import os
@@ -71,6 +70,7 @@ import numpy as np
 from pydantic import AfterValidator, Discriminator, Field, Tag, ValidationError
 
 from drifteval._io import json_safe
+from drifteval._lock import try_lock, unlock
 from drifteval.campaign.hashing import canonical_hash
 from drifteval.campaign.spec_models import TAG, Number, Table, Text, integer, refuse, translate
 from drifteval.campaign.spec_types import show, spec_key
@@ -455,13 +455,10 @@ def _storage(folder: Path):
     return optuna.storages.JournalStorage(JournalFileBackend(str(folder / "optuna.journal")))
 
 
-def _lock(folder: Path):
-    fd = os.open(folder / "calibration.lock", os.O_RDWR | os.O_CREAT, 0o600)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        raise CalibrationError(f"{folder} is used by another calibration process") from None
+def _lock(folder: Path) -> int:
+    fd = try_lock(folder / "calibration.lock", mode=0o600)
+    if fd is None:
+        raise CalibrationError(f"{folder} is used by another calibration process")
     return fd
 
 
@@ -549,8 +546,7 @@ def calibrate(spec: CalibrationSpec, results: str | Path = "results", *,
                                  best_values={**dict(spec.fixed), **dict(best.params)} if best
                                  else {}, table=table, cpu_s=cpu_total, notes=notes)  # fmt: skip
     finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
+        unlock(fd)
 
 
 def _core(text: str) -> str:
