@@ -7,7 +7,7 @@ nothing (``--help``, ``status``, ``table``, ``query``, ``controllers``) never im
 no model is traced before float64 is on.
 
 - float64 everywhere: without ``jax_enable_x64`` JAX silently downcasts and the tyre and MPC
-  derivatives lose the precision the SQP needs (design.md, pitfalls).
+  derivatives lose the precision the SQP needs (docs/design.md, "Numbers: float64 everywhere").
 - synchronous CPU dispatch: every caller waits for each result at once (the closed loop needs
   each period's state on the host), so running the computation on the calling thread saves the
   hand-off to XLA's thread per call (interleaved closed-loop runs of ``bench mpc``: 0-3% per

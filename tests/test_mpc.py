@@ -84,7 +84,8 @@ def test_qp_gradient_is_the_cost_gradient(ocp):
 
 
 def test_sparsity_pattern_does_not_depend_on_the_linearisation_point(ocp):
-    """At dphi = 0 some Jacobian entries vanish; the pattern must still hold them (design.md)."""
+    """At dphi = 0 some Jacobian entries vanish; the pattern must still hold them (docs/design.md, "OSQP's sparsity
+    pattern comes from the structure")."""
     S = ocp.structure
     Z, P = _trajectory(ocp)
     Z[:, st.IDPHI] = 0.0
@@ -209,7 +210,7 @@ def test_sparse_one_pass_linearisation_equals_the_dense_reference(ocp):
 def test_structural_pattern_holds_every_nonzero_of_the_jacobians():
     """At points the pattern was not taken from, special ones included (dphi = beta = 0, at
     standstill, wheels locked, on the edge of saturation), every nonzero of the model and
-    cost Jacobians lies in the stored pattern (design.md: never a pattern of one QP)."""
+    cost Jacobians lies in the stored pattern (never a pattern of one QP: docs/design.md)."""
     import jax
     import jax.numpy as jnp
 

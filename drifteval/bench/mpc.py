@@ -19,7 +19,7 @@ start's values listed. Fresh-process compile time is measured in subprocesses wi
 with a filled persistent cache (never by forking).
 
 Every thread of the process, XLA's pool thread included, is pinned to one core while measuring,
-as in a campaign worker (design.md: XLA's thread pool on 2 cores doubles the JAX call), and
+as in a campaign worker (docs/design.md, "XLA's threads on a small machine"), and
 each thread's affinity restored afterwards.
 """
 

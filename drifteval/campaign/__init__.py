@@ -1,4 +1,4 @@
-"""Campaigns: spec -> runs -> pool -> store -> tables (design.md, "Data flow").
+"""Campaigns: spec -> runs -> pool -> store -> tables (docs/design.md, "Data flow").
 
 - :mod:`~drifteval.campaign.spec`: ``load_campaign(path) -> Campaign`` (TOML, validated once;
   :class:`~drifteval.campaign.spec.SpecError` names file, key and allowed values);

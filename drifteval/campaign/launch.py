@@ -200,7 +200,8 @@ def run_timeout(campaign: Campaign, run_timeout_s: float | None = None) -> float
     :data:`REAL_TIME_FACTOR`, a conservative speed of the slowest built-in controller (the MPC's
     closed loop ran about 2-4x faster than real time on this machine's 2 cores, one SQP iteration
     of ~1.5 ms per 20 ms step plus the 1 ms plant; ESC about 20x). ``TIMEOUT_START_S`` covers the
-    first run of a worker, which compiles (about 8 s cold, design.md)."""
+    first run of a worker, which compiles (docs/design.md, "Compilation on a worker's first
+    run")."""
     if run_timeout_s is not None:
         return float(run_timeout_s)
     from_spec = getattr(campaign, "run_timeout_s", None)

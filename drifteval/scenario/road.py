@@ -1,6 +1,6 @@
 """The two-lane rural road of the paper (Sec. IV-B, Fig. "fig_roadway").
 
-Notation (design.md, Conventions):
+Notation (docs/design.md, "Road coordinates and signs"):
 
 - ``s`` [m]: arc length along the road centreline, from 0 to ``length_m``.
 - ``e`` [m]: lateral offset from the centreline, positive to the LEFT. Two 3.7 m lanes, road edges

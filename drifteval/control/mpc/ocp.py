@@ -20,7 +20,8 @@ squares, the safety penalties included), so the QP is convex. Gradient: ``jax.gr
 
 The sparsity pattern comes from the STRUCTURE (dense 9x13 model-Jacobian blocks, 13x13 stage
 Hessian blocks), never from the nonzeros of a first QP: at ``dphi = 0`` entries such as
-d(sdot)/d(dphi) are exactly zero, and a pattern read off them breaks later (design.md).
+d(sdot)/d(dphi) are exactly zero, and a pattern read off them breaks later (docs/design.md,
+"OSQP's sparsity pattern comes from the structure").
 Values are computed in JAX directly in CSC order, so the host side is a copy.
 """
 
@@ -142,7 +143,7 @@ def _dependency_pattern(fn, points, data):
     A NaN tangent is pushed through ``jax.jvp`` along each input direction at each of the
     ``points: (n, 13)``: a structural dependency carries the NaN whatever the primal values
     (``0 * nan`` is nan, so an entry that merely VANISHES at a point, such as d(sdot)/d(dphi)
-    at dphi = 0, is still found; design.md), and only a branch not taken (a ``max``, a clip, a
+    at dphi = 0, is still found), and only a branch not taken (a ``max``, a clip, a
     relu) blocks it, which the spread of points covers. The union over the points is the
     pattern; tests check it against Jacobians at other points."""
     seeds = jnp.where(jnp.eye(NZ, dtype=bool), jnp.nan, 0.0)

@@ -25,7 +25,7 @@ class MPCParams:
     dt_s: float = static_field(0.12)  # stage length; paper (96 m ahead at 25 m/s)
     mu_plan: float = 0.4  # the MPC always plans with the nominal snow friction (paper V-B)
     # Cost weights (per stage). Tuned on S1 (32 m/s) and S2 (25 m/s, paper patches) over
-    # W_e in {1, 3, 5, 10} x W_V in {0.1, 0.03} (README, "MPC tuning"): W_e = 5, W_V = 0.03 is
+    # W_e in {1, 3, 5, 10} x W_V in {0.1, 0.03} (docs/models.md, "MPC tuning"): W_e = 5, W_V = 0.03 is
     # the first pair that slows below 28 m/s in S1 (the point-mass limit), holds S1 within
     # 0.15 m, and gives the smallest S2 errors; larger W_e changed S2 by < 2 cm.
     W_e: float = 5.0  # 1/m^2, lateral error from e_ref
@@ -52,13 +52,13 @@ class MPCParams:
     # the lagged input to the plan's value at the period's end (the lag's exact inverse), so
     # the plan's first input move happens in the car. Off: send the plan's input as it is.
     compensate_actuators: bool = static_field(True)
-    # The car as two circles (design.md, from the 4.76 m x 1.92 m body).
+    # The car as two circles (docs/design.md, "Parameters and where they come from"; from the 4.76 m x 1.92 m body).
     circle_radius_m: float = 1.53
     circle_offset_m: float = 1.19  # m, circle centres ahead of and behind the CoM
     # Solver.
     # One SQP iteration per replan (real-time iteration, as acados SQP-RTI): on S2 at 25 m/s the
     # closed-loop metrics with 1, 2, 3 iterations and a tight solve (eps 1e-6, 8 iterations)
-    # agree within 3 mm mean and 7 cm max lateral error (README, "MPC tuning").
+    # agree within 3 mm mean and 7 cm max lateral error (docs/models.md, "MPC tuning").
     sqp_iters: int = static_field(1)  # SQP iterations per replan in closed loop
     sqp_iters_cold: int = static_field(15)  # at the first solve of a run
     sqp_lm_reg: float = static_field(3.0)  # Levenberg-Marquardt weight on the scaled step
