@@ -84,8 +84,8 @@ def test_qp_gradient_is_the_cost_gradient(ocp):
 
 
 def test_sparsity_pattern_does_not_depend_on_the_linearisation_point(ocp):
-    """At dphi = 0 some Jacobian entries vanish; the pattern must still hold them (docs/design.md, "OSQP's sparsity
-    pattern comes from the structure")."""
+    """At dphi = 0 some Jacobian entries vanish; the pattern must still hold them
+    (docs/design.md, "OSQP's sparsity pattern comes from the structure")."""
     S = ocp.structure
     Z, P = _trajectory(ocp)
     Z[:, st.IDPHI] = 0.0

@@ -5,7 +5,8 @@ Two figures bound the cost of a closed-loop run apart from the controller:
 1. **Throughput**: simulated seconds per wall second of ``sim.plant.advance`` called in 20 ms
    chunks (``n_steps=20`` at 1 ms), as the closed loop calls it, with the process pinned to one
    core (``os.sched_setaffinity`` on every thread; a campaign worker is pinned the same way,
-   docs/design.md, "XLA's threads on a small machine"). Measured twice, median over the repeats each:
+   docs/design.md, "XLA's threads on a small machine"). Measured twice, median over the
+   repeats each:
 
    - ``closed_loop``: every chunk reads the state back to the host and computes the next input
      in numpy (a lane-keeping and speed P-controller), then ramps to it (first-order hold):

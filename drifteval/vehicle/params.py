@@ -71,7 +71,8 @@ class VehicleParams:
     torque_tau_s: float = 0.0  # s, engine and brake torque lag
     steer_rate_limit_radps: float = math.inf  # rad/s, applied steering rate
     # Numerical regularisation (not physics): slip ratio and slip angle divide by the wheel's
-    # longitudinal speed, floored here (docs/design.md, "Zero slip and low speed"); zero-slip smoothing of sigma.
+    # longitudinal speed, floored here (docs/design.md, "Zero slip and low speed"); zero-slip
+    # smoothing of sigma.
     v_floor: float = 2.0  # m/s
     sigma_eps: float = 1e-6
 

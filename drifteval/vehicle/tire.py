@@ -6,7 +6,8 @@ All functions are pure ``jax.numpy`` and broadcast, so they work per axle or per
 
 Saturation: with ``sigma = sqrt(lam^2 + tan(alpha)^2)`` already a tan-space slip, the cubic of
 eq. (2) reaches ``mu Fz`` with zero slope and zero curvature at ``sigma_sl = 3 mu Fz / C``; the
-``arctan`` in the paper's threshold is inconsistent with that and is not used (docs/design.md, "The tyre's saturation threshold").
+``arctan`` in the paper's threshold is inconsistent with that and is not used (docs/design.md,
+"The tyre's saturation threshold").
 """
 
 from __future__ import annotations

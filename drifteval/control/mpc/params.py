@@ -25,8 +25,8 @@ class MPCParams:
     dt_s: float = static_field(0.12)  # stage length; paper (96 m ahead at 25 m/s)
     mu_plan: float = 0.4  # the MPC always plans with the nominal snow friction (paper V-B)
     # Cost weights (per stage). Tuned on S1 (32 m/s) and S2 (25 m/s, paper patches) over
-    # W_e in {1, 3, 5, 10} x W_V in {0.1, 0.03} (docs/models.md, "MPC tuning"): W_e = 5, W_V = 0.03 is
-    # the first pair that slows below 28 m/s in S1 (the point-mass limit), holds S1 within
+    # W_e in {1, 3, 5, 10} x W_V in {0.1, 0.03} (docs/models.md, "MPC tuning"): W_e = 5,
+    # W_V = 0.03 is the first pair that slows below 28 m/s in S1 (the point-mass limit), holds S1 within
     # 0.15 m, and gives the smallest S2 errors; larger W_e changed S2 by < 2 cm.
     W_e: float = 5.0  # 1/m^2, lateral error from e_ref
     W_V: float = 0.03  # s^2/m^2, speed error
@@ -52,7 +52,8 @@ class MPCParams:
     # the lagged input to the plan's value at the period's end (the lag's exact inverse), so
     # the plan's first input move happens in the car. Off: send the plan's input as it is.
     compensate_actuators: bool = static_field(True)
-    # The car as two circles (docs/design.md, "Parameters and where they come from"; from the 4.76 m x 1.92 m body).
+    # The car as two circles, from the 4.76 m x 1.92 m body (docs/design.md, "Parameters and
+    # where they come from").
     circle_radius_m: float = 1.53
     circle_offset_m: float = 1.19  # m, circle centres ahead of and behind the CoM
     # Solver.
