@@ -26,7 +26,7 @@ DRIFTEVAL = [sys.executable, "-m", "drifteval.cli"]
 DASK = [sys.executable, "-m", "dask"]
 # Provenance: where and when a run ran, not what it computed.
 PROVENANCE = ["host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
-              "wall_time_s"]  # fmt: skip
+              "wall_time_s", "batch_size", "batch_id"]  # fmt: skip
 
 
 def _wait(condition, what: str, timeout_s: float = 60.0, procs=()) -> None:

@@ -23,7 +23,7 @@ from tests.test_campaign_runs import DRIFTEVAL, rows, run_cli, write_spec
 
 # What a row computed (not where, when or by which process it ran).
 PROVENANCE_COLUMNS = ["host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
-                      "wall_time_s"]  # fmt: skip
+                      "wall_time_s", "batch_size", "batch_id"]  # fmt: skip
 # where the code came from: equal in CI, but not while engineers edit the tree under a test
 CODE_COLUMNS = ["source_hash", "git_commit", "drifteval_commit"]
 

@@ -47,6 +47,7 @@ def test_the_documented_columns_are_in_a_row():
                 if col in ("status", "message", "error", "drifteval_version", "host",
                            "worker_pid", "started_at", "wall_time_s", "ok", "diverged",
                            "solver_failed", "worker_died", "timeout", "worker_core",
+                           "batch_size", "batch_id",
                            *PROVENANCE_ROW_COLUMNS):  # fmt: skip
                     continue  # set by the runner / store after the run
                 assert col in known, col

@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 from drifteval.campaign.store import CampaignSchema, CampaignStore, run_schema
 from drifteval.cli import app
 from drifteval.control import reports
-from drifteval.sim import closed_loop
+from drifteval.sim import closed_loop, outcome
 from drifteval.sim.metrics import METRIC_COLUMNS
 
 runner = CliRunner()
@@ -249,9 +249,9 @@ r_radps = 0.01
     names |= {"design_vehicle_m", "grid_point", "road_name", "road_hash", "patch0_side",
               "patch0_e_from_m", "patch0_e_to_m"}
     names |= set(closed_loop.LOOP_COLUMNS) | set(closed_loop.INPUT_COLUMNS)
-    names |= set(closed_loop.MU_COLUMNS) | {n for n, _ in closed_loop._STATE_COLUMNS}
+    names |= set(closed_loop.MU_COLUMNS) | {n for n, _ in outcome._STATE_COLUMNS}
     names |= {"t_s", "s_m", "e_m", "lat_err_m", "beta_rad", "V_mps", "dphi_rad", "clearance_m",
-              "other_X_m", "other_V_mps"}  # the trace's own columns (closed_loop._trace_frame)
+              "other_X_m", "other_V_mps"}  # the trace's own columns (outcome._trace_frame)
     free = [n for n in names if not reports.reserved(n.split("_")[0])]
     assert not free
 
@@ -376,8 +376,8 @@ def test_random_summaries_never_corrupt_harness_columns_nor_wedge_the_folder(
     store = CampaignStore(folder)
     harness = {k: v for k, v in base.row.items()}
     for run, summary in zip(runs, summaries):
-        status, message, columns = closed_loop._summary(_Plugin(), None, "ok", "",
-                                                        summary_of=lambda _: summary)  # fmt: skip
+        status, message, columns = outcome._summary(_Plugin(), None, "ok", "",
+                                                    summary_of=lambda _: summary)  # fmt: skip
         assert all(c.startswith("ctl_") for c in columns)
         row = {**harness, "run_id": run.run_id, "ice_set": run.ice_set, **columns,
                "status": status, "message": message}  # fmt: skip

@@ -26,7 +26,8 @@ from drifteval.control.base import Measurement
 from drifteval.control.esc import ESCController, ESCGains, make_esc
 from drifteval.scenario.friction import IcePatch
 from drifteval.scenario.scenarios import make_scenario
-from drifteval.sim import closed_loop, metrics, other_vehicle, plant
+from drifteval import _pytree
+from drifteval.sim import closed_loop, metrics, other_vehicle, plant, start
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle.params import LC500
 
@@ -123,7 +124,7 @@ def test_device_metrics_equal_the_numpy_reference_on_s3_with_a_collision(monkeyp
             recorded.append((np.array(cmd.u_start), np.array(cmd.u_end)))
             return cmd, state, info
 
-    monkeypatch.setattr(closed_loop.other_vehicle, "HumanDriver", RecordingDriver)
+    monkeypatch.setattr(other_vehicle, "HumanDriver", RecordingDriver)
     scenario = make_scenario("s3", 25.0)
     ctrl = HostESC(scenario.vehicle)
     out = closed_loop.run(scenario, ctrl)
@@ -235,13 +236,12 @@ def test_small_packing_round_trips_in_vectors_of_at_most_64_doubles():
     """The per-period program gets its data in vectors XLA:CPU counts as small (at most 512
     bytes each, so it runs the program on the calling thread): every vector is within that,
     no leaf is split, and unpacking gives every leaf back exactly, S3's two cars included."""
-    cl = closed_loop
     for scenario in (make_scenario("s2", 25.0), make_scenario("s3")):
-        tree = (scenario.vehicle, cl._car_envs(scenario), cl._limits(scenario))
-        flats, layout = cl._pack_small(tree)
-        assert len(flats) >= 2 and all(f.size <= cl._SMALL_DOUBLES for f in flats)
-        assert sum(f.size for f in flats) == cl._pack(tree)[0].size
-        back = cl._unpack_small(flats, layout)
+        tree = (scenario.vehicle, start._car_envs(scenario), start._limits(scenario))
+        flats, layout = _pytree.pack_small(tree)
+        assert len(flats) >= 2 and all(f.size <= _pytree.SMALL_DOUBLES for f in flats)
+        assert sum(f.size for f in flats) == _pytree.pack(tree)[0].size
+        back = _pytree.unpack_small(flats, layout)
         for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back)):
             assert np.array_equal(np.asarray(a, dtype=float), b)
 
@@ -258,10 +258,11 @@ print(names.count("tf_XLAEigen"), sorted(masks))
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs Linux and two cores")  # fmt: skip
-def test_importing_drifteval_gives_xla_one_pool_thread_and_every_thread_all_cores():
+def test_drifteval_s_first_use_of_jax_gives_xla_one_pool_thread_and_every_thread_all_cores():
     """XLA sizes its pool by the cores the process may use when its CPU client starts (two
-    pool threads here with plain JAX); drifteval starts it with one, and leaves every thread
-    free to run on every core the process may use."""
+    pool threads here with plain JAX); drifteval starts it with one where it first uses JAX
+    (importing drifteval starts none), and leaves every thread free to run on every core the
+    process may use."""
     cores = sorted(os.sched_getaffinity(0))
 
     def threads(setup: str) -> str:
@@ -271,7 +272,8 @@ def test_importing_drifteval_gives_xla_one_pool_thread_and_every_thread_all_core
 
     plain = threads("import jax; jax.config.update('jax_platforms', 'cpu'); jax.devices()")
     assert plain == f"{len(cores)} [{tuple(cores)}]"  # XLA's own sizing: a thread per core
-    assert threads("import drifteval") == f"1 [{tuple(cores)}]"
+    assert threads("import drifteval") == f"0 [{tuple(cores)}]"  # no JAX, no XLA client
+    assert threads("import drifteval.sim.plant") == f"1 [{tuple(cores)}]"
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
@@ -444,7 +446,8 @@ def test_two_runs_in_two_threads_get_a_core_each_and_a_hung_one_keeps_only_its_o
 
 @needs_two_cores
 def test_drifteval_pin_xla_0_leaves_every_thread_where_it_is(monkeypatch, no_live_scopes):
-    """README, Speed: ``DRIFTEVAL_PIN_XLA=0`` turns the closed loop's pinning off."""
+    """``DRIFTEVAL_PIN_XLA=0`` turns the closed loop's pinning off (docs/design.md, "XLA's
+    threads on a small machine")."""
     monkeypatch.setenv("DRIFTEVAL_PIN_XLA", "0")
     calls = []
     real = os.sched_setaffinity

@@ -15,7 +15,7 @@ from drifteval import _precompiled as pc
 from drifteval.control.esc_jax import ESCPolicy
 from drifteval.scenario.loop import LoopConfig
 from drifteval.scenario.scenarios import make_scenario
-from drifteval.sim import closed_loop
+from drifteval.sim import closed_loop, device_loop, period
 
 
 @pytest.fixture
@@ -125,8 +125,8 @@ def test_closed_loops_have_the_same_bits_traced_compiled_and_loaded(store, monke
         (make_scenario("s2", 25.0, distance_m=300.0, loop=LoopConfig(latency_s=0.02)), "mpc"),
         (make_scenario("s2", 25.0, distance_m=300.0), "esc"),
     ]
-    programs = [closed_loop._period, closed_loop._start, closed_loop._period_loop,
-                closed_loop._start_loop, closed_loop._device_run]  # fmt: skip
+    programs = [period._period, period._start, period._period_loop, period._start_loop,
+                device_loop._device_run]  # fmt: skip
     results = {}
     for mode in ("1", "verify", "0"):  # the plain jit last: its programs are not stored
         monkeypatch.setenv(pc.ENV, mode)
@@ -135,4 +135,4 @@ def test_closed_loops_have_the_same_bits_traced_compiled_and_loaded(store, monke
         results[mode] = [_outcome_bits(closed_loop.run(sc, ctrl)) for sc, ctrl in cases]
     assert results["0"] == results["1"] == results["verify"]
     assert len(list(store.rglob("*.bin"))) >= 5
-    assert closed_loop._period.loaded >= 1 and closed_loop._device_run.loaded >= 1
+    assert period._period.loaded >= 1 and device_loop._device_run.loaded >= 1

@@ -47,7 +47,8 @@ def _run(tmp_path, results, name="a", sets=2, extra=()):
 def _rows(folder):
     table = CampaignStore(folder).read_rows().to_pandas().sort_values("run_id")
     keep = [c for c in table.columns if c not in ("wall_time_s", "started_at", "worker_pid",
-                                                  "worker_core", "worker_core_shared")]
+                                                  "worker_core", "worker_core_shared",
+                                                  "batch_size", "batch_id")]
     return table[keep].reset_index(drop=True)
 
 

@@ -9,7 +9,7 @@ from drifteval.control.esc import ESCController
 from drifteval.control.mpc import ocp as ocp_mod
 from drifteval.control.mpc.controller import make_mpc
 from drifteval.scenario.scenarios import Scenario, make_scenario
-from drifteval.sim import closed_loop
+from drifteval.sim import closed_loop, device_loop, period
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle.params import LC500, PRESETS, VehicleParamError, VehicleParams
 
@@ -57,7 +57,7 @@ def _compile_counts():
     """Compilations of the closed loop's period (host-side controllers), of its whole-run loop
     (device controllers: the ESC) and of the MPC linearisation."""
     lin = ocp_mod._compiled(32, 3.0)["linearise"]
-    return (closed_loop._period._cache_size(), closed_loop._device_run._cache_size(),
+    return (period._period._cache_size(), device_loop._device_run._cache_size(),
             lin._cache_size())  # fmt: skip
 
 

@@ -116,6 +116,25 @@ class _Timers:
         setattr(obj, name, timed)
         self._undo.append((obj, name, original))
 
+    def wrap_bound(self, obj, name: str, key: str) -> None:
+        """Time the calls of ``obj.name.bind(...)``'s callables (a precompiled function that the
+        loop binds once per run)."""
+        original = getattr(obj, name)
+        timers = self
+
+        class Bound:
+            def __getattr__(self, attr):
+                return getattr(original, attr)
+
+            def bind(self, **statics):
+                call = original.bind(**statics)
+                holder = SimpleNamespace(call=call)
+                timers.wrap(holder, "call", key)
+                return holder.call
+
+        setattr(obj, name, Bound())
+        self._undo.append((obj, name, original))
+
     def restore(self) -> None:
         for obj, name, original in reversed(self._undo):
             setattr(obj, name, original)
@@ -124,17 +143,17 @@ class _Timers:
 def _closed_loop(scenario, trace_every: int = 1, **mpc_options) -> dict:
     from drifteval.control.mpc import MPCController, MPCParams
     from drifteval.control.mpc.controller import replan_log
-    from drifteval.sim import closed_loop
+    from drifteval.sim import host_loop
     from drifteval.sim.closed_loop import run
 
     ctl = MPCController(MPCParams(**mpc_options), scenario.vehicle)
     run(scenario.replace(distance_m=20.0), ctl)  # compile outside the clock
     timers = _Timers()
     timers.wrap(ctl, "step", "controller")
-    timers.wrap(closed_loop, "_period", "plant_period")
-    timers.wrap(closed_loop._Rows, "add", "trace")
-    timers.wrap(closed_loop, "_trace_frame", "trace")
-    timers.wrap(closed_loop.run_metrics, "from_accumulators", "metrics")
+    timers.wrap_bound(host_loop, "_period", "plant_period")
+    timers.wrap(host_loop._Rows, "add", "trace")
+    timers.wrap(host_loop, "_trace_frame", "trace")
+    timers.wrap(host_loop.run_metrics, "from_accumulators", "metrics")
     try:
         out = run(scenario, ctl, trace_every=trace_every)
     finally:

@@ -11,7 +11,7 @@ the message, so the campaign goes on.
 
 Worker set-up, once per process, on the first call with ``worker=True`` (the pool's workers):
 
-- core pinning (design.md: on 2 cores XLA's thread pool otherwise doubles the JAX time): the
+- core pinning (docs/design.md, "XLA's threads on a small machine"): the
   worker claims a core by taking an exclusive ``flock`` on
   ``$TMPDIR/drifteval-cores-<uid>/core<k>.lock`` for the first free ``k`` of the process's
   allowed cores and pins itself there with ``os.sched_setaffinity``. The kernel drops the lock
@@ -42,8 +42,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from drifteval._lock import try_lock, unlock
 from drifteval.campaign.expand import RunSpec
 from drifteval.scenario.road import PAPER_ROAD_NAME, road_columns
+from drifteval.sim.status import RunStatus
 from drifteval.vehicle.params import LC500, VehicleParams
 
 _CORE: dict[str, Any] = {"core": None, "fd": None, "shared": False, "saved": None}
@@ -69,8 +71,6 @@ def core_lock_dir() -> Path:
 
 def pin_to_free_core() -> int | None:
     """Pin this process to a core no other drifteval worker holds (idempotent); the core."""
-    import fcntl
-
     if _CORE["core"] is not None:
         return _CORE["core"]
     try:
@@ -84,11 +84,8 @@ def pin_to_free_core() -> int | None:
     lock_dir = core_lock_dir()
     lock_dir.mkdir(parents=True, exist_ok=True)
     for core in cores:
-        fd = os.open(lock_dir / f"core{core}.lock", os.O_RDWR | os.O_CREAT, 0o600)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
+        fd = try_lock(lock_dir / f"core{core}.lock", mode=0o600)
+        if fd is None:
             continue
         _pin_threads({core})
         _CORE.update(core=core, fd=fd, shared=False)
@@ -111,11 +108,8 @@ def _pin_threads(cores: set[int]) -> None:
 
 def release_core() -> None:
     """Undo :func:`pin_to_free_core` (for a parent process that ran runs itself)."""
-    import fcntl
-
     if _CORE["fd"] is not None:
-        fcntl.flock(_CORE["fd"], fcntl.LOCK_UN)
-        os.close(_CORE["fd"])
+        unlock(_CORE["fd"])
     if _CORE["saved"]:
         _pin_threads(_CORE["saved"])
     _CORE.update(core=None, fd=None, shared=False, saved=None)
@@ -150,8 +144,13 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
     through :func:`drifteval.sim.closed_loop.run_prepared`, so device runs share vmapped calls;
     one :class:`RunResult` per spec, in order. Never raises for a failing run: a run that cannot
     be built is an ``error`` row of its own; an exception of the batched call makes every run
-    of the call an ``error`` row. ``wall_time_s``: the task's wall time shared among its runs;
-    ``started_at``: the task's start."""
+    of the call an ``error`` row. ``started_at``: the task's start.
+
+    Costs: ``wall_time_s`` is the run's share of the call that simulated it (an equal share of
+    a batch's, :func:`drifteval.sim.closed_loop.run_prepared`) plus an equal share of the rest
+    of the task's wall time (building the controllers, the bookkeeping), so the rows of a task
+    add up to its wall time; ``batch_size`` and ``batch_id`` say which runs shared the call
+    (:func:`batch_columns`)."""
     started_at = datetime.now(timezone.utc)
     wall0 = time.perf_counter()
     if worker and _CORE["core"] is None:
@@ -159,6 +158,8 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
     core = pin_to_free_core() if worker else _CORE["core"]
     rows = [config_columns(spec) for spec in specs]
     traces: list[Any] = [None] * len(specs)
+    simulated: dict[int, float] = {}  # each simulated run's share of its call's wall time
+    batches: dict[int, list[int]] = {}  # each run's call: the positions in specs of its runs
     try:
         import drifteval
         from drifteval.sim.closed_loop import prepare, run_prepared
@@ -179,28 +180,40 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
             except _RUN_FAILURES as exc:  # noqa: BLE001
                 for i in members:
                     _error(rows[i], exc)
+                    batches[i] = members  # the runs of the call that failed
                 continue
             for i, outcome in zip(members, outcomes):
                 row = rows[i]
                 row.update(outcome.metrics)
-                row["status"] = outcome.status
+                row["status"] = str(outcome.status)  # the plain string, as stored
                 row["message"] = outcome.message
-                row["error"] = None if outcome.status == "ok" else outcome.message
+                row["error"] = None if outcome.status == RunStatus.OK else outcome.message
                 traces[i] = outcome.trace
+                simulated[i] = outcome.metrics["wall_time_s"]
+                batches[i] = [members[j] for j in outcome.batch]
     except _RUN_FAILURES as exc:  # noqa: BLE001 - e.g. an import failing on this worker
         for row in rows:
             if "status" not in row:
                 _error(row, exc)
-    wall = (time.perf_counter() - wall0) / max(1, len(specs))
-    for row in rows:
+    wall = time.perf_counter() - wall0
+    rest = max(0.0, wall - sum(simulated.values())) / max(1, len(specs))
+    for i, row in enumerate(rows):
         row["host"] = socket.gethostname()
         row["worker_pid"] = os.getpid()
         row["worker_core"] = core
         row["worker_core_shared"] = bool(_CORE["shared"]) if core is not None else None
         row["started_at"] = started_at
-        row["wall_time_s"] = wall
+        row["wall_time_s"] = simulated.get(i, 0.0) + rest
+        row.update(batch_columns([specs[j] for j in batches.get(i, [i])]))
     return [RunResult(run_id=spec.run_id, row=row, trace=trace)
             for spec, row, trace in zip(specs, rows, traces)]  # fmt: skip
+
+
+def batch_columns(batch: list[RunSpec]) -> dict[str, Any]:
+    """The row columns of each run of ``batch``, the runs simulated in one call (one run: a run
+    simulated alone): ``batch_size``, their number, and ``batch_id``, the first one's run id
+    (shared by the batch's rows, and the same for the same grouping of the same runs)."""
+    return {"batch_size": len(batch), "batch_id": batch[0].run_id}
 
 
 def batch_key(spec: RunSpec) -> tuple | None:
@@ -246,7 +259,7 @@ def _batch_key(spec: RunSpec) -> tuple | None:
 
 
 def _error(row: dict[str, Any], exc: BaseException) -> None:
-    row["status"] = "error"
+    row["status"] = RunStatus.ERROR.value
     row["error"] = row["message"] = _describe(exc)
 
 

@@ -52,8 +52,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drifteval._io import atomic_write, fsync_dir
+from drifteval._lock import lock_fd, unlock
 from drifteval.campaign.provenance import PACKAGES, git_commit, source_hash  # noqa: F401
 from drifteval.sim.metrics import METRIC_COLUMNS
+from drifteval.sim.status import RunStatus
 
 MANIFEST_FORMAT = 1
 RUN_SPEC_META_KEY = b"drifteval.run_spec"
@@ -80,10 +82,12 @@ _PROVENANCE = [
     *((f"{name}_version", pa.string()) for name in PACKAGES),
     ("host", pa.string()), ("worker_pid", pa.int64()), ("worker_core", pa.int64()),
     ("worker_core_shared", pa.bool_()), ("started_at", pa.timestamp("us", tz="UTC")),
-    ("wall_time_s", pa.float64()),
+    # the run's share of its call's wall time, and the call: how many runs it simulated
+    # together, and the first one's run id (drifteval.campaign.runner.batch_columns)
+    ("wall_time_s", pa.float64()), ("batch_size", pa.int64()), ("batch_id", pa.string()),
 ]  # fmt: skip
 # Statuses a run can end with besides the closed loop's own (ok, diverged, solver_failed, error).
-WORKER_DIED, TIMEOUT = "worker_died", "timeout"
+WORKER_DIED, TIMEOUT = RunStatus.WORKER_DIED, RunStatus.TIMEOUT
 
 
 def metric_fields() -> list[tuple[str, pa.DataType]]:
@@ -548,7 +552,7 @@ class CampaignStore:
     def read_expected(self, key: dict[str, Any]) -> pa.Table | None:
         """The cached expected-runs table if it was made for ``key`` (spec and source hash)."""
         try:
-            table = pq.read_table(self.expected_path)
+            table = _read_columns(self.expected_path, None)
             meta = json.loads((table.schema.metadata or {}).get(EXPECTED_META_KEY, b"null"))
         except (OSError, ValueError, pa.ArrowException):
             return None
@@ -574,8 +578,6 @@ class CampaignStore:
     def acquire_lock(self) -> str | None:
         """Take the folder's lock; a note if a stale one was taken over. :class:`LockError` if a
         live process holds it."""
-        import fcntl
-
         existed = self.lock_path.exists()
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -587,9 +589,7 @@ class CampaignStore:
                              f"{f' ({err.filename})' if err.filename else ''}") from None
         while True:
             fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            if not lock_fd(fd):
                 holder = _read_lock(fd)
                 os.close(fd)
                 raise LockError(f"{self.folder} is in use by {_describe_holder(holder)}; wait "
@@ -616,45 +616,37 @@ class CampaignStore:
         except OSError as err:
             if not existed:
                 self.lock_path.unlink(missing_ok=True)
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            os.close(fd)
+            unlock(fd)
             raise StoreError(f"cannot write {self.lock_path}: {err.strerror or _reason(err)}; "
                              f"nothing was changed") from None  # fmt: skip
         self._lock_fd = fd
         return note
 
     def release_lock(self) -> None:
-        import fcntl
-
         if self._lock_fd is None:
             return
         try:
             os.unlink(self.lock_path)  # while still holding it: nobody can take it in between
         except FileNotFoundError:
             pass
-        fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-        os.close(self._lock_fd)
+        unlock(self._lock_fd)
         self._lock_fd = None
 
     def lock_holder(self) -> dict[str, Any] | None:
         """Who holds the lock now (None if nobody)."""
-        import fcntl
-
         if not self.lock_path.exists():
             return None
         try:
             fd = os.open(self.lock_path, os.O_RDONLY)
         except FileNotFoundError:
             return None
-        try:
+        if not lock_fd(fd, shared=True):
             try:
-                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except OSError:
                 return _read_lock(fd) or {"pid": None, "host": None}
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            return None
-        finally:
-            os.close(fd)
+            finally:
+                os.close(fd)
+        unlock(fd)
+        return None
 
 
 # -- helpers ---------------------------------------------------------------------------------------
@@ -744,7 +736,7 @@ def _refuse(row: dict[str, Any], column: str, why: str) -> dict[str, Any]:
     message = (f"controller {row.get('controller')!r} of arm {row.get('arm')!r}: {why}; a "
                f"reported key keeps its type from run to run, so the run's {column!r} was "
                f"not stored")  # fmt: skip
-    row.update(status="error", error=message, message=message)
+    row.update(status=RunStatus.ERROR.value, error=message, message=message)
     return row
 
 
@@ -787,10 +779,13 @@ def _read_loose(path: Path) -> pa.Table | None:
 
 
 def _read_columns(path: Path, columns: list[str] | None) -> pa.Table:
-    if columns is None:
-        return pq.read_table(path)
-    names = set(pq.read_schema(path).names)
-    return pq.read_table(path, columns=[c for c in columns if c in names])
+    """``columns`` of one Parquet file (those it has; None: all). Read as one file, not through
+    ``pq.read_table``'s datasets, which import pandas: ``status`` reads rows without it."""
+    with pq.ParquetFile(path) as f:
+        if columns is None:
+            return f.read()
+        names = set(f.schema_arrow.names)
+        return f.read(columns=[c for c in columns if c in names])
 
 
 def _read_part_ids(part: Path) -> list[str]:
@@ -823,7 +818,9 @@ def _live_rows(table: pa.Table) -> pa.Table:
     keep = ids.size - 1 - first
     if keep.size == ids.size and np.all(np.diff(keep) > 0):
         return table
-    return table.take(pa.array(keep))
+    # the indices as Arrow's own buffer: pa.array's type inference imports pandas
+    keep = np.ascontiguousarray(keep, dtype=np.int64)
+    return table.take(pa.Array.from_buffers(pa.int64(), len(keep), [None, pa.py_buffer(keep)]))
 
 
 def _guard(path: Path, write) -> None:
