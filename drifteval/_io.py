@@ -31,7 +31,7 @@ NAME_MAX = 255  # bytes of one file name (Linux, macOS, Windows file systems)
 
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object], *,
-                 durable: bool = False) -> Path:  # fmt: skip
+                 durable: bool = False) -> Path:
     """Write ``path`` by calling ``write(file)`` on a temporary file, then rename it into place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -135,7 +135,7 @@ def _json(value: Any, not_finite: Callable[[float], Any], other: Callable[[Any],
         import pandas as pd
 
         return convert(pd.Timestamp(value) if isinstance(value, np.datetime64)
-                       else pd.Timedelta(value))  # fmt: skip
+                       else pd.Timedelta(value))
     if isinstance(value, (int, np.integer)):
         return int(value)
     if isinstance(value, (float, np.floating)):

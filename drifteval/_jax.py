@@ -143,7 +143,7 @@ def xla_on_callers_core():
     the last scope ends. A caller gets its own mask back when its scope ends, as do the threads
     it started meanwhile (they inherited its pin). No other thread is touched."""
     if not _XLA_THREADS or not hasattr(os, "sched_setaffinity") \
-            or os.environ.get("DRIFTEVAL_PIN_XLA", "1") == "0":  # fmt: skip
+            or os.environ.get("DRIFTEVAL_PIN_XLA", "1") == "0":
         yield
         return
     caller = threading.get_native_id()

@@ -24,7 +24,7 @@ def lock_fd(fd: int, *, shared: bool = False) -> bool:
 
 
 def try_lock(path: str | Path, *, shared: bool = False, create: bool = True,
-             mode: int = 0o644) -> int | None:  # fmt: skip
+             mode: int = 0o644) -> int | None:
     """An open file descriptor of ``path`` holding its lock (:func:`lock_fd`), or None if it is
     taken. ``create``: make the file if missing (else FileNotFoundError); OSError if it cannot
     be opened."""

@@ -57,7 +57,7 @@ _MAGIC = b"drifteval-precompiled-1\n"
 # JAX options that change what a trace or a compile produces.
 _JAX_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
                 "jax_numpy_dtype_promotion", "jax_platforms", "jax_threefry_partitionable",
-                "jax_default_prng_impl", "jax_disable_jit")  # fmt: skip
+                "jax_default_prng_impl", "jax_disable_jit")
 
 _code_key: str | None = None
 _pruned = False
@@ -75,7 +75,7 @@ def mode() -> str:
 
 
 def precompiled(fun: Callable | None = None, *, static_argnames: tuple[str, ...] = (),
-                tag: str = "", name: str | None = None):  # fmt: skip
+                tag: str = "", name: str | None = None):
     """``jax.jit(fun, static_argnames=...)`` whose compiled programs are stored on disk (see the
     module docstring). ``tag``: what ``fun``
     closes over that the source does not fix (a horizon length); ``name``: the key's name of
@@ -89,7 +89,7 @@ class Precompiled:
     """See :func:`precompiled`."""
 
     def __init__(self, fun: Callable, static_argnames: tuple[str, ...], tag: str,
-                 name: str | None):  # fmt: skip
+                 name: str | None):
         import inspect
 
         self.fun = fun
@@ -116,7 +116,7 @@ class Precompiled:
     def __call__(self, *args, **kwargs):
         if len(args) > self._first_static:  # statics by position: as keywords
             kwargs.update(zip(self._names[self._first_static : len(args)],
-                              args[self._first_static :]))  # fmt: skip
+                              args[self._first_static :]))
             args = args[: self._first_static]
         statics = tuple((k, kwargs.pop(k)) for k in self.static_argnames if k in kwargs)
         try:
@@ -184,7 +184,7 @@ class Precompiled:
 
     def _executable(self, sig, args, kwargs, statics) -> Callable:
         key = _digest(self.name, self.tag, _exact(statics), _tree_exact(sig[1]),
-                      _avals_text(sig[2]))  # fmt: skip
+                      _avals_text(sig[2]))
         path = _folder() / f"{key}.bin"
         verify = mode() == "verify"
         stored = _read(path)
@@ -192,7 +192,7 @@ class Precompiled:
             fingerprint, payload = stored
             if verify and fingerprint != self._fingerprint(args, kwargs, statics):
                 raise RuntimeError(f"{path}: the stored executable of {self.name} is not the "
-                                   "program its trace gives now (a key misses an input)")  # fmt: skip
+                                   "program its trace gives now (a key misses an input)")
             try:
                 from jax.experimental import serialize_executable
 
@@ -288,7 +288,7 @@ def _aval(x) -> tuple:
 def _avals_text(avals: tuple) -> str:
     return repr(tuple((a[0], a[1].__name__) if a[0] == "weak" else (tuple(a[0]), str(a[1]),
                                                                     bool(a[2]))
-                      for a in avals))  # fmt: skip
+                      for a in avals))
 
 
 def _exact(value: Any) -> str:
@@ -308,7 +308,7 @@ def _exact(value: Any) -> str:
         if not type(value).__dataclass_params__.frozen:
             raise _NotExact(type(value))
         inner = ",".join(f"{f.name}={_exact(getattr(value, f.name))}"
-                         for f in dataclasses.fields(value))  # fmt: skip
+                         for f in dataclasses.fields(value))
         return f"{_own_class(type(value))}({inner})"
     import numpy as np
 
@@ -366,7 +366,7 @@ def code_key() -> str:
                  tuple((o, str(getattr(jax.config, o, None))) for o in _JAX_OPTIONS),
                  os.environ.get("XLA_FLAGS", ""), platform.machine(), _cpu(),
                  device.platform, device.device_kind,
-                 getattr(device.client, "platform_version", ""))  # fmt: skip
+                 getattr(device.client, "platform_version", ""))
         h.update(repr(facts).encode())
         _code_key = h.hexdigest()[:24]
     return _code_key
@@ -404,7 +404,7 @@ def _prune(keep: Path) -> None:
         keep.mkdir(parents=True, exist_ok=True)
         os.utime(keep)
         folders = sorted((p for p in keep.parent.iterdir() if p.is_dir()),
-                         key=lambda p: p.stat().st_mtime, reverse=True)  # fmt: skip
+                         key=lambda p: p.stat().st_mtime, reverse=True)
     except OSError:
         return
     for old in folders[KEEP_CODE_VERSIONS:]:

@@ -28,7 +28,7 @@ def trace_of(states, inputs, mu_front, mu_rear, dt=0.02):
         "tau_brake_fl_Nm": 0.5 * U[:, 2], "tau_brake_fr_Nm": 0.5 * U[:, 2],
         "tau_brake_rl_Nm": 0.5 * U[:, 3], "tau_brake_rr_Nm": 0.5 * U[:, 3],
         "mu_fl": mu_f, "mu_fr": mu_f, "mu_rl": mu_r, "mu_rr": mu_r,
-    })  # fmt: skip
+    })
 
 
 SCENARIO = make_scenario("s2", 20.0, patches=())  # the first 50 m of the road are straight
@@ -93,7 +93,7 @@ def test_spans_durations_and_distances():
     mask = np.array([0, 1, 1, 1, 0, 0, 1, 0, 0, 1], bool)
     spans = stability.spans(t, s, mask)
     assert [(round(x.duration_s, 6), round(x.distance_m, 6)) for x in spans] == [
-        (0.06, 1.2), (0.02, 0.4), (0.0, 0.0)]  # fmt: skip
+        (0.06, 1.2), (0.02, 0.4), (0.0, 0.0)]
 
 
 def test_authority_spans_say_who_steers_better_where():
@@ -161,14 +161,14 @@ def test_paired_tests_pair_by_ice_set_not_by_row_order():
     sets = np.arange(12)
     esc = pd.DataFrame({"controller": "esc", "ice_set": sets, "v_ref_mps": 25.0, "status": "ok",
                         "mean_abs_lat_err_m": rng.uniform(0.1, 0.4, 12),
-                        "max_abs_lat_err_m": rng.uniform(0.5, 2.0, 12)})  # fmt: skip
+                        "max_abs_lat_err_m": rng.uniform(0.5, 2.0, 12)})
     mpc = esc.assign(controller="mpc", mean_abs_lat_err_m=esc.mean_abs_lat_err_m - 0.05,
-                     max_abs_lat_err_m=esc.max_abs_lat_err_m - 0.2)  # fmt: skip
+                     max_abs_lat_err_m=esc.max_abs_lat_err_m - 0.2)
     # an ended run (counted) of a unit the baseline never drove makes no pair; a lost baseline
     # run is counted in n_lost_pairs
     failed = mpc.iloc[[0]].assign(ice_set=99, status="diverged")
     lost = esc.iloc[[0]].assign(ice_set=98, status="timeout", mean_abs_lat_err_m=np.nan,
-                                max_abs_lat_err_m=np.nan)  # fmt: skip
+                                max_abs_lat_err_m=np.nan)
     runs = pd.concat([esc, mpc, failed, lost]).sample(frac=1.0, random_state=1)
     out = stats.paired_tests(runs).set_index("metric")
     assert out.loc["max_abs_lat_err_m", "median_diff"] == pytest.approx(-0.2)
@@ -185,7 +185,7 @@ def test_median_ci_table_uses_ok_and_ended_runs_and_leaves_out_lost_ones():
                          "status": ["ok", "ok", "ok", "error", "timeout", "error"],
                          "mean_abs_lat_err_m": [0.1, 0.2, 0.3, 99.0, np.nan, -5.0],
                          "max_abs_lat_err_m": [1.0, 2.0, 3.0, 99.0, np.nan, np.nan],
-                         "max_abs_beta_deg": [1.0, 2.0, 3.0, 99.0, 0.0, -5.0]})  # fmt: skip
+                         "max_abs_beta_deg": [1.0, 2.0, 3.0, 99.0, 0.0, -5.0]})
     table = stats.median_ci_table(runs).set_index("metric")
     assert table.loc["max_abs_lat_err_m", "median"] == 2.5
     assert table.loc["mean_abs_lat_err_m", "median"] == 0.25

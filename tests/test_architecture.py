@@ -31,7 +31,7 @@ ALLOWED = {
               "_precompiled"},
     "cli": {"_io", "bench", "pages", "analysis", "plots", "campaign", "sim", "control", "scenario",
             "vehicle", "_pytree", "_jax", "__init__"},
-}  # fmt: skip
+}
 # Imports against the table that are known, each with where it goes; an entry goes when its
 # import does (test_known_exceptions_are_still_there says when).
 KNOWN_EXCEPTIONS = {
@@ -131,7 +131,7 @@ def test_no_import_circles_at_any_depth():
     ("import drifteval.cli\n", "drifteval.vehicle.params imports drifteval.cli"),
     ("def f():\n    from drifteval.pages import report\n",
      "drifteval.vehicle.params imports drifteval.pages"),
-])  # fmt: skip
+])
 def test_a_forbidden_import_is_caught(tmp_path, source, expect):
     tree = tmp_path / "drifteval"
     for path in ROOT.rglob("*.py"):

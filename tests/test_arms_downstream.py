@@ -76,7 +76,7 @@ def write_folder(folder, spec_text, campaign_dict, rows):
     manifest = {"format": 1, "campaign": folder.name, "spec_source": f"{folder.name}.toml",
                 "spec_text": spec_text, "spec": campaign_dict, "spec_hash": "feedbeef",
                 "drifteval_version": "0.1.0", "git_commit": "abc123",
-                "created_at": "2025-01-01T00:00:00+00:00", "history": []}  # fmt: skip
+                "created_at": "2025-01-01T00:00:00+00:00", "history": []}
     (folder / "manifest.json").write_text(json.dumps(manifest))
     for row in rows:
         pd.DataFrame([row]).to_parquet(folder / "runs" / f"{row['run_id']}.parquet", index=False)
@@ -95,7 +95,7 @@ def three_arm_metrics(spec):
     if status:
         out.update({k: math.nan for k in ("mean_abs_lat_err_m", "max_abs_lat_err_m",
                                           "max_abs_beta_deg")}, status=status,
-                   message=f"run ended: {status}")  # fmt: skip
+                   message=f"run ended: {status}")
     return out
 
 
@@ -104,7 +104,7 @@ def three(tmp_path_factory):
     campaign = parse_campaign(THREE_ARMS, source="three.toml")
     rows = [{**config_columns(s), **three_arm_metrics(s)} for s in expand(campaign)]
     folder = write_folder(tmp_path_factory.mktemp("results") / "three", THREE_ARMS,
-                          campaign.to_dict(), rows)  # fmt: skip
+                          campaign.to_dict(), rows)
     return {"folder": folder, "runs": stats.load_runs(folder), "spec": campaign.to_dict()}
 
 
@@ -181,7 +181,7 @@ def test_count_ci_is_the_exact_binomial_interval_and_holds_the_count():
     with pytest.raises(ValueError, match=r"count must be in \[0, n\]"):
         stats.count_ci(5, 4)
     table = stats.with_count_cis(pd.DataFrame({"n_departed": [0, 2], "n_beta_over_10deg": [5, 1],
-                                               "n_ok": [5, 8]}))  # fmt: skip
+                                               "n_ok": [5, 8]}))
     for col in ("n_departed", "n_beta_over_10deg"):
         assert (table[f"{col}_ci_low"] <= table[col]).all()
         assert (table[col] <= table[f"{col}_ci_high"]).all()
@@ -192,7 +192,7 @@ def test_rows_without_an_arm_column_use_the_controller():
     esc = pd.DataFrame({"controller": "esc", "ice_set": range(9), "v_ref_mps": 20.0,
                         "status": "ok", "max_abs_lat_err_m": rng.uniform(0.5, 2.0, 9),
                         "mean_abs_lat_err_m": rng.uniform(0.1, 0.3, 9),
-                        "max_abs_beta_deg": 5.0})  # fmt: skip
+                        "max_abs_beta_deg": 5.0})
     mpc = esc.assign(controller="mpc", max_abs_lat_err_m=esc.max_abs_lat_err_m / 2)
     old = pd.concat([esc, mpc])
     assert "arm" not in old
@@ -223,7 +223,7 @@ def s3_metrics(spec):
     return {**blank_metrics(), "min_clearance_m": clearance, "collided": clearance == 0.0,
             "max_off_road_m": 0.1 * spec.ice_set if spec.arm == "mpc" else 0.0,
             "max_abs_beta_deg": 30.0 if spec.arm == "mpc" else 3.0,
-            "max_abs_lat_err_m": 1.0, "mean_abs_lat_err_m": 0.1}  # fmt: skip
+            "max_abs_lat_err_m": 1.0, "mean_abs_lat_err_m": 0.1}
 
 
 # -- figures -------------------------------------------------------------------------------------
@@ -251,7 +251,7 @@ def test_one_paired_figure_per_arm_against_the_baseline(three, tmp_path):
 
 def test_three_arm_report_shows_every_arm_the_holm_family_and_the_failures(three, tmp_path):
     out = report.build_report(three["folder"], tmp_path / "r.html", n_outliers=3,
-                              trace_figures=False)  # fmt: skip
+                              trace_figures=False)
     page = out.read_text(encoding="utf-8")
     arms = ("mpc", "esc-soft", "esc")
     table = section(page, "Table I")
@@ -287,7 +287,7 @@ def test_s3_report_has_the_collision_table(tmp_path):
     page = report.build_report(folder, tmp_path / "s3.html", trace_figures=False).read_text()
     table = section(page, "S3: collisions")
     for column in ("N<sub>collided</sub>", "median min clearance [m]", "median max off road [m]",
-                   "N<sub>|β|max &gt; 10°</sub>"):  # fmt: skip
+                   "N<sub>|β|max &gt; 10°</sub>"):
         assert column in table
     assert "<h2>Table I" not in page
     assert "0 of 12" in section(page, "Paired tests")  # mpc's clearance is never lower
@@ -306,7 +306,7 @@ def test_report_escapes_what_it_shows(tmp_path, monkeypatch):
                          "scenario": "s2", "arm": arm, "controller": "pkg.mod:factory",
                          "v_ref_mps": 20.0, "ice_set": i, "mean_abs_lat_err_m": 0.1 + i,
                          "max_abs_lat_err_m": 1.0 + i + (arm == "esc"), "departed": False,
-                         "max_abs_beta_deg": 3.0})  # fmt: skip
+                         "max_abs_beta_deg": 3.0})
     spec = {"campaign": {"description": "<script>alert(1)</script>"},
             "scenario": {"kind": "s2"}, "grid": {"controller": arms, "v_ref_mps": [20.0]}}
     folder = write_folder(tmp_path / "esc", "name = '<i>'", spec, rows)
@@ -318,7 +318,7 @@ def test_report_escapes_what_it_shows(tmp_path, monkeypatch):
                               "median_max_abs_lat_err_m": g.max_abs_lat_err_m.median(),
                               "n_beta_over_10deg": 0, "n_departed": 0, "n_ok": len(g),
                               "n_failed": 0, "n_done": len(g), "n_expected": len(g)}
-                             for a, g in ok.groupby("arm", sort=False)])  # fmt: skip
+                             for a, g in ok.groupby("arm", sort=False)])
 
     monkeypatch.setattr(stats, "table_one", table_one)
     page = report.build_report(folder, tmp_path / "e.html", trace_figures=False).read_text()

@@ -295,7 +295,7 @@ def test_ctrl_c_dropped_in_a_finalizer_still_stops_the_pool(tmp_path, monkeypatc
     term = signal.getsignal(signal.SIGTERM)
     try:
         outcome = pool.run_pool(specs, jobs=1, on_result=on_result,
-                                progress=pool.Progress(io.StringIO()))  # fmt: skip
+                                progress=pool.Progress(io.StringIO()))
         assert signal.getsignal(signal.SIGINT) is (
             signal.SIG_IGN if ignored else signal.default_int_handler)  # given back
         assert signal.getsignal(signal.SIGTERM) is term
@@ -390,7 +390,7 @@ def test_query_runs_and_traces_with_duckdb(partial):
     assert csv.stdout.split() == ["run_id", *sorted(frame.run_id)]
     traces = json.loads(run_cli("query", partial, "SELECT run_id, count(*) AS n, "
                                 "max(t_s) AS t FROM traces GROUP BY run_id", "--format",
-                                "json").stdout)  # fmt: skip
+                                "json").stdout)
     assert {t["run_id"] for t in traces} == set(frame.run_id)
     bad = run_cli("query", partial, "SELECT nope FROM runs")
     assert bad.exit_code == 2 and bad.stderr.startswith("Error: SQL ")

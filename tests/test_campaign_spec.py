@@ -236,7 +236,7 @@ def test_fast_expansion_equals_the_plain_path(name):
         assert Scenario.from_dict(scenario).to_dict() == scenario
         assert r.scenario_json == json.dumps(scenario, sort_keys=True)
         config = run_config(scenario, r.controller, json.loads(r.controller_options_json),
-                            r.ice_set, r.seed)  # fmt: skip
+                            r.ice_set, r.seed)
         assert run_id_of(config) == r.run_id
 
 

@@ -19,7 +19,7 @@ COMMANDS = (
     ["table"], ["query"], ["report"], ["plot", "trace"], ["plot", "snapshots"],
     ["plot", "compare"], ["plot", "campaign"], ["analyze", "stability"], ["bench", "plant"],
     ["bench", "mpc"], ["bench", "store"],
-)  # fmt: skip
+)
 
 
 def one_error_line(args, start):
@@ -86,7 +86,7 @@ def test_bad_input_is_one_line_exit_2(args, start):
 def test_other_car_options_are_checked_in_any_scenario():
     for kind in ("s2", "s3"):  # an oncoming car may drive on any scenario's road
         line = one_error_line(["simulate", "--scenario", kind, "--other-brake", "2"],
-                              "Error: --other-brake ")  # fmt: skip
+                              "Error: --other-brake ")
         assert "brake_level must be in [0, 1]" in line
 
 
@@ -97,7 +97,7 @@ def test_other_car_options_are_checked_in_any_scenario():
     (["query", "."], "Error: SQL is missing (see 'drifteval query --help')"),
     (["plot", "nothing"], "Error: No such command 'nothing' (see 'drifteval plot --help')"),
     (["table", ".", "extra"], "Error: Got unexpected extra argument(s) (extra)"),
-])  # fmt: skip
+])
 def test_unknown_options_and_missing_arguments_are_one_line(args, start):
     one_error_line(args, start)
 
@@ -106,7 +106,7 @@ def test_plot_trace_rejects_a_non_trace_file(tmp_path):
     bogus = tmp_path / "x.parquet"
     bogus.write_text("not parquet")
     line = one_error_line(["plot", "trace", str(bogus), "-o", str(tmp_path / "x.png")],
-                          f"Error: TRACE '{bogus}' is not a drifteval trace")  # fmt: skip
+                          f"Error: TRACE '{bogus}' is not a drifteval trace")
     assert not (tmp_path / "x.png").exists() and line
 
 
@@ -138,7 +138,7 @@ def test_simulate_json_trace_and_plot(tmp_path):
     trace = tmp_path / "run.parquet"
     result = runner.invoke(app, ["simulate", "--scenario", "s2", "--controller", "esc",
                                  "--speed", "25", "--ice", "rear:415:10", "--ice", "both:600:8",
-                                 "--trace", str(trace), "--json"])  # fmt: skip
+                                 "--trace", str(trace), "--json"])
     assert result.exit_code == 0, result.output
     row = json.loads(result.stdout)
     assert set(row) == set(METRIC_COLUMNS) | {"scenario", "controller", "v_ref_mps",
@@ -159,7 +159,7 @@ def test_simulate_json_trace_and_plot(tmp_path):
 
     # the table form: title, one row per metric, status line
     result = runner.invoke(app, ["simulate", "--speed", "25", "--ice", "rear:415:10",
-                                 "--ice-mu", "0.15", "--base-mu", "0.45"])  # fmt: skip
+                                 "--ice-mu", "0.15", "--base-mu", "0.45"])
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
     assert lines[0] == "esc on S2 at 25 m/s, ice: rear:415:10"

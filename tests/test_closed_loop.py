@@ -220,7 +220,7 @@ def hand_made(e, vx, vy, theta=None, s=None):
 def state_metrics(t, X):
     return metrics.state_metrics(t, X, e_ref_m=-1.85, lane_half_width_m=1.85,
                                  abort_lat_err_m=20.0, left_edge_m=3.7, right_edge_m=-3.7,
-                                 params=LC500)  # fmt: skip
+                                 params=LC500)
 
 
 def test_metrics_exact_on_a_hand_made_history():

@@ -51,7 +51,7 @@ def commonroad_run(V, delta):
     x0 = [0.0, 0.0, delta, V, 0.0, 0.0, 0.0]  # sx, sy, delta, v, psi, psidot, beta
     t_eval = np.arange(1, int(round(T_END / DT)) + 1) * DT
     sol = solve_ivp(lambda t, x: vehicle_dynamics_st(x, [0.0, 0.0], cr), (0.0, T_END), x0,
-                    t_eval=t_eval, method="DOP853", rtol=1e-10, atol=1e-12)  # fmt: skip
+                    t_eval=t_eval, method="DOP853", rtol=1e-10, atol=1e-12)
     assert sol.success
     np.testing.assert_allclose(sol.y[3], V)  # constant speed, steer angle held
     np.testing.assert_allclose(sol.y[2], delta)
@@ -83,7 +83,7 @@ def test_commonroad_parameters_describe_our_axles():
 def test_step_steer_matches_commonroad_single_track(V, delta):
     r_cr, beta_cr = commonroad_run(V, delta)
     X = np.asarray(our_run(st.steady_state(OURS, V, e=0.0), jnp.array([delta, 0.0, 0.0, 0.0]),
-                           r_cr.size))  # fmt: skip
+                           r_cr.size))
     r, beta = X[:, st.IR], X[:, st.IBETA]
     assert abs(X[-1, st.IV] - V) < 1e-3 * V  # free rolling, no drag: the speed holds too
     # whole trajectories: the rise and settling of the step response, then the steady state

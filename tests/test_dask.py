@@ -26,7 +26,7 @@ DRIFTEVAL = [sys.executable, "-m", "drifteval.cli"]
 DASK = [sys.executable, "-m", "dask"]
 # Provenance: where and when a run ran, not what it computed.
 PROVENANCE = ["host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
-              "wall_time_s", "batch_size", "batch_id"]  # fmt: skip
+              "wall_time_s", "batch_size", "batch_id"]
 
 
 def _wait(condition, what: str, timeout_s: float = 60.0, procs=()) -> None:
@@ -50,7 +50,7 @@ def loopback_scheduler(tmp_path):
 
     def start(*args) -> subprocess.Popen:
         proc = subprocess.Popen([*DASK, *map(str, args)], cwd=work, stdout=log,
-                                stderr=subprocess.STDOUT)  # fmt: skip
+                                stderr=subprocess.STDOUT)
         procs.append(proc)
         return proc
 
@@ -60,15 +60,15 @@ def loopback_scheduler(tmp_path):
             cluster.workers.append(start(
                 "worker", cluster.address, "--nthreads", "1", "--no-nanny", "--host",
                 "127.0.0.1", "--no-dashboard", "--name", f"w{i}", "--local-directory",
-                work / f"w{i}"))  # fmt: skip
+                work / f"w{i}"))
 
     cluster.add_workers = add_workers
     try:
         scheduler_file = work / "scheduler.json"
         start("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-              "--scheduler-file", scheduler_file)  # fmt: skip
+              "--scheduler-file", scheduler_file)
         _wait(lambda: scheduler_file.is_file() and scheduler_file.stat().st_size > 0,
-              "the scheduler", procs=procs)  # fmt: skip
+              "the scheduler", procs=procs)
         cluster.address = json.loads(scheduler_file.read_text())["address"]
         assert cluster.address.startswith("tcp://127.0.0.1:")
         yield cluster
@@ -99,7 +99,7 @@ def loopback_cluster(loopback_scheduler):
 def _traces(folder: Path) -> dict[str, pd.DataFrame]:
     store = CampaignStore(folder)
     return {i: pq.read_table(store.trace_path(i)).replace_schema_metadata(None).to_pandas()
-            for i in sorted(store.done_ids())}  # fmt: skip
+            for i in sorted(store.done_ids())}
 
 
 @pytest.mark.slow
@@ -114,7 +114,7 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
     spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(15, 20, 25), distance_m=600)
     on_dask, local = tmp_path / "dask", tmp_path / "local"
     dask_options = ["--backend", "dask", "--scheduler", loopback_cluster.address,
-                    "--jax-cache", cache_dir()]  # fmt: skip
+                    "--jax-cache", cache_dir()]
 
     # a first launch on the cluster stops after 2 runs; the next one resumes it
     result = run_cli("run", spec, "--results", on_dask, "--max-runs", 2, *dask_options)
@@ -127,10 +127,10 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
     # --allow-code-change: the sources may be edited between the two launches (not under test)
     proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(on_dask),
                              *map(str, dask_options), "--allow-code-change"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+                            stderr=subprocess.PIPE, text=True)
     try:
         _wait(lambda: len(store.done_ids()) > 2, "a run of the resumed launch", timeout_s=120,
-              procs=[proc])  # fmt: skip
+              procs=[proc])
         # SIGKILL a worker in the middle of a run
         # (a lambda: cloudpickle sends it by value, the workers cannot import this module)
         states = observer.run(lambda dask_worker: (os.getpid(),
@@ -159,7 +159,7 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
     assert len(on_cluster) == 9 and (on_cluster.status == "ok").all()
     assert list(on_cluster.columns) == list(on_pool.columns)
     pd.testing.assert_frame_equal(on_cluster.drop(columns=PROVENANCE),
-                                  on_pool.drop(columns=PROVENANCE), check_exact=True)  # fmt: skip
+                                  on_pool.drop(columns=PROVENANCE), check_exact=True)
     traces_cluster, traces_pool = _traces(on_dask / "c"), _traces(local / "c")
     assert traces_cluster.keys() == traces_pool.keys()
     for run_id, frame in traces_cluster.items():
@@ -187,7 +187,7 @@ def test_workers_are_set_up_by_the_plugin(tmp_path, loopback_cluster):
     cache = tmp_path / "jax-cache"
     logs: list[str] = []
     with dask_parallel(loopback_cluster.address, jobs=1, jax_cache=cache,
-                       log=logs.append) as n_threads:  # fmt: skip
+                       log=logs.append) as n_threads:
         assert n_threads == 2
         assert type(get_active_backend()[0]).__name__ == "DaskDistributedBackend"
         with Client(loopback_cluster.address, timeout=30) as client:
@@ -230,7 +230,7 @@ def test_bad_backend_options_are_one_line_errors(tmp_path, monkeypatch):
         assert not res.exists()
     monkeypatch.setattr(dask_backend, "CONNECT_TIMEOUT_S", 1.0)
     result = run_cli("run", spec, "--results", res, "--backend", "dask", "--scheduler",
-                     "tcp://127.0.0.1:9")  # fmt: skip
+                     "tcp://127.0.0.1:9")
     assert result.exit_code == 2, result.output
     assert "cannot reach a Dask scheduler at tcp://127.0.0.1:9" in result.output
     assert "Traceback" not in result.output
@@ -241,7 +241,7 @@ def test_workers_that_join_later_take_part(tmp_path, loopback_scheduler):
     spec = write_spec(tmp_path / "c.toml", sets=5, speeds=(20, 25), distance_m=600)  # 10 runs
     proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(tmp_path / "r"),
                              "--backend", "dask", "--scheduler", loopback_scheduler.address],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         head = []  # the launch finds no worker and waits
         while not head or not head[-1].startswith("dask: waiting up to"):
@@ -286,7 +286,7 @@ def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(
     assert len(frame) == 4 and set(died.status) == {"worker_died"} and 1 <= len(died) <= 2
     assert "KilledWorker" in died.message.iloc[0] and marker.exists()
     result = run_cli("run", spec, "--results", res, "--backend", "dask", "--jobs", 2,
-                     "--retry-failed")  # fmt: skip
+                     "--retry-failed")
     assert result.exit_code == 0, result.output
     clean = run_cli("run", spec, "--results", tmp_path / "clean", "--jobs", 1)
     assert clean.exit_code == 0, clean.output
@@ -294,7 +294,7 @@ def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(
         run_cli("table", tmp_path / "clean" / "c", "--format", "json").stdout
     pd.testing.assert_frame_equal(rows(res / "c").drop(columns=PROVENANCE),
                                   rows(tmp_path / "clean" / "c").drop(columns=PROVENANCE),
-                                  check_exact=True)  # fmt: skip
+                                  check_exact=True)
 
 
 def test_a_hanging_run_on_dask_ends_as_timeout_and_the_others_go_on(tmp_path, monkeypatch):

@@ -28,20 +28,20 @@ METRICS = [m for m in METRIC_COLUMNS if m != "wall_time_s"]
 def test_tasks_batch_device_runs_by_key_and_send_host_runs_alone():
     # runs as (name, key): key None = a host run
     stream = [("m0", None), ("a0", "a"), ("b0", "b"), ("m1", None), ("a1", "a"), ("a2", "a"),
-              ("b1", "b"), ("a3", "a"), ("m2", None), ("b2", "b")]  # fmt: skip
+              ("b1", "b"), ("a3", "a"), ("m2", None), ("b2", "b")]
     keys = dict(stream)
 
     def tasks(**kw):
         return [[name for name in task] for task in Tasks([n for n, _ in stream],
-                                                          key=keys.get, **kw)]  # fmt: skip
+                                                          key=keys.get, **kw)]
 
     # host runs go at once, in order; a full batch goes when its last run comes; the rest at
     # the end of the stream, the oldest key first
     assert tasks(lanes=3) == [["m0"], ["m1"], ["a0", "a1", "a2"], ["m2"], ["b0", "b1", "b2"],
-                              ["a3"]]  # fmt: skip
+                              ["a3"]]
     # at most `lookahead` runs wait: then the oldest key's runs go as they are
     assert tasks(lanes=3, lookahead=3) == [["m0"], ["m1"], ["a0", "a1"], ["b0", "b1"], ["m2"],
-                                           ["a2", "a3"], ["b2"]]  # fmt: skip
+                                           ["a2", "a3"], ["b2"]]
     every = sorted(n for task in tasks(lanes=2) for n in task)
     assert every == sorted(n for n, _ in stream)
     source = Tasks(["x"], key=lambda s: None)
@@ -103,19 +103,19 @@ def test_the_progress_counts_every_busy_worker(tmp_path, monkeypatch):
     # left the log says both workers are running (it said 1: the count was taken in between)
     monkeypatch.setitem(CONTROLLERS, "host_esc", "tests.fault_plugins:make_host_esc")
     spec = write_spec(tmp_path / "c.toml", sets=4, speeds=(20, 25), controllers=("host_esc",),
-                      distance_m=60)  # fmt: skip
+                      distance_m=60)
     result = run_cli("run", spec, "--results", tmp_path / "r", "--jobs", 2)
     assert result.exit_code == 0, result.output
     lines = [line for line in result.stderr.splitlines() if " done, " in line and "] " in line]
     counts = {int(line.split("/")[0].split()[-1]): int(line.split(" running")[0].split()[-1])
-              for line in lines}  # fmt: skip
+              for line in lines}
     assert counts and all(running == min(2, 8 - done) for done, running in counts.items()), lines
 
 
 def test_a_worker_killed_in_a_batch_fails_its_runs_and_retry_failed_reruns_them(tmp_path,
                                                                               monkeypatch):
     monkeypatch.setitem(CONTROLLERS, "esc_die_in_worker",
-                        "tests.fault_plugins:make_esc_die_in_worker")  # fmt: skip
+                        "tests.fault_plugins:make_esc_die_in_worker")
     marker = tmp_path / "died"
     monkeypatch.setenv(DIE_ONCE_MARKER, str(marker))
     spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(20, 25),
@@ -140,7 +140,7 @@ def test_a_worker_killed_in_a_batch_fails_its_runs_and_retry_failed_reruns_them(
     assert clean.exit_code == 0, clean.output
     columns = ["run_id", "status", "message", *METRICS]
     pd.testing.assert_frame_equal(rows(res / "c")[columns], rows(tmp_path / "clean" / "c")[columns],
-                                  check_exact=True)  # fmt: skip
+                                  check_exact=True)
 
 
 @pytest.mark.parametrize("jobs", [2, 1])
@@ -148,7 +148,7 @@ def test_a_batch_past_its_limit_ends_its_runs_as_timeout(tmp_path, jobs):
     # 2 ESC runs per batch, 10 ms each: no batch (thousands of plant steps per lane) makes it
     spec = write_spec(tmp_path / "c.toml", sets=2, speeds=(20,))
     result = run_cli("run", spec, "--results", tmp_path / "r", "--jobs", jobs,
-                     "--run-timeout", 0.01)  # fmt: skip
+                     "--run-timeout", 0.01)
     assert result.exit_code == 0, result.output
     frame = rows(tmp_path / "r" / "c")
     assert len(frame) == 2 and (frame.status == "timeout").all()

@@ -143,7 +143,7 @@ GOLDEN = {
 
 def campaigns() -> dict:
     out = {p.stem: load_campaign(p) for p in sorted((REPO / "campaigns").glob("*.toml"))
-           if "[calibration]" not in p.read_text()}  # fmt: skip
+           if "[calibration]" not in p.read_text()}
     doc = (REPO / "docs" / "interfaces.md").read_text()
     out["docs"] = parse_campaign(doc.split("```toml\n")[1].split("```")[0])
     out.update({name: parse_campaign(text, name) for name, text in SPECS.items()})
@@ -158,7 +158,7 @@ def digests(campaign) -> tuple[int, str, str]:
     ids = "".join(r.run_id for r in iter_runs(campaign))
     lines = "\n".join(dry_run_lines(campaign, results)).replace(results, "<results>")
     return (campaign.n_runs, hashlib.sha256(ids.encode()).hexdigest()[:24],
-            hashlib.sha256(lines.encode()).hexdigest()[:24])  # fmt: skip
+            hashlib.sha256(lines.encode()).hexdigest()[:24])
 
 
 def test_every_shipped_spec_has_a_golden_digest():
@@ -175,7 +175,7 @@ def test_the_docs_spec_without_road_and_sides_keeps_its_earlier_runs():
     text = CAMPAIGNS["docs"].text
     text = text[:text.index("[road]")] + text[text.index("[ice]"):]
     text = "\n".join(line for line in text.split("\n")
-                     if "side =" not in line and "e_m = [" not in line)  # fmt: skip
+                     if "side =" not in line and "e_m = [" not in line)
     assert digests(parse_campaign(text)) == (720, "c68917b27ddeb45f53ed4ddf",
                                              "9302b78d624a0c5a4ab41263")
 
@@ -189,7 +189,7 @@ def test_the_generator_path_gives_the_same_runs(name, monkeypatch):
 
 KEYS = [((7,), (1, 1)), ((0,), (0, 0)), ((2**63 - 1,), (2, 1)), ((2**32,), (300,)),
         ((2**32 - 1,), (200, zlib.crc32(b"C_r"))), ((2025,), (100,)),
-        ((5, 6), (7, 8, 9))]  # fmt: skip
+        ((5, 6), (7, 8, 9))]
 
 
 @pytest.mark.parametrize("prefix,suffix", KEYS)
@@ -200,7 +200,7 @@ def test_first_randoms_are_the_first_draw_of_numpys_generator(prefix, suffix):
     assert got == want  # bit for bit
     far = range(2**32 - 3, 2**32)
     assert first_randoms(prefix, far, suffix) == [
-        np.random.default_rng([*prefix, i, *suffix]).random() for i in far]  # fmt: skip
+        np.random.default_rng([*prefix, i, *suffix]).random() for i in far]
     for low, high in ((5.0, 15.0), (0.1, 0.1), (-3.5, 1e5), (90e3, 130e3)):
         dist = Uniform(low, high)
         assert [low + (high - low) * u for u in got[:200]] == [
@@ -256,14 +256,14 @@ def test_groups_hold_the_runs_of_a_set_and_the_scenarios_draws():
 
 def python(code: str) -> str:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=REPO)  # fmt: skip
+                         check=True, cwd=REPO)
     return out.stdout.strip()
 
 
 CHECK = ("import jax, jax.numpy as jnp; from drifteval._jax import cache_dir; "
          "print(jax.config.jax_enable_x64, jax.config.jax_platforms, jnp.asarray(1.0).dtype, "
          "jax.config.jax_compilation_cache_dir == str(cache_dir()), "
-         "jax.config.jax_persistent_cache_min_entry_size_bytes)")  # fmt: skip
+         "jax.config.jax_persistent_cache_min_entry_size_bytes)")
 
 
 @pytest.mark.parametrize("first", [
@@ -272,7 +272,7 @@ CHECK = ("import jax, jax.numpy as jnp; from drifteval._jax import cache_dir; "
     "import drifteval.sim.plant",  # a module that jits at import
     "import jax; from drifteval.sim import closed_loop",  # JAX before drifteval
     "import drifteval; drifteval.configure_jax(); import jax._src.config",  # a user's own JAX
-])  # fmt: skip
+])
 def test_jax_is_configured_before_it_can_trace(first):
     """However JAX comes in (at drifteval's first use of it, through a module that jits at
     import, before drifteval, or for a user's own JAX code), it is float64 on the CPU with the

@@ -74,7 +74,7 @@ def blank_metrics():
     return {**row, "status": "ok", "error": None, "message": "reached s = 800 m",
             "host": "testhost", "git_commit": "abc123", "drifteval_version": "0.1.0",
             "spec_hash": "feedbeef", "wall_time_s": 1.0,
-            "started_at": pd.Timestamp("2025-01-01T00:00:00Z")}  # fmt: skip
+            "started_at": pd.Timestamp("2025-01-01T00:00:00Z")}
 
 
 def s2_metrics(spec):
@@ -83,21 +83,21 @@ def s2_metrics(spec):
     i, arm = spec.ice_set, spec.arm
     max_err = (0.2 + 0.1 * i) * (1.0 if arm == "mpc" else 2.0)
     row = {**blank_metrics(), "mean_abs_lat_err_m": max_err / 10.0, "max_abs_lat_err_m": max_err,
-           "max_abs_beta_deg": 5.0, "distance_m": 800.0}  # fmt: skip
+           "max_abs_beta_deg": 5.0, "distance_m": 800.0}
     if (arm, i) == SOLVER_FAILED:
         row.update(mean_abs_lat_err_m=1.3, max_abs_lat_err_m=FAILED_MAX_ERR, max_abs_beta_deg=47.0,
                    distance_m=420.0, status="solver_failed",
                    message="controller step failed at t = 17.1 s: SQPFailed: 5 failed replans",
-                   error="controller step failed")  # fmt: skip
+                   error="controller step failed")
     if (arm, i) == DIVERGED:
         row.update(max_abs_lat_err_m=DIVERGED_MAX_ERR, mean_abs_lat_err_m=0.4,
                    max_abs_beta_deg=80.0, status="diverged",
-                   message="ego state diverged at t = 17.4 s", error="diverged")  # fmt: skip
+                   message="ego state diverged at t = 17.4 s", error="diverged")
     if (arm, i) in LOST:
         status = LOST[arm, i]
         row.update({m: math.nan for m in ("mean_abs_lat_err_m", "max_abs_lat_err_m",
                                           "max_abs_beta_deg", "distance_m")},
-                   status=status, message=f"run ended: {status}", error=status)  # fmt: skip
+                   status=status, message=f"run ended: {status}", error=status)
     row["departed"] = bool(row["max_abs_lat_err_m"] > 1.85)
     return row
 
@@ -112,7 +112,7 @@ def write_folder(folder, spec_text, metrics):
                 "spec_hash": campaign.spec_hash(), "n_runs": len(runs),
                 "drifteval_version": "0.1.0", "git_commit": "abc123",
                 "created_at": "2025-01-01T00:00:00+00:00",
-                "updated_at": "2025-01-01T01:00:00+00:00", "history": []}  # fmt: skip
+                "updated_at": "2025-01-01T01:00:00+00:00", "history": []}
     (folder / "manifest.json").write_text(json.dumps(manifest))
     rows = [{**config_columns(s), **metrics(s)} for s in runs]
     for row in rows:
@@ -193,14 +193,14 @@ def test_s3_an_ended_run_that_collided_counts_as_collided(tmp_path):
     def s3_metrics(spec):
         row = {**blank_metrics(), "min_clearance_m": 1.0 + spec.ice_set, "collided": False,
                "max_off_road_m": 0.0, "max_abs_beta_deg": 3.0, "max_abs_lat_err_m": 0.5,
-               "mean_abs_lat_err_m": 0.1}  # fmt: skip
+               "mean_abs_lat_err_m": 0.1}
         if spec.arm == "mpc" and spec.ice_set == 0:  # the MPC hit the car, then failed its solve
             row.update(min_clearance_m=0.0, collided=True, max_off_road_m=1.2,
                        max_abs_beta_deg=35.0, status="solver_failed", message="solver failed")
         if spec.arm == "mpc" and spec.ice_set == 1:
             row.update({m: math.nan for m in ("min_clearance_m", "max_off_road_m",
                                               "max_abs_lat_err_m", "mean_abs_lat_err_m",
-                                              "max_abs_beta_deg")}, status=TIMEOUT)  # fmt: skip
+                                              "max_abs_beta_deg")}, status=TIMEOUT)
         return row
 
     folder, rows = write_folder(tmp_path / "ended3", S3_SPEC, s3_metrics)
@@ -222,7 +222,7 @@ def test_outcome_classifies_ok_ended_and_lost_rows(s2):
     by_status = dict(zip(rows.status + "/" + rows.max_abs_lat_err_m.notna().astype(str), kinds))
     assert by_status == {"ok/True": "ok", "solver_failed/True": "ended", "diverged/True": "ended",
                          "timeout/False": "lost", "worker_died/False": "lost",
-                         "error/False": "lost"}  # fmt: skip
+                         "error/False": "lost"}
     ended_with_metrics = pd.DataFrame({"status": ["error"], "max_abs_lat_err_m": [3.0]})
     assert stats.outcome(ended_with_metrics).tolist() == ["ended"]
     assert len(stats.counted_runs(rows)) == 16 - 3 and len(stats.lost_runs(rows)) == 3
@@ -263,7 +263,7 @@ def test_median_cis_and_count_cis_are_over_ok_and_ended_runs(s2):
 def page(s2, tmp_path_factory):
     out = tmp_path_factory.mktemp("report") / "r.html"
     return report.build_report(s2["folder"], out, n_outliers=4,
-                               trace_figures=False).read_text(encoding="utf-8")  # fmt: skip
+                               trace_figures=False).read_text(encoding="utf-8")
 
 
 def test_report_per_arm_numbers_count_the_departed_solver_failed_run(s2, page):

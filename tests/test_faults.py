@@ -23,7 +23,7 @@ from tests.test_campaign_runs import DRIFTEVAL, rows, run_cli, write_spec
 
 # What a row computed (not where, when or by which process it ran).
 PROVENANCE_COLUMNS = ["host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
-                      "wall_time_s", "batch_size", "batch_id"]  # fmt: skip
+                      "wall_time_s", "batch_size", "batch_id"]
 # where the code came from: equal in CI, but not while engineers edit the tree under a test
 CODE_COLUMNS = ["source_hash", "git_commit", "drifteval_commit"]
 
@@ -34,7 +34,7 @@ def computed(frame: pd.DataFrame) -> pd.DataFrame:
 
 def snapshot(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
-            if p.is_file()}  # fmt: skip
+            if p.is_file()}
 
 
 def one_line_error(result, code: int = 2, *, after_log: bool = False) -> str:
@@ -244,7 +244,7 @@ def test_a_query_may_read_inside_the_folder(reference):
     _, folder = reference
     run_file = sorted(CampaignStore(folder).loose_files())[0]
     result = run_cli("query", folder, f"SELECT run_id FROM read_parquet('{run_file}')",
-                     "--format", "csv")  # fmt: skip
+                     "--format", "csv")
     assert result.exit_code == 0, result.output
     assert result.stdout.split() == ["run_id", run_file.stem]
 
@@ -339,7 +339,7 @@ def test_ten_sigkills_of_the_launcher_then_resume_give_the_uninterrupted_rows(tm
         assert time.monotonic() < t_end, f"only {kills} kills in time"
         before = len(CampaignStore(folder).done_ids()) if folder.exists() else 0
         proc = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)  # fmt: skip
+                                stderr=subprocess.DEVNULL)
         # a random moment once this launch is under way: after its first stored run (or 30 s,
         # on a loaded machine), plus up to 0.5 s, so kills land in runs, writes and compactions
         t_wait = time.monotonic() + 30.0

@@ -45,7 +45,7 @@ def metrics(spec):
     else:
         err = (1.0 if latency == 0 else 1.5) + 0.02 * spec.ice_set
     row.update(max_abs_lat_err_m=err, mean_abs_lat_err_m=err / 10, max_abs_beta_deg=5.0,
-               departed=bool(err > 1.85))  # fmt: skip
+               departed=bool(err > 1.85))
     return row
 
 

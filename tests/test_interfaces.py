@@ -40,7 +40,7 @@ def test_the_documented_columns_are_in_a_row():
     known = {**row, **dict.fromkeys(METRIC_COLUMNS)}
     for j in range(8):  # patch<j>_...: a column of some patch of the documented spec
         known.update({k.replace(f"patch{j}_", "patch<j>_"): v for k, v in row.items()
-                      if k.startswith(f"patch{j}_")})  # fmt: skip
+                      if k.startswith(f"patch{j}_")})
     for name in concrete:
         for col in (c.strip() for c in name.split(",")):
             if col and col != "..." and not col.startswith("mpc_") and not col.startswith("esc_"):
@@ -48,10 +48,10 @@ def test_the_documented_columns_are_in_a_row():
                            "worker_pid", "started_at", "wall_time_s", "ok", "diverged",
                            "solver_failed", "worker_died", "timeout", "worker_core",
                            "batch_size", "batch_id",
-                           *PROVENANCE_ROW_COLUMNS):  # fmt: skip
+                           *PROVENANCE_ROW_COLUMNS):
                     continue  # set by the runner / store after the run
                 assert col in known, col
     # the provenance the page lists is what a row carries
     documented = {n.strip() for cell in cells for c in re.findall(r"`([^`]+)`", cell)
-                  for n in c.split(",")}  # fmt: skip
+                  for n in c.split(",")}
     assert set(PROVENANCE_ROW_COLUMNS) <= documented

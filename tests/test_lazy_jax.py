@@ -13,7 +13,7 @@ import pytest
 
 def _python(code: str, *args: str) -> str:
     proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code), *args],
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return proc.stdout.strip().splitlines()[-1]
 
@@ -72,7 +72,7 @@ def folder(tmp_path_factory):
     spec = work / "one.toml"
     spec.write_text('[campaign]\nname = "one"\nseed = 1\n[scenario]\nkind = "s2"\n'
                     'distance_m = 150\n[ice]\nsets = 1\n[grid]\ncontroller = ["esc"]\n'
-                    'v_ref_mps = [20]\n')  # fmt: skip
+                    'v_ref_mps = [20]\n')
     proc = subprocess.run([sys.executable, "-m", "drifteval.cli", "run", str(spec), "--results",
                            str(work), "--jobs", "1"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -81,6 +81,6 @@ def folder(tmp_path_factory):
 
 @pytest.mark.parametrize("args", [["--help"], ["status", "{f}"], ["table", "{f}"],
                                   ["query", "{f}", "SELECT count(*) AS n FROM runs"],
-                                  ["check", "{f}"], ["controllers"]])  # fmt: skip
+                                  ["check", "{f}"], ["controllers"]])
 def test_commands_that_simulate_nothing_import_no_jax(folder, args):
     assert _python(_COMMAND, *[a.format(f=folder) for a in args]) == "False"

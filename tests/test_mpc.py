@@ -176,7 +176,7 @@ def _dense_reference(ocp, Z, P):
         A[NX * i : NX * (i + 1), NZ * (i + 1) : NZ * (i + 2)] = E - 0.5 * dt * J[i + 1]
     A = A * D[None, :] / np.tile(D_STAGE[:NX], N)[:, None]
     Jr = np.asarray(jax.jit(jax.vmap(jax.jacfwd(lambda z, p: ocp_mod.stage_residual(mp, z, p))))(
-        jnp.asarray(Z), jnp.asarray(P)))  # fmt: skip
+        jnp.asarray(Z), jnp.asarray(P)))
     H = np.zeros((ocp.n_var, ocp.n_var))
     for k in range(N + 1):
         Jk = Jr[k] * D_STAGE[None, :]
@@ -200,7 +200,7 @@ def test_sparse_one_pass_linearisation_equals_the_dense_reference(ocp):
     S = ocp.structure
     rate_and_lm = ocp.csc("P", S.P_lm + np.asarray(
         2.0 * np.asarray([ocp.mp.S_delta, *[ocp.mp.S_tau] * 3]) / ocp.mp.dt_s**2
-        * D_STAGE[NX:] ** 2) @ S.P_rate_unit).toarray()  # fmt: skip
+        * D_STAGE[NX:] ** 2) @ S.P_rate_unit).toarray()
     H = np.triu(Pm - rate_and_lm)
     np.testing.assert_allclose(H, np.triu(H_ref), rtol=1e-10, atol=1e-10 * np.abs(H_ref).max())
     np.testing.assert_allclose(q, q_ref, rtol=1e-9, atol=1e-9 * np.abs(q_ref).max())

@@ -44,7 +44,7 @@ def test_simulate_cli_reports_mpc_timing_in_json():
 
     res = CliRunner().invoke(
         app, ["simulate", "--scenario", "s2", "--controller", "mpc", "--speed", "20",
-              "--ice", "rear:60:5", "--json"],  # fmt: skip
+              "--ice", "rear:60:5", "--json"],
         env={"COLUMNS": "200"},
     )
     assert res.exit_code == 0, res.output
@@ -72,7 +72,7 @@ def test_an_mpc_that_keeps_failing_ends_the_run_as_solver_failed(monkeypatch):
 
     monkeypatch.setattr(sqp.SQPSolver, "solve", failing)
     out = run(make_scenario("s2", 20.0, patches=(), distance_m=150.0), "mpc",
-              max_consecutive_fallbacks=5)  # fmt: skip
+              max_consecutive_fallbacks=5)
     assert out.status == "solver_failed" and out.metrics["status"] == "solver_failed"
     assert "5 consecutive failed replans" in out.message
     assert out.metrics["sim_time_s"] < 0.5

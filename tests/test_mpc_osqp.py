@@ -13,7 +13,7 @@ from drifteval.vehicle.params import LC500
 ROAD = paper_road()
 # the strictest OSQP termination: a tight tolerance, the duality gap too (the pre-issue-14 set)
 TIGHT = dict(osqp_eps=1e-6, osqp_check_dualgap=True, osqp_adaptive_rho=True,
-             osqp_check_termination=10, osqp_alpha=1.6, osqp_scaling=10)  # fmt: skip
+             osqp_check_termination=10, osqp_alpha=1.6, osqp_scaling=10)
 
 
 def _replans(mp: MPCParams, n: int = 12):

@@ -95,7 +95,7 @@ def _launch(tmp_path, sets=1, command="run"):
     res = tmp_path / "results"
     args = ["run", str(spec)] if command == "run" else ["resume", str(res / "c")]
     result = runner.invoke(app, [*args, "--results", str(res), "--jobs", "1"]
-                           if command == "run" else [*args, "--jobs", "1"])  # fmt: skip
+                           if command == "run" else [*args, "--jobs", "1"])
     return result, res / "c"
 
 
@@ -115,14 +115,14 @@ def test_a_summary_naming_harness_columns_lands_in_the_controllers_namespace(tmp
     assert row["max_abs_lat_err_m"] < 0.1  # the car's real error, not the plugin's 123 m
     assert row["ctl_max_abs_lat_err_m"] == 123.0 and row["ctl_v_ref_mps"] == 99.0
     out = runner.invoke(app, ["simulate", "--scenario", "s2", "--controller", "reporter",
-                              "--speed", "20", "--json"])  # fmt: skip
+                              "--speed", "20", "--json"])
     assert out.exit_code == 0, out.output
     metrics = json.loads(out.stdout)
     assert metrics["max_abs_lat_err_m"] < 5.0 and metrics["ctl_max_abs_lat_err_m"] == 123.0
 
 
 def test_a_summary_naming_run_id_or_departed_stores_the_runs_and_resume_has_nothing_to_do(
-        tmp_path, plugin):  # fmt: skip
+        tmp_path, plugin):
     plugin["summary"] = lambda n: {"run_id": "someone else's", "departed": False}
     result, folder = _launch(tmp_path, sets=2)
     assert result.exit_code == 0, result.output
@@ -159,9 +159,9 @@ def test_a_declared_namespace_keeps_prefixed_keys_and_prefixes_the_others(tmp_pa
     ({"x": 10**400}, "of type int"),
     ({"gain": 1.0, "ctl_GAIN": 2.0}, "names the column 'ctl_GAIN' as the key 'gain' does"),
     ({"k" * 70: 1.0}, "characters (at most 64)"),
-])  # fmt: skip
+])
 def test_a_summary_that_cannot_be_stored_is_an_error_row_naming_the_controller_and_key(
-        tmp_path, plugin, summary, why):  # fmt: skip
+        tmp_path, plugin, summary, why):
     plugin["summary"] = lambda n: summary
     result, folder = _launch(tmp_path)
     assert result.exit_code == 0, result.output
@@ -173,7 +173,7 @@ def test_a_summary_that_cannot_be_stored_is_an_error_row_naming_the_controller_a
 
 
 def test_an_info_value_that_is_not_a_number_is_an_error_row_and_the_trace_keeps_the_harness(
-        tmp_path, plugin):  # fmt: skip
+        tmp_path, plugin):
     plugin["summary"] = lambda n: {}
     plugin["info"] = {"label": "left"}
     result, folder = _launch(tmp_path)
@@ -210,7 +210,7 @@ def test_the_builtins_keep_the_names_of_their_columns():
     ("max", "taken by the harness's own columns"), ("patch3", "taken by the harness"),
     ("My-Ns", "not a lower-case word"), (7, "not a lower-case word"),
     (("ok", "run"), "taken by the harness"),
-])  # fmt: skip
+])
 def test_a_namespace_that_would_reach_harness_columns_is_refused(namespace, why):
     class C:
         name = "c"
@@ -260,7 +260,7 @@ r_radps = 0.01
 
 
 def test_a_summary_key_that_changes_type_between_runs_is_refused_and_the_folder_stays_readable(
-        tmp_path, plugin):  # fmt: skip
+        tmp_path, plugin):
     plugin["summary"] = lambda n: {"mode": "drift" if n == 1 else 2.0, "gain": 1.0}
     result, folder = _launch(tmp_path, sets=3)
     assert result.exit_code == 0, result.output
@@ -273,7 +273,7 @@ def test_a_summary_key_that_changes_type_between_runs_is_refused_and_the_folder_
     assert message.startswith("controller 'reporter' of arm 'reporter': column 'ctl_mode' is "
                               f"double, the campaign's is string (fixed by run {first}")
     for args in (["query", str(folder), "SELECT count(*) AS n FROM runs"],
-                 ["table", str(folder)], ["status", str(folder)]):  # fmt: skip
+                 ["table", str(folder)], ["status", str(folder)]):
         out = runner.invoke(app, args)
         assert out.exit_code == 0, (args, out.output)
     again, _ = _launch(tmp_path, sets=3, command="resume")
@@ -289,13 +289,13 @@ def _write_conflicting_file(folder, run_id):
     row = table.to_pylist()[0]
     row["ctl_mode"] = 5.0
     schema = pa.schema([f if f.name != "ctl_mode" else pa.field("ctl_mode", pa.float64())
-                        for f in table.schema])  # fmt: skip
+                        for f in table.schema])
     os.utime(path)  # stored after the others
     pq.write_table(pa.Table.from_pylist([row], schema=schema), path)
 
 
 def test_a_file_that_does_not_fit_is_skipped_by_readers_counted_by_status_and_rerun(
-        tmp_path, plugin):  # fmt: skip
+        tmp_path, plugin):
     plugin["summary"] = lambda n: {"mode": "drift"}
     result, folder = _launch(tmp_path, sets=2)
     assert result.exit_code == 0, result.output
@@ -336,7 +336,7 @@ _KEYS = st.one_of(
                      "ctl_x", "CTL_X", "x", "X", "mode", "a b", "", "1", "patch0_mu",
                      "esc_intervention_time_s", "k" * 70]),
     st.text(min_size=0, max_size=12),
-)  # fmt: skip
+)
 _VALUES = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**30, 10**30),
     st.booleans(), st.text(max_size=8), st.none(), st.lists(st.integers(), max_size=2),
@@ -364,10 +364,10 @@ class _Plugin:
 
 
 @settings(max_examples=60, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(summaries=_SUMMARIES)
 def test_random_summaries_never_corrupt_harness_columns_nor_wedge_the_folder(
-        template, tmp_path_factory, summaries):  # fmt: skip
+        template, tmp_path_factory, summaries):
     from drifteval.campaign.runner import RunResult
     from drifteval.campaign.query import run_query
 
@@ -377,10 +377,10 @@ def test_random_summaries_never_corrupt_harness_columns_nor_wedge_the_folder(
     harness = {k: v for k, v in base.row.items()}
     for run, summary in zip(runs, summaries):
         status, message, columns = outcome._summary(_Plugin(), None, "ok", "",
-                                                    summary_of=lambda _: summary)  # fmt: skip
+                                                    summary_of=lambda _: summary)
         assert all(c.startswith("ctl_") for c in columns)
         row = {**harness, "run_id": run.run_id, "ice_set": run.ice_set, **columns,
-               "status": status, "message": message}  # fmt: skip
+               "status": status, "message": message}
         store.write_result(RunResult(run.run_id, row, None), run, spec_hash="h", provenance={})
     table = store.read_rows()
     assert table.num_rows == len(summaries)

@@ -15,7 +15,7 @@ import pytest
 from drifteval.campaign.expand import iter_run_keys, iter_runs
 from drifteval.campaign.spec import CHECK_INSTALLED, SpecError, check_code, parse_campaign
 from drifteval.control.registry import (CodeNotLoaded, ControllerError, error_text,
-                                        make_controller, no_import_paths)  # fmt: skip
+                                        make_controller, no_import_paths)
 from drifteval.scenario.scenarios import make_scenario
 
 PACKAGE_INIT = '''
@@ -80,7 +80,7 @@ class Plugin:
         (pkg / "__init__.py").write_text(PACKAGE_INIT.format(markers=str(self.markers)))
         (pkg / "ctrl.py").write_text(textwrap.dedent(MODULE.format(markers=str(self.markers))))
         self.env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-            [str(root / "plugins"), os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+            [str(root / "plugins"), os.environ.get("PYTHONPATH", "")])}
         self.results = root / "results"
 
     def spec(self, name: str = "nocode", gain: float = 0.2, extra: str = "") -> Path:
@@ -97,7 +97,7 @@ class Plugin:
 
     def drifteval(self, *args) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "drifteval.cli", *map(str, args)],
-                              capture_output=True, text=True, timeout=600, env=self.env)  # fmt: skip
+                              capture_output=True, text=True, timeout=600, env=self.env)
 
     def note(self) -> str:
         return NOTE.format(package=self.package)
@@ -156,7 +156,7 @@ def test_a_dry_run_imports_nothing_and_lists_the_launch_run_ids(launched):
     ["query", None, "SELECT count(*) AS n FROM runs"],
     ["plot", "campaign", None, "--output", "{root}/figures", "--format", "png"],
     ["report", None, "--output", "{root}/report.html"],
-])  # fmt: skip
+])
 def test_reading_a_folder_imports_none_of_its_code(launched, command):
     plugin, _, _ = launched
     folder = plugin.results / "nocode"
@@ -216,7 +216,7 @@ def test_a_factory_that_calls_sys_exit_is_one_line(tmp_path, how):
             'controller = "x.ctrl:make"\noptions = { gain = 0 }', 'controller = "sys:exit"'))
         args = ["run", spec, "--results", tmp_path / "results"]
     proc = subprocess.run([sys.executable, "-m", "drifteval.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 2, proc.stderr
     error = proc.stderr.strip().splitlines()[-1]
     assert error.startswith("Error: ") and "raised SystemExit: <Scenario object>" in error
@@ -240,7 +240,7 @@ def module_plugin(tmp_path, monkeypatch):
 
 def test_run_keys_import_nothing_and_have_the_ids_of_the_run_specs(module_plugin):
     campaign = parse_campaign(module_plugin.spec().read_text(), "x.toml",
-                              check_controllers=CHECK_INSTALLED)  # fmt: skip
+                              check_controllers=CHECK_INSTALLED)
     assert module_plugin.marked() == []
     keys = list(iter_run_keys(campaign))
     assert module_plugin.marked() == []
@@ -277,7 +277,7 @@ def test_a_plugin_exception_is_named_in_one_bounded_line():
     with pytest.raises(ControllerError) as err:
         make_controller("sys:exit", scen)
     assert str(err.value) == ("controller 'sys:exit': factory sys:exit raised SystemExit: "
-                              "<Scenario object>")  # fmt: skip
+                              "<Scenario object>")
     with pytest.raises(ControllerError, match="raised TypeError: the JSON object must be str"):
         make_controller("json:loads", scen)
     text = error_text(RuntimeError("a very\nlong message " * 100))

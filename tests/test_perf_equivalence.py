@@ -32,7 +32,7 @@ from drifteval.vehicle import double_track as dt
 from drifteval.vehicle.params import LC500
 
 STATE_KEYS = ("mean_abs_lat_err_m", "max_abs_lat_err_m", "max_abs_beta_deg", "max_off_road_m",
-              "min_speed_mps", "distance_m", "sim_time_s", "min_clearance_m")  # fmt: skip
+              "min_speed_mps", "distance_m", "sim_time_s", "min_clearance_m")
 FLAGS = ("departed", "aborted", "collided")
 
 
@@ -64,14 +64,14 @@ def _resimulate(scenario, commands, commands_other=None):
         X_o = [other_vehicle.initial_state(scenario)[None]]
     for k, (u0, u1) in enumerate(commands):
         Xk = np.asarray(plant.advance_trajectory(p, env, X[-1][-1], np.clip(u0, lo, hi),
-                                                 np.clip(u1, lo, hi), n))  # fmt: skip
+                                                 np.clip(u1, lo, hi), n))
         stop = Xk[:, dt.IS] >= scenario.s_end_m
         stop |= np.abs(Xk[:, dt.IE]) > scenario.abort_lat_err_m
         if commands_other is not None:
             v0, v1 = commands_other[k]
             Xo = np.asarray(plant.advance_trajectory(p, env_o, X_o[-1][-1], v0, v1, n))
             stop |= metrics.rectangles_overlap(metrics.body_rectangle(Xk, p),
-                                               metrics.body_rectangle(Xo, p))  # fmt: skip
+                                               metrics.body_rectangle(Xo, p))
         if stop.any():
             i = int(np.argmax(stop)) + 1
             X.append(Xk[:i])
@@ -89,7 +89,7 @@ def _resimulate(scenario, commands, commands_other=None):
         t, X, e_ref_m=scenario.e_ref_m, lane_half_width_m=scenario.lane_half_width_m,
         abort_lat_err_m=scenario.abort_lat_err_m, left_edge_m=road.left_edge_m,
         right_edge_m=road.right_edge_m, params=p, X_other=X_o,
-    )  # fmt: skip
+    )
 
 
 def _assert_metrics_close(a, b, rtol=1e-9):
@@ -151,7 +151,7 @@ def test_device_esc_run_equals_the_host_path_to_round_off(s2_host):
 @pytest.mark.parametrize("gains", [
     ESCGains(), ESCGains(yaw_exit_threshold_radps=0.04), ESCGains(brush_feedforward=False),
     ESCGains(sideslip_feedforward=False, engine_restore_Nm_per_s=float("inf")),
-])  # fmt: skip
+])
 def test_esc_step_in_jax_equals_the_python_step(gains):
     scenario = make_scenario("s2", 25.0)
     ctrl = ESCController(LC500, gains)
@@ -169,13 +169,13 @@ def test_esc_step_in_jax_equals_the_python_step(gains):
         x[dt.IVX] = rng.uniform(5.0, 35.0)
         x[dt.IR] = rng.normal(0.0, 0.4)  # the ESC acts on many of these
         u = np.concatenate([[rng.normal(0.0, 0.1), rng.uniform(0.0, 2000.0)],
-                            -rng.uniform(0.0, 500.0, 4)])  # fmt: skip
+                            -rng.uniform(0.0, 500.0, 4)])
         cmd, py_state, info = ctrl.step(py_state, Measurement(0.02 * k, np.zeros(9), x, u))
         u0, u1, jx_state, jinfo = step(data, jx_state, jnp.asarray(x), jnp.asarray(u))
         np.testing.assert_allclose(np.asarray(u0), cmd.u_start, rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(np.asarray(u1), cmd.u_end, rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(np.asarray(jinfo), [info[key] for key in policy.info_keys],
-                                   rtol=1e-12, atol=1e-9)  # fmt: skip
+                                   rtol=1e-12, atol=1e-9)
         assert bool(jx_state.active) == py_state.active
     assert float(jx_state.intervention_time_s) == pytest.approx(py_state.intervention_time_s)
     assert py_state.intervention_time_s > 1.0  # the ESC branch was exercised
@@ -202,7 +202,7 @@ def test_batched_runs_do_not_depend_on_their_batch_and_agree_with_single_runs():
         assert out.status == single.status and out.message == single.message
         _assert_metrics_close(out.metrics, single.metrics)
         np.testing.assert_allclose(out.trace.to_numpy(), single.trace.to_numpy(), rtol=1e-9,
-                                   atol=1e-8)  # fmt: skip
+                                   atol=1e-8)
     # a controller without a device step runs one by one, as run() does
     host = closed_loop.run_batch([a], HostESC(a.vehicle))[0]
     _assert_metrics_close(host.metrics, first[0].metrics)
@@ -257,7 +257,7 @@ print(names.count("tf_XLAEigen"), sorted(masks))
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs Linux and two cores")  # fmt: skip
+                    reason="needs Linux and two cores")
 def test_drifteval_s_first_use_of_jax_gives_xla_one_pool_thread_and_every_thread_all_cores():
     """XLA sizes its pool by the cores the process may use when its CPU client starts (two
     pool threads here with plain JAX); drifteval starts it with one where it first uses JAX
@@ -267,7 +267,7 @@ def test_drifteval_s_first_use_of_jax_gives_xla_one_pool_thread_and_every_thread
 
     def threads(setup: str) -> str:
         out = subprocess.run([sys.executable, "-c", _THREADS.format(setup=setup)],
-                             capture_output=True, text=True, check=True)  # fmt: skip
+                             capture_output=True, text=True, check=True)
         return out.stdout.strip()
 
     plain = threads("import jax; jax.config.update('jax_platforms', 'cpu'); jax.devices()")
@@ -277,7 +277,7 @@ def test_drifteval_s_first_use_of_jax_gives_xla_one_pool_thread_and_every_thread
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs Linux and two cores")  # fmt: skip
+                    reason="needs Linux and two cores")
 def test_bench_mpc_measures_with_every_thread_on_one_core_as_a_worker(monkeypatch):
     """``bench mpc`` pins XLA's pool thread with the caller (as a campaign worker is pinned),
     not the calling thread alone, and gives every thread its affinity back afterwards."""
@@ -337,7 +337,7 @@ def _one_core_each(seen):
 
 needs_two_cores = pytest.mark.skipif(
     not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
-    reason="needs Linux and two cores")  # fmt: skip
+    reason="needs Linux and two cores")
 
 
 @pytest.fixture
@@ -393,7 +393,7 @@ def test_a_run_keeps_xla_threads_on_the_callers_core_and_gives_the_masks_back(mo
 
 @needs_two_cores
 def test_two_runs_in_two_threads_get_a_core_each_and_a_hung_one_keeps_only_its_own(
-        no_live_scopes):  # fmt: skip
+        no_live_scopes):
     from drifteval import _jax
 
     cores = frozenset(os.sched_getaffinity(0))

@@ -80,9 +80,9 @@ def test_double_track_with_zero_track_width_is_the_single_track_model():
             rng.uniform(-0.8, 0.8), rng.uniform(-0.5, 0.5), V, rng.uniform(-2000.0, 2000.0),
             V / P.R_f * rng.uniform(0.8, 1.2), V / P.R_r * rng.uniform(0.7, 1.8),
             rng.uniform(0.0, 900.0), rng.uniform(-0.4, 0.4), rng.uniform(-3.0, 3.0),
-        ])  # fmt: skip
+        ])
         u_st = jnp.array([rng.uniform(-0.5, 0.5), rng.uniform(0.0, 4000.0),
-                          rng.uniform(-3000.0, 0.0), rng.uniform(-2000.0, 0.0)])  # fmt: skip
+                          rng.uniform(-3000.0, 0.0), rng.uniform(-2000.0, 0.0)])
         kappa = rng.uniform(-0.005, 0.005)
         mu_f, mu_r = rng.uniform(0.1, 1.0, 2)
         mu = jnp.array([mu_f, mu_f, mu_r, mu_r])
@@ -97,7 +97,7 @@ def test_double_track_with_zero_track_width_is_the_single_track_model():
             xd[dtk.IDFZX], xd[dtk.IW][0], xd[dtk.IW][2], xd[dtk.IS],
             xd[dtk.ITHETA] + (vx * xd[dtk.IVY] - vy * xd[dtk.IVX]) / V**2,  # dphi = theta + beta
             xd[dtk.IE],
-        ])  # fmt: skip
+        ])
         scale = np.maximum(np.abs(want), 1e-6 * np.array([1, 1, 1, 1e4, 1e2, 1e2, 10, 1, 10]))
         np.testing.assert_array_less(np.abs(got - want), 1e-6 * scale)
         np.testing.assert_allclose(xd[dtk.IW][1], xd[dtk.IW][0], rtol=1e-7)
@@ -149,9 +149,9 @@ def test_mirror_image_has_mirrored_derivative():
             rng.uniform(-1.0, 1.0, 1), rng.uniform(-2000.0, 2000.0, 2),
             V / P.R_f * rng.uniform(0.7, 1.3, 2), V / P.R_r * rng.uniform(0.5, 2.0, 2),
             rng.uniform(0.0, 900.0, 1), rng.uniform(-3.0, 3.0, 1), rng.uniform(-0.5, 0.5, 1),
-        ])  # fmt: skip
+        ])
         u = np.concatenate([[rng.uniform(-0.5, 0.5), rng.uniform(0.0, 4000.0)],
-                            rng.uniform(-2000.0, 0.0, 4)])  # fmt: skip
+                            rng.uniform(-2000.0, 0.0, 4)])
         kappa, mu = rng.uniform(-0.01, 0.01), rng.uniform(0.1, 1.0, 4)
         xdot = np.asarray(f(x, u, kappa, mu))
         xdot_m = np.asarray(f(mirror_x(x), u_sign * u[u_perm], -kappa, mu[mu_perm]))
@@ -338,7 +338,7 @@ def test_1ms_agrees_with_quarter_step_reference_in_a_normal_manoeuvre(road):
     x1, x_ref = finals
     assert x_ref[dtk.IS] > 95.0 and abs(x_ref[dtk.IR]) > 0.05  # went somewhere, turning
     np.testing.assert_allclose(x1[[dtk.IX, dtk.IY, dtk.IS, dtk.IE]],
-                               x_ref[[dtk.IX, dtk.IY, dtk.IS, dtk.IE]], atol=1e-4)  # fmt: skip
+                               x_ref[[dtk.IX, dtk.IY, dtk.IS, dtk.IE]], atol=1e-4)
     np.testing.assert_allclose(x1[[dtk.IPSI, dtk.ITHETA]], x_ref[[dtk.IPSI, dtk.ITHETA]], atol=1e-6)
     np.testing.assert_allclose(x1[dtk.IVX : dtk.IR + 1], x_ref[dtk.IVX : dtk.IR + 1], atol=1e-5)
     np.testing.assert_allclose(x1[dtk.IW], x_ref[dtk.IW], rtol=1e-6)
@@ -357,7 +357,7 @@ def test_global_pose_and_path_coordinates_agree(road):
     for _ in range(1350):
         xn = X[-1]
         steer = (P.L * float(road.kappa(xn[dtk.IS])) - 0.05 * (xn[dtk.IE] - E_REF)
-                 - 0.5 * xn[dtk.ITHETA])  # fmt: skip
+                 - 0.5 * xn[dtk.ITHETA])
         tau = max(0.0, 800.0 + 2000.0 * (20.0 - xn[dtk.IVX]))
         u = jnp.array([steer, tau, 0.0, 0.0, 0.0, 0.0])
         x = plant.advance(P, env, x, u, u, CHUNK_STEPS)

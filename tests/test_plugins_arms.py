@@ -153,7 +153,7 @@ def test_run_ids_change_when_and_only_when_the_car_or_friction_changes(plugin_di
     assert _ids(base.replace("[arms.keeper]", "[arms.keeper]\ndescription = 'x'")) == ids
     for change in ('m = [1900, 2050]', 'C_r = { uniform = [100e3, 131e3] }',
                    'base_mu = { uniform = [0.3, 0.51] }',
-                   'mu = { normal = [0.1, 0.021], clip = [0.05, 0.15] }'):  # fmt: skip
+                   'mu = { normal = [0.1, 0.021], clip = [0.05, 0.15] }'):
         key = change.split(" =")[0]
         lines = [change if line.startswith(key + " =") else line for line in base.splitlines()]
         changed = _ids("\n".join(lines))
@@ -200,7 +200,7 @@ def test_the_beta_bounded_mpc_keeps_its_bound_on_the_rear_patch():
     # The MPC plans with mu 0.4 and cannot see the ice, so |beta| overshoots its bound in the
     # first moments on the patch, before any replan can act; 2 deg is that allowance.
     scen = make_scenario("s2", 25.0, patches=(IcePatch("rear", 415.0, 10.0, 0.1),), s0_m=330.0,
-                         distance_m=220.0)  # fmt: skip
+                         distance_m=220.0)
     free = run(scen, "mpc")
     bounded = run(scen, "mpc", beta_max_deg=8.0)
     assert free.status == bounded.status == "ok"
@@ -237,7 +237,7 @@ def _spec_error(text):
     ("[grid]", '[report]\nbaseline = "pid"\n\n[grid]', "[report].baseline: must be one of the arms keeper, keeper-broken, esc"),
     ("base_mu = { uniform = [0.3, 0.5] }", "base_mu = { uniform = [0.3, 2.5] }", "[scenario].base_mu: must be in (0, 1.5] over its whole support"),
     ("base_mu = { uniform = [0.3, 0.5] }", "base_mu = nan", "[scenario].base_mu: must be a finite number"),
-])  # fmt: skip
+])
 def test_bad_car_friction_and_arms_are_named(plugin_dir, old, new, words):
     assert old in SPEC
     message = _spec_error(SPEC.replace(old, new, 1))

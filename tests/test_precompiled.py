@@ -126,7 +126,7 @@ def test_closed_loops_have_the_same_bits_traced_compiled_and_loaded(store, monke
         (make_scenario("s2", 25.0, distance_m=300.0), "esc"),
     ]
     programs = [period._period, period._start, period._period_loop, period._start_loop,
-                device_loop._device_run]  # fmt: skip
+                device_loop._device_run]
     results = {}
     for mode in ("1", "verify", "0"):  # the plain jit last: its programs are not stored
         monkeypatch.setenv(pc.ENV, mode)

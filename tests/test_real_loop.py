@@ -100,7 +100,7 @@ def test_an_ideal_loop_gives_the_same_bits_as_no_loop_for_host_and_device_runs()
         simulated = [m for m in METRIC_COLUMNS if m not in ("wall_time_s", "status")]
         assert np.array_equal(np.array([a.metrics[m] for m in simulated], dtype=float),
                               np.array([b.metrics[m] for m in simulated], dtype=float),
-                              equal_nan=True)  # fmt: skip
+                              equal_nan=True)
         same = [c for c in a.trace if not c.startswith("mpc_solve_ms")]  # timings differ
         assert a.trace[same].equals(b.trace[same])
 
@@ -149,7 +149,7 @@ def test_the_device_esc_and_the_host_esc_see_the_same_noisy_loop():
 
     sc = make_scenario("s2", 25.0, distance_m=250.0, loop=LoopConfig(
         latency_s=0.02, jitter=Jitter("uniform", 0.0, 0.004), noise={"beta_deg": 0.3, "e_m": 0.03,
-        "r_radps": 0.005, "omega_radps": 0.5}, bias={"delta_deg": 0.1}, seed=11))  # fmt: skip
+        "r_radps": 0.005, "omega_radps": 0.5}, bias={"delta_deg": 0.1}, seed=11))
     device = run(sc, "esc")
     host = run(sc, make_host_esc(sc))
     for key in ("max_abs_lat_err_m", "mean_abs_lat_err_m", "max_abs_beta_deg"):
@@ -164,7 +164,7 @@ def test_a_bias_reaches_the_controller_but_not_the_metrics():
     class Recorder(StepSteer):
         def step(self, state, meas):
             seen.append((meas.x_st[8], meas.x_plant[13], meas.x_plant[14] + math.atan2(
-                meas.x_plant[4], meas.x_plant[3]), meas.x_st[7]))  # fmt: skip
+                meas.x_plant[4], meas.x_plant[3]), meas.x_st[7]))
             return super().step(state, meas)
 
     sc = _straight(loop=LoopConfig(bias={"e_m": 0.5, "dphi_deg": 1.0}))
@@ -209,7 +209,7 @@ def test_the_compensating_mpc_predicts_the_state_where_its_command_acts(latency)
     pred, true = trace.iloc[: -1 - n], trace.iloc[n:-1]
     for planned, actual, tol in (("e_m", "e_m", 1e-4), ("V_mps", "V_mps", 1e-3),
                                  ("beta_rad", "beta_rad", np.radians(0.01)),
-                                 ("r_radps", "r_radps", 1e-3)):  # fmt: skip
+                                 ("r_radps", "r_radps", 1e-3)):
         err = np.abs(pred[f"mpc_plan_{planned}"].to_numpy() - true[actual].to_numpy())
         assert err.max() < tol, planned
     # a prediction, not the measurement: the car moved 0.5 m per 20 ms along s
@@ -244,7 +244,7 @@ def test_compensation_keeps_the_mpc_on_the_road_where_the_plain_mpc_spins():
     ("[vehicle]\ntorque_tau_s = nan", "[vehicle].torque_tau_s", "finite"),
     ("[vehicle]\nsteer_rate_limit_radps = 0", "[vehicle].steer_rate_limit_radps", "> 0"),
     ("[vehicle]\nsteer_rate_limit_radps = inf", "[vehicle].steer_rate_limit_radps", "finite"),
-])  # fmt: skip
+])
 def test_bad_loop_and_actuator_values_name_the_key_and_what_is_allowed(section, key, fragment):
     with pytest.raises(SpecError) as err:
         parse_campaign(SPEC + section, "x.toml")
@@ -263,7 +263,7 @@ def test_bad_loop_and_actuator_values_name_the_key_and_what_is_allowed(section, 
     (["--bias", "e_m=nan"], "Error: --bias "),
     (["--vehicle", "steer_rate_limit_radps=inf"], "must be finite"),
     (["--vehicle", "steer_tau_s=-1"], "in [0, 10]"),
-])  # fmt: skip
+])
 def test_simulate_refuses_bad_loop_options_in_one_line(args, fragment):
     from typer.testing import CliRunner
 
@@ -283,7 +283,7 @@ def test_simulate_with_latency_and_noise_writes_the_loop_into_the_trace(tmp_path
     trace = tmp_path / "t.parquet"
     res = CliRunner().invoke(app, ["simulate", "--controller", "esc", "--speed", "20",
                                    "--no-ice", "--latency", "0.02", "--noise", "e_m=0.03",
-                                   "--loop-seed", "4", "--trace", str(trace), "--json"])  # fmt: skip
+                                   "--loop-seed", "4", "--trace", str(trace), "--json"])
     assert res.exit_code == 0, res.output
     frame, scenario = read_trace(trace)
     assert scenario.loop == LoopConfig(latency_s=0.02, noise={"e_m": 0.03}, seed=4)
@@ -325,6 +325,6 @@ def test_the_docs_spec_without_its_loop_keeps_the_ids_it_had_before_the_loop_exi
     without = spec[: spec.index("[loop]")] + spec[spec.index("[arms.mpc-nodrift]"):]
     without = without[: without.index("[road]")] + without[without.index("[ice]"):]
     without = "\n".join(line for line in without.split("\n")  # and without roads and sides
-                        if "side =" not in line and "e_m = [" not in line)  # fmt: skip
+                        if "side =" not in line and "e_m = [" not in line)
     assert digests(parse_campaign(without)) == (240, "0deefecaa5364b8903bbc21e",
-                                                "1c0909efb51a8749efb823c4")  # fmt: skip
+                                                "1c0909efb51a8749efb823c4")

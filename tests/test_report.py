@@ -56,7 +56,7 @@ def synthetic_trace(scenario, n=200):
         "tau_eng_Nm": 300 + 1000 * bump, "tau_brake_fl_Nm": z, "tau_brake_fr_Nm": z,
         "tau_brake_rl_Nm": z, "tau_brake_rr_Nm": -500 * bump, "mu_fl": z + 0.4,
         "mu_fr": z + 0.4, "mu_rl": z + 0.4, "mu_rr": z + 0.4,
-    })  # fmt: skip
+    })
 
 
 def metrics_of(spec):
@@ -75,7 +75,7 @@ def metrics_of(spec):
             "sim_time_s": 800.0 / spec.v_ref_mps, "status": "ok",
             "message": "reached s = 800 m", "error": None, "host": "testhost",
             "git_commit": "abc123", "drifteval_version": "0.1.0", "spec_hash": "feedbeef",
-            "wall_time_s": 1.5, "started_at": pd.Timestamp("2025-01-01T00:00:00Z")}  # fmt: skip
+            "wall_time_s": 1.5, "started_at": pd.Timestamp("2025-01-01T00:00:00Z")}
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +87,7 @@ def store(tmp_path_factory):
                 "spec": campaign.to_dict(), "spec_hash": campaign.spec_hash(),
                 "n_runs": len(expand(campaign)), "drifteval_version": "0.1.0",
                 "git_commit": "abc123", "created_at": "2025-01-01T00:00:00+00:00",
-                "updated_at": "2025-01-01T01:00:00+00:00", "history": []}  # fmt: skip
+                "updated_at": "2025-01-01T01:00:00+00:00", "history": []}
     (folder / "manifest.json").write_text(json.dumps(manifest))
     specs = expand(campaign)
     skipped = specs[-1]  # one run not done yet: the campaign is partial
@@ -118,7 +118,7 @@ def test_report_is_one_html_file_with_table_one_and_embedded_figures(store, tmp_
     assert not re.search(r'(src|href)="(https?:)?//', page) and "<link" not in page
     # provenance and the spec
     for text in ("feedbeef", "abc123", "testhost", "2025-01-01T00:00:00+00:00",
-                 "synthetic store for the report tests", "v_ref_mps = [15, 25]"):  # fmt: skip
+                 "synthetic store for the report tests", "v_ref_mps = [15, 25]"):
         assert text in page
     # statistics: 7 pairs at 15 m/s, 6 at 25 m/s (one ESC run missing), all MPC lower
     assert "Wilcoxon" in page and "[95% CI]" in page
@@ -148,14 +148,14 @@ def test_plot_campaign_writes_every_figure(store, tmp_path):
     assert result.exit_code == 0, result.output
     names = {p.name for p in tmp_path.iterdir()}
     for stem in ("boxes_15mps", "boxes_25mps", "boxes_by_speed", "paired_max_lat_err_mpc_vs_esc",
-                 "max_lat_err_vs_front_patch", "max_lat_err_vs_rear_patch"):  # fmt: skip
+                 "max_lat_err_vs_front_patch", "max_lat_err_vs_rear_patch"):
         assert {f"{stem}.png", f"{stem}.svg"} <= names
 
 
 def test_report_command(store, tmp_path):
     out = tmp_path / "r.html"
     result = runner.invoke(app, ["report", str(store["folder"]), "-o", str(out), "--outliers",
-                                 "2", "--no-trace-figures"])  # fmt: skip
+                                 "2", "--no-trace-figures"])
     assert result.exit_code == 0, result.output
     assert out.is_file() and not (tmp_path / "r_files").exists()
 
@@ -164,7 +164,7 @@ def test_analyze_stability_and_plot_compare_commands(store, tmp_path):
     trace = store["folder"] / "traces" / f"{store['worst'].run_id}.parquet"
     table, fig = tmp_path / "stab.parquet", tmp_path / "stab.svg"
     result = runner.invoke(app, ["analyze", "stability", str(trace), "-o", str(table),
-                                 "--plot", str(fig), "--window", "400:480"])  # fmt: skip
+                                 "--plot", str(fig), "--window", "400:480"])
     assert result.exit_code == 0, result.output
     assert "local stability in s = 400-480 m" in result.stdout
     frame = pd.read_parquet(table)
@@ -174,7 +174,7 @@ def test_analyze_stability_and_plot_compare_commands(store, tmp_path):
     assert js.exit_code == 0 and "runs" in json.loads(js.stdout)
     png = tmp_path / "cmp.png"
     result = runner.invoke(app, ["plot", "compare", str(trace), str(trace), "--layout", "s1",
-                                 "-o", str(png)])  # fmt: skip
+                                 "-o", str(png)])
     assert result.exit_code == 0, result.output
     assert png.stat().st_size > 10_000
 

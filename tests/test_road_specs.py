@@ -125,7 +125,7 @@ def test_an_oncoming_car_in_s2():
     ("", ', side = "middle"', "[ice].patches[0].side", "one of full, left, right"),
     ("", ', side = "left", e_m = [-1, 0]', "[ice].patches[0]", "side or e_m, not both"),
     ("[road]\nknots = [[0, 0], [200, 0]]", "", "[scenario].distance_m", "road length"),
-])  # fmt: skip
+])
 def test_bad_roads_and_bands_are_one_line_naming_the_key(road, extra, key, why):
     with pytest.raises(SpecError) as err:
         parse_campaign(spec(road=road, extra=extra))
@@ -179,7 +179,7 @@ def test_the_road_command_reads_presets_files_and_sided_patches(tmp_path):
                                                    "'alps'; presets: paper, mountain"),
                        (["--ice", "both:1:2:0.1:up"], "Error: --ice bad ice patch "
                                                       "'both:1:2:0.1:up': side 'up' is not one "
-                                                      "of full, left, right")):  # fmt: skip
+                                                      "of full, left, right")):
         bad = runner.invoke(app, ["road", *args])
         assert bad.exit_code == 2 and bad.stderr.strip() == line, bad.output
 
@@ -189,5 +189,5 @@ def test_the_ego_lane_is_a_lane_of_the_road():
     run = expand(parse_campaign(two))[0]
     assert run.scenario.ego_lane == 2 and run.scenario.e_ref_m == pytest.approx(1.85)
     with pytest.raises(SpecError, match=r"\[scenario\]\.ego_lane: must be a whole number in "
-                                         r"\[1, 2\]"):  # fmt: skip
+                                         r"\[1, 2\]"):
         parse_campaign(two.replace("ego_lane = 2", "ego_lane = 3"))

@@ -45,7 +45,7 @@ def _paper_segments():
             segments.append({"kind": "clothoid", "length_m": length, "to_straight": True})
         else:
             segments.append({"kind": "clothoid", "length_m": length, "to_radius_m": MIN_RADIUS_M,
-                             "turn": "left" if k1 > 0.0 else "right"})  # fmt: skip
+                             "turn": "left" if k1 > 0.0 else "right"})
     return segments
 
 
@@ -63,7 +63,7 @@ def test_paper_road_given_as_segments_is_the_paper_road():
     s = np.linspace(-10.0, 1010.0, 2041)
     np.testing.assert_allclose(built.heading(s), paper.heading(s), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.column_stack(built.xy(s)), np.column_stack(paper.xy(s)),
-                               rtol=0, atol=1e-9)  # fmt: skip
+                               rtol=0, atol=1e-9)
 
 
 def test_the_paper_preset_keeps_every_run_id():
@@ -129,7 +129,7 @@ def test_steady_state_steering_on_an_arc_is_the_single_track_one():
     a_y those of its own path (the lane centre, 1.85 m outside the centreline), within a tenth of
     the understeer term (the tyres' curvature at 0.15 g adds about 5 % of it)."""
     arc = road_from_segments([{"kind": "arc", "length_m": 600.0, "radius_m": 100.0,
-                               "turn": "left"}], name="circle")  # fmt: skip
+                               "turn": "left"}], name="circle")
     sc = make_scenario("s2", 12.0, patches=(), road=arc, distance_m=400.0, base_mu=1.0)
     out = closed_loop.run(sc, "esc")
     assert out.status == "ok", out.message
@@ -147,7 +147,7 @@ def _plan(road_width_m: float) -> tuple[np.ndarray, object, tuple]:
     the lane centre reference pulled to e = -2.7 m (the car starts there, its circles 1.2 m
     beyond a 3.0 m road's edge); returns the plan, the MPC's params and its OCP's edges."""
     road = road_from_knots([(0.0, 0.0), (300.0, 0.0)], lane_width_m=road_width_m,
-                           name=f"straight-{road_width_m:g}")  # fmt: skip
+                           name=f"straight-{road_width_m:g}")
     sc = make_scenario("s2", 15.0, patches=(), road=road, distance_m=100.0, e_ref_m=-2.7)
     ctl = make_mpc(sc)
     state = ctl.init(sc)
@@ -217,7 +217,7 @@ SEG_ARC = {"kind": "arc", "length_m": 40.0}
         ([{"kind": "straight", "length": 40.0}], "segments[0].length", "not a key"),
         ([{"kind": "straight", "length_m": "40"}], "segments[0].length_m", "must be a number"),
     ],
-)  # fmt: skip
+)
 def test_bad_segments_name_the_entry(segments, key, words):
     with pytest.raises(RoadError) as err:
         road_from_segments(segments)
@@ -229,10 +229,10 @@ def test_radius_below_the_cars_turning_circle_is_refused():
     assert min_turn_radius_m(car) == pytest.approx(car.L / np.tan(0.05))
     with pytest.raises(RoadError) as err:
         road_from_segments([{"kind": "arc", "length_m": 10.0, "radius_m": 40.0, "turn": "right"}],
-                           vehicle=car)  # fmt: skip
+                           vehicle=car)
     assert _keyed(err, "segments[0].radius_m") and "turning radius 57.29 m" in str(err.value)
     road = road_from_segments([{"kind": "arc", "length_m": 1000.0, "radius_m": 40.0,
-                                "turn": "right"}])  # fmt: skip
+                                "turn": "right"}])
     with pytest.raises(ScenarioError) as serr:  # the scenario checks its own car
         make_scenario("s2", 10.0, patches=(), road=road, vehicle=car)
     assert serr.value.field == "road" and "turning radius" in str(serr.value)
@@ -248,10 +248,10 @@ def test_radius_below_the_cars_turning_circle_is_refused():
         ({"name": "paper"}, "name", "names the paper's road"),
         ({"name": "two words"}, "name", "letters, digits"),
     ],
-)  # fmt: skip
+)
 def test_bad_layout_names_the_field(kwargs, key, words):
     for build in (lambda **kw: road_from_knots([(0.0, 0.0), (100.0, 0.0)], **kw),
-                  lambda **kw: road_from_segments([SEG_STRAIGHT], **kw)):  # fmt: skip
+                  lambda **kw: road_from_segments([SEG_STRAIGHT], **kw)):
         with pytest.raises(RoadError) as err:
             build(**kwargs)
         assert _keyed(err, key) and words in str(err.value), str(err.value)
@@ -268,7 +268,7 @@ def test_bad_layout_names_the_field(kwargs, key, words):
         ([(5.0, 0.0), (10.0, 0.0)], "knots[0].s_m", "at s = 0 m"),
         ([(0.0, 0.0), (10.0, 0.1)], "knots[1].kappa_per_m", "below the road minimum"),
     ],
-)  # fmt: skip
+)
 def test_bad_knots_name_the_knot(knots, key, words):
     with pytest.raises(RoadError) as err:
         road_from_knots(knots)
@@ -285,7 +285,7 @@ def test_bad_knots_name_the_knot(knots, key, words):
         ("s_m,kappa_per_m\n0,0\n", "knots", "has 1 knot(s)"),
         ("s_m,curvature\n0,0\n10,0\n", "header", "needs the columns s_m,kappa_per_m"),
     ],
-)  # fmt: skip
+)
 def test_bad_knot_files_name_the_line(tmp_path, text, key, words):
     path = tmp_path / "road.csv"
     path.write_text(text)
@@ -341,7 +341,7 @@ def test_mountain_preset_is_the_40_mph_design_and_drivable():
     assert sides == {"left", "right"} and len(mountain.arcs()) == 5
     assert MOUNTAIN_DESIGN_SPEED_MPS == pytest.approx(17.88, abs=0.01)
     sc = make_scenario("s2", MOUNTAIN_DESIGN_SPEED_MPS, patches=(), road=mountain,
-                       distance_m=300.0)  # fmt: skip
+                       distance_m=300.0)
     out = closed_loop.run(sc, "esc")
     assert out.status == "ok", out.message
     assert out.metrics["max_off_road_m"] == 0.0 and not out.metrics["departed"]

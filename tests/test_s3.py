@@ -337,7 +337,7 @@ def test_cli_simulate_s3_and_plot_snapshots(tmp_path):
     trace = tmp_path / "run.parquet"
     result = runner.invoke(app, ["simulate", "--scenario", "s3", "--controller", "esc",
                                  "--other-delay", "0.3", "--other-ice-s", "495",
-                                 "--trace", str(trace), "--json"])  # fmt: skip
+                                 "--trace", str(trace), "--json"])
     assert result.exit_code == 0, result.output
     row = json.loads(result.stdout)
     assert row["scenario"] == "s3" and row["collided"] is True

@@ -70,9 +70,9 @@ def test_design_is_a_function_of_the_spec():
     # a fresh process (no cached design) draws the same points
     code = ("import json, sys; from drifteval.campaign.spec import load_campaign; "
             "from drifteval.campaign.expand import design; "
-            f"print(json.dumps(design(load_campaign({str(SPEC_S2)!r})).tolist()))")  # fmt: skip
+            f"print(json.dumps(design(load_campaign({str(SPEC_S2)!r})).tolist()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=ROOT)  # fmt: skip
+                         check=True, cwd=ROOT)
     np.testing.assert_array_equal(np.array(json.loads(out.stdout)), X)
     # every point inside its declared range; a Morris trajectory moves one parameter per step
     lo = np.array([p[1] for p in c.sensitivity.parameters])
@@ -113,10 +113,10 @@ def test_every_screened_range_names_its_source():
     ("ice.patches[0].start_m", "[100, 5000]", "beyond the road"),
     ("scenario.base_mu", "[0.3, 2.5]", "base_mu"),
     ("vehicle.C_r", "[2e5, 1e5]", "low < high"),
-])  # fmt: skip
+])
 def test_a_parameter_outside_its_range_is_refused(parameter, bounds, expect):
     text = TINY.replace('controller = ["esc"]', 'controller = ["mpc", "esc"]').replace(
-        '"vehicle.C_r" = [90e3, 150e3]', f'"{parameter}" = {bounds}')  # fmt: skip
+        '"vehicle.C_r" = [90e3, 150e3]', f'"{parameter}" = {bounds}')
     with pytest.raises(SpecError) as err:
         parse_campaign(text, "x.toml")
     assert expect in str(err.value) and str(err.value).startswith("x.toml: [")
@@ -128,7 +128,7 @@ def test_a_calibration_range_outside_what_is_allowed_is_refused():
                          ('"mpc.W_e" = [-1, 5]', "W_e"),
                          ('"s2.patches[1].length_m" = [5, 5000]', "beyond the road"),
                          ('"s2.patches[3].length_m" = [5, 10]', "j in 0, 1, 2"),
-                         ('"mpc.S_delta" = [0, 3, "log"]', "log range needs low > 0")):  # fmt: skip
+                         ('"mpc.S_delta" = [0, 3, "log"]', "log range needs low > 0")):
         with pytest.raises(cal.CalibrationError, match=re.escape(expect)):
             cal.parse_calibration(base + line + "\n", "c.toml")
 
@@ -143,7 +143,7 @@ def _fake_outputs(c, y_of_x, status=None):
     U = (X - lo) / (hi - lo)
     return pd.DataFrame({"run_id": [f"r{i}" for i in range(len(X))], "arm": "esc",
                          "v_ref_mps": 25.0, "ice_set": np.arange(len(X)),
-                         "status": status if status is not None else "ok", "y": y_of_x(U)})  # fmt: skip
+                         "status": status if status is not None else "ok", "y": y_of_x(U)})
 
 
 def test_morris_recovers_a_linear_effect_and_drops_failed_trajectories():
@@ -168,7 +168,7 @@ def test_morris_recovers_a_linear_effect_and_drops_failed_trajectories():
     assert "1 worker_died" in notes[0]
     with pytest.raises(sens.SensitivityError, match="set 4 \\(worker_died\\)"):
         sens.analyse(c, _fake_outputs(c, lambda U: U[:, 0], status), columns=["y"],
-                     incomplete="refuse")  # fmt: skip
+                     incomplete="refuse")
     # a missing run too
     missing = _fake_outputs(c, lambda U: U[:, 0]).drop(index=[0])
     table, notes = sens.analyse(c, missing, columns=["y"])
@@ -178,7 +178,7 @@ def test_morris_recovers_a_linear_effect_and_drops_failed_trajectories():
 def test_regions_of_the_paper_patches():
     c = parse_campaign(SPEC_S2.read_text(), str(SPEC_S2))
     assert sens.regions(c) == [("front", 147.0, 415.0), ("rear", 415.0, 600.0),
-                               ("both", 600.0, float("inf"))]  # fmt: skip
+                               ("both", 600.0, float("inf"))]
 
 
 # -- a real study: SIGKILL and resume ----------------------------------------------------------
@@ -207,9 +207,9 @@ def test_a_killed_and_resumed_study_gives_the_same_indices(tmp_path):
     # killed after some runs, then resumed
     env = {**os.environ, "DRIFTEVAL_COMPACT_MIN_FILES": "1000"}
     cli = [sys.executable, "-m", "drifteval.cli", "run", str(spec), "--results",
-           str(tmp_path / "killed"), "--jobs", "1"]  # fmt: skip
+           str(tmp_path / "killed"), "--jobs", "1"]
     proc = subprocess.Popen(cli, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+                            stderr=subprocess.DEVNULL, start_new_session=True)
     folder = tmp_path / "killed" / c.name
     deadline = time.monotonic() + 240
     while _runs_done(folder) < 2 and time.monotonic() < deadline and proc.poll() is None:
@@ -247,9 +247,9 @@ startup_trials = 3
 
 def _fake_evaluate(spec, values, trials_dir, *, jobs=1, log=None):
     v = ((values["vehicle.C_r"] - 1.2e5) / 4e4) ** 2 + (np.log(values["mpc.S_delta"])) ** 2 + (
-        (values["s2.patches[1].length_m"] - 12.0) / 5.0) ** 2  # fmt: skip
+        (values["s2.patches[1].length_m"] - 12.0) / 5.0) ** 2
     return {"outputs": {"run_ids": [], "x": 1.0}, "terms": {"fake": float(v)}, "value": float(v),
-            "folders": {}, "cpu_s": 0.0}  # fmt: skip
+            "folders": {}, "cpu_s": 0.0}
 
 
 def test_calibration_is_seeded_and_resumes(tmp_path, monkeypatch):
@@ -297,7 +297,7 @@ def test_an_interrupted_trial_is_not_told_and_resumes(tmp_path, monkeypatch):
     spec_path = tmp_path / "fake.toml"
     spec_path.write_text(CAL)
     result = CliRunner().invoke(app, ["calibrate", str(spec_path), "--results",
-                                      str(tmp_path / "r")])  # fmt: skip
+                                      str(tmp_path / "r")])
     assert result.exit_code == 130, result.output
     assert result.stderr.strip().splitlines() == [
         "Error: interrupted; completed trials and the runs of the current one are kept, "
@@ -342,7 +342,7 @@ def test_the_cli_simulates_the_paper_preset(tmp_path):
     trace = tmp_path / "run.parquet"
     result = CliRunner().invoke(app, ["simulate", "--scenario", "s2", "--controller", "esc",
                                       "--vehicle-preset", "lc500-paper", "--trace", str(trace),
-                                      "--json"])  # fmt: skip
+                                      "--json"])
     assert result.exit_code == 0, result.output
     _, scenario = read_trace(trace)
     assert scenario.vehicle == vehicle_params.PRESETS["lc500-paper"]

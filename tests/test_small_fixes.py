@@ -74,7 +74,7 @@ def test_json_exact_gives_every_value_its_documented_form():
         "interval": [pd.Timedelta("33 days 04:00:00"), -timedelta(days=1, seconds=0.5),
                      np.timedelta64(90, "m")],
         "map": {1: "one", (2, 3): "pair"},
-    }  # fmt: skip
+    }
     out = json_exact(value)
     assert out == {
         "nonfinite": ["inf", "-inf", "nan", "nan", "nan"],
@@ -88,7 +88,7 @@ def test_json_exact_gives_every_value_its_documented_form():
                  "2024-01-02T03:04:05.123456789"],
         "interval": ["P33DT4H0M0S", "-P1DT0H0M0.5S", "P0DT1H30M0S"],
         "map": {"1": "one", "[2, 3]": "pair"},
-    }  # fmt: skip
+    }
     json.dumps(out, allow_nan=False)  # raises on anything JSON does not have
     # stored metadata keeps its convention (a non-finite float is null) with the same types
     safe = json_safe(value)
@@ -102,7 +102,7 @@ TYPES_SQL = ("SELECT [1, NULL, 3] AS l, '\\xAA\\x00'::BLOB AS b, "
              "INTERVAL '1 month 3 days 4 hours' AS i, TIME '12:34:56' AS t, "
              "TIMESTAMP '2024-01-02 03:04:05' AS ts, 1.25::DECIMAL(10, 2) AS d, "
              "{'a': 1, 'b': [1.5, 2.5]} AS s, MAP {'k': 1, 'j': NULL} AS m, "
-             "[{'x': 1}] AS ls, [[1, 2], [3]] AS ll")  # fmt: skip
+             "[{'x': 1}] AS ls, [[1, 2], [3]] AS ll")
 
 
 def test_query_json_gives_lists_blobs_uuids_intervals_and_times_a_json_form(folder):
@@ -113,7 +113,7 @@ def test_query_json_gives_lists_blobs_uuids_intervals_and_times_a_json_form(fold
         "i": "P33DT4H0M0S",  # DuckDB's pandas conversion counts a month as 30 days
         "t": "12:34:56", "ts": "2024-01-02T03:04:05", "d": 1.25,
         "s": {"a": 1, "b": [1.5, 2.5]}, "m": {"k": 1, "j": None}, "ls": [{"x": 1}],
-        "ll": [[1, 2], [3]]}]  # fmt: skip
+        "ll": [[1, 2], [3]]}]
     for fmt in ("csv", "text"):  # and the other formats print them
         result = run_cli("query", folder, TYPES_SQL, "--format", fmt)
         assert result.exit_code == 0, result.output
@@ -132,7 +132,7 @@ def test_query_json_keeps_inf_and_nan_apart_from_null(folder):
                                          {"k": 2, "x": None, **common}]
     # a run's metrics: a number, or null where the run has none
     got = json.loads(run_cli("query", folder, "SELECT max_abs_lat_err_m AS m, NULL::DOUBLE AS z "
-                                              "FROM runs", "--format", "json").stdout)  # fmt: skip
+                                              "FROM runs", "--format", "json").stdout)
     assert isinstance(got[0]["m"], float) and got[0]["z"] is None
     # the summary table's missing medians stay null (a median over no runs is SQL NULL)
     table = json.loads(run_cli("table", folder, "--format", "json").stdout)
@@ -203,11 +203,11 @@ def test_a_second_ctrl_c_while_the_tables_are_written_still_writes_them(tmp_path
     res, waiting, sent = tmp_path / "results", tmp_path / "waiting", tmp_path / "sent"
     proc = subprocess.Popen([sys.executable, "-c", LAUNCHER, str(waiting), str(sent), "run",
                              str(spec), "--results", str(res), "--jobs", str(jobs)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         store = CampaignStore(res / "c")
         for wait_for in (lambda: store.runs_dir.is_dir() and any(store.runs_dir.iterdir()),
-                         waiting.exists):  # fmt: skip
+                         waiting.exists):
             t_end = clock.monotonic() + 180.0
             while not wait_for():
                 assert proc.poll() is None, proc.communicate()
@@ -222,7 +222,7 @@ def test_a_second_ctrl_c_while_the_tables_are_written_still_writes_them(tmp_path
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "Exception" not in err
     assert err.splitlines()[-1] == (f"interrupted: {len(done)} runs done of 16, resume with: "
-                                    f"drifteval resume {res / 'c'}")  # fmt: skip
+                                    f"drifteval resume {res / 'c'}")
     summary = pq.read_table(store.tables_dir / "summary.parquet").to_pandas()
     assert summary.n_done.sum() == len(done) < 16 and summary.n_expected.sum() == 16
     assert (store.tables_dir / "summary.md").read_text().startswith("**c: Table I")
@@ -275,7 +275,7 @@ def test_a_plugin_that_calls_sys_exit_is_an_error_row_and_the_campaign_goes_on(t
     monkeypatch.setitem(CONTROLLERS, "exit_in_step", f"{__name__}:make_exit_in_step")
     monkeypatch.setitem(CONTROLLERS, "exit_at_25", f"{__name__}:make_exit_at_25")
     spec = write_spec(tmp_path / "c.toml", sets=1, speeds=(20, 25),
-                      controllers=("exit_in_step", "exit_at_25", "esc"))  # fmt: skip
+                      controllers=("exit_in_step", "exit_at_25", "esc"))
     result = run_cli("run", spec, "--results", tmp_path / "r", "--jobs", 1)
     assert result.exit_code == 0, result.output  # the campaign went on
     frame = rows(tmp_path / "r" / "c").set_index(["controller", "v_ref_mps"])
@@ -299,11 +299,11 @@ def test_a_plugin_that_calls_sys_exit_is_an_error_row_and_the_campaign_goes_on(t
 def test_a_run_timeout_of_a_microsecond_gives_timeout_rows(tmp_path):
     # ESC runs in one batch and host-side runs one task each: an alarm per task, each due at once
     spec = write_spec(tmp_path / "c.toml", sets=2, speeds=(20,),
-                      controllers=("esc", "tests.fault_plugins:make_host_esc"))  # fmt: skip
+                      controllers=("esc", "tests.fault_plugins:make_host_esc"))
     res = tmp_path / "r"
     proc = subprocess.run([*DRIFTEVAL, "run", str(spec), "--results", str(res), "--jobs", "1",
                            "--run-timeout", "0.000001"], capture_output=True, text=True,
-                          timeout=300, cwd=Path(__file__).resolve().parents[1])  # fmt: skip
+                          timeout=300, cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])  # was 142: SIGALRM
     frame = rows(res / "c")
     assert len(frame) == 4 and (frame.status == "timeout").all()
@@ -407,9 +407,9 @@ def test_an_output_name_too_long_is_one_line_before_any_work(folder, tmp_path):
         (["analyze", "stability", trace, "-o", tmp_path / f"{LONG}.parquet"], "--output"),
         (["simulate", "--trace", tmp_path / f"{LONG}.parquet"], "--trace"),
         (["calibrate", "nope.toml", "--results", tmp_path / LONG], "--results"),
-    ):  # fmt: skip
+    ):
         line = one_error_line(run_cli(*args), f"Error: {option} cannot be written: File name "
-                                              f"too long (a name of ")  # fmt: skip
+                                              f"too long (a name of ")
         assert "bytes, 255 allowed, in '" in line and LONG in line
     assert list(tmp_path.iterdir()) == []
 
@@ -418,7 +418,7 @@ def test_a_results_folder_or_campaign_name_too_long_is_one_line(tmp_path):
     spec = write_spec(tmp_path / "c.toml")
     line = one_error_line(run_cli("run", spec, "--results", tmp_path / LONG))
     assert line.startswith("Error: --results cannot be written: File name too long (a name of "
-                           "300 bytes, 255 allowed, in '") and LONG in line  # fmt: skip
+                           "300 bytes, 255 allowed, in '") and LONG in line
     spec = write_spec(tmp_path / "long.toml", name=LONG)
     line = one_error_line(run_cli("run", spec, "--results", tmp_path / "r"))
     assert "[campaign].name: must be a folder name" in line and "(at most 100" in line
@@ -453,7 +453,7 @@ def test_an_output_folder_in_the_way_or_not_writable_is_one_line(folder, tmp_pat
          f"Error: --output cannot write {read_only / 'x.png'}: Permission denied"),
         (["plot", "campaign", folder, "-o", read_only / "figures"],
          f"Error: --output cannot write {read_only / 'figures'}: Permission denied"),
-    ):  # fmt: skip
+    ):
         assert one_error_line(run_cli(*args)) == expected
     assert afile.read_text() == "x" and list(read_only.iterdir()) == []
 
@@ -471,8 +471,8 @@ def test_a_factory_that_exits_with_the_scenario_is_one_bounded_line(tmp_path):
     spec = write_spec(tmp_path / "c.toml", controllers=("sys:exit",))
     line = one_error_line(run_cli("run", spec, "--results", tmp_path / "r"), after_log=True)
     assert line.endswith("controller 'sys:exit': factory sys:exit raised SystemExit: "
-                         "<Scenario object>")  # fmt: skip
+                         "<Scenario object>")
     assert len(line) < 300 and not (tmp_path / "r").exists()
     line = one_error_line(run_cli("simulate", "--controller", "sys:exit"))
     assert line == ("Error: --controller controller 'sys:exit': factory sys:exit raised "
-                    "SystemExit: <Scenario object>")  # fmt: skip
+                    "SystemExit: <Scenario object>")

@@ -100,11 +100,11 @@ scalars = st.one_of(
     st.text(max_size=12), st.sampled_from(["", "mpc", "esc", "s2", "s3", "rear", "smoke\n",
                                            "../x", "uniform", "pkg.mod:f", "esc-soft"]),
     st.booleans(),
-)  # fmt: skip
+)
 values = st.recursive(scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=4),
     st.dictionaries(st.sampled_from(["uniform", "normal", "clip", "low", "x"]), inner, max_size=2),
-), max_leaves=6)  # fmt: skip
+), max_leaves=6)
 
 
 def _paths(doc, prefix=()):
@@ -151,7 +151,7 @@ COUNTS = {"accepted": 0, "rejected": 0}
 # Derandomized: the same examples on every machine and run, so a fresh clone (no example
 # database) meets what the last run met; FUZZ_EXAMPLES widens the search by hand.
 @settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", 400)), deadline=None,
-          suppress_health_check=list(HealthCheck), derandomize=True)  # fmt: skip
+          suppress_health_check=list(HealthCheck), derandomize=True)
 @given(mutated())
 def test_any_mutation_is_accepted_or_one_spec_error(doc):
     try:
@@ -173,7 +173,7 @@ def test_any_mutation_is_accepted_or_one_spec_error(doc):
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck),
-          derandomize=True)  # fmt: skip
+          derandomize=True)
 @given(mutated())
 def test_a_refused_run_writes_nothing_and_prints_one_line(tmp_path_factory, doc):
     try:

@@ -96,7 +96,7 @@ def test_trace_friction_is_the_host_map_at_each_wheels_s_and_e(side_runs, side):
     expect = np.column_stack([
         sc.friction.mu_at(ws[:, i], "front" if i < 2 else "rear", we[:, i], **lane)
         for i in range(4)
-    ])  # fmt: skip
+    ])
     np.testing.assert_array_equal(out.trace[MU_COLUMNS].to_numpy(), expect)
     # the wheels were where the sides say: left tracks above the lane centre, right below it
     assert np.all(we[:, [0, 2]] > sc.e_ref_m) and np.all(we[:, [1, 3]] < sc.e_ref_m)
@@ -183,7 +183,7 @@ def test_full_width_plant_is_bit_identical_to_the_by_s_reading():
         xb = by_s(p, env, xb, u, u_next, 20)
         u = u_next
         np.testing.assert_array_equal(np.asarray(xa).view(np.uint64),
-                                      np.asarray(xb).view(np.uint64))  # fmt: skip
+                                      np.asarray(xb).view(np.uint64))
 
 
 def test_full_width_wheel_mu_equals_by_s_for_any_state_nan_included():
@@ -191,7 +191,7 @@ def test_full_width_wheel_mu_equals_by_s_for_any_state_nan_included():
     road = paper_road()
     patches = tuple(IcePatch(("front", "rear", "both")[i % 3], float(rng.uniform(0, 900)),
                              float(rng.uniform(1, 30)), float(rng.uniform(0.05, 1.0)))
-                    for i in range(8))  # fmt: skip
+                    for i in range(8))
     env = plant.make_env(road, FrictionMap(0.4, patches))
     x = np.zeros((400, dt.NX))
     x[:, dt.IS] = rng.uniform(-10, 1000, 400)
@@ -264,7 +264,7 @@ def test_host_mu_at_matches_mu_at_jax_with_bands():
     fmap = FrictionMap(0.4, patches)
     arrays = fmap.to_arrays(**lane)
     s = np.concatenate([rng.uniform(-5, 55, 3000), [p.start_m for p in patches],
-                        [p.end_m for p in patches]])  # fmt: skip
+                        [p.end_m for p in patches]])
     e = rng.uniform(-4, 4, s.size)
     e[: 4 * 6] = np.repeat([-1.85, 0.0, -3.7, -0.5, 1.5, 1.0], 4)  # band edges
     f = jax.jit(mu_at_jax)
@@ -273,7 +273,7 @@ def test_host_mu_at_matches_mu_at_jax_with_bands():
         np.testing.assert_array_equal(got, fmap.mu_at(s, axle, e, **lane))
         # without e: by axle, every patch over the full width, as before
         np.testing.assert_array_equal(np.asarray(f(arrays, jnp.asarray(s), front)),
-                                      fmap.mu_at(s, axle))  # fmt: skip
+                                      fmap.mu_at(s, axle))
     # a left-track patch: left of the lane centre iced, right of it not
     assert fmap.mu_at(15.0, "rear", -1.0, **lane) == 0.1
     assert fmap.mu_at(15.0, "rear", -2.7, **lane) == 0.4
@@ -304,7 +304,7 @@ def test_old_patch_dicts_round_trip_and_serialise_as_before():
 
 def test_new_patch_dicts_round_trip():
     for p in (IcePatch("both", 50.0, 40.0, side="left"), IcePatch("front", 5.0, 1.0, 0.2, "right"),
-              IcePatch("rear", 0.0, 3.0, e_m=(-1.0, 0.5))):  # fmt: skip
+              IcePatch("rear", 0.0, 3.0, e_m=(-1.0, 0.5))):
         d = p.to_dict()
         assert ("side" in d) == (p.side != "full") and ("e_m" in d) == (p.e_m is not None)
         back = IcePatch(**json.loads(json.dumps(d)))
@@ -367,7 +367,7 @@ def test_bands_must_lie_on_the_road():
     validate_on_road(sides, road)
     for patch in (IcePatch("both", 10.0, 5.0, e_m=(3.0, 4.0)),  # past the left edge
                   IcePatch("both", 10.0, 5.0, e_m=(-5.0, -4.0)),  # wholly beyond the right edge
-                  IcePatch("both", 10.0, 5.0, e_m=(-3.71, 0.0))):  # fmt: skip
+                  IcePatch("both", 10.0, 5.0, e_m=(-3.71, 0.0))):
         with pytest.raises(ValueError) as err:
             validate_on_road([patch], road)
         msg = str(err.value)

@@ -29,7 +29,7 @@ def filled(tmp_path):
     for k, run in enumerate(runs):
         store.write_result(fake_result(run, max_abs_lat_err_m=0.1 * k,
                                        status="ok" if k % 7 else "error"), run,
-                           spec_hash="abc", git_commit=None)  # fmt: skip
+                           spec_hash="abc", git_commit=None)
     return campaign, runs, store
 
 
@@ -73,7 +73,7 @@ def test_a_rerun_shadows_the_compacted_row_and_parts_merge(filled, monkeypatch):
     failed = [r for k, r in enumerate(runs) if k % 7 == 0]
     for run in failed:  # --retry-failed: new loose rows for runs already in a part
         store.write_result(fake_result(run, max_abs_lat_err_m=99.0), run, spec_hash="abc",
-                           git_commit=None)  # fmt: skip
+                           git_commit=None)
     rows = frame(store).set_index("run_id")
     assert (rows.loc[[r.run_id for r in failed], "status"] == "ok").all()
     assert (rows.loc[[r.run_id for r in failed], "max_abs_lat_err_m"] == 99.0).all()
@@ -91,7 +91,7 @@ def test_tables_and_status_count_parts_and_loose_files_alike(filled):
     store.compact(min_files=1)  # then 5 reruns as loose files over the part
     for run in runs[:5]:
         store.write_result(fake_result(run, status="error"), run, spec_hash="abc",
-                           git_commit=None)  # fmt: skip
+                           git_commit=None)
     mixed = status_table(campaign, store)
     assert mixed["error"].sum() == loose_status["error"].sum() + sum(
         1 for k in range(5) if k % 7)

@@ -40,7 +40,7 @@ def _run(tmp_path, results, name="a", sets=2, extra=()):
     spec = tmp_path / f"{name}.toml"
     spec.write_text(SPEC.format(name=name, sets=sets))
     result = runner.invoke(app, ["run", str(spec), "--results", str(results), "--jobs", "1",
-                                 *extra])  # fmt: skip
+                                 *extra])
     return result, results / name
 
 
@@ -66,7 +66,7 @@ def test_a_damaged_trace_is_left_out_of_query_counted_by_status_and_rerun_by_res
     _damage(store.trace_path(victim))
 
     out = runner.invoke(app, ["query", str(folder), "SELECT DISTINCT run_id FROM traces",
-                              "--format", "csv"])  # fmt: skip
+                              "--format", "csv"])
     assert out.exit_code == 0, out.output
     assert victim not in out.stdout and before["run_id"][1] in out.stdout
     assert "1 damaged trace file(s) left out of the view 'traces'" in out.output
@@ -93,7 +93,7 @@ def test_a_folder_whose_every_trace_is_damaged_has_an_empty_traces_view(tmp_path
     for path in CampaignStore(folder).trace_files():
         _damage(path)
     out = runner.invoke(app, ["query", str(folder), "SELECT count(*) AS n FROM traces",
-                              "--format", "json"])  # fmt: skip
+                              "--format", "json"])
     assert out.exit_code == 0, out.output
     assert json.loads(out.stdout) == [{"n": 0}]
 

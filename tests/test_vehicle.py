@@ -79,7 +79,7 @@ def test_steady_state_yaw_rate_gain_matches_linear_bicycle(V0):
     p = NO_DRAG
     delta = 0.003  # rad, lateral acceleration < 0.04 g: the brush is linear at mu = 1
     X = np.asarray(rollout(p, st.steady_state(p, V0, e=0.0), jnp.array([delta, 0, 0, 0]), 0.0,
-                           1.0, 6000))  # fmt: skip
+                           1.0, 6000))
     r, V = X[:, st.IR], X[:, st.IV]
     assert abs(r[-1] - r[-1001]) < 1e-4 * abs(r[-1])  # steady
     gain = r[-1] / delta
@@ -105,14 +105,14 @@ def random_state(rng, p=LC500):
         rng.uniform(-1.0, 1.0), rng.uniform(-0.6, 0.6), V, rng.uniform(-3000.0, 3000.0),
         V / p.R_f * rng.uniform(0.7, 1.3), V / p.R_r * rng.uniform(0.5, 2.0),
         rng.uniform(0.0, 900.0), rng.uniform(-0.5, 0.5), rng.uniform(-3.0, 3.0),
-    ])  # fmt: skip
+    ])
 
 
 def random_input(rng, p=LC500):
     return np.array([
         rng.uniform(-p.delta_max, p.delta_max), rng.uniform(0.0, p.tau_eng_max),
         rng.uniform(-p.tau_brake_f_max, 0.0), rng.uniform(-p.tau_brake_r_max, 0.0),
-    ])  # fmt: skip
+    ])
 
 
 def test_mirror_image_has_mirrored_derivative_exactly():
@@ -158,7 +158,7 @@ JACOBIAN_CASES = {
     # braking in a turn, front wheels 20 % slow
     "trail_brake": ([0.2, -0.05, 18.0, -2000.0, 18 / R0 * 0.8, 18 / R0 * 0.97, 50.0, -0.05, -2.5],
                     [0.1, 0.0, -2500.0, -800.0]),
-}  # fmt: skip
+}
 
 
 KAPPA_JAC, MU_JAC = 1.0 / 198.0, 0.4

@@ -36,7 +36,7 @@ def test_vehicle_hash_changes_with_any_field_only():
 @pytest.mark.parametrize("field, value, words", [
     ("m", -5.0, "must be > 0"), ("f_eng", 1.5, "in [0, 1]"), ("C_f", float("nan"), "finite"),
     ("a", 0.0, "must be > 0"), ("delta_max", 2.0, "(0, 1.5]"),
-])  # fmt: skip
+])
 def test_invalid_cars_are_refused_with_the_field_named(field, value, words):
     with pytest.raises(VehicleParamError, match=field) as err:
         make_scenario("s2", 25.0, vehicle=LC500.replace(**{field: value}))
@@ -58,7 +58,7 @@ def _compile_counts():
     (device controllers: the ESC) and of the MPC linearisation."""
     lin = ocp_mod._compiled(32, 3.0)["linearise"]
     return (period._period._cache_size(), device_loop._device_run._cache_size(),
-            lin._cache_size())  # fmt: skip
+            lin._cache_size())
 
 
 class HostESC(ESCController):

@@ -381,7 +381,7 @@ def trial_outputs(folders: dict[str, Path]) -> dict[str, Any]:
                 out["n_failed"] += 1
             pre = f"{kind}_{arm}_"
             for key in ("max_abs_lat_err_m", "max_abs_beta_deg", "max_off_road_m",
-                        "min_speed_mps", "collided", "departed", "wall_time_s"):  # fmt: skip
+                        "min_speed_mps", "collided", "departed", "wall_time_s"):
                 value = row.get(key)
                 out[pre + key] = float(value) if value is not None else math.nan
             trace, scenario = read_trace(store.trace_path(row["run_id"]))
@@ -438,14 +438,14 @@ def _sampler(spec: CalibrationSpec, number: int):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return optuna.samplers.TPESampler(seed=seed, n_startup_trials=spec.startup_trials,
-                                          multivariate=True)  # fmt: skip
+                                          multivariate=True)
 
 
 def _distributions(spec: CalibrationSpec) -> dict[str, Any]:
     import optuna
 
     return {p.name: optuna.distributions.FloatDistribution(p.low, p.high, log=p.log)
-            for p in spec.parameters}  # fmt: skip
+            for p in spec.parameters}
 
 
 def _storage(folder: Path):
@@ -463,7 +463,7 @@ def _lock(folder: Path) -> int:
 
 
 def evaluate(spec: CalibrationSpec, values: dict[str, float], trials_dir: Path, *,
-             jobs: int = 1, log: Callable[[str], None] | None = None) -> dict[str, Any]:  # fmt: skip
+             jobs: int = 1, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run (or resume) the trial's three campaigns under ``trials_dir`` and return
     ``{"outputs", "terms", "value", "folders", "cpu_s"}``."""
     from drifteval.campaign.launch import launch
@@ -481,14 +481,14 @@ def evaluate(spec: CalibrationSpec, values: dict[str, float], trials_dir: Path, 
     terms = objective_terms(outputs)
     t1 = os.times()
     cpu = (time.process_time() - cpu0) + (t1.children_user - children0.children_user) + (
-        t1.children_system - children0.children_system)  # fmt: skip
+        t1.children_system - children0.children_system)
     return {"outputs": outputs, "terms": terms, "value": float(sum(terms.values())),
             "folders": {k: str(v) for k, v in folders.items()}, "cpu_s": cpu}
 
 
 def calibrate(spec: CalibrationSpec, results: str | Path = "results", *,
               trials: int | None = None, log: Callable[[str], None] | None = None
-              ) -> CalibrationReport:  # fmt: skip
+              ) -> CalibrationReport:
     """Run (or resume) the calibration ``spec`` into ``results/calibration-<name>/`` up to
     ``trials`` complete trials (default: the spec's); module docstring."""
     import optuna
@@ -501,18 +501,18 @@ def calibrate(spec: CalibrationSpec, results: str | Path = "results", *,
     try:
         meta_path = folder / "calibration.json"
         meta = {"name": spec.name, "spec_text": spec.text, "source": spec.source,
-                "targets": [dataclasses.asdict(t) for t in TARGETS]}  # fmt: skip
+                "targets": [dataclasses.asdict(t) for t in TARGETS]}
         if meta_path.exists():
             old = json.loads(meta_path.read_text())
             if old.get("spec_text") != spec.text and _core(old.get("spec_text", "")) != _core(
-                    spec.text):  # fmt: skip
+                    spec.text):
                 raise CalibrationError(f"{folder} holds another calibration spec; use another "
-                                       "[calibration].name")  # fmt: skip
+                                       "[calibration].name")
         else:
             _write_json(meta_path, meta)
         storage = _storage(folder)
         study = optuna.create_study(study_name=spec.name, storage=storage, direction="minimize",
-                                    load_if_exists=True, sampler=_sampler(spec, 0))  # fmt: skip
+                                    load_if_exists=True, sampler=_sampler(spec, 0))
         trials_dir = folder / "trials"
         want = spec.trials if trials is None else trials
         cpu_total = 0.0
@@ -544,7 +544,7 @@ def calibrate(spec: CalibrationSpec, results: str | Path = "results", *,
                                  best_number=best.number if best else None,
                                  best_value=best.value if best else None,
                                  best_values={**dict(spec.fixed), **dict(best.params)} if best
-                                 else {}, table=table, cpu_s=cpu_total, notes=notes)  # fmt: skip
+                                 else {}, table=table, cpu_s=cpu_total, notes=notes)
     finally:
         unlock(fd)
 
@@ -563,7 +563,7 @@ def _tell(storage, study, number: int, res: dict[str, Any]) -> None:
                        ("cpu_s", res["cpu_s"]),
                        ("outputs", {k: v for k, v in res["outputs"].items()
                                     if k != "run_ids" and isinstance(v, (int, float))}),
-                       ("run_ids", res["outputs"]["run_ids"])):  # fmt: skip
+                       ("run_ids", res["outputs"]["run_ids"])):
         storage.set_trial_user_attr(trial_id, key, json_safe(value))
     study.tell(number, res["value"])
 
@@ -591,7 +591,7 @@ def trials_table(study):
     rows = []
     for t in study.trials:
         row = {"trial": t.number, "state": t.state.name, "objective": t.value,
-               "cpu_s": t.user_attrs.get("cpu_s")}  # fmt: skip
+               "cpu_s": t.user_attrs.get("cpu_s")}
         row.update({f"p:{k}": v for k, v in t.params.items()})
         row.update({f"term:{k}": v for k, v in t.user_attrs.get("terms", {}).items()})
         outs = t.user_attrs.get("outputs", {})
@@ -617,7 +617,7 @@ def write_trials_table(study, folder: Path):
     lines = ["| " + " | ".join(shown.columns) + " |", "|" + "---|" * len(shown.columns)]
     for r in shown.itertuples(index=False):
         lines.append("| " + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v)
-                                       for v in r) + " |")  # fmt: skip
+                                       for v in r) + " |")
     atomic_write_bytes(folder / "trials.md", ("\n".join(lines) + "\n").encode())
     return table
 
@@ -645,4 +645,4 @@ def best_trial(folder: str | Path) -> dict[str, Any]:
     best = min(done, key=lambda t: t.value)
     return {"number": best.number, "objective": best.value,
             "values": {**dict(spec.fixed), **best.params}, "terms": best.user_attrs["terms"],
-            "outputs": best.user_attrs["outputs"], "folders": best.user_attrs["folders"]}  # fmt: skip
+            "outputs": best.user_attrs["outputs"], "folders": best.user_attrs["folders"]}

@@ -54,13 +54,13 @@ def row_points(runs: pd.DataFrame, summary: pd.DataFrame) -> pd.Series:
                 mask[:] = False
                 break
             mask &= np.isclose(pd.to_numeric(runs[column], errors="coerce").to_numpy(float),
-                               float(value), rtol=0.0, atol=1e-9)  # fmt: skip
+                               float(value), rtol=0.0, atol=1e-9)
         out[mask] = label
     return out
 
 
 def paired_by_point(runs: pd.DataFrame, summary: pd.DataFrame,
-                    baseline: str | None = None) -> pd.DataFrame:  # fmt: skip
+                    baseline: str | None = None) -> pd.DataFrame:
     """:func:`~drifteval.analysis.stats.paired_tests` per grid point (a ``grid_point`` column
     first), ``p_holm`` and the rejections recomputed over the whole table."""
     points = row_points(runs, summary)

@@ -55,7 +55,7 @@ SQP_STEP_TOL = 1e-4  # scaled step inf-norm
 PASS_WINDOW_M = 6.0  # |s_ego - s_other| below which a stage is "passing" (two circle pairs)
 GUIDE_WEIGHT = 40.0  # W_e multiplier of the guide phase (beats W_road = 100 over a 3 m shift)
 OSQP_SETTINGS = dict(eps_abs=1e-5, eps_rel=1e-5, max_iter=50_000, polishing=True,
-                     verbose=False, scaling=10, adaptive_rho=True)  # fmt: skip
+                     verbose=False, scaling=10, adaptive_rho=True)
 TERMS = ("path", "speed", "heading", "input", "rate", "road", "collision", "beta")
 
 
@@ -97,7 +97,7 @@ class RecordingMPC:
         self.snapshots.append(Snapshot(
             t_s=float(meas.t), x=np.asarray(meas.x_st, float).copy(),
             u=plant_to_st_input(np.asarray(meas.u_applied, float)), P=P.copy(),
-            Z=np.array(state.Z), threat_cost=float(threat)))  # fmt: skip
+            Z=np.array(state.Z), threat_cost=float(threat)))
         return cmd, state, info
 
     def summary(self, state):
@@ -131,7 +131,7 @@ def term_costs(mp, Z: np.ndarray, P: np.ndarray, edges=None) -> dict[str, float]
     return {"path": float(res[:, 0].sum()), "speed": float(res[:, 1].sum()),
             "heading": float(res[:, 2].sum()), "input": float(res[:, 3:7].sum()),
             "rate": rate, "road": float(res[:, 7:11].sum()),
-            "collision": float(res[:, 11:15].sum()), "beta": float(res[:, 15:].sum())}  # fmt: skip
+            "collision": float(res[:, 11:15].sum()), "beta": float(res[:, 15:].sum())}
 
 
 def obstacle_centres(mp, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -220,7 +220,7 @@ def _sqp(ocp_obj, Z, P, x, u, side: str | None, iters: int, merit_search: bool =
         else:
             rows, b_lo, b_hi = _side_rows(mp, Z, P, side)
         extra = sp.csc_matrix((np.ones(len(rows)), (np.arange(len(rows)), rows * NZ + 8)),
-                              shape=(len(rows), ocp_obj.n_var))  # fmt: skip
+                              shape=(len(rows), ocp_obj.n_var))
         A = sp.vstack([ocp_obj.csc("A", Ax), extra], format="csc")
         l_all = np.concatenate([lo, b_lo - Z[rows, 8]])
         u_all = np.concatenate([hi, b_hi - Z[rows, 8]])
@@ -253,7 +253,7 @@ def _sqp(ocp_obj, Z, P, x, u, side: str | None, iters: int, merit_search: bool =
 
 def solve_side(ocp_obj, Z0: np.ndarray, P: np.ndarray, x: np.ndarray, u: np.ndarray,
                side: str, *, iters: int = SQP_ITERS, guide_iters: int = 40,
-               merit_search: bool = False) -> SidePlan:  # fmt: skip
+               merit_search: bool = False) -> SidePlan:
     """Best plan on ``side`` of the other car from state ``x``, input ``u``:
 
     1. guide: SQP from the guess ``Z0`` on the OCP with a strong lane reference beside the
@@ -277,9 +277,9 @@ def solve_side(ocp_obj, Z0: np.ndarray, P: np.ndarray, x: np.ndarray, u: np.ndar
     Z = np.array(Z0, dtype=float)
     Z[0, :NX], Z[0, NX:] = x, u
     guide = get_ocp(ocp_obj.vp, mp.replace(W_e=GUIDE_WEIGHT * mp.W_e), ocp_obj.knots_s,
-                    ocp_obj.knots_kappa, ocp_obj.edges_m)  # fmt: skip
+                    ocp_obj.knots_kappa, ocp_obj.edges_m)
     Zg, _, _, _ = _sqp(guide, Z, _guide_data(mp, Z, P, side), x, u, None, guide_iters,
-                       merit_search)  # fmt: skip
+                       merit_search)
     Z, converged, n_it, status = _sqp(ocp_obj, Zg, P, x, u, side, iters, merit_search)
     active = False
     rows, b_lo, b_hi = _side_rows(mp, Z, P, side)
@@ -299,7 +299,7 @@ def solve_side(ocp_obj, Z0: np.ndarray, P: np.ndarray, x: np.ndarray, u: np.ndar
                     max_defect=max_def, max_off_road_m=off, min_e_m=float(e.min()),
                     max_e_m=float(e.max()),
                     max_abs_beta_deg=float(np.degrees(np.abs(Z[:, 1]).max())),
-                    status=status, Z=Z)  # fmt: skip
+                    status=status, Z=Z)
 
 
 def side_of_plan(mp, Z: np.ndarray, P: np.ndarray) -> str:
@@ -335,7 +335,7 @@ class SidesResult:
 
 
 def compare_sides(scenario, *, times_s=None, every_s: float = 0.2, label: str = "",
-                  iters: int = SQP_ITERS, **mpc_options: Any) -> SidesResult:  # fmt: skip
+                  iters: int = SQP_ITERS, **mpc_options: Any) -> SidesResult:
     """Cost of the best left and best right plan at each instant of ``times_s`` (module
     docstring); default: from the first step with a collision threat to the closest approach,
     every ``every_s``.
@@ -358,7 +358,7 @@ def compare_sides(scenario, *, times_s=None, every_s: float = 0.2, label: str = 
     mp, vp = rec.inner.mp, rec.inner.vp
     road = scenario.road
     ocp_obj = get_ocp(vp, mp, road.knots_s, road.knots_kappa,
-                      (road.left_edge_m, road.right_edge_m))  # fmt: skip
+                      (road.left_edge_m, road.right_edge_m))
     stage_shift = scenario.control_period_s / mp.dt_s
     records, plans = [], {}
     previous: dict[str, tuple[float, np.ndarray]] = {}
@@ -391,10 +391,10 @@ def compare_sides(scenario, *, times_s=None, every_s: float = 0.2, label: str = 
                             "max_off_road_m": best.max_off_road_m, "min_e_m": best.min_e_m,
                             "max_e_m": best.max_e_m, "max_abs_beta_deg": best.max_abs_beta_deg,
                             "status": best.status, "mpc_side": mpc_side,
-                            "mpc_plan_cost": mpc_cost})  # fmt: skip
+                            "mpc_plan_cost": mpc_cost})
     return SidesResult(table=pd.DataFrame.from_records(records), t_decision_s=float(t_threat),
                        metrics=dict(outcome.metrics), vehicle_preset=label, plans=plans,
-                       recorder=rec)  # fmt: skip
+                       recorder=rec)
 
 
 def side_costs(res: SidesResult) -> pd.DataFrame:
@@ -405,7 +405,7 @@ def side_costs(res: SidesResult) -> pd.DataFrame:
     right = t[t["side"] == "right"].set_index("t_s")
     out = pd.DataFrame({"s_m": left["s_m"], "e_m": left["e_m"], "J_left": left["cost"],
                         "J_right": right["cost"], "mpc_side": left["mpc_side"],
-                        "mpc_plan_cost": left["mpc_plan_cost"]})  # fmt: skip
+                        "mpc_plan_cost": left["mpc_plan_cost"]})
     out["right_over_left"] = out["J_right"] / out["J_left"]
     out["cheaper"] = np.where(out["J_right"] < out["J_left"], "right", "left")
     for term in TERMS:
@@ -433,7 +433,7 @@ def summary_table(results: dict[str, SidesResult]) -> pd.DataFrame:
             "closed_loop_max_off_road_m": res.metrics.get("max_off_road_m"),
             "closed_loop_collided": res.metrics.get("collided"),
             "closed_loop_min_clearance_m": res.metrics.get("min_clearance_m"),
-        })  # fmt: skip
+        })
     return pd.DataFrame.from_records(rows)
 
 
@@ -445,16 +445,16 @@ def plot_costs(results: dict[str, SidesResult]):
 
     with plt.rc_context(RC):
         fig, axes = plt.subplots(1, len(results), figsize=(3.5 * len(results), 2.4),
-                                 layout="constrained", squeeze=False)  # fmt: skip
+                                 layout="constrained", squeeze=False)
         for ax, (label, res) in zip(axes[0], results.items()):
             t = res.table
             for side, colour in (("left", "tab:red"), ("right", "tab:green")):
                 sel = t[t["side"] == side]
                 ax.plot(sel["t_s"] - res.t_decision_s, sel["cost"], "o-", ms=3, color=colour,
-                        label=f"best {side}")  # fmt: skip
+                        label=f"best {side}")
             sel = t[t["side"] == "left"]
             ax.plot(sel["t_s"] - res.t_decision_s, sel["mpc_plan_cost"], "k:", lw=0.8,
-                    label="MPC's plan (RTI)")  # fmt: skip
+                    label="MPC's plan (RTI)")
             ax.set_yscale("log")
             ax.set_xlabel("t - t_decision [s]")
             ax.set_ylabel("OCP cost")

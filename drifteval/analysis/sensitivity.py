@@ -73,7 +73,7 @@ HEADLINE = (
 NUM_RESAMPLES = 1000
 CONF_LEVEL = 0.95
 TABLE_COLUMNS = ("arm", "v_ref_mps", "output", "parameter", "applies", "mu", "mu_star", "mu_star_conf",
-                 "sigma", "rank", "n_trajectories", "n_trajectories_design")  # fmt: skip
+                 "sigma", "rank", "n_trajectories", "n_trajectories_design")
 
 
 class SensitivityError(ValueError):
@@ -98,7 +98,7 @@ class SensitivityResult:
     notes: list[str] = field(default_factory=list)
 
     def top(self, arm: str, output: str, n: int = 5, v_ref_mps: float | None = None
-            ) -> pd.DataFrame:  # fmt: skip
+            ) -> pd.DataFrame:
         """The ``n`` parameters of largest ``mu_star`` for one arm and output (at one speed:
         ``v_ref_mps``, None = the first)."""
         t = self.table
@@ -122,7 +122,7 @@ class SensitivityResult:
             return pd.DataFrame(columns=["arm", "output", "paper", "rank", "parameter",
                                          "mu_star", "mu_star_conf", "sigma", "mu"])
         cols = ["arm", "output", "paper", "rank", "parameter", "mu_star", "mu_star_conf",
-                "sigma", "mu"]  # fmt: skip
+                "sigma", "mu"]
         return pd.concat(frames, ignore_index=True)[cols]
 
 
@@ -135,7 +135,7 @@ def regions(campaign: Campaign) -> list[tuple[str, float, float]]:
     The region of a patch starts at the patch's lowest possible start (its ``start_m`` or the
     low end of a design range on it) and ends where the next one starts."""
     design = {n: (lo, hi) for n, lo, hi in campaign.sensitivity.parameters} if (
-        campaign.sensitivity) else {}  # fmt: skip
+        campaign.sensitivity) else {}
     starts = []
     for j, p in enumerate(campaign.patches):
         lo = design.get(f"ice.patches[{j}].start_m", (p.start_m.low,))[0]
@@ -151,7 +151,7 @@ def regions(campaign: Campaign) -> list[tuple[str, float, float]]:
 
 
 def trace_region_outputs(trace: pd.DataFrame, scenario, spans: list[tuple[str, float, float]]
-                         ) -> dict[str, float]:  # fmt: skip
+                         ) -> dict[str, float]:
     """Per-region maxima of ``|beta|`` [deg], ``|e - e_ref|`` [m] and the body's distance beyond
     a road edge [m, 0 if inside] from a stored trace (its scenario gives the car and road)."""
     from drifteval.sim.metrics import corner_offsets
@@ -216,7 +216,7 @@ def problem_of(campaign: Campaign) -> dict[str, Any]:
     """SALib's problem dict of the campaign's ``[sensitivity]`` (names and bounds, spec order)."""
     sens = campaign.sensitivity
     return {"num_vars": len(sens.parameters), "names": [n for n, _, _ in sens.parameters],
-            "bounds": [[lo, hi] for _, lo, hi in sens.parameters]}  # fmt: skip
+            "bounds": [[lo, hi] for _, lo, hi in sens.parameters]}
 
 
 def _applies(parameter: str, arm: str, campaign: Campaign) -> bool:
@@ -256,7 +256,7 @@ def _check_design(rows: pd.DataFrame, X: np.ndarray, campaign: Campaign) -> None
 def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | None = None,
             incomplete: str = "drop", num_resamples: int = NUM_RESAMPLES,
             conf_level: float = CONF_LEVEL, rows: pd.DataFrame | None = None
-            ) -> tuple[pd.DataFrame, list[str]]:  # fmt: skip
+            ) -> tuple[pd.DataFrame, list[str]]:
     """Morris statistics of ``outputs`` (:func:`run_outputs`) per arm and output column.
 
     Returns ``(table, notes)`` (:class:`SensitivityResult`). ``columns``: the outputs to
@@ -270,7 +270,7 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
         raise SensitivityError(f"{campaign.name} has no [sensitivity] section")
     if incomplete not in INCOMPLETE_POLICIES:
         raise ValueError(f"incomplete must be one of {', '.join(INCOMPLETE_POLICIES)}, "
-                         f"got {incomplete!r}")  # fmt: skip
+                         f"got {incomplete!r}")
     sens = campaign.sensitivity
     problem = problem_of(campaign)
     X = expand.design(campaign)
@@ -299,7 +299,7 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
         bad_points = np.flatnonzero(~counted | status.isna().to_numpy())
         if len(bad_points) and incomplete == "refuse":
             shown = ", ".join(f"set {i} ({status.iloc[i] if isinstance(status.iloc[i], str) else 'missing'})"
-                              for i in bad_points[:10])  # fmt: skip
+                              for i in bad_points[:10])
             raise SensitivityError(f"{campaign.name}: arm {arm_label!r} has {len(bad_points)} design "
                                    f"point(s) without an ok or controller-ended run: {shown}; resume the campaign "
                                    "(--retry-failed) or analyse with incomplete='drop'")
@@ -309,7 +309,7 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
                          f"ok: {_describe_bad(status, bad_points)})")
         for col in columns:
             y = mine[col].reindex(range(len(X))).to_numpy(float) if col in mine else np.full(
-                len(X), np.nan)  # fmt: skip
+                len(X), np.nan)
             keep = []
             nan_traj = []
             for t in range(r):
@@ -328,7 +328,7 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
             idx = np.concatenate([np.arange(t * size, (t + 1) * size) for t in keep])
             res = morris.analyze(problem, X[idx], y[idx], num_resamples=num_resamples,
                                  conf_level=conf_level, num_levels=sens.levels,
-                                 seed=campaign.seed % 2**32)  # fmt: skip
+                                 seed=campaign.seed % 2**32)
             for j, name in enumerate(problem["names"]):
                 records.append({
                     "arm": arm, "v_ref_mps": float(speed), "output": col, "parameter": name,
@@ -337,7 +337,7 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
                     "mu_star_conf": float(res["mu_star_conf"][j]),
                     "sigma": float(res["sigma"][j]), "n_trajectories": len(keep),
                     "n_trajectories_design": r,
-                })  # fmt: skip
+                })
     table = pd.DataFrame.from_records(records, columns=[c for c in TABLE_COLUMNS if c != "rank"])
     if len(table):
         table = table.sort_values(["arm", "v_ref_mps", "output", "mu_star"],
@@ -354,7 +354,7 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
 
 def analyse_folder(folder: str | Path, *, columns: list[str] | None = None,
                    incomplete: str = "drop", num_resamples: int = NUM_RESAMPLES,
-                   conf_level: float = CONF_LEVEL) -> SensitivityResult:  # fmt: skip
+                   conf_level: float = CONF_LEVEL) -> SensitivityResult:
     """Morris analysis of the [sensitivity] campaign stored in ``folder`` (module docstring).
 
     Raises :class:`SensitivityError` for a folder without a [sensitivity] spec, a design that
@@ -375,7 +375,7 @@ def analyse_folder(folder: str | Path, *, columns: list[str] | None = None,
         raise SensitivityError(f"{folder}: nothing to analyse ({'; '.join(notes) or 'no runs'})")
     return SensitivityResult(campaign=campaign.name, table=table, outputs=outputs,
                              problem=problem_of(campaign), X=campaign_design(campaign),
-                             notes=notes)  # fmt: skip
+                             notes=notes)
 
 
 def campaign_design(campaign: Campaign) -> np.ndarray:
@@ -390,7 +390,7 @@ def write_tables(result: SensitivityResult, folder: str | Path) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     paths = [folder / "sensitivity.parquet", folder / "sensitivity.csv",
-             folder / "sensitivity.md", folder / "sensitivity_headline.md"]  # fmt: skip
+             folder / "sensitivity.md", folder / "sensitivity_headline.md"]
     result.table.to_parquet(paths[0], index=False)
     result.table.to_csv(paths[1], index=False)
     paths[2].write_text(_markdown(result.table, result.notes), encoding="utf-8")

@@ -55,7 +55,7 @@ REQUIRED_COLUMNS = (
     "omega_fl_radps", "omega_fr_radps", "omega_rl_radps", "omega_rr_radps",
     "delta_rad", "tau_eng_Nm", "tau_brake_fl_Nm", "tau_brake_fr_Nm", "tau_brake_rl_Nm",
     "tau_brake_rr_Nm", "mu_fl", "mu_fr", "mu_rl", "mu_rr",
-)  # fmt: skip
+)
 
 
 def single_track_arrays(trace: pd.DataFrame, scenario: Scenario):
@@ -70,12 +70,12 @@ def single_track_arrays(trace: pd.DataFrame, scenario: Scenario):
         0.5 * (col("omega_fl_radps") + col("omega_fr_radps")),
         0.5 * (col("omega_rl_radps") + col("omega_rr_radps")),
         col("s_m"), col("dphi_rad"), col("e_m"),
-    ])  # fmt: skip
+    ])
     U = np.column_stack([
         col("delta_rad"), col("tau_eng_Nm"),
         col("tau_brake_fl_Nm") + col("tau_brake_fr_Nm"),
         col("tau_brake_rl_Nm") + col("tau_brake_rr_Nm"),
-    ])  # fmt: skip
+    ])
     kappa = np.asarray(scenario.road.kappa(col("s_m")), dtype=float)
     mu_f = 0.5 * (col("mu_fl") + col("mu_fr"))
     mu_r = 0.5 * (col("mu_rl") + col("mu_rr"))
@@ -93,7 +93,7 @@ def linearise(p: VehicleParams, X, U, kappa, mu_f, mu_r) -> tuple[np.ndarray, np
     ``X: (N, 9)``, ``U: (N, 4)`` with ``kappa, mu_f, mu_r: (N,)``)."""
     A, B = _jacobians(p, jnp.asarray(X, float), jnp.asarray(U, float),
                       jnp.asarray(kappa, float), jnp.asarray(mu_f, float),
-                      jnp.asarray(mu_r, float))  # fmt: skip
+                      jnp.asarray(mu_r, float))
     return np.asarray(A), np.asarray(B)
 
 
@@ -107,7 +107,7 @@ def max_real_eig(A: np.ndarray, states: tuple[int, ...] | None = None) -> np.nda
 
 
 def stability_table(trace: pd.DataFrame, scenario: Scenario,
-                    params: VehicleParams | None = None) -> pd.DataFrame:  # fmt: skip
+                    params: VehicleParams | None = None) -> pd.DataFrame:
     """One row per trace row: the local-stability and steering-authority metrics (module
     docstring), for the car of the run (``scenario.vehicle``, as stored in the trace; ``params``
     overrides it, e.g. to ask how another car would have fared in the same states)."""
@@ -131,7 +131,7 @@ def stability_table(trace: pd.DataFrame, scenario: Scenario,
         "drdot_ddelta_1ps2": B[:, st.IR, 0],
         "dbetadot_ddelta_1ps": B[:, st.IBETA, 0],
         "unstable": lam > 0.0,
-    })  # fmt: skip
+    })
 
 
 # -- summaries -----------------------------------------------------------------------------------
@@ -173,7 +173,7 @@ def window(table: pd.DataFrame, s_window: tuple[float, float]) -> pd.DataFrame:
 
 
 def unstable_spans(table: pd.DataFrame, s_window: tuple[float, float] = S2_REAR_WINDOW_M,
-                   column: str = "max_real_eig_1ps") -> list[Span]:  # fmt: skip
+                   column: str = "max_real_eig_1ps") -> list[Span]:
     """Where, inside ``s_window``, ``column`` of a :func:`stability_table` is positive."""
     w = window(table, s_window)
     return spans(w["t_s"], w["s_m"], w[column].to_numpy() > 0.0)
@@ -182,7 +182,7 @@ def unstable_spans(table: pd.DataFrame, s_window: tuple[float, float] = S2_REAR_
 def authority_spans(tables: dict[str, pd.DataFrame], s_window=S2_REAR_WINDOW_M,
                     column: str = "drdot_ddelta_1ps2", step_m: float = 0.5,
                     min_length_m: float = 2.0,
-                    tie_rel: float = 0.05) -> list[tuple[str, float, float]]:  # fmt: skip
+                    tie_rel: float = 0.05) -> list[tuple[str, float, float]]:
     """Which run has the larger ``|column|`` where: ``[(label, s_start_m, s_end_m), ...]`` over
     a common ``s`` grid (``step_m``) in ``s_window``; label ``"similar"`` where the two largest
     are within ``tie_rel`` of each other. Stretches shorter than ``min_length_m`` are merged
@@ -232,7 +232,7 @@ def summarise(tables: dict[str, pd.DataFrame], s_window=S2_REAR_WINDOW_M) -> dic
             "unstable_m": sum(x.distance_m for x in sp),
             "unstable_spans": [{"s_start_m": x.s_start_m, "s_end_m": x.s_end_m,
                                 "duration_s": x.duration_s, "distance_m": x.distance_m}
-                               for x in sp],  # fmt: skip
+                               for x in sp],
             "max_real_eig_1ps": _number(w["max_real_eig_1ps"].max()),
             "mean_abs_drdot_ddelta_1ps2": _number(w["drdot_ddelta_1ps2"].abs().mean()),
             "mean_abs_dbetadot_ddelta_1ps": _number(w["dbetadot_ddelta_1ps"].abs().mean()),
@@ -290,7 +290,7 @@ def default_window(scenario: Scenario, s_min: float, s_max: float) -> tuple[floa
 
 def analyse_runs(runs: dict[str, tuple[pd.DataFrame, Scenario]],
                  s_window: tuple[float, float] | None = None,
-                 ) -> tuple[dict[str, pd.DataFrame], dict]:  # fmt: skip
+                 ) -> tuple[dict[str, pd.DataFrame], dict]:
     """The :func:`stability_table` of each run (label -> (trace, scenario)) and their
     :func:`summarise` over ``s_window`` (None: :func:`default_window` of the first run's
     scenario over the ``s`` the runs cover)."""

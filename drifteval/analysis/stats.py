@@ -75,7 +75,7 @@ KIND_BOX_METRICS = {"s1": BOX_METRICS, "s2": BOX_METRICS, "s3": S3_BOX_METRICS}
 KIND_PAIRED_METRICS = {"s1": PAIRED_METRICS, "s2": PAIRED_METRICS, "s3": S3_PAIRED_METRICS}
 # The outliers of a kind: (metric, largest first?); S3's worst runs came closest to the other car.
 OUTLIER_METRIC = {"s1": ("max_abs_lat_err_m", True), "s2": ("max_abs_lat_err_m", True),
-                  "s3": ("min_clearance_m", False)}  # fmt: skip
+                  "s3": ("min_clearance_m", False)}
 # Count columns of the summary tables (aggregate.SUMMARY_SCHEMA, S3_SUMMARY_SCHEMA), out of the
 # counted runs n_ok + n_ended.
 COUNT_COLUMNS = ("n_beta_over_10deg", "n_departed", "n_collided")
@@ -86,7 +86,7 @@ SEED = 20250101
 CONFIDENCE = 0.95
 PAIRED_COLUMNS = ["v_ref_mps", "arm", "baseline", "metric", "n_pairs", "n_arm_ended",
                   "n_baseline_ended", "n_lost_pairs", "n_nonzero", "median_diff", "n_arm_lower",
-                  "W", "p_value", "note", "p_holm", f"reject_holm_{ALPHA:g}"]  # fmt: skip
+                  "W", "p_value", "note", "p_holm", f"reject_holm_{ALPHA:g}"]
 
 
 # -- loading (one function each, so the source can be swapped) ----------------------------------
@@ -173,7 +173,7 @@ def with_arm(frame: pd.DataFrame) -> pd.DataFrame:
         if not len(frame):
             return frame.assign(arm=pd.Series([], dtype=object))
         raise ValueError(f"run rows need an 'arm' or a 'controller' column, got columns "
-                         f"{', '.join(map(str, frame.columns))}")  # fmt: skip
+                         f"{', '.join(map(str, frame.columns))}")
     if "arm" in frame:  # a folder holding rows from before and after arms
         return frame.assign(arm=frame["arm"].fillna(frame["controller"]))
     return frame.assign(arm=frame["controller"])
@@ -188,7 +188,7 @@ def _spec(manifest_or_spec: Mapping[str, Any] | None) -> Mapping[str, Any]:
 
 
 def arm_order(manifest_or_spec: Mapping[str, Any] | None,
-              runs: pd.DataFrame | None = None) -> list[str]:  # fmt: skip
+              runs: pd.DataFrame | None = None) -> list[str]:
     """The arms of the spec's grid in grid order (``[grid].controller``), then any other arm of
     ``runs`` sorted; without a spec, the arms of ``runs`` sorted."""
     grid = [str(a) for a in (_spec(manifest_or_spec).get("grid") or {}).get("controller") or []]
@@ -204,16 +204,16 @@ def baseline_arm(manifest_or_spec: Mapping[str, Any] | None, arms: Sequence[str]
     if given:
         if arms and given not in arms:
             raise ValueError(f"[report].baseline must be one of the arms {', '.join(arms)}, "
-                             f"got {given!r}")  # fmt: skip
+                             f"got {given!r}")
         return str(given)
     if not arms:
         raise ValueError("no arms to choose a baseline from: the spec's grid and the runs name "
-                         "none")  # fmt: skip
+                         "none")
     return str(resolve_baseline(None, list(arms)))
 
 
 def campaign_kind(manifest_or_spec: Mapping[str, Any] | None,
-                  runs: pd.DataFrame | None = None) -> str:  # fmt: skip
+                  runs: pd.DataFrame | None = None) -> str:
     """The scenario kind (``s1``, ``s2``, ``s3``): the spec's ``[scenario] kind``, else the runs'
     ``scenario`` column, else ``s2``."""
     kind = (_spec(manifest_or_spec).get("scenario") or {}).get("kind")
@@ -222,7 +222,7 @@ def campaign_kind(manifest_or_spec: Mapping[str, Any] | None,
     kind = kind or "s2"
     if kind not in KIND_BOX_METRICS:
         raise ValueError(f"campaign kind must be one of {', '.join(KIND_BOX_METRICS)}, "
-                         f"got {kind!r}")  # fmt: skip
+                         f"got {kind!r}")
     return kind
 
 
@@ -230,28 +230,28 @@ def other_columns(runs: pd.DataFrame) -> list[str]:
     """The ``other_*`` columns (S3: the oncoming car) whose value differs between runs: its grid
     axes and per-set draws. Constant ones say nothing about pairing."""
     return sorted(c for c in runs.columns
-                  if c.startswith("other_") and runs[c].dropna().nunique() > 1)  # fmt: skip
+                  if c.startswith("other_") and runs[c].dropna().nunique() > 1)
 
 
 def loop_columns(runs: pd.DataFrame) -> list[str]:
     """The ``loop_*`` setting columns (a real loop: latency, noise, bias) whose value differs
     between runs: grid axes and per-set draws (the loop seed is the set's, not a setting)."""
     return sorted(c for c in runs.columns if c.startswith("loop_") and c != "loop_seed"
-                  and runs[c].dropna().nunique() > 1)  # fmt: skip
+                  and runs[c].dropna().nunique() > 1)
 
 
 def pair_keys(runs: pd.DataFrame) -> list[str]:
     """Columns that name a unit within one speed: ``ice_set``, ``vehicle_hash`` (when stored;
     the same car for every arm of a set), :func:`other_columns` and :func:`loop_columns`."""
     return (["ice_set"] + (["vehicle_hash"] if "vehicle_hash" in runs else [])
-            + other_columns(runs) + loop_columns(runs))  # fmt: skip
+            + other_columns(runs) + loop_columns(runs))
 
 
 # -- confidence intervals ------------------------------------------------------------------------
 
 
 def median_ci(values, confidence: float = CONFIDENCE, n_resamples: int = N_RESAMPLES,
-              seed: int = SEED) -> tuple[float, float, float]:  # fmt: skip
+              seed: int = SEED) -> tuple[float, float, float]:
     """``(median, low, high)`` of the finite ``values``: the sample median and its percentile
     bootstrap interval. NaNs for an empty sample; ``low = high = median`` for one value."""
     from scipy import stats
@@ -270,7 +270,7 @@ def median_ci(values, confidence: float = CONFIDENCE, n_resamples: int = N_RESAM
 
 
 def median_ci_table(runs: pd.DataFrame, metrics=tuple(BOX_METRICS),
-                    arms: Sequence[str] | None = None, **kw) -> pd.DataFrame:  # fmt: skip
+                    arms: Sequence[str] | None = None, **kw) -> pd.DataFrame:
     """Per (speed, arm, metric) over the counted (ok and ended) runs, arms in the order ``arms``
     (default sorted): ``n`` (runs with a finite value), ``median``, ``ci_low``, ``ci_high`` (95%
     percentile bootstrap by default; ``kw`` go to :func:`median_ci`), ``n_ended`` (of the ``n``,
@@ -291,9 +291,9 @@ def median_ci_table(runs: pd.DataFrame, metrics=tuple(BOX_METRICS),
                 finite = np.isfinite(group[m].to_numpy(float))
                 out.append({"v_ref_mps": float(v), "arm": arm, "metric": m,
                             "n": int(finite.sum()), "median": med, "ci_low": lo, "ci_high": hi,
-                            "n_ended": int((finite & ended[sel].to_numpy()).sum())})  # fmt: skip
+                            "n_ended": int((finite & ended[sel].to_numpy()).sum())})
     return pd.DataFrame(out, columns=["v_ref_mps", "arm", "metric", "n", "median", "ci_low",
-                                      "ci_high", "n_ended"])  # fmt: skip
+                                      "ci_high", "n_ended"])
 
 
 def count_ci(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
@@ -346,7 +346,7 @@ def wilcoxon_paired(a, b, min_pairs: int = MIN_PAIRS) -> dict[str, Any]:
     }
     if out["n_nonzero"] < min_pairs:
         out["note"] = (f"n too small ({out['n_nonzero']} non-zero differences, "
-                       f"need {min_pairs})")  # fmt: skip
+                       f"need {min_pairs})")
         return out
     res = stats.wilcoxon(d, zero_method="wilcox", alternative="two-sided")
     out["W"], out["p_value"] = float(res.statistic), float(res.pvalue)
@@ -369,7 +369,7 @@ def holm(p_values) -> np.ndarray:
 
 def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED_METRICS,
                  arms: Sequence[str] | None = None,
-                 min_pairs: int = MIN_PAIRS) -> pd.DataFrame:  # fmt: skip
+                 min_pairs: int = MIN_PAIRS) -> pd.DataFrame:
     """Every arm of ``arms`` (default: the arms of ``runs``, sorted) other than ``baseline``
     (default :func:`baseline_arm` of ``arms``) against the baseline, per speed and metric,
     paired by unit (:func:`pair_keys`) over the units where both runs are counted: ok, or ended
@@ -414,7 +414,7 @@ def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED
                             "n_arm_ended": int(rows.loc[common, "_ended"].to_numpy()[used].sum()),
                             "n_baseline_ended": int(base.loc[common, "_ended"].to_numpy()[used]
                                                     .sum()),
-                            "n_lost_pairs": n_lost})  # fmt: skip
+                            "n_lost_pairs": n_lost})
     table = pd.DataFrame(out, columns=PAIRED_COLUMNS[:-2])
     table["p_holm"] = holm(table["p_value"])
     table[f"reject_holm_{ALPHA:g}"] = table["p_holm"] <= ALPHA
@@ -427,7 +427,7 @@ def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED
 def patch_columns(runs: pd.DataFrame) -> list[int]:
     """Indices ``j`` of the ``patch<j>_*`` columns present."""
     js = {int(c[5:].split("_")[0]) for c in runs.columns
-          if c.startswith("patch") and c[5:].split("_")[0].isdigit()}  # fmt: skip
+          if c.startswith("patch") and c[5:].split("_")[0].isdigit()}
     return sorted(js)
 
 
@@ -446,7 +446,7 @@ def other_summary(row, columns: Sequence[str]) -> str:
     """``ice_s_m 500, reaction_delay_s 0.25`` of a run row: its values of ``columns``
     (:func:`other_columns`), without the ``other_`` prefix."""
     return ", ".join(f"{c.removeprefix('other_')} {row.get(c):g}" for c in columns
-                     if row.get(c) is not None and np.isfinite(row.get(c)))  # fmt: skip
+                     if row.get(c) is not None and np.isfinite(row.get(c)))
 
 
 def patch_length(runs: pd.DataFrame, axle: str) -> pd.Series:
@@ -466,7 +466,7 @@ def patch_axles(runs: pd.DataFrame) -> list[str]:
 
 
 def outliers(runs: pd.DataFrame, n: int = 10, metric: str = "max_abs_lat_err_m",
-             largest: bool = True) -> pd.DataFrame:  # fmt: skip
+             largest: bool = True) -> pd.DataFrame:
     """The ``n`` runs (any status) with the largest ``metric`` (the smallest if not
     ``largest``, e.g. S3's ``min_clearance_m``), most extreme first."""
     if not len(runs):

@@ -21,7 +21,7 @@ from statistics import median
 from drifteval._jax import pinned_to_one_core
 
 NOISE = {"beta_deg": 0.3, "dphi_deg": 0.3, "r_radps": 0.005, "V_mps": 0.05, "e_m": 0.03,
-         "s_m": 0.05, "omega_radps": 0.2}  # campaigns/real-loop.toml  # fmt: skip
+         "s_m": 0.05, "omega_radps": 0.2}  # campaigns/real-loop.toml
 LATENCY_S = 0.02
 
 
@@ -49,7 +49,7 @@ def run_loop_bench(repeats: int = 3, core: int | None = None) -> dict:
                     if what == "esc":
                         lanes = [sc if loop is None else sc.replace(loop=LoopConfig(
                             latency_s=LATENCY_S, noise=NOISE, seed=i))
-                            for i in range(closed_loop.BATCH_LANES)]  # fmt: skip
+                            for i in range(closed_loop.BATCH_LANES)]
                         t0 = time.process_time()
                         outs = closed_loop.run_batch(lanes, "esc")
                         cpu = time.process_time() - t0
@@ -65,7 +65,7 @@ def run_loop_bench(repeats: int = 3, core: int | None = None) -> dict:
                     if rep:
                         samples[name].append(value)
             entry = {name: {"ms_per_period_median": median(v), "all": v}
-                     for name, v in samples.items()}  # fmt: skip
+                     for name, v in samples.items()}
             ideal, real_ms = (entry[n]["ms_per_period_median"] for n in conditions)
             entry["ratio"] = real_ms / ideal
             if what == "mpc":
@@ -102,14 +102,14 @@ def _prediction_ms(calls: int = 500) -> float:
 def format_loop_bench(d: dict) -> str:
     lines = [f"the real loop's cost ({d['latency_s'] * 1e3:g} ms latency + sensor noise against "
              f"the ideal loop), CPU per control period, median of {d['repeats']}, core "
-             f"{d['pinned_core']}:"]  # fmt: skip
+             f"{d['pinned_core']}:"]
     names = {"mpc": "MPC run, S2 25 m/s", "host": "host loop, numpy lane keeper",
-             "esc": "ESC, one device batch"}  # fmt: skip
+             "esc": "ESC, one device batch"}
     for key, label in names.items():
         e = d[key]
         lines.append(f"  {label:30} ideal {e['ideal']['ms_per_period_median']:.4f} ms, with the "
                      f"loop {e['latency+noise']['ms_per_period_median']:.4f} ms "
-                     f"(x{e['ratio']:.3f})")  # fmt: skip
+                     f"(x{e['ratio']:.3f})")
     m = d["mpc"]
     lines.append(f"  MPC median replan: ideal {m['ideal']['replan_ms_median']:.3f} ms, with the "
                  f"loop {m['latency+noise']['replan_ms_median']:.3f} ms (noisier QPs)")

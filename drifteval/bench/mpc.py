@@ -43,7 +43,7 @@ TIGHT = dict(
     osqp_eps=1e-6, sqp_iters=8, sqp_step_tol=1e-6, osqp_max_iter=20000,
     osqp_check_dualgap=True, osqp_adaptive_rho=True, osqp_check_termination=10, osqp_alpha=1.6,
     osqp_scaling=10,
-)  # fmt: skip
+)
 S1_SPEED_MPS = 32.0
 START_OFFSETS_M = (0.0, 1e-9, 1e-6, 1e-3, 2e-3)  # default vs tight: starts a round-off apart
 
@@ -203,7 +203,7 @@ def _closed_loop(scenario, trace_every: int = 1, **mpc_options) -> dict:
         "wall_time_s": out.metrics["wall_time_s"],
         "periods": n_periods,
         "period_split_ms": split,
-    }  # fmt: skip
+    }
 
 
 def _quality_spread(scenario) -> dict:
@@ -228,7 +228,7 @@ def _quality_spread(scenario) -> dict:
         "start_offsets_m": list(START_OFFSETS_M), "runs": per, "median": med,
         "relative": {k: med["default"][k] / med["tight"][k] - 1.0
                      for k in ("rms_lat_err_m", "max_abs_lat_err_m")},
-    }  # fmt: skip
+    }
 
 
 def run_mpc_bench(speed_mps: float = 25.0, tight: bool = True, compile_times: bool = True,
@@ -242,7 +242,7 @@ def run_mpc_bench(speed_mps: float = 25.0, tight: bool = True, compile_times: bo
         "scenario": "s2", "v_ref_mps": speed_mps,
         "osqp_eps": default.osqp_eps, "sqp_iters_per_replan": default.sqp_iters,
         "control_period_s": scenario.control_period_s,
-    }  # fmt: skip
+    }
     # Every thread on one core, XLA's pool thread included, as in a campaign worker
     # (campaign.runner.pin_to_free_core): pinning only the calling thread left the pool thread
     # free to run on the other core, a machine the campaigns never see (an ESC batch measured

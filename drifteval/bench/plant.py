@@ -318,7 +318,7 @@ def measure_closed_loop(repeats: int = 5, core: int | None = None) -> dict:
             IcePatch(axle, start, float(rng.uniform(5.0, 15.0)))
             for axle, start in (("front", 147.0), ("rear", 415.0), ("both", 600.0))))
         for _ in range(closed_loop.BATCH_LANES)
-    ]  # fmt: skip
+    ]
     host = _LaneKeeper(scenario)
 
     def timed(fn):
@@ -350,7 +350,7 @@ def measure_closed_loop(repeats: int = 5, core: int | None = None) -> dict:
         },
         "esc_batch": {"runs": len(batch), "wall_s_median": batch_s, "wall_s_all": batch_all,
                       "cpu_s_per_run": per_run, "cpu_s_300_runs": 300 * per_run},
-    }  # fmt: skip
+    }
 
 
 # -- compile time ----------------------------------------------------------------------------------
@@ -417,7 +417,7 @@ def measure_compile(core: int | None = None) -> dict:
         n_files = _cache_files(cache)
         warm = _compile_run(cache, core)
     return {"pinned_core": core if core >= 0 else None, "cold": cold, "warm": warm,
-            "cache_files_after_cold": n_files}  # fmt: skip
+            "cache_files_after_cold": n_files}
 
 
 # -- the whole bench -------------------------------------------------------------------------------
@@ -499,10 +499,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("--seconds", type=float, default=20.0,
-                        help="simulated seconds per throughput repeat (default 20)")  # fmt: skip
+                        help="simulated seconds per throughput repeat (default 20)")
     parser.add_argument("--repeats", type=int, default=5, help="throughput repeats (default 5)")
     parser.add_argument("--split-mu", action="store_true",
-                        help="only the friction read by (s, e) against by s")  # fmt: skip
+                        help="only the friction read by (s, e) against by s")
     args = parser.parse_args(argv)
     if not args.seconds > 0 or args.repeats < 1:
         parser.error("--seconds must be > 0 and --repeats >= 1")

@@ -2,8 +2,7 @@
 for, each measured in fresh processes as a user meets it, with the JAX compilation cache warm
 (the user's own cache, filled by a first round) and cold (an empty cache folder of its own):
 
-- ``import``: ``python -c "import drifteval.cli"`` (what ``--help``, ``status`` and ``table``
-  pay) and ``import drifteval.sim.closed_loop, drifteval.control.mpc.controller`` (what a run
+- ``import``: ``python -c "import drifteval.cli"`` (what every command pays) and ``import drifteval.sim.closed_loop, drifteval.control.mpc.controller`` (what a run
   pays before it starts);
 - ``first_run``: one process that runs the same S2 MPC run (800 m, 25 m/s, the paper's ice)
   twice, each run's wall time: the first pays the tracing, lowering and cache loading of every
@@ -12,7 +11,9 @@ for, each measured in fresh processes as a user meets it, with the JAX compilati
   --json`` against the run's own ``wall_time_s`` in its output;
 - ``campaign``: a 12-run campaign (S2, 800 m, 3 ice sets, MPC and ESC at 20 and 25 m/s,
   ``--jobs 2``) from ``drifteval run``'s start to its end, against the sum of its rows'
-  ``wall_time_s`` over the workers.
+  ``wall_time_s`` over the workers;
+- ``help``, ``status``: the processes ``drifteval --help`` and ``drifteval status`` of that
+  campaign's folder (commands that simulate nothing, and import no JAX).
 
 ``run_startup_bench(repeats, cold) -> dict``, ``format_startup_bench(d) -> str``. Medians of
 ``repeats`` (fresh processes each time); the machine is shared, so quote one run's figures.
@@ -70,7 +71,7 @@ def _run(args: list[str], env: dict[str, str], cwd: Path | None = None) -> tuple
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(args[:4])} ... failed ({proc.returncode}): "
-                           f"{proc.stderr[-400:]}")  # fmt: skip
+                           f"{proc.stderr[-400:]}")
     return wall, proc.stdout
 
 
@@ -84,18 +85,20 @@ def _round(env: dict[str, str], work: Path) -> dict[str, Any]:
     two = json.loads(text.strip().splitlines()[-1])
     out.update(first_run_s=two["first_s"], second_run_s=two["second_s"], two_runs_process_s=wall)
     wall, text = _run([py, "-m", "drifteval.cli", "simulate", "--scenario", "s2",
-                       "--controller", "mpc", "--speed", "25", "--json"], env)  # fmt: skip
+                       "--controller", "mpc", "--speed", "25", "--json"], env)
     out.update(simulate_process_s=wall, simulate_run_s=json.loads(text)["wall_time_s"])
     spec = work / "startup.toml"
     spec.write_text(CAMPAIGN)
     results = work / f"results-{time.monotonic_ns()}"
     wall, _ = _run([py, "-m", "drifteval.cli", "run", str(spec), "--results", str(results),
-                    "--jobs", "2"], env)  # fmt: skip
+                    "--jobs", "2"], env)
     from drifteval.campaign.store import CampaignStore
 
     rows = CampaignStore(results / "startup").read_rows(columns=["wall_time_s", "controller"])
     out.update(campaign_s=wall, campaign_runs=rows.num_rows,
                campaign_run_wall_sum_s=float(sum(rows["wall_time_s"].to_pylist())))
+    out["help_s"], _ = _run([py, "-m", "drifteval.cli", "--help"], env)
+    out["status_s"], _ = _run([py, "-m", "drifteval.cli", "status", str(results / "startup")], env)
     return out
 
 
@@ -133,5 +136,7 @@ def format_startup_bench(d: dict[str, Any]) -> str:
             f"    a {r['campaign_runs']}-run campaign (6 MPC, 6 ESC, --jobs 2): "
             f"{r['campaign_s']:.2f} s wall, its rows' wall time summed "
             f"{r['campaign_run_wall_sum_s']:.2f} s",
-        ]  # fmt: skip
+            f"    drifteval --help: {r['help_s']:.2f} s; drifteval status (that campaign): "
+            f"{r['status_s']:.2f} s",
+        ]
     return "\n".join(lines)

@@ -71,7 +71,7 @@ def _fake_result(spec, rng):
                status="error" if failed else "ok", message="fake",
                error="fake failure" if failed else None, host="bench", worker_pid=1,
                worker_core=0, worker_core_shared=False,
-               started_at=datetime.now(timezone.utc), wall_time_s=1.0)  # fmt: skip
+               started_at=datetime.now(timezone.utc), wall_time_s=1.0)
     return RunResult(run_id=spec.run_id, row=row, trace=None)
 
 
@@ -97,7 +97,7 @@ def _timed_process(args: list[str]) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="drifteval-bench-") as tmp:
         out, err = Path(tmp) / "out", Path(tmp) / "err"
         subprocess.run([sys.executable, "-c", _LAUNCHER, str(out), str(err), sys.executable,
-                        "-m", "drifteval.cli", *args], check=True)  # fmt: skip
+                        "-m", "drifteval.cli", *args], check=True)
         wall, code, maxrss_kib = out.read_text().split()
         if int(code) != 0:
             raise RuntimeError(f"drifteval {' '.join(args)} failed: {err.read_text()[-500:]}")
@@ -106,13 +106,13 @@ def _timed_process(args: list[str]) -> dict[str, float]:
 
 def run_store_bench(n_runs: int = 100_000, *, folder: str | Path | None = None,
                     chunk: int = 10_000, per_run_files: int = 2_000,
-                    dry_run_runs: int = 1_000_000, keep: bool = False) -> dict[str, Any]:  # fmt: skip
+                    dry_run_runs: int = 1_000_000, keep: bool = False) -> dict[str, Any]:
     import numpy as np
     import pyarrow as pa
 
     from drifteval.campaign import provenance
     from drifteval.campaign.aggregate import (expected_runs, status_table, summary_table,
-                                              write_expected)  # fmt: skip
+                                              write_expected)
     from drifteval.campaign.launch import _manifest, plan, run_source
     from drifteval.campaign.spec import parse_campaign
     from drifteval.campaign.store import CampaignStore
@@ -145,7 +145,7 @@ def run_store_bench(n_runs: int = 100_000, *, folder: str | Path | None = None,
             t0 = time.perf_counter()
             for spec in itertools.islice(source, n_files):
                 store.write_result(_fake_result(spec, rng), spec, spec_hash=spec_hash,
-                                   provenance=prov)  # fmt: skip
+                                   provenance=prov)
             t1 = time.perf_counter()
             store.compact(min_files=1)
             t2 = time.perf_counter()
@@ -168,7 +168,7 @@ def run_store_bench(n_runs: int = 100_000, *, folder: str | Path | None = None,
                 if not batch:
                     break
                 rows = [store.row_table(_fake_result(s, rng), s, spec_hash=spec_hash,
-                                        provenance=prov) for s in batch]  # fmt: skip
+                                        provenance=prov) for s in batch]
                 store.add_part(pa.concat_tables(rows, promote_options="permissive"))
             out["bulk_write_s"] = time.perf_counter() - t0
         finally:
@@ -195,7 +195,7 @@ def run_store_bench(n_runs: int = 100_000, *, folder: str | Path | None = None,
             dry.write_text(SPEC.format(name="dry", sets=dry_sets))
             out["dry_run_runs"] = dry_sets * RUNS_PER_SET
             out["dry_run_cli"] = _timed_process(["run", str(dry), "--dry-run", "--results",
-                                                 str(work / "results")])  # fmt: skip
+                                                 str(work / "results")])
     finally:
         if not keep and folder is None:
             shutil.rmtree(work, ignore_errors=True)
@@ -210,14 +210,14 @@ def format_store_bench(d: dict[str, Any]) -> str:
              f"per run compacted; the rest in parts: {d['bulk_write_s']:.1f} s -> "
              f"{d['n_parts']} part(s), {d['parts_mib']:.1f} MiB",
              f"  the schema check of a row before it is written: "
-             f"{d['schema_check_us_per_run']:.1f} us per run"]  # fmt: skip
+             f"{d['schema_check_us_per_run']:.1f} us per run"]
     for name, label in (("table", "table"), ("status", "status"),
                         ("resume_check", "resume check (resume, nothing left)")):
         cli = d[f"{name}_cli"]["wall_s"]
         lines.append(f"  {label}: {cli:.2f} s as a command, {d[f'{name}_in_process_s']:.2f} s "
-                     f"in-process")  # fmt: skip
+                     f"in-process")
     if "dry_run_cli" in d:
         lines.append(f"  run --dry-run of {d['dry_run_runs']} runs: "
                      f"{d['dry_run_cli']['wall_s']:.1f} s, peak memory "
-                     f"{d['dry_run_cli']['max_rss_mib']:.0f} MiB")  # fmt: skip
+                     f"{d['dry_run_cli']['max_rss_mib']:.0f} MiB")
     return "\n".join(lines)

@@ -56,7 +56,7 @@ if TYPE_CHECKING:  # pandas is imported where a frame is made: `status` needs no
 from drifteval.campaign.choices import QUERY_FORMATS, TABLE_FORMATS  # noqa: F401
 from drifteval.campaign.spec import Campaign
 from drifteval.campaign.store import (TIMEOUT, WORKER_DIED, CampaignStore, StoreError,
-                                      atomic_write_bytes, atomic_write_parquet)  # fmt: skip
+                                      atomic_write_bytes, atomic_write_parquet)
 
 BETA_THRESHOLD_DEG = 10.0  # Table I: N_{|beta|max > 10 deg}
 # Statuses of a run the controller or the plant ended (drifteval.sim.closed_loop.STATUSES but
@@ -73,7 +73,7 @@ SUMMARY_SCHEMA = pa.schema([
     ("n_beta_over_10deg", pa.int64()), ("n_departed", pa.int64()),
     ("n_ok", pa.int64()), ("n_ended", pa.int64()), ("n_lost", pa.int64()),
     ("n_failed", pa.int64()), ("n_done", pa.int64()), ("n_expected", pa.int64()),
-])  # fmt: skip
+])
 
 
 S3_SUMMARY_SCHEMA = pa.schema([
@@ -82,13 +82,13 @@ S3_SUMMARY_SCHEMA = pa.schema([
     ("median_max_off_road_m", pa.float64()), ("n_beta_over_10deg", pa.int64()),
     ("n_ok", pa.int64()), ("n_ended", pa.int64()), ("n_lost", pa.int64()),
     ("n_failed", pa.int64()), ("n_done", pa.int64()), ("n_expected", pa.int64()),
-])  # fmt: skip
+])
 EXPECTED_SCHEMA = pa.schema([("run_id", pa.string()), ("arm", pa.string()),
                              ("controller", pa.string()), ("v_ref_mps", pa.float64()),
-                             ("ice_set", pa.int64()), ("grid_point", pa.string())])  # fmt: skip
+                             ("ice_set", pa.int64()), ("grid_point", pa.string())])
 GRID_POINT = pa.field("grid_point", pa.string())  # a summary's column with grid axes
 _ROW_COLUMNS = ["run_id", "status", "mean_abs_lat_err_m", "max_abs_lat_err_m", "max_abs_beta_deg",
-                "departed", "collided", "min_clearance_m", "max_off_road_m"]  # fmt: skip
+                "departed", "collided", "min_clearance_m", "max_off_road_m"]
 
 
 def _sql_list(values) -> str:
@@ -102,7 +102,7 @@ def outcome_sql(alias: str = "r") -> str:
     status, present = f"{alias}.status", f"{alias}.{METRICS_PRESENT_COLUMN}"
     return (f"CASE WHEN {status} = 'ok' THEN 'ok' "
             f"WHEN {status} IN ({_sql_list(ENDED_STATUSES)}) AND {present} IS NOT NULL "
-            f"AND isfinite(CAST({present} AS DOUBLE)) THEN 'ended' ELSE 'lost' END")  # fmt: skip
+            f"AND isfinite(CAST({present} AS DOUBLE)) THEN 'ended' ELSE 'lost' END")
 
 
 def summary_schema(campaign: Campaign) -> pa.Schema:
@@ -130,7 +130,7 @@ def _expected_key(campaign: Campaign) -> dict[str, Any]:
 
 
 def expected_runs(campaign: Campaign, store: CampaignStore | None = None, *,
-                  runs: Callable[[], Iterator[Any]] | None = None) -> pa.Table:  # fmt: skip
+                  runs: Callable[[], Iterator[Any]] | None = None) -> pa.Table:
     """The campaign's runs as a table (:data:`EXPECTED_SCHEMA`, run order): ``store``'s cached
     ``expected.parquet`` if it was made for this spec and these sources, else from ``runs()``
     (default: the expansion, then cached in ``store``, a campaign folder, for the next reader:
@@ -226,11 +226,11 @@ def _n_provenances(con) -> int:
 
     cols = ", ".join(COMPARED)
     return con.execute(f"SELECT count(*) FROM (SELECT DISTINCT {cols} FROM rows r JOIN expected e "
-                       f"USING (run_id))").fetchone()[0]  # fmt: skip
+                       f"USING (run_id))").fetchone()[0]
 
 
 def summary_table(campaign: Campaign, store: CampaignStore, *,
-                  expected: pa.Table | None = None) -> pd.DataFrame:  # fmt: skip
+                  expected: pa.Table | None = None) -> pd.DataFrame:
     """Table I of the campaign's finished runs, one row per (speed, arm) of its grid: medians
     and counts over the ok and the ended runs, the lost ones counted (module docstring).
     ``frame.attrs``: ``n_provenances``, the number of code versions its rows come from;
@@ -247,7 +247,7 @@ def summary_table(campaign: Campaign, store: CampaignStore, *,
     if campaign.kind == "s3":
         metrics = (f"count(*) FILTER (WHERE {counted} AND r.collided) AS n_collided, "
                    f"{median('min_clearance_m')} AS median_min_clearance_m, "
-                   f"{median('max_off_road_m')} AS median_max_off_road_m, ")  # fmt: skip
+                   f"{median('max_off_road_m')} AS median_max_off_road_m, ")
     else:
         metrics = (f"{median('mean_abs_lat_err_m')} AS median_mean_abs_lat_err_m, "
                    f"{median('max_abs_lat_err_m')} AS median_max_abs_lat_err_m, ")
@@ -290,7 +290,7 @@ def summary_table(campaign: Campaign, store: CampaignStore, *,
     for what in ("ended", "lost"):
         frame.attrs[f"{what}_by_status"] = {
             _status_label(status, outcome): int(n) for outcome, status, n in statuses
-            if outcome == what}  # fmt: skip
+            if outcome == what}
     return frame
 
 
@@ -309,7 +309,7 @@ def write_summary(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
     table = summary_table(campaign, store)
     atomic_write_parquet(store.tables_dir / "summary.parquet",
                          pa.Table.from_pandas(table, schema=summary_schema(campaign),
-                                              preserve_index=False))  # fmt: skip
+                                              preserve_index=False))
     atomic_write_bytes(store.tables_dir / "summary.md",
                        (format_frame(table, "md", title=table_title(campaign, table)) + "\n").encode())
     atomic_write_bytes(store.tables_dir / "summary.csv", format_frame(table, "csv").encode())
@@ -330,7 +330,7 @@ def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
     what = "S3 collisions" if campaign.kind == "s3" else "Table I"
     n_prov = int(table.attrs.get("n_provenances", 1))
     mixed = (f"; MIXED PROVENANCE: rows of {n_prov} code versions (manifest.json "
-             f"provenance_history)" if n_prov > 1 else "")  # fmt: skip
+             f"provenance_history)" if n_prov > 1 else "")
 
     def breakdown(key: str, n: int) -> str:
         parts = table.attrs.get(key) or {}
@@ -345,22 +345,22 @@ def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
 
 
 def _status_counts(campaign: Campaign, store: CampaignStore,
-                   expected: pa.Table) -> tuple[list[str], list[tuple]]:  # fmt: skip
+                   expected: pa.Table) -> tuple[list[str], list[tuple]]:
     """:func:`status_table`'s columns and rows (in grid order), without pandas."""
     rows = store.read_rows(columns=["run_id", "status"])
     con = _connect(expected=expected, rows=rows)
     try:
         statuses = [s for (s,) in con.execute(
             "SELECT DISTINCT r.status FROM rows r JOIN expected e USING (run_id) "
-            "WHERE r.status IS NOT NULL ORDER BY 1").fetchall()]  # fmt: skip
+            "WHERE r.status IS NOT NULL ORDER BY 1").fetchall()]
         statuses = ["ok"] + [s for s in statuses if s != "ok"]
         counts = ", ".join(f"count(*) FILTER (WHERE r.status = '{s.replace(chr(39), chr(39) * 2)}')"
-                           f" AS \"{s}\"" for s in statuses)  # fmt: skip
+                           f" AS \"{s}\"" for s in statuses)
         result = con.execute(f"""
             SELECT e.arm, first(e.controller) AS controller, e.v_ref_mps,
                    count(*) AS n_expected, {counts}, count(*) - count(r.run_id) AS "left"
             FROM expected e LEFT JOIN rows r USING (run_id)
-            GROUP BY e.arm, e.v_ref_mps""")  # fmt: skip
+            GROUP BY e.arm, e.v_ref_mps""")
         columns = [d[0] for d in result.description]
         records = result.fetchall()
     finally:
@@ -370,7 +370,7 @@ def _status_counts(campaign: Campaign, store: CampaignStore,
 
 
 def status_table(campaign: Campaign, store: CampaignStore, *,
-                 expected: pa.Table | None = None) -> pd.DataFrame:  # fmt: skip
+                 expected: pa.Table | None = None) -> pd.DataFrame:
     """Per (arm, speed): expected, done by status, left to run."""
     import pandas as pd
 
@@ -391,7 +391,7 @@ def status_lines(campaign: Campaign, store: CampaignStore) -> list[str]:
     columns, records = _status_counts(campaign, store, expected)
     holder = store.lock_holder()
     state = (f"running (pid {holder.get('pid')} on {holder.get('host')} since "
-             f"{holder.get('started_at')})" if holder else "not running")  # fmt: skip
+             f"{holder.get('started_at')})" if holder else "not running")
 
     def total(column: str) -> int:
         k = columns.index(column)
@@ -399,11 +399,11 @@ def status_lines(campaign: Campaign, store: CampaignStore) -> list[str]:
 
     n_expected, left = total("n_expected"), total("left")
     statuses = [c for c in columns if c not in ("arm", "controller", "v_ref_mps", "n_expected",
-                                                "left")]  # fmt: skip
+                                                "left")]
     by_status = ", ".join(f"{s} {total(s)}" for s in statuses)
     numeric = [c not in ("arm", "controller") for c in columns]
     lines = [f"{campaign.name}: {n_expected - left} of {n_expected} runs done ({by_status}), "
-             f"{left} left; {state}", format_cells(columns, records, numeric, "text")]  # fmt: skip
+             f"{left} left; {state}", format_cells(columns, records, numeric, "text")]
     scan = store.scan()
     if scan.damaged:
         misfits = sum("does not fit" in why for _, why in scan.damaged)
@@ -411,13 +411,13 @@ def status_lines(campaign: Campaign, store: CampaignStore) -> list[str]:
         lines.append(f"{len(scan.damaged)} damaged run file(s){which} counted as not done (the "
                      f"next launch moves them to {store.quarantine_dir} and reruns them): "
                      + ", ".join(p.name for p, _ in scan.damaged[:5])
-                     + (" ..." if len(scan.damaged) > 5 else ""))  # fmt: skip
+                     + (" ..." if len(scan.damaged) > 5 else ""))
     traces = [p.name for p, _ in store.damaged_traces()] + sorted(
-        f"{i}.parquet" for i in store.traces_to_redo())  # fmt: skip
+        f"{i}.parquet" for i in store.traces_to_redo())
     if traces:
         lines.append(f"{len(traces)} run(s) with a damaged or set-aside trace (the next launch "
                      f"reruns them): " + ", ".join(traces[:5])
-                     + (" ..." if len(traces) > 5 else ""))  # fmt: skip
+                     + (" ..." if len(traces) > 5 else ""))
     if scan.quarantined:
         lines.append(f"{scan.quarantined} damaged file(s) set aside in {store.quarantine_dir}")
     stray = len(store.done_ids() - set(expected["run_id"].to_pylist()))
@@ -440,7 +440,7 @@ def query(store: CampaignStore, sql: str) -> pd.DataFrame:
 
 
 def format_frame(frame: pd.DataFrame, fmt: str, *, title: str | None = None,
-                 digits: int | None = 3, exact: bool = False) -> str:  # fmt: skip
+                 digits: int | None = 3, exact: bool = False) -> str:
     """``frame`` as ``text`` (aligned columns), ``md`` (pipe table), ``csv`` or ``json`` (a list
     of records; NaN as null: in a table a NaN is a missing value, a median over no runs).
     ``exact`` (a query's result, which keeps SQL NULL apart from NaN): json as
@@ -457,9 +457,9 @@ def format_frame(frame: pd.DataFrame, fmt: str, *, title: str | None = None,
     import pandas as pd
 
     numeric = [pd.api.types.is_numeric_dtype(frame[c]) and not pd.api.types.is_bool_dtype(frame[c])
-               for c in frame.columns]  # fmt: skip
+               for c in frame.columns]
     return format_cells(list(frame.columns), frame.itertuples(index=False), numeric, fmt,
-                        title=title, digits=digits)  # fmt: skip
+                        title=title, digits=digits)
 
 
 def format_cells(columns: list, records, numeric: list[bool], fmt: str, *,
@@ -480,7 +480,7 @@ def format_cells(columns: list, records, numeric: list[bool], fmt: str, *,
             lines += [f"**{title}**", ""]
         lines.append("| " + line(header, " | ") + " |")
         lines.append("|" + "|".join(("-" * (w + 1) + ":") if num else ("-" * (w + 2))
-                                    for w, num in zip(widths, numeric)) + "|")  # fmt: skip
+                                    for w, num in zip(widths, numeric)) + "|")
         lines += ["| " + line(r, " | ") + " |" for r in body]
     else:
         if title:

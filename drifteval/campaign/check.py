@@ -47,16 +47,16 @@ def check_folder(store: CampaignStore) -> Check:
     campaign = load_folder_campaign(store.folder, check_controllers=False)
     tmp = [p for d in (store.folder, store.runs_dir, store.parts_dir, store.traces_dir,
                        store.tables_dir, store.quarantine_dir) if d.is_dir()
-           for p in d.glob(".*.tmp")]  # fmt: skip
+           for p in d.glob(".*.tmp")]
     if tmp:
         out.repair(f"{len(tmp)} temporary file(s) of an interrupted writer: would be removed")
     holder = store.lock_holder()
     if holder:
         out.lines.append(f"in use by pid {holder.get('pid')} on {holder.get('host')}: a launch "
-                         f"is running, files may change while this reads them")  # fmt: skip
+                         f"is running, files may change while this reads them")
     elif store.lock_path.exists():
         out.lines.append("a lock file of a process that no longer runs: the next launch takes "
-                         "it over")  # fmt: skip
+                         "it over")
     scan = store.scan(full=True)
     for path in scan.parts:  # scan reads a part's ids; read every column too
         try:
@@ -65,10 +65,10 @@ def check_folder(store: CampaignStore) -> Check:
             scan.damaged.append((path, " ".join(str(err).split())[:160]))
     for path, why in scan.damaged:
         out.repair(f"{path.relative_to(store.folder)}: {why}: would be set aside in quarantine/ "
-                   f"and its runs run again")  # fmt: skip
+                   f"and its runs run again")
     for path, why in store.damaged_traces(full=True):
         out.repair(f"{path.relative_to(store.folder)}: {why}: would be set aside in quarantine/ "
-                   f"and its run run again")  # fmt: skip
+                   f"and its run run again")
     for run_id in sorted(store.traces_to_redo()):
         out.repair(f"run {run_id}: its trace was set aside: would run again")
     expected = expected_runs(campaign, store)
@@ -80,11 +80,11 @@ def check_folder(store: CampaignStore) -> Check:
     left = len(ids - done)
     if left:
         out.lines.append(f"{left} of {len(ids)} runs not done yet (not damage): the next "
-                         f"launch runs them")  # fmt: skip
+                         f"launch runs them")
     n_files = len(scan.parts) + len(scan.loose) + len(scan.damaged) + len(store.trace_files())
     head = (f"{campaign.name}: {n_files} file(s) read in full, "
             + (f"{out.repairs} thing(s) to repair (drifteval resume {store.folder} repairs "
-               f"them)" if out.repairs else "nothing to repair"))  # fmt: skip
+               f"them)" if out.repairs else "nothing to repair"))
     out.lines.insert(0, head)
     return out
 

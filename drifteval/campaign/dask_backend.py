@@ -80,7 +80,7 @@ class WorkerSetup(_worker_plugin_base()):
     name = PLUGIN_NAME
 
     def __init__(self, jax_cache: str | None = None, pin: bool = True,
-                 profile: bool = False) -> None:  # fmt: skip
+                 profile: bool = False) -> None:
         self.jax_cache = jax_cache
         self.pin = pin
         self.profile = profile
@@ -161,7 +161,7 @@ def worker_info() -> dict[str, Any]:
 
     return {"environment": _WORKER_ENVIRONMENT or environment(), "host": socket.gethostname(),
             "pid": os.getpid(), "core": _CORE["core"], "cpu": cpu_model(),
-            "jax_cache": jax.config.jax_compilation_cache_dir}  # fmt: skip
+            "jax_cache": jax.config.jax_compilation_cache_dir}
 
 
 def cpu_model() -> str:
@@ -205,7 +205,7 @@ def _let_workers_arrive(client, quiet_s: float = 3.0, max_s: float = 30.0) -> No
 @contextlib.contextmanager
 def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | None = None,
                   pin: bool = True,
-                  log: Callable[[str], None] = print) -> Iterator[int]:  # fmt: skip
+                  log: Callable[[str], None] = print) -> Iterator[int]:
     """Connect to ``scheduler`` (``tcp://HOST:PORT``; None: a ``LocalCluster`` of ``jobs``
     one-thread worker processes on 127.0.0.1), set the workers up, and make joblib's dask backend
     active inside; yields the number of worker threads. Raises :class:`DaskBackendError`."""
@@ -214,7 +214,7 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
         from distributed import Client, LocalCluster
     except ImportError:
         raise DaskBackendError("--backend dask needs the 'dask' extra: pip install "
-                               "'drifteval[dask]' (dask[distributed])") from None  # fmt: skip
+                               "'drifteval[dask]' (dask[distributed])") from None
     from joblib import parallel_config
 
     cache = str(Path(jax_cache).expanduser().resolve()) if jax_cache else None
@@ -223,13 +223,13 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
         if scheduler is None:
             cluster = stack.enter_context(LocalCluster(
                 n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None, silence_logs=logging.ERROR))  # fmt: skip
+                dashboard_address=None, silence_logs=logging.ERROR))
             address = cluster.scheduler_address
         else:
             address = scheduler
         try:
             client = stack.enter_context(Client(address, timeout=CONNECT_TIMEOUT_S,
-                                                set_as_default=False))  # fmt: skip
+                                                set_as_default=False))
         except (OSError, TimeoutError) as err:
             raise DaskBackendError(f"cannot reach a Dask scheduler at {address} ({err})") from None
         if not client.ncores():
@@ -238,7 +238,7 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
                 client.wait_for_workers(1, timeout=WAIT_FOR_WORKERS_S)
             except TimeoutError:
                 raise DaskBackendError(f"the Dask scheduler at {address} has no worker after "
-                                       f"{WAIT_FOR_WORKERS_S:.0f} s") from None  # fmt: skip
+                                       f"{WAIT_FOR_WORKERS_S:.0f} s") from None
             _let_workers_arrive(client)
         try:  # a worker's exception in setup (or in unpickling the plugin) is raised here
             client.register_plugin(WorkerSetup(cache, pin=pin), name=PLUGIN_NAME)
@@ -250,17 +250,17 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
         if problems:
             raise DaskBackendError("the Dask workers must run the same drifteval and numerical "
                                    "packages as this process (their rows would differ): "
-                                   + "; ".join(problems))  # fmt: skip
+                                   + "; ".join(problems))
         n_threads = sum(client.ncores().values())
         hosts = sorted({info["host"] for info in infos.values()})
         log(f"dask: {len(infos)} worker(s), {n_threads} thread(s) on {', '.join(hosts)} via "
-            f"{address}" + (f", JAX cache {cache}" if cache else ""))  # fmt: skip
+            f"{address}" + (f", JAX cache {cache}" if cache else ""))
         if n_threads == 1:
             log("dask: one worker thread in the cluster: joblib runs the runs in this process")
         cpus = sorted({info["cpu"] for info in infos.values()})
         if len(cpus) > 1:  # XLA compiles for each host's instruction set (FMA, vector width)
             log(f"dask: warning: the workers have {len(cpus)} CPU models ({'; '.join(cpus)}); "
-                f"rows computed on different ones may differ in the last digits")  # fmt: skip
+                f"rows computed on different ones may differ in the last digits")
         stack.enter_context(parallel_config(backend="dask", client=client,
                                             wait_for_workers_timeout=WAIT_FOR_WORKERS_S))
         try:
@@ -274,5 +274,5 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
             if isinstance(err, (KilledWorker, CommClosedError, CancelledError, TimeoutError)):
                 raise DaskBackendError(f"the Dask cluster at {address} failed ({err}); the runs "
                                        f"that finished are stored, run the same command again "
-                                       f"to resume") from err  # fmt: skip
+                                       f"to resume") from err
             raise

@@ -98,7 +98,7 @@ class RunSpec:
             "trace_every": self.trace_every, "arm": self.arm_name,
             "vehicle_preset": self.vehicle_preset, "vehicle_fields": list(self.vehicle_fields),
             "design_json": self.design_json, "grid_point": self.grid_point,
-        }  # fmt: skip
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunSpec:
@@ -111,11 +111,11 @@ class RunSpec:
 
 
 def run_config(scenario: dict, controller: str, options: dict, ice_set: int,
-               seed: int) -> dict[str, Any]:  # fmt: skip
+               seed: int) -> dict[str, Any]:
     if scenario.get("vehicle") == _DEFAULT_CAR:  # ids of specs from before the car was data
         scenario = {k: v for k, v in scenario.items() if k != "vehicle"}
     return {"scenario": scenario, "controller": controller, "controller_options": options,
-            "ice_set": ice_set, "seed": seed}  # fmt: skip
+            "ice_set": ice_set, "seed": seed}
 
 
 def run_id_of(config: dict[str, Any]) -> str:
@@ -139,7 +139,7 @@ def _patch_dicts(campaign: Campaign, i: int) -> list[dict[str, Any]]:
          "mu": float(_draw(p.mu, [campaign.seed, i, j, 2])),
          **_lateral(campaign.seed, i, j, p)}
         for j, p in enumerate(campaign.patches)
-    ]  # fmt: skip
+    ]
 
 
 def _lateral(seed: int, i: int, j: int, p) -> dict[str, Any]:
@@ -152,7 +152,7 @@ def _lateral(seed: int, i: int, j: int, p) -> dict[str, Any]:
         out["side"] = p.side if isinstance(p.side, str) else _draw(p.side, [seed, i, j, 5])
     if p.e_m is not None:
         out["e_m"] = [float(_draw(p.e_m[0], [seed, i, j, 3])),
-                      float(_draw(p.e_m[1], [seed, i, j, 4]))]  # fmt: skip
+                      float(_draw(p.e_m[1], [seed, i, j, 4]))]
     return out
 
 
@@ -331,35 +331,35 @@ def loop_config(campaign: Campaign, values: dict[str, float], seed: int) -> Loop
             parts[head][channel] = float(value)
     jitter = None if campaign.loop_jitter is None else loop_jitter(campaign.loop_jitter)
     return LoopConfig(latency_s=latency, jitter=jitter, noise=parts["noise"], bias=parts["bias"],
-                      seed=seed)  # fmt: skip
+                      seed=seed)
 
 
 def iter_set_draws(campaign: Campaign, sets: range | None = None,
-                   block: int = DRAW_BLOCK) -> Iterator[SetDraws]:  # fmt: skip
+                   block: int = DRAW_BLOCK) -> Iterator[SetDraws]:
     """The draws of each set of ``sets`` (default: all), as :func:`ice_set`, :func:`other_set`,
     :func:`vehicle_set` and :func:`base_mu_of_set` give them, computed ``block`` sets at a
     time."""
     sets = range(campaign.sets) if sets is None else sets
     seed = campaign.seed
     patch_sites = [(p.axle, (p.start_m, (j, 0)), (p.length_m, (j, 1)), (p.mu, (j, 2)))
-                   for j, p in enumerate(campaign.patches)]  # fmt: skip
+                   for j, p in enumerate(campaign.patches)]
     other_sites = [(name, dist, (100 + k,)) for k, (name, dist) in enumerate(campaign.other)
-                   if not isinstance(dist, tuple)]  # fmt: skip
+                   if not isinstance(dist, tuple)]
     car_sites = [(name, dist, (200, zlib.crc32(name.encode()))) for name, dist in campaign.vehicle
-                 if not isinstance(dist, tuple)]  # fmt: skip
+                 if not isinstance(dist, tuple)]
     loop_sites = [(name, dist, (400, zlib.crc32(name.encode()))) for name, dist in campaign.loop
-                  if not isinstance(dist, tuple)]  # fmt: skip
+                  if not isinstance(dist, tuple)]
     has_loop = campaign.has_loop
     lateral = [p if p.lateral else None for p in campaign.patches]
     for first in range(sets.start, sets.stop, block):
         chunk = range(first, min(first + block, sets.stop))
         patches = [(axle, *(_column(seed, d, key, chunk) for d, key in fields))
-                   for axle, *fields in patch_sites]  # fmt: skip
+                   for axle, *fields in patch_sites]
         others = [(name, _column(seed, d, key, chunk)) for name, d, key in other_sites]
         cars = [(name, _column(seed, d, key, chunk)) for name, d, key in car_sites]
         loops = [(name, _column(seed, d, key, chunk)) for name, d, key in loop_sites]
         mus = (_column(seed, campaign.base_mu, (300,), chunk) if campaign.base_mu is not None
-               else [None] * len(chunk))  # fmt: skip
+               else [None] * len(chunk))
         for k in range(len(chunk)):
             yield SetDraws(
                 [{"axle": axle, "start_m": float(s[k]), "length_m": float(length[k]),
@@ -371,7 +371,7 @@ def iter_set_draws(campaign: Campaign, sets: range | None = None,
                 mus[k],
                 {name: col[k] for name, col in loops},
                 loop_seed(seed, chunk[k]) if has_loop else 0,
-            )  # fmt: skip
+            )
 
 
 _DESIGNS: dict[str, np.ndarray] = {}
@@ -387,9 +387,9 @@ def design(campaign: Campaign) -> np.ndarray:
     key = campaign.spec_hash()
     if key not in _DESIGNS:
         problem = {"num_vars": len(sens.parameters), "names": [n for n, _, _ in sens.parameters],
-                   "bounds": [[lo, hi] for _, lo, hi in sens.parameters]}  # fmt: skip
+                   "bounds": [[lo, hi] for _, lo, hi in sens.parameters]}
         _DESIGNS[key] = morris.sample(problem, N=sens.trajectories, num_levels=sens.levels,
-                                      seed=campaign.seed % 2**32)  # fmt: skip
+                                      seed=campaign.seed % 2**32)
     return _DESIGNS[key]
 
 
@@ -407,7 +407,7 @@ def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
     and per-arm options (integer options rounded; ``option_kinds``: arm -> option -> declared
     kind)."""
     car, other, loop, base_mu, patches, options = {}, {}, {}, None, [dict(p) for p in patches], {
-        k: dict(v) for k, v in options.items()}  # fmt: skip
+        k: dict(v) for k, v in options.items()}
     for name, value in point.items():
         head, _, tail = name.partition(".")
         if head == "vehicle":
@@ -507,7 +507,7 @@ class _FrictionFormat:
         self.lateral = lateral  # patches with a side or a band: written by json, not a template
         self.plain = ('{"base_mu": %r, "patches": [' + ", ".join(
             '{"axle": "%s", "length_m": %%r, "mu": %%r, "start_m": %%r}' % a for a in axles)
-            + "]}")  # fmt: skip
+            + "]}")
         self.canon = ('{"base_mu":%r,"patches":[' + ",".join(
             '{"axle":"%s","length_m":%%r,"mu":%%r,"start_m":%%r}' % a for a in axles) + "]}")
 
@@ -515,7 +515,7 @@ class _FrictionFormat:
         if self.lateral:
             friction = {"base_mu": base_mu, "patches": list(patches)}
             return ({"friction": json.dumps(friction, sort_keys=True)},
-                    {"friction": canonical_json(friction)})  # fmt: skip
+                    {"friction": canonical_json(friction)})
         values = [base_mu]
         for p in patches:
             values += (p["length_m"], p["mu"], p["start_m"])
@@ -606,7 +606,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
         speeds.append((float(v), _Template(scenario)))
         other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
     vehicle_grid, other_grid, loop_grid = (campaign.vehicle_grid, campaign.other_grid,
-                                           campaign.loop_grid)  # fmt: skip
+                                           campaign.loop_grid)
     dumps, sha256 = json.dumps, hashlib.sha256
     seed_json = f"{float(campaign.seed)!r}"
 
@@ -616,12 +616,12 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
         ice_set, scenario, seed) is ``head + set index + scenario + seed``."""
         return [(arm, dumps(options[arm.name], sort_keys=True),
                  f'{{"controller":{dumps(arm.controller)},"controller_options":'
-                 f'{canonical_json(options[arm.name])},"ice_set":') for arm in arms]  # fmt: skip
+                 f'{canonical_json(options[arm.name])},"ice_set":') for arm in arms]
 
     fixed_arms = arm_parts(base_options) if campaign.sensitivity is None else None
     screen_seed = loop_seed(campaign.seed, 0) if campaign.has_loop else 0
     friction_format = _FrictionFormat([p.axle for p in campaign.patches],
-                                      any(p.lateral for p in campaign.patches))  # fmt: skip
+                                      any(p.lateral for p in campaign.patches))
     car_json: dict[tuple, tuple[str, str, bool, dict[str, Any]]] = {}
     for i, drawn in enumerate(iter_set_draws(campaign)):
         if fixed_arms is not None:  # no design: the options are the same for every set
@@ -631,7 +631,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
             dpoint = design_point(campaign, i)
             design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
             d_car, d_other, d_loop, d_mu, patches, options = _apply_design(
-                dpoint, drawn.patches, option_kinds, base_options)  # fmt: skip
+                dpoint, drawn.patches, option_kinds, base_options)
             arm_info = arm_parts(options)
         drawn_other = {**drawn.other, **d_other}
         drawn_car = {**drawn.vehicle, **d_car}
@@ -646,7 +646,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                     car_json.clear()
                 car = {**car0, **dict(changes)}
                 car_json[changes] = (dumps(car, sort_keys=True), canonical_json(car),
-                                     car == _DEFAULT_CAR, car)  # fmt: skip
+                                     car == _DEFAULT_CAR, car)
             open_plain["vehicle"], open_canon["vehicle"], default_car, car = car_json[changes]
             for point in other_grid:
                 if other0 is not None:
@@ -662,7 +662,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                         # a screening's points share one noise stream (paired differences)
                         seed = drawn.loop_seed if fixed_arms is not None else screen_seed
                         loop = loop_config(campaign, {**drawn.loop, **loop_point, **d_loop},
-                                           seed).to_dict()  # fmt: skip
+                                           seed).to_dict()
                         open_plain["loop"] = dumps(loop, sort_keys=True)
                         open_canon["loop"] = canonical_json(loop)
                     for v, tmpl in speeds:
@@ -672,7 +672,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                         if not specs:
                             runs += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
                                             arm.name, arm.controller, v, i, label)
-                                     for arm, _, head in arm_info]  # fmt: skip
+                                     for arm, _, head in arm_info]
                             continue
                         scenario_json = tmpl.plain.format_map(open_plain)
                         for arm, options_plain, head in arm_info:
@@ -684,7 +684,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                                 trace_every=campaign.trace_every, arm=arm.name,
                                 vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
                                 design_json=design_json, grid_point=label,
-                            ))  # fmt: skip
+                            ))
                 yield RunGroup(i, patches, base_mu, car, runs)
 
 

@@ -44,7 +44,7 @@ _SCHEDULER_ADDRESS = re.compile(r"(tcp|tls|inproc|ucx|ws|wss)://\S+")
 
 def check_launch_arguments(backend: str = "local", scheduler: str | None = None,
                            jax_cache: str | Path | None = None,
-                           run_timeout_s: float | None = None) -> str:  # fmt: skip
+                           run_timeout_s: float | None = None) -> str:
     """``backend``'s name in :data:`BACKENDS` (``local`` for its former name ``loky``);
     :class:`LaunchArgumentError` unless ``backend`` is one of them or an alias of one,
     ``scheduler`` and ``jax_cache`` come only with ``dask``, ``scheduler`` is an address like
@@ -52,17 +52,17 @@ def check_launch_arguments(backend: str = "local", scheduler: str | None = None,
     name = backend_name(backend)
     if name is None:
         raise LaunchArgumentError("backend", f"must be one of {', '.join(BACKENDS)} "
-                                             f"(got {backend!r})")  # fmt: skip
+                                             f"(got {backend!r})")
     backend = name
     for argument, value in (("scheduler", scheduler), ("jax_cache", jax_cache)):
         if value is not None and backend != "dask":
             raise LaunchArgumentError(argument, "needs the backend dask")
     if scheduler is not None and _SCHEDULER_ADDRESS.fullmatch(scheduler) is None:
         raise LaunchArgumentError("scheduler", f"must be an address like tcp://HOST:PORT "
-                                               f"(got {scheduler!r})")  # fmt: skip
+                                               f"(got {scheduler!r})")
     if run_timeout_s is not None and not (math.isfinite(run_timeout_s) and run_timeout_s > 0):
         raise LaunchArgumentError("run_timeout_s", f"must be a number of seconds > 0 "
-                                                   f"(got {run_timeout_s:g})")  # fmt: skip
+                                                   f"(got {run_timeout_s:g})")
     return backend
 
 
@@ -100,7 +100,7 @@ def load_folder_campaign(folder: str | Path, *, check_controllers: bool = True) 
 
     with stored_road(manifest["spec"].get("road")):
         return parse_campaign(manifest["spec_text"], source=f"{store.manifest_path} (spec_text)",
-                              check_controllers=check_controllers)  # fmt: skip
+                              check_controllers=check_controllers)
 
 
 def spec_diff(old: dict[str, Any], new: dict[str, Any], where: str = "") -> list[str]:
@@ -176,7 +176,7 @@ def _manifest(campaign: Campaign, n_runs: int, prov: dict[str, Any]) -> dict[str
 
 
 def check_provenance(manifest: dict[str, Any], prov: dict[str, Any], *, folder: Path,
-                     allow_code_change: bool) -> str | None:  # fmt: skip
+                     allow_code_change: bool) -> str | None:
     """Raise :class:`CampaignError` if ``prov`` (this process) differs from the provenance the
     folder was run with, unless ``allow_code_change``; then a note saying what changed."""
     changed = provenance.changes(provenance.of_manifest(manifest), prov)
@@ -226,7 +226,7 @@ TIMEOUT_START_S = 120.0
 
 def check_against_folder(campaign: Campaign, store: CampaignStore, *, extend: bool,
                          manifest: dict[str, Any] | None = None,
-                         resuming: bool = False) -> str | None:  # fmt: skip
+                         resuming: bool = False) -> str | None:
     """Raise :class:`CampaignError` if the folder holds another spec that ``extend`` does not
     allow; a note if the spec will be extended. A folder whose manifest names another campaign
     (a renamed or copied folder) is accepted only for the same spec under the other name
@@ -251,17 +251,17 @@ def check_against_folder(campaign: Campaign, store: CampaignStore, *, extend: bo
     where = f"{store.folder} was started with a different spec"
     if resuming:
         where = (f"{store.manifest_path} holds two different specs (its 'spec' and its "
-                 f"'spec_text')")  # fmt: skip
+                 f"'spec_text')")
     if not extend:
         hint = ("; it only adds runs: rerun with --extend to add them" if not problems else
                 "; use another [campaign].name (or another --results folder) for a new campaign")
         if resuming:
             hint = ("; restore the manifest, or add the runs with 'drifteval run SPEC --results "
-                    f"{store.folder.parent} --extend' from the spec you want")  # fmt: skip
+                    f"{store.folder.parent} --extend' from the spec you want")
         raise CampaignError(f"{where}: {'; '.join(diffs)}{hint}")
     if problems:
         raise CampaignError(f"{where}, and --extend only allows added ice sets, speeds or "
-                            f"controllers: {'; '.join(problems)}")  # fmt: skip
+                            f"controllers: {'; '.join(problems)}")
     return f"extending {store.folder}: {'; '.join(diffs)}"
 
 
@@ -298,7 +298,7 @@ def run_source(campaign: Campaign) -> Callable[[], Iterator[RunSpec]]:
 
 
 def plan(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *, retry_failed: bool = False,
-         store: CampaignStore | None = None, runs=None) -> Plan:  # fmt: skip
+         store: CampaignStore | None = None, runs=None) -> Plan:
     """The expected runs, those done and (``retry_failed``) those failed, of ``campaign`` in its
     folder under ``results``."""
     from drifteval.campaign.aggregate import expected_runs
@@ -318,11 +318,11 @@ def _failed(store: CampaignStore, ids: set[str]) -> set[str]:
         return set()
     rows = store.read_rows(ids, columns=["run_id", "status"])
     return {i for i, s in zip(rows["run_id"].to_pylist(), rows["status"].to_pylist())
-            if s != "ok"}  # fmt: skip
+            if s != "ok"}
 
 
 def dry_run_lines(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
-                  retry_failed: bool = False) -> Iterator[str]:  # fmt: skip
+                  retry_failed: bool = False) -> Iterator[str]:
     """What a launch would run, as text lines, streamed and writing nothing (a spec of 10^6
     runs gives 10^6 lines): a header; per run its id, arm, speed, ice set, state (``done``,
     ``todo``, ``failed`` with ``retry_failed``), patches and the car fields the spec varies;
@@ -343,16 +343,16 @@ def dry_run_lines(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
     show_mu = campaign.base_mu is not None
     extra = " ".join([*(["base_mu"] if show_mu else []), *car_fields])
     yield (f"{'run_id':16}  {'arm':14}  {'v_ref_mps':>9}  {'ice_set':>7}  {'state':6}  "
-           f"patches (axle:start_m+length_m@mu){'  ' + extra if extra else ''}")  # fmt: skip
+           f"patches (axle:start_m+length_m@mu){'  ' + extra if extra else ''}")
     from drifteval.campaign.expand import iter_run_groups
 
     n_expected = n_done = n_todo = 0
     arm_speed: dict[tuple[str, float], str] = {}
     for group in iter_run_groups(campaign, specs=False):  # a set's runs share its draws
         described = " ".join(f"{p['axle']}:{p['start_m']:.2f}+{p['length_m']:.2f}@{p['mu']:g}"
-                             + _lateral_text(p) for p in group.patches) or "-"  # fmt: skip
+                             + _lateral_text(p) for p in group.patches) or "-"
         values = ([f"{group.base_mu:.4g}"] if show_mu else []) + [
-            f"{name}={group.car[name]:.6g}" for name in car_fields]  # fmt: skip
+            f"{name}={group.car[name]:.6g}" for name in car_fields]
         described += ("  " + " ".join(values)) if values else ""
         ice = f"{group.ice_set:7d}"
         for r in group.runs:
@@ -368,7 +368,7 @@ def dry_run_lines(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
     grid = f" x {points} grid points" if points > 1 else ""
     yield (f"{campaign.name}: {n_expected} runs ({campaign.sets} sets x "
            f"{len(campaign.v_ref_mps)} speeds x {len(campaign.arm_names)} arms{grid}), "
-           f"{n_done} done, {n_todo} to run -> {folder}")  # fmt: skip
+           f"{n_done} done, {n_todo} to run -> {folder}")
     if note:
         yield note
 
@@ -446,15 +446,15 @@ def launch(
         manifest = store.read_manifest() if store.exists() else None
         prov = provenance.current()
         extend_note = check_against_folder(campaign, store, extend=extend, manifest=manifest,
-                                           resuming=resuming)  # fmt: skip
+                                           resuming=resuming)
         if manifest is not None and manifest["spec"] != campaign.to_dict() and not extend_note:
             # the same spec under another name (a renamed or copied folder): the folder's own
             campaign = load_folder_campaign(store.folder)
             notes.append(f"{store.folder} holds this spec as the campaign {campaign.name!r} "
-                         f"(its manifest): its runs go on under that name")  # fmt: skip
+                         f"(its manifest): its runs go on under that name")
         prov_note = (check_provenance(manifest, prov, folder=store.folder,
                                       allow_code_change=allow_code_change)
-                     if manifest is not None else None)  # fmt: skip
+                     if manifest is not None else None)
         notes += [n for n in (stale_note, extend_note, prov_note) if n]
         for note in notes:
             log(note)
@@ -474,10 +474,10 @@ def launch(
             if extend_note:
                 manifest.setdefault("history", []).append({"spec_hash": manifest["spec_hash"],
                                             "spec_text": manifest["spec_text"],
-                                            "replaced_at": _now()})  # fmt: skip
+                                            "replaced_at": _now()})
                 manifest.update(spec_source=campaign.source, spec_text=campaign.text,
                                 spec=campaign.to_dict(), spec_hash=campaign.spec_hash(),
-                                n_runs=the_plan.n_expected)  # fmt: skip
+                                n_runs=the_plan.n_expected)
             if prov_note:
                 manifest.setdefault("provenance_history", []).append(
                     {**provenance.of_manifest(manifest), "replaced_at": _now()})
@@ -501,7 +501,7 @@ def launch(
         again_text = f" ({'; '.join(again)})" if again else ""
         log(f"{campaign.name}: {the_plan.n_expected} runs, {len(the_plan.done)} done{again_text}"
             f", {n_todo} to run "
-            f"-> {store.folder}")  # fmt: skip
+            f"-> {store.folder}")
         n_workers = jobs
         outcome = PoolOutcome(0, 0, False, 0.0)
         try:
@@ -509,13 +509,13 @@ def launch(
                 from drifteval.campaign.dask_backend import dask_parallel
 
                 with dask_parallel(scheduler, jobs=jobs, jax_cache=jax_cache,
-                                   log=log) as n_workers:  # fmt: skip
+                                   log=log) as n_workers:
                     outcome = run_pool(todo, jobs=n_workers, on_result=on_result,
                                        progress=progress, total=n_todo,
-                                       run_timeout_s=limit)  # fmt: skip
+                                       run_timeout_s=limit)
             elif n_todo:
                 outcome = run_pool(todo, jobs=jobs, on_result=on_result, progress=progress,
-                                   total=n_todo, run_timeout_s=limit)  # fmt: skip
+                                   total=n_todo, run_timeout_s=limit)
         except BaseException:
             _compact(store, log)
             raise
@@ -537,7 +537,7 @@ def launch(
                         interrupted=outcome.interrupted or held.requested,
                         elapsed_s=time.perf_counter() - t0,
                         notes=notes, table=table, n_workers=n_workers, run_timeout_s=limit,
-                        n_quarantined=n_quarantined)  # fmt: skip
+                        n_quarantined=n_quarantined)
 
 
 def _compact(store: CampaignStore, log: Callable[[str], None]) -> None:

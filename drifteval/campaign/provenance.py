@@ -25,9 +25,9 @@ PACKAGES = ("jax", "jaxlib", "numpy", "scipy", "osqp", "pyarrow", "duckdb")
 # Keys compared on resume (git_commit is not: the same sources under another commit are the same
 # code, and "+dirty" says nothing about which edits).
 COMPARED = ("drifteval_version", "source_hash", "python_version",
-            *(f"{name}_version" for name in PACKAGES))  # fmt: skip
+            *(f"{name}_version" for name in PACKAGES))
 ROW_COLUMNS = ("drifteval_version", "git_commit", "source_hash", "python_version",
-               *(f"{name}_version" for name in PACKAGES))  # fmt: skip
+               *(f"{name}_version" for name in PACKAGES))
 
 
 @functools.lru_cache(maxsize=1)
@@ -47,10 +47,10 @@ def git_commit() -> str | None:
     here = Path(__file__).resolve().parent
     try:
         head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True,
-                              text=True, timeout=5, check=True).stdout.strip()  # fmt: skip
+                              text=True, timeout=5, check=True).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain",
                                 "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=5).stdout.strip()  # fmt: skip
+                               timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
     return head + ("+dirty" if dirty else "") if head else None
@@ -73,7 +73,7 @@ def current() -> dict[str, Any]:
     import drifteval
 
     return {"drifteval_version": drifteval.__version__, "git_commit": git_commit(),
-            "source_hash": source_hash(), **package_versions()}  # fmt: skip
+            "source_hash": source_hash(), **package_versions()}
 
 
 def of_manifest(manifest: dict[str, Any]) -> dict[str, Any]:
@@ -90,5 +90,5 @@ def changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
         a, b = old.get(key), new.get(key)
         if a is not None and a != b:
             out.append(f"{key.removesuffix('_version') if key != 'drifteval_version' else key} "
-                       f"{a} -> {b}")  # fmt: skip
+                       f"{a} -> {b}")
     return out

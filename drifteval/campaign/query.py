@@ -47,7 +47,7 @@ def _good_traces(store: CampaignStore, files: list[Path], warn) -> list[Path]:
     if bad and warn is not None:
         warn(f"warning: {len(bad)} damaged trace file(s) left out of the view 'traces' (the "
              f"next resume reruns their runs): {', '.join(sorted(p.name for p in bad)[:3])}"
-             f"{' ...' if len(bad) > 3 else ''}")  # fmt: skip
+             f"{' ...' if len(bad) > 3 else ''}")
     return [p for p in files if p not in bad]
 
 
@@ -63,7 +63,7 @@ def run_query(store: CampaignStore, sql: str, warn=None) -> pd.DataFrame:
         refused = _statement_kinds(con, sql)
         if refused:
             raise QueryRefused(f"queries are read-only: only SELECT statements are allowed, got "
-                               f"{', '.join(dict.fromkeys(refused))}")  # fmt: skip
+                               f"{', '.join(dict.fromkeys(refused))}")
         con.register("runs", store.read_rows())
         # the traces view only for a query that names it: checking every trace file's frame
         # costs about 60 us a file, a query of the runs alone need not pay it
@@ -73,12 +73,12 @@ def run_query(store: CampaignStore, sql: str, warn=None) -> pd.DataFrame:
             con.execute("CREATE VIEW traces AS SELECT NULL::VARCHAR AS run_id WHERE false")
         if files:  # the files by name, not a pattern: the folder's name may hold * ? [ ]
             listed = ", ".join("'" + str(Path(p).resolve()).replace("'", "''") + "'"
-                               for p in files)  # fmt: skip
+                               for p in files)
             con.execute(
                 "CREATE VIEW traces AS SELECT regexp_extract(filename, '([0-9a-f]{16})\\.parquet$',"
                 f" 1) AS run_id, * EXCLUDE (filename) FROM read_parquet([{listed}], "
                 "union_by_name = true, filename = true)"
-            )  # fmt: skip
+            )
         allowed = str(folder).replace("'", "''") + "/"
         con.execute(f"SET allowed_directories = ['{allowed}']")
         con.execute("SET temp_directory = ''")

@@ -170,7 +170,7 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
             rows[i]["drifteval_version"] = drifteval.__version__
             try:
                 prepared[i] = prepare(spec.scenario, spec.controller, trace_every=spec.trace_every,
-                                      **spec.controller_options)  # fmt: skip
+                                      **spec.controller_options)
                 by_trace.setdefault(spec.trace_every, []).append(i)
             except _RUN_FAILURES as exc:  # noqa: BLE001 - a failing run is a result, not a crash
                 _error(rows[i], exc)
@@ -206,7 +206,7 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
         row["wall_time_s"] = simulated.get(i, 0.0) + rest
         row.update(batch_columns([specs[j] for j in batches.get(i, [i])]))
     return [RunResult(run_id=spec.run_id, row=row, trace=trace)
-            for spec, row, trace in zip(specs, rows, traces)]  # fmt: skip
+            for spec, row, trace in zip(specs, rows, traces)]
 
 
 def batch_columns(batch: list[RunSpec]) -> dict[str, Any]:
@@ -243,7 +243,7 @@ def _key_signature(spec: RunSpec) -> tuple:
     scenario = json.loads(spec.scenario_json)
     scenario.pop("friction", None)
     return (spec.controller, spec.controller_options_json, spec.trace_every, spec.v_ref_mps,
-            json.dumps(scenario, sort_keys=True))  # fmt: skip
+            json.dumps(scenario, sort_keys=True))
 
 
 def _batch_key(spec: RunSpec) -> tuple | None:
@@ -251,7 +251,7 @@ def _batch_key(spec: RunSpec) -> tuple | None:
         from drifteval.sim.closed_loop import batch_key as device_key, prepare
 
         scenario, ctrl = prepare(spec.scenario, spec.controller, trace_every=spec.trace_every,
-                                 **spec.controller_options)  # fmt: skip
+                                 **spec.controller_options)
         key = device_key(scenario, ctrl)
     except Exception:  # noqa: BLE001 - the run's own task will report it
         return None
@@ -272,7 +272,7 @@ def config_columns(spec: RunSpec) -> dict[str, Any]:
         "run_id": spec.run_id, "campaign": spec.campaign, "scenario": scenario["kind"],
         "arm": spec.arm_name, "controller": spec.controller, "v_ref_mps": spec.v_ref_mps,
         "ice_set": spec.ice_set, "seed": spec.seed,
-    }  # fmt: skip
+    }
     for j, p in enumerate(scenario["friction"]["patches"]):
         row[f"patch{j}_axle"] = p["axle"]
         row[f"patch{j}_start_m"] = p["start_m"]
@@ -310,7 +310,7 @@ def loop_columns(loop: dict[str, Any] | None) -> dict[str, Any]:
     cols: dict[str, Any] = {"loop_latency_s": float(loop["latency_s"]),
                             "loop_jitter_s": "" if loop.get("jitter") is None
                             else json.dumps(loop["jitter"], sort_keys=True),
-                            "loop_seed": int(loop.get("seed", 0))}  # fmt: skip
+                            "loop_seed": int(loop.get("seed", 0))}
     for what in ("noise", "bias"):
         for name, value in sorted((loop.get(what) or {}).items()):
             cols[f"loop_{what}_{name}"] = float(value)

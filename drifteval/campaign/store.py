@@ -73,7 +73,7 @@ _CONFIG = [
     ("run_id", pa.string()), ("campaign", pa.string()), ("scenario", pa.string()),
     ("arm", pa.string()), ("controller", pa.string()), ("v_ref_mps", pa.float64()),
     ("ice_set", pa.int64()), ("seed", pa.int64()),
-]  # fmt: skip
+]
 _BOOL_METRICS = {"departed", "aborted", "collided"}
 _STATUS = [("status", pa.string()), ("error", pa.string()), ("message", pa.string())]
 _PROVENANCE = [
@@ -85,7 +85,7 @@ _PROVENANCE = [
     # the run's share of its call's wall time, and the call: how many runs it simulated
     # together, and the first one's run id (drifteval.campaign.runner.batch_columns)
     ("wall_time_s", pa.float64()), ("batch_size", pa.int64()), ("batch_id", pa.string()),
-]  # fmt: skip
+]
 # Statuses a run can end with besides the closed loop's own (ok, diverged, solver_failed, error).
 WORKER_DIED, TIMEOUT = RunStatus.WORKER_DIED, RunStatus.TIMEOUT
 
@@ -93,12 +93,12 @@ WORKER_DIED, TIMEOUT = RunStatus.WORKER_DIED, RunStatus.TIMEOUT
 def metric_fields() -> list[tuple[str, pa.DataType]]:
     """The metric columns of ``drifteval simulate`` (status and wall time are placed apart)."""
     return [(name, pa.bool_() if name in _BOOL_METRICS else pa.float64())
-            for name in METRIC_COLUMNS if name not in ("status", "wall_time_s")]  # fmt: skip
+            for name in METRIC_COLUMNS if name not in ("status", "wall_time_s")]
 
 
 # What a run file must have to count (provenance columns grew over time and may be missing).
 REQUIRED_COLUMNS = tuple(name for name, _ in _CONFIG + metric_fields() + _STATUS
-                         if name != "arm")  # fmt: skip
+                         if name != "arm")
 
 
 def run_schema(n_patches: int, extra: dict[str, Any] | None = None) -> pa.Schema:
@@ -127,7 +127,7 @@ def _extra_type(value: Any) -> pa.DataType:
 
 _FIXED_TYPES = {name: run_schema(0).field(name).type for name in run_schema(0).names}
 _PATCH_TYPES = {"axle": pa.string(), "start_m": pa.float64(), "length_m": pa.float64(),
-                "mu": pa.float64()}  # fmt: skip
+                "mu": pa.float64()}
 _PATCH_COLUMN = re.compile(r"patch[0-9]+_(axle|start_m|length_m|mu)")
 
 
@@ -146,7 +146,7 @@ def _promotable(a: pa.DataType, b: pa.DataType) -> bool:
         return True
     try:
         pa.unify_schemas([pa.schema([("c", a)]), pa.schema([("c", b)])],
-                         promote_options="permissive")  # fmt: skip
+                         promote_options="permissive")
     except (pa.ArrowTypeError, pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return False
     return True
@@ -178,7 +178,7 @@ class CampaignSchema:
             if want is None or f.type == want or _promotable(f.type, want):
                 continue
             return f.name, f"column {f.name!r} is {f.type}, the campaign's is {want} (fixed " \
-                           f"by {origin})"  # fmt: skip
+                           f"by {origin})"
         return None
 
     def add(self, schema: pa.Schema, origin: str) -> None:
@@ -189,7 +189,7 @@ class CampaignSchema:
             self._fitting.append(schema)
         for f in schema:
             if fixed_type(f.name) is None and f.name not in self.types and \
-                    not pa.types.is_null(f.type):  # fmt: skip
+                    not pa.types.is_null(f.type):
                 self.types[f.name] = f.type
                 self.origin[f.name] = origin
 
@@ -243,17 +243,17 @@ class CampaignStore:
         except (OSError, UnicodeDecodeError, ValueError) as err:
             raise StoreError(f"{self.manifest_path} is damaged ({_reason(err)}); nothing was "
                              f"changed: restore it, or move the folder away to start "
-                             f"afresh") from None  # fmt: skip
+                             f"afresh") from None
         if not isinstance(manifest, dict) or not isinstance(manifest.get("spec"), dict):
             raise StoreError(f"{self.manifest_path} is damaged (not a drifteval manifest); "
                              f"nothing was changed: restore it, or move the folder away to "
-                             f"start afresh")  # fmt: skip
+                             f"start afresh")
         for key in ("history", "provenance_history"):
             if not isinstance(manifest.get(key, []), list):
                 raise StoreError(f"{self.manifest_path} is damaged ({key!r} is "
                                  f"{type(manifest[key]).__name__}, not a list); nothing was "
                                  f"changed: restore it, or move the folder away to start "
-                                 f"afresh")  # fmt: skip
+                                 f"afresh")
         return manifest
 
     def write_manifest(self, manifest: dict[str, Any]) -> None:
@@ -289,7 +289,7 @@ class CampaignStore:
         return ids
 
     def scan(self, *, quarantine: bool = False, full: bool = False,
-             log=None) -> Scan:  # fmt: skip
+             log=None) -> Scan:
         """Check every loose run file (its footer and columns; ``full``: read it all) and, with
         ``quarantine`` (lock held), move the damaged ones to ``quarantine/`` with a one-line
         ``log`` each."""
@@ -299,7 +299,7 @@ class CampaignStore:
              "its runs count"),
             (self.loose_in_order(), lambda p: check_run_file(p, full=full, schema=out.schema),
              out.loose, "the run counts"),
-        )  # fmt: skip
+        )
         for files, check, good, cost in kinds:
             for path in files:
                 reason = check(path)
@@ -311,7 +311,7 @@ class CampaignStore:
                     target = self.quarantine(path)
                     if log is not None:
                         log(f"warning: {path} is damaged ({reason}): moved to {target}; {cost} "
-                            f"as not done and will run again")  # fmt: skip
+                            f"as not done and will run again")
         out.quarantined = len(self.quarantined_files())
         out.loose.sort()
         if quarantine:
@@ -344,7 +344,7 @@ class CampaignStore:
         return sorted(p for p in self.traces_dir.glob("*.parquet") if RUN_ID_RE.fullmatch(p.stem))
 
     def damaged_traces(self, files: list[Path] | None = None, *,
-                       full: bool = False) -> list[tuple[Path, str]]:  # fmt: skip
+                       full: bool = False) -> list[tuple[Path, str]]:
         """``(path, why)`` of every trace file (of ``files``, default all) that does not read:
         by its Parquet frame (the magic bytes at both ends, a footer that fits the file: cheap
         enough for every launch and query), with ``full`` by reading it all."""
@@ -369,7 +369,7 @@ class CampaignStore:
             target = self.quarantine(path, prefix=TRACE_PREFIX)
             if log is not None:
                 log(f"warning: {path} is damaged ({reason}): moved to {target}; its run will "
-                    f"run again")  # fmt: skip
+                    f"run again")
         return self.traces_to_redo()
 
     def traces_to_redo(self) -> set[str]:
@@ -403,7 +403,7 @@ class CampaignStore:
 
     def write_result(self, result, run_spec, *, spec_hash: str, git_commit: str | None = None,
                      source_hash: str | None = None,
-                     provenance: dict[str, Any] | None = None) -> None:  # fmt: skip
+                     provenance: dict[str, Any] | None = None) -> None:
         """Trace first, then the row: the run is done when the row's file appears.
         ``provenance`` (:func:`drifteval.campaign.provenance.current`) fills the row's
         provenance columns; ``git_commit`` and ``source_hash`` alone are the older form."""
@@ -429,7 +429,7 @@ class CampaignStore:
             path = self.trace_path(result.run_id)
             _guard(path, lambda: write_trace(path, result.trace, run_spec.scenario,
                                              metrics=row,
-                                             controller=run_spec.controller))  # fmt: skip
+                                             controller=run_spec.controller))
         elif self.trace_path(result.run_id).exists():  # a retried run that now failed early
             self.trace_path(result.run_id).unlink()
         meta = {RUN_SPEC_META_KEY: json.dumps(run_spec.to_dict(), sort_keys=True).encode()}
@@ -437,12 +437,12 @@ class CampaignStore:
         declared.add(table.schema, f"run {result.run_id} of arm {row.get('arm')!r}")
 
     def row_table(self, result, run_spec, *, spec_hash: str,
-                  provenance: dict[str, Any]) -> pa.Table:  # fmt: skip
+                  provenance: dict[str, Any]) -> pa.Table:
         """The one-row table :meth:`write_result` would store (without its metadata)."""
         return _row_table({**result.row, "spec_hash": spec_hash, **provenance}, run_spec)
 
     def read_rows(self, run_ids: Iterable[str] | None = None,
-                  columns: list[str] | None = None) -> pa.Table:  # fmt: skip
+                  columns: list[str] | None = None) -> pa.Table:
         """The live row of every run (or of ``run_ids``), sorted by run id; all columns of every
         file (missing ones null), or those of ``columns`` that exist. Damaged loose files are
         skipped."""
@@ -505,7 +505,7 @@ class CampaignStore:
                     target = self.quarantine(p)
                     if log is not None:
                         log(f"warning: {p} is damaged ({reason}): moved to {target}; the run "
-                            f"counts as not done and will run again")  # fmt: skip
+                            f"counts as not done and will run again")
                     continue
                 tables.append(table.replace_schema_metadata(None))
                 read.append(p)
@@ -516,7 +516,7 @@ class CampaignStore:
             except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as err:
                 if log is not None:
                     log(f"warning: compaction skipped, the run files do not share one schema "
-                        f"({_reason(err)})")  # fmt: skip
+                        f"({_reason(err)})")
                 return 0
             path = self.add_part(table)
             for p in read:  # only now: the part is durable
@@ -566,7 +566,7 @@ class CampaignStore:
         """Remove temporary files left by a killed writer (call with the lock held)."""
         n = 0
         for folder in (self.folder, self.runs_dir, self.parts_dir, self.traces_dir,
-                       self.tables_dir, self.quarantine_dir):  # fmt: skip
+                       self.tables_dir, self.quarantine_dir):
             if folder.is_dir():
                 for p in folder.glob(".*.tmp"):
                     p.unlink(missing_ok=True)
@@ -593,7 +593,7 @@ class CampaignStore:
                 holder = _read_lock(fd)
                 os.close(fd)
                 raise LockError(f"{self.folder} is in use by {_describe_holder(holder)}; wait "
-                                f"for it to finish or stop it first") from None  # fmt: skip
+                                f"for it to finish or stop it first") from None
             # the file may have been removed and re-created by its previous holder meanwhile
             try:
                 same = os.stat(self.lock_path).st_ino == os.fstat(fd).st_ino
@@ -618,7 +618,7 @@ class CampaignStore:
                 self.lock_path.unlink(missing_ok=True)
             unlock(fd)
             raise StoreError(f"cannot write {self.lock_path}: {err.strerror or _reason(err)}; "
-                             f"nothing was changed") from None  # fmt: skip
+                             f"nothing was changed") from None
         self._lock_fd = fd
         return note
 
@@ -660,7 +660,7 @@ def _row_table(row: dict[str, Any], run_spec) -> pa.Table:
 
 
 def check_run_file(path: Path, *, full: bool = False,
-                   schema: CampaignSchema | None = None) -> str | None:  # fmt: skip
+                   schema: CampaignSchema | None = None) -> str | None:
     """Why the run file ``path`` does not count (None: it does): it does not read, lacks a
     :data:`REQUIRED_COLUMNS` column, holds another run than its name says or (``schema``, which
     a good file then extends) does not fit the campaign's :class:`CampaignSchema`."""
@@ -735,7 +735,7 @@ def _refuse(row: dict[str, Any], column: str, why: str) -> dict[str, Any]:
     row = {k: v for k, v in row.items() if k != column}
     message = (f"controller {row.get('controller')!r} of arm {row.get('arm')!r}: {why}; a "
                f"reported key keeps its type from run to run, so the run's {column!r} was "
-               f"not stored")  # fmt: skip
+               f"not stored")
     row.update(status=RunStatus.ERROR.value, error=message, message=message)
     return row
 
@@ -832,7 +832,7 @@ def _guard(path: Path, write) -> None:
         for tmp in path.parent.glob(f".{path.name}.*.tmp") if path.parent.is_dir() else ():
             tmp.unlink(missing_ok=True)
         raise StoreError(f"cannot write {path}: {err.strerror or _reason(err)}; what was stored "
-                         f"before is unchanged") from None  # fmt: skip
+                         f"before is unchanged") from None
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -840,12 +840,12 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def atomic_write_parquet(path: Path, table: pa.Table, *, page_checksum: bool = False,
-                         durable: bool = False) -> None:  # fmt: skip
+                         durable: bool = False) -> None:
     """``durable``: also fsync the folder, so the rename survives a power cut (a compacted part,
     before the files it replaces are removed); a killed process never needs it."""
     _guard(path, lambda: atomic_write(
         path, lambda f: pq.write_table(table, f, write_page_checksum=page_checksum),
-        durable=durable))  # fmt: skip
+        durable=durable))
 
 
 def _now() -> str:
@@ -876,4 +876,4 @@ def _describe_holder(holder: dict[str, Any]) -> str:
     if not holder or holder.get("pid") is None:
         return "another process"
     return (f"pid {holder.get('pid')} on {holder.get('host', '?')} since "
-            f"{holder.get('started_at', '?')}")  # fmt: skip
+            f"{holder.get('started_at', '?')}")

@@ -76,7 +76,7 @@ class Command(_Tidy, TyperCommand):
 
 class Group(_Tidy, TyperGroup):
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
-             **extra: Any) -> Any:  # fmt: skip
+             **extra: Any) -> Any:
         """As typer's, but a usage error is one line (:func:`usage_error`), exit code 2."""
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, False, **extra)
@@ -100,7 +100,7 @@ class App(typer.Typer):
     def __init__(self, *, help: str | None = None, **kwargs: Any) -> None:
         kwargs.setdefault("no_args_is_help", True)
         super().__init__(cls=Group, help=flowing(help), add_completion=False,
-                         pretty_exceptions_show_locals=False, **kwargs)  # fmt: skip
+                         pretty_exceptions_show_locals=False, **kwargs)
 
     def command(self, name: str | None = None, **kwargs: Any):
         kwargs.setdefault("cls", Command)
@@ -113,9 +113,9 @@ class App(typer.Typer):
 
 
 _BOUNDS = {"greater_than_equal": (">=", "ge"), "less_than_equal": ("<=", "le"),
-           "greater_than": (">", "gt"), "less_than": ("<", "lt")}  # fmt: skip
+           "greater_than": (">", "gt"), "less_than": ("<", "lt")}
 _TYPES = {"float_parsing": "a number", "int_parsing": "an integer",
-          "int_from_float": "an integer", "finite_number": "a finite number"}  # fmt: skip
+          "int_from_float": "an integer", "finite_number": "a finite number"}
 
 
 def usage_error(err) -> str:
@@ -125,7 +125,7 @@ def usage_error(err) -> str:
     if param is None:
         return err.format_message().rstrip(".") + see
     name = max(param.opts, key=len) if param.param_type_name == "option" else (
-        (param.metavar or param.name.upper()).rstrip("."))  # fmt: skip
+        (param.metavar or param.name.upper()).rstrip("."))
     if isinstance(err, click_errors.MissingParameter):
         return f"{name} is missing{see}"
     cause = err.__cause__

@@ -146,7 +146,7 @@ def writing(option: str, path: Path) -> Iterator[None]:
 
 # errors of a write that need not name a file (the disk, the quota, the file system)
 _WRITE_ERRNOS = tuple(getattr(errno, name) for name in ("ENOSPC", "EDQUOT", "EFBIG", "EROFS")
-                      if hasattr(errno, name))  # fmt: skip
+                      if hasattr(errno, name))
 
 
 def _concerns(refused: Path, path: Path) -> bool:
@@ -155,7 +155,7 @@ def _concerns(refused: Path, path: Path) -> bool:
     report's ``<stem>_files`` folder of figures)."""
     refused, path = refused.absolute(), path.absolute()
     beside = refused.parent == path.parent and (
-        refused.name.startswith(path.stem) or _is_tmp(refused))  # fmt: skip
+        refused.name.startswith(path.stem) or _is_tmp(refused))
     return refused == path or path in refused.parents or refused in path.parents or beside
 
 
@@ -224,7 +224,7 @@ def read_runs(paths: list[Path]) -> dict[str, tuple[Any, Any]]:
     for path, (_, sc) in zip(paths[1:], loaded[1:]):
         if (sc.friction, sc.road) != (loaded[0][1].friction, loaded[0][1].road):
             fail("TRACE", f"{str(path)!r} has other ice patches or another road than "
-                          f"{str(paths[0])!r}; compare runs of the same scenario")  # fmt: skip
+                          f"{str(paths[0])!r}; compare runs of the same scenario")
     labels = run_labels([t.attrs.get("controller") for t, _ in loaded], [p.stem for p in paths])
     return dict(zip(labels, loaded))
 

@@ -10,7 +10,7 @@ import typer
 
 from drifteval.cli._common import App, bad_input
 from drifteval.cli._inputs import (FolderArg, JsonOpt, SRange, ending_in, figure_path, load_folder,
-                                   read_runs, read_store, s_range, trace_file, writing)  # fmt: skip
+                                   read_runs, read_store, s_range, trace_file, writing)
 
 app = App(help="Analyses of stored runs.")
 report_app = App()  # 'drifteval report', a command of its own
@@ -129,7 +129,7 @@ def analyze_grid_cmd(
     runs = read_store(folder, lambda: load_runs(folder))
     try:
         result = read_store(folder, lambda: grid.study(campaign, CampaignStore(folder), runs,
-                                                       baseline))  # fmt: skip
+                                                       baseline))
     except ValueError as err:
         fail("--baseline" if "baseline" in str(err) else "FOLDER", str(err))
     summary, paired = result["summary"], result["paired"]
@@ -144,11 +144,11 @@ def analyze_grid_cmd(
     typer.echo(format_frame(summary, fmt, title=title))
     shown = paired[["grid_point", "v_ref_mps", "arm", "metric", "n_pairs", "n_arm_ended",
                     "n_baseline_ended", "median_diff", "n_arm_lower", "p_value", "p_holm",
-                    "reject_holm_0.05"]]  # fmt: skip
+                    "reject_holm_0.05"]]
     typer.echo("")
     typer.echo(format_frame(shown, fmt, title=f"paired against {result['baseline']}, per grid "
                             "point and speed (Wilcoxon, Holm over the table)"
-                            if fmt != "csv" else None))  # fmt: skip
+                            if fmt != "csv" else None))
     if plot is not None:
         from drifteval.plots.grid import plot_along_axis
         from drifteval.plots.road import save_figure

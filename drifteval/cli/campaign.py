@@ -27,7 +27,7 @@ from drifteval.cli._inputs import FolderArg, load_folder, not_a_file, read_store
 app = App()
 
 LAUNCH_OPTIONS = {"backend": "--backend", "scheduler": "--scheduler", "jax_cache": "--jax-cache",
-                  "run_timeout_s": "--run-timeout"}  # fmt: skip
+                  "run_timeout_s": "--run-timeout"}
 JobsOpt = Annotated[Optional[int], typer.Option(
     "--jobs", "-j", metavar="N", min=1, help="Worker processes (one per core, each pinned to "
     "its own core); default: the number of cores.")]
@@ -111,7 +111,7 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
                       backend: str = "local", scheduler: str | None = None,
                       jax_cache: Path | None = None, run_timeout: float | None = None,
                       allow_code_change: bool = False,
-                      folder: Path | None = None) -> None:  # fmt: skip
+                      folder: Path | None = None) -> None:
     """Launch (:func:`drifteval.campaign.launch.launch`), then print Table I and the rate;
     ``folder``: resume that folder (whatever its name)."""
     from drifteval.campaign.aggregate import format_frame, table_title
@@ -127,30 +127,30 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
         report = launch(campaign, results, jobs=n_jobs, extend=extend,
                         retry_failed=retry_failed, max_runs=max_runs, backend=backend,
                         scheduler=scheduler, jax_cache=jax_cache, run_timeout_s=run_timeout,
-                        allow_code_change=allow_code_change, folder=folder)  # fmt: skip
+                        allow_code_change=allow_code_change, folder=folder)
     except LaunchArgumentError as err:
         fail(LAUNCH_OPTIONS[err.argument], str(err))
     except (CampaignError, StoreError) as err:
         fail(None, one_line(err))
     except OSError as err:  # e.g. a full disk outside the store's own writes
         fail(None, f"{err.strerror or err}{f' ({err.filename})' if err.filename else ''}; the "
-                   f"runs stored so far are kept")  # fmt: skip
+                   f"runs stored so far are kept")
     except LockError as err:
         fail(None, str(err), code=1)
     except KeyboardInterrupt:
         fail(None, f"interrupted; finished runs are kept, resume with: drifteval resume "
                    f"{folder or campaign_folder(campaign, results)}{again}",
-             code=130)  # fmt: skip
+             code=130)
     rate = report.n_ran / report.elapsed_s * 3600.0 if report.elapsed_s > 0 and report.n_ran else 0
     typer.echo(format_frame(report.table, "text", title=table_title(campaign, report.table)))
     typer.echo(f"tables: {report.folder / 'tables'}/summary.{{parquet,md,csv}}")
     typer.echo(f"this launch: {report.n_ran} run(s) finished ({report.n_failed} failed) in "
                f"{report.elapsed_s:.1f} s on {report.n_workers or n_jobs} worker(s)"
-               + (f", {rate:.0f} runs/hour" if rate else ""))  # fmt: skip
+               + (f", {rate:.0f} runs/hour" if rate else ""))
     if report.interrupted:
         typer.echo(f"interrupted: {int(report.table.n_done.sum())} runs done of "
                    f"{report.n_expected}, resume with: drifteval resume {report.folder}{again}",
-                   err=True)  # fmt: skip
+                   err=True)
         raise typer.Exit(code=130)
 
 
@@ -158,7 +158,7 @@ def _launch_options(ctx: typer.Context) -> dict:
     """The options 'run' and 'resume' share, as given."""
     return {name: ctx.params[name] for name in ("jobs", "retry_failed", "max_runs", "backend",
                                                 "scheduler", "jax_cache", "run_timeout",
-                                                "allow_code_change")}  # fmt: skip
+                                                "allow_code_change")}
 
 
 @app.command("run")

@@ -23,7 +23,7 @@ def _listing() -> list[dict]:
         try:
             entry.update(doc=info.doc, options=[
                 {"name": o.name, "type": o.kind, "default": o.default, "allowed": o.allowed(),
-                 "doc": o.doc} for o in info.options])  # fmt: skip
+                 "doc": o.doc} for o in info.options])
         except ControllerError as err:
             entry.update(error=str(err), options=[])
         listing.append(entry)
@@ -46,7 +46,7 @@ def controllers_cmd(as_json: JsonOpt = False) -> None:
     console = Console(width=max(Console().width, 130))
     for entry in listing:
         console.print(f"{entry['name']}  ({entry['source']}: {entry['factory']})", style="bold",
-                      highlight=False)  # fmt: skip
+                      highlight=False)
         if "error" in entry:
             console.print(f"  cannot load: {entry['error']}", highlight=False)
             continue
@@ -58,6 +58,6 @@ def controllers_cmd(as_json: JsonOpt = False) -> None:
         for o in entry["options"]:
             about = o["doc"].split("; ")[0]
             table.add_row(o["name"], o["type"], str(o["default"]), o["allowed"],
-                          about if len(about) <= 60 else about[:57] + "...")  # fmt: skip
+                          about if len(about) <= 60 else about[:57] + "...")
         console.print(table)
         console.print()

@@ -10,7 +10,7 @@ import typer
 
 from drifteval.cli._common import App, bad_input, fail
 from drifteval.cli._inputs import (FolderArg, SRange, figure_path, load_folder, not_a_file,
-                                   read_runs, s_range, trace_file, writing)  # fmt: skip
+                                   read_runs, s_range, trace_file, writing)
 from drifteval.plots.compare import LAYOUTS
 from drifteval.plots.road import FIGURE_SUFFIXES
 from drifteval.plots.snapshots import WINDOW_S
@@ -45,7 +45,7 @@ def figure_formats(text: str) -> str:
     names = [f.strip().lower() for f in text.split(",") if f.strip()]
     if not names or any(f not in FIGURE_FORMATS for f in names):
         raise ValueError(f"must be {', '.join(FIGURE_FORMATS)} or {','.join(FIGURE_FORMATS)} "
-                         f"(got {text!r})")  # fmt: skip
+                         f"(got {text!r})")
     return ",".join(names)
 
 
@@ -85,7 +85,7 @@ def plot_snapshots_cmd(
     ((frame, scenario_obj),) = read_runs([trace]).values()
     with bad_input("TRACE", ValueError):
         figure = plot_snapshots(frame, scenario_obj, times=times,
-                                n_panels=panels, title=run_title(frame, scenario_obj))  # fmt: skip
+                                n_panels=panels, title=run_title(frame, scenario_obj))
     with writing("--output", output):
         save_figure(figure, output)
     typer.echo(f"figure: {output}")

@@ -17,7 +17,7 @@ import typer
 from drifteval.cli._common import App, bad_input, fail
 from drifteval.cli._inputs import (KeyValue, RoadFileOpt, RoadPresetOpt, as_dict, ending_in,
                                    figure_path, key_value, number_or_text, road_or_fail,
-                                   writing)  # fmt: skip
+                                   writing)
 from drifteval.scenario import friction, scenarios
 from drifteval.scenario import loop as loop_config
 from drifteval.scenario.scenarios import OtherVehicle, Scenario
@@ -34,11 +34,11 @@ SCENARIO_HELP = (
     f"{V_REF['s2']:g} m/s; s3: an oncoming car slides on ice into the ego lane, V_ref "
     f"{V_REF['s3']:g} m/s, {scenarios.S3_DISTANCE_M:g} m from s = {scenarios.S3_EGO_S0_M:g} m.")
 PAPER_S2 = ", ".join(f"{axle}:{start:g}:{friction.PAPER_S2_LENGTH_M:g}"
-                     for axle, start in friction.PAPER_S2_STARTS_M)  # fmt: skip
+                     for axle, start in friction.PAPER_S2_STARTS_M)
 IceOpt = Annotated[Optional[list[str]], typer.Option(
     "--ice", metavar="AXLE:START:LEN", help=f"Ice patch {friction.SPEC_FORMAT}; MU defaults to "
     f"{friction.ICE_MU:g}. Repeat for several patches. Any --ice replaces the scenario's patches "
-    f"(S2: {PAPER_S2}).")]  # fmt: skip
+    f"(S2: {PAPER_S2}).")]
 
 # The oncoming car's options (S3): option -> (OtherVehicle field, metavar, what it sets).
 OTHER_OPTIONS = {
@@ -54,7 +54,7 @@ OTHER_OPTIONS = {
                       "limits, 0-1, no ABS"),
     "--other-steer-gain": ("steer_gain_radpm", "RAD/M", "panic steering back toward its lane, "
                            "rad per m of lateral offset"),
-}  # fmt: skip
+}
 FIELD_OPTIONS = {"kind": "--scenario", "v_ref_mps": "--speed", "friction": "--ice",
                  "friction.patches": "--ice", "friction.base_mu": "--base-mu",
                  "friction.ice_mu": "--ice-mu",
@@ -170,7 +170,7 @@ def simulate(
     if no_ice and ice:
         fail("--no-ice", "cannot be combined with --ice")
     other = {field: ctx.params[opt[2:].replace("-", "_")]
-             for opt, (field, _, _) in OTHER_OPTIONS.items()}  # fmt: skip
+             for opt, (field, _, _) in OTHER_OPTIONS.items()}
     scenario_obj = scenario_or_fail(
         scenario, v_ref_mps=speed, ice=() if no_ice else ice, base_mu=base_mu, ice_mu=ice_mu,
         other={k: v for k, v in other.items() if v is not None}, vehicle_preset=vehicle_preset,
@@ -218,11 +218,11 @@ def _controller_options(ref: str, texts: dict[str, str]) -> dict[str, Any]:
         declared = {o.name: o for o in resolve(ref).options}
     with bad_input("--option", OptionError):
         return {k: declared[k].parse(v) if k in declared else number_or_text(v)
-                for k, v in texts.items()}  # fmt: skip
+                for k, v in texts.items()}
 
 
 def _print_run(outcome, scenario_obj: Scenario, controller: str, trace: Path | None,
-               as_json: bool) -> None:  # fmt: skip
+               as_json: bool) -> None:
     import pandas as pd
 
     from drifteval._io import json_safe
@@ -232,7 +232,7 @@ def _print_run(outcome, scenario_obj: Scenario, controller: str, trace: Path | N
 
     row = {"scenario": scenario_obj.kind, "controller": controller,
            "v_ref_mps": scenario_obj.v_ref_mps,
-           **json_safe(outcome.metrics)}  # fmt: skip
+           **json_safe(outcome.metrics)}
     if trace is not None:
         with writing("--trace", trace):
             write_trace(trace, outcome.trace, scenario_obj, metrics=row, controller=controller)
@@ -241,7 +241,7 @@ def _print_run(outcome, scenario_obj: Scenario, controller: str, trace: Path | N
         return
     typer.echo(f"{controller} on {describe_scenario(scenario_obj)}")
     typer.echo(format_frame(pd.DataFrame({"metric": list(row), "value": list(row.values())}),
-                            "text"))  # fmt: skip
+                            "text"))
     typer.echo(f"{outcome.status}: {outcome.message}" + (f"\ntrace: {trace}" if trace else ""))
 
 
@@ -249,7 +249,7 @@ def _print_run(outcome, scenario_obj: Scenario, controller: str, trace: Path | N
 def road(
     plot: Annotated[Optional[Path], typer.Option(
         metavar="FILE", parser=figure_path, help="Draw the road (XY and curvature over s) to this .png or "
-                                 ".svg.")] = None,  # fmt: skip
+                                 ".svg.")] = None,
     scenario: Annotated[ScenarioKind, typer.Option(
         help="The scenario whose ice patches to show.")] = "s2",
     ice: IceOpt = None,
@@ -262,15 +262,15 @@ def road(
     r = sc.road
     typer.echo(f"road {r.name} ({r.hash()}): {r.length_m:g} m, {r.n_lanes_each_way} lane each way of "
                f"{r.lane_width_m:g} m, edges at e = {r.right_edge_m:g} / {r.left_edge_m:g} m, "
-               f"R_min = {r.min_radius_m:.0f} m")  # fmt: skip
+               f"R_min = {r.min_radius_m:.0f} m")
     for arc in r.arcs():
         typer.echo(f"  {arc.side}-hand arc R = {arc.radius_m:.0f} m, s = {arc.start_m:g}-"
-                   f"{arc.end_m:g} m")  # fmt: skip
+                   f"{arc.end_m:g} m")
     for p in sc.patches:
         side = "" if p.full_width else f", {p.side} track" if p.e_m is None else \
             f", e = {p.e_m[0]:g}..{p.e_m[1]:g} m"
         typer.echo(f"  ice ({p.axle} axle{'s' if p.axle == 'both' else ''}{side}), mu = "
-                   f"{p.mu:g}: s = {p.start_m:g}-{p.end_m:g} m")  # fmt: skip
+                   f"{p.mu:g}: s = {p.start_m:g}-{p.end_m:g} m")
     if plot is not None:
         from drifteval.plots.road import plot_road, save_figure
 
@@ -287,7 +287,7 @@ SMOKE_SPEC = Path(__file__).resolve().parents[2] / "campaigns" / "smoke.toml"
 def demo(
     spec: Annotated[Optional[Path], typer.Option(
         metavar="TOML", help="Campaign spec; default: the repository's "
-                             "campaigns/smoke.toml.")] = None,  # fmt: skip
+                             "campaigns/smoke.toml.")] = None,
     results: Annotated[Path, typer.Option(
         metavar="DIR", help="Results folder; the campaign goes to DIR/<name>/.")] = Path("results"),
     jobs: Annotated[Optional[int], typer.Option(

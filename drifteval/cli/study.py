@@ -46,9 +46,9 @@ def sensitivity_cmd(
             typer.echo(note, err=True)
     with bad_input("FOLDER", sensitivity.SensitivityError, CampaignError, StoreError,
                    FileNotFoundError), writing("FOLDER", folder / "tables"), \
-            writing("FOLDER", folder / "figures"):  # fmt: skip
+            writing("FOLDER", folder / "figures"):
         result, paths = sensitivity.write_sensitivity(folder, incomplete=incomplete,
-                                                      figures=figures, top=top)  # fmt: skip
+                                                      figures=figures, top=top)
     if as_json:
         typer.echo(sensitivity.to_json(result))
         return
@@ -64,7 +64,7 @@ def sensitivity_cmd(
 @app.command("calibrate")
 def calibrate_cmd(
     spec: Annotated[Path, typer.Argument(metavar="SPEC", help="A calibration spec, e.g. "
-                                         "campaigns/calibration-lc500-paper.toml.")],  # fmt: skip
+                                         "campaigns/calibration-lc500-paper.toml.")],
     results: Annotated[Path, typer.Option(parser=not_a_file,
                                           help="Results folder.")] = Path("results"),
     trials: Annotated[Optional[int], typer.Option(
@@ -84,7 +84,7 @@ def calibrate_cmd(
             report = calibration.calibrate(study, results, trials=trials, log=typer.echo)
         except KeyboardInterrupt:
             fail(None, f"interrupted; completed trials and the runs of the current one are kept, "
-                       f"resume with: drifteval calibrate {spec}", code=130)  # fmt: skip
+                       f"resume with: drifteval calibrate {spec}", code=130)
     typer.echo(f"{report.n_complete} trials complete in {report.folder}; best trial "
                f"{report.best_number} (objective {report.best_value}); CPU {report.cpu_s:.0f} s")
     for name, value in report.best_values.items():

@@ -73,5 +73,5 @@ OPTIONS = options.from_dataclass(ESCGains, {
     "engine_restore_Nm_per_s": {"low": 0.0, "low_open": True, "inf_ok": True},
     "yaw_exit_threshold_radps": _NONNEG, "brush_feedforward": {}, "sideslip_feedforward": {},
     "ff_max_utilisation": {"low": 0.0, "high": 1.0, "low_open": True, "high_open": True},
-})  # fmt: skip
+})
 """The ESC's options (:mod:`drifteval.control.options`), from :class:`ESCGains`."""

@@ -34,7 +34,7 @@ from drifteval.vehicle.params import VehicleParams
 # Gains that are numbers (traced); the switches are ESCPolicy's (static).
 _GAIN_NUMBERS = ("x_la_m", "k_lk_radpm", "k_speed_Npmps", "a_max_mps2", "a_min_mps2",
                  "yaw_threshold_radps", "k_esc_Nm_per_radps", "engine_restore_Nm_per_s",
-                 "ff_max_utilisation")  # fmt: skip
+                 "ff_max_utilisation")
 
 
 class ESCData(NamedTuple):
@@ -71,7 +71,7 @@ class ESCPolicy:
     @classmethod
     def of(cls, gains: ESCGains) -> "ESCPolicy":
         return cls(bool(gains.brush_feedforward), bool(gains.sideslip_feedforward),
-                   gains.yaw_exit_threshold_radps is not None)  # fmt: skip
+                   gains.yaw_exit_threshold_radps is not None)
 
     @staticmethod
     def data(params: VehicleParams, gains: ESCGains, scenario) -> ESCData:
@@ -86,7 +86,7 @@ class ESCPolicy:
             knots_kappa=np.asarray(road.knots_kappa, dtype=float),
             scenario=np.asarray([scenario.v_ref_mps, scenario.e_ref_m,
                                  scenario.control_period_s, scenario.friction.base_mu],
-                                dtype=float),  # fmt: skip
+                                dtype=float),
         )
 
     def init(self, c: ESCData) -> ESCJaxState:
@@ -143,7 +143,7 @@ class ESCPolicy:
         tau_eng = jnp.where(active, 0.0, tau_eng)
         brakes = jnp.where(jnp.arange(4) == wheel, brakes - k_esc * jnp.abs(yaw_err), brakes)
         brake_max = jnp.stack([p.tau_brake_f_max, p.tau_brake_f_max,
-                               p.tau_brake_r_max, p.tau_brake_r_max]) / 2.0  # fmt: skip
+                               p.tau_brake_r_max, p.tau_brake_r_max]) / 2.0
         brakes = jnp.maximum(brakes, -brake_max)
         tau_eng = jnp.minimum(tau_eng, u_prev[1] + restore * period)
 
@@ -160,7 +160,7 @@ class ESCPolicy:
         info = jnp.stack([
             active.astype(float), mode, wheel.astype(float), r_int, yaw_err,
             delta_ff, delta_fb, e_la, force,
-        ])  # fmt: skip
+        ])
         return u_prev, u_end, new_state, info
 
     def _feedforward(self, p: VehicleParams, kappa, vx, mu, ff_max):

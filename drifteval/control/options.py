@@ -60,7 +60,7 @@ class Option:
             return what + (" (inf allowed)" if self.inf_ok else "")
         left = "(" if self.low_open or self.low is None else "["
         right = "]" if (self.inf_ok and self.high is None) or not (
-            self.high_open or self.high is None) else ")"  # fmt: skip
+            self.high_open or self.high is None) else ")"
         return f"{what} in {left}{lo}, {hi}{right}"
 
     def check(self, value: Any) -> Any:
@@ -125,7 +125,7 @@ def from_dataclass(cls: type, ranges: dict[str, dict[str, Any]]) -> tuple[Option
             raise AssertionError(f"{cls.__name__}.{f.name}: unsupported option type {f.type}")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         out.append(Option(f.name, kind, default, none_ok="None" in ann, doc=docs.get(f.name, ""),
-                          **ranges[f.name]))  # fmt: skip
+                          **ranges[f.name]))
     return tuple(out)
 
 
@@ -145,14 +145,14 @@ def from_signature(factory: Any) -> tuple[tuple[Option, ...], bool]:
         if k == 0 or p.kind is p.VAR_POSITIONAL or p.default is p.empty or p.name == "params":
             continue
         kind = next((n for n, t in (("bool", bool), ("int", int), ("float", float),
-                                    ("str", str)) if type(p.default) is t), None)  # fmt: skip
+                                    ("str", str)) if type(p.default) is t), None)
         if kind is not None:
             out.append(Option(p.name, kind, p.default, inf_ok=kind == "float"))
     return tuple(out), var_kw
 
 
 def check_all(options: tuple[Option, ...], values: dict[str, Any], *, open_ended: bool = False,
-              where: str = "") -> dict[str, Any]:  # fmt: skip
+              where: str = "") -> dict[str, Any]:
     """``values`` checked against the declaration: an unknown name lists the allowed ones
     (unless ``open_ended``); returns the normalised values."""
     by_name = {o.name: o for o in options}
@@ -189,7 +189,7 @@ def field_comments(cls: type) -> dict[str, str]:
             continue
         head = text.split(":", 1)[0]
         if head in names and ":" in text:
-            doc = trailing.get(line_no, "").removesuffix("fmt: skip").strip() or " ".join(block)
+            doc = trailing.get(line_no, "").strip() or " ".join(block)
             out[head] = doc
         block = []
     return out

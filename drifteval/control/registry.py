@@ -92,7 +92,7 @@ class ControllerInfo:
     def factory(self):
         if self.is_import_path and not _IMPORT_PATHS_ALLOWED.get():
             raise CodeNotLoaded(f"controller {self.ref!r} is an import path: code, imported only "
-                                "when runs are launched")  # fmt: skip
+                                "when runs are launched")
         return _load(self.target, self.ref)
 
     @property
@@ -122,7 +122,7 @@ class ControllerInfo:
     def check_options(self, values: dict[str, Any]) -> dict[str, Any]:
         """``values`` checked against the declaration (:class:`OptionError` if bad)."""
         return check_all(self.options, values, open_ended=self.open_ended,
-                         where=f" of controller {self.ref!r}")  # fmt: skip
+                         where=f" of controller {self.ref!r}")
 
 
 def entry_points() -> dict[str, tuple[str, str]]:
@@ -224,7 +224,7 @@ def error_text(err: BaseException, limit: int = ERROR_TEXT_LIMIT) -> str:
         text = " ".join(str(err).split())
     else:
         text = ", ".join(" ".join(str(a).split()) if isinstance(a, (str, int, float)) else
-                         f"<{type(a).__name__} object>" for a in err.args)  # fmt: skip
+                         f"<{type(a).__name__} object>" for a in err.args)
     if len(text) > limit:
         text = text[: limit - 3] + "..."
     return f"{type(err).__name__}: {text}" if text else type(err).__name__

@@ -44,7 +44,7 @@ RESERVED = frozenset("""
     dfz distance dphi drifteval duckdb e error git grid host ice jax jaxlib lat loop max mean meas
     message min mu numpy omega osqp other psi pyarrow python r road run s scenario scipy seed sim
     source spec started status t tau theta v vehicle vx vy wall worker x y
-""".split())  # fmt: skip
+""".split())
 
 
 class ReportError(ValueError):
@@ -77,11 +77,11 @@ def _checked_namespace(ctrl: Any, ns: Any) -> str:
     if not isinstance(ns, str) or not _NAMESPACE.fullmatch(ns):
         raise ReportError(f"controller {controller_name(ctrl)!r}: namespace {ns!r} is not a "
                           f"lower-case word of letters and digits (at most 16 characters, "
-                          f"starting with a letter)")  # fmt: skip
+                          f"starting with a letter)")
     if reserved(ns):
         raise ReportError(f"controller {controller_name(ctrl)!r}: namespace {ns!r} is taken by "
                           f"the harness's own columns; choose another (default "
-                          f"{DEFAULT_NAMESPACE!r})")  # fmt: skip
+                          f"{DEFAULT_NAMESPACE!r})")
     return ns
 
 
@@ -100,16 +100,16 @@ def column_names(ctrl: Any, keys, what: str) -> dict[Any, str]:
     for key in keys:
         if not isinstance(key, str) or not _KEY.fullmatch(key):
             raise _error(ctrl, what, key, "is not a valid column name (letters, digits and _ "
-                                          "only)")  # fmt: skip
+                                          "only)")
         kept = any(key.startswith(p) and len(key) > len(p) for p in prefixes)
         column = key if kept else prefixes[0] + key
         if len(column) > MAX_COLUMN_CHARS:
             raise _error(ctrl, what, key, f"makes the column {column[:20]}... of {len(column)} "
-                                          f"characters (at most {MAX_COLUMN_CHARS})")  # fmt: skip
+                                          f"characters (at most {MAX_COLUMN_CHARS})")
         if column.lower() in seen:
             raise _error(ctrl, what, key, f"names the column {column!r} as the key "
                                           f"{seen[column.lower()]!r} does (column names ignore "
-                                          f"case)")  # fmt: skip
+                                          f"case)")
         seen[column.lower()] = key
         out[key] = column
     return out
@@ -143,7 +143,7 @@ def trace_columns(ctrl: Any, columns: dict[str, Any]) -> dict[str, np.ndarray]:
             bad = next(v for v in values if not _is_number(v))
             raise _error(ctrl, "info key", key, f"has the value {_short(bad)} of type "
                                                 f"{type(bad).__name__}; info values are "
-                                                f"numbers") from None  # fmt: skip
+                                                f"numbers") from None
     return out
 
 
@@ -161,7 +161,7 @@ def _summary_value(ctrl: Any, key: str, value: Any) -> float | str:
         return _number(value)
     raise _error(ctrl, "summary key", key, f"has the value {_short(value)} of type "
                                            f"{type(value).__name__}; summary values are numbers "
-                                           f"or strings")  # fmt: skip
+                                           f"or strings")
 
 
 def _is_number(value: Any) -> bool:

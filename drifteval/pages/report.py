@@ -130,7 +130,7 @@ def _summary(t1: pd.DataFrame, arms: list[str]) -> dict[str, Any]:
     if {"n_ended", "n_lost"} <= set(t1.columns):
         skip.add("n_failed")  # = n_ended + n_lost, both shown
     columns = [c for c in t1.columns
-               if c not in skip and not c.endswith(("_ci_low", "_ci_high"))]  # fmt: skip
+               if c not in skip and not c.endswith(("_ci_low", "_ci_high"))]
     rank = {a: i for i, a in enumerate(arms)}
     t1 = t1.assign(_rank=t1["arm"].map(rank)).sort_values(["v_ref_mps", "_rank"], kind="stable")
     rows = []
@@ -151,10 +151,10 @@ def _ci_rows(ci: pd.DataFrame, metrics: list[str]) -> list[dict[str, Any]]:
         sel = sel.set_index("metric")
         cells = [{"median": sel.loc[m, "median"], "lo": sel.loc[m, "ci_low"],
                   "hi": sel.loc[m, "ci_high"], "digits": _digits(m)} if m in sel.index else None
-                 for m in metrics]  # fmt: skip
+                 for m in metrics]
         n_ended = int(sel["n_ended"].max()) if "n_ended" in sel else 0
         rows.append({"v_ref_mps": float(v), "arm": str(arm), "n": int(sel["n"].max()),
-                     "n_ended": n_ended, "cells": cells})  # fmt: skip
+                     "n_ended": n_ended, "cells": cells})
     return _by_speed(rows)
 
 
@@ -166,14 +166,14 @@ def _paired(pt: pd.DataFrame) -> dict[str, Any]:
              "n_lost_pairs": int(r["n_lost_pairs"]),
              "median_diff": r["median_diff"], "n_arm_lower": int(r["n_arm_lower"]), "W": r["W"],
              "p": r["p_value"], "p_holm": r["p_holm"], "reject": bool(r[reject]),
-             "note": r["note"]} for _, r in pt.iterrows()]  # fmt: skip
+             "note": r["note"]} for _, r in pt.iterrows()]
     return {"rows": _by_speed(rows), "n_tests": int(pt["p_value"].notna().sum()),
             "n_rows": len(pt), "n_speeds": int(pt["v_ref_mps"].nunique()),
             "n_arms": int(pt["arm"].nunique()), "n_metrics": int(pt["metric"].nunique())}
 
 
 def _outlier_figures(folder: Path, runs: pd.DataFrame, top: pd.DataFrame, files_dir: Path,
-                     kind: str, arms: list[str]) -> dict[str, dict[str, str]]:  # fmt: skip
+                     kind: str, arms: list[str]) -> dict[str, dict[str, str]]:
     """Trace figure of each outlier and, when other arms' traces of the same unit exist, an
     overlay of every arm's run there (in the order ``arms``), into ``files_dir``: run_id ->
     {"trace" | "arms": file name}."""
@@ -206,7 +206,7 @@ def _outlier_figures(folder: Path, runs: pd.DataFrame, top: pd.DataFrame, files_
             continue
         trace, scenario = loaded
         fig = plot_trace(trace, scenario, title=f"{r['arm']}, ice set {r['ice_set']}, "
-                         f"{r['v_ref_mps']:g} m/s ({r['run_id']})")  # fmt: skip
+                         f"{r['v_ref_mps']:g} m/s ({r['run_id']})")
         save_figure(fig, files_dir / f"{r['run_id']}.png")
         plt.close(fig)
         files = {"trace": f"{files_dir.name}/{r['run_id']}.png"}
@@ -233,7 +233,7 @@ def _outlier_figures(folder: Path, runs: pd.DataFrame, top: pd.DataFrame, files_
 
 
 def _outliers(folder: Path, out: Path, runs: pd.DataFrame, kind: str, arms: list[str], n: int,
-              trace_figures: bool) -> dict[str, Any]:  # fmt: skip
+              trace_figures: bool) -> dict[str, Any]:
     metric, largest = stats.OUTLIER_METRIC[kind]
     top = stats.outliers(runs, n, metric, largest)
     figures = {}
@@ -253,7 +253,7 @@ def _outliers(folder: Path, out: Path, runs: pd.DataFrame, kind: str, arms: list
                      "values": [{"value": r.get(m), "digits": _digits(m)} for m in metrics],
                      "flag": bool(r.get(flag)) if _finite(r.get(flag)) is not None else False,
                      "status": _text(r.get("status")), "outcome": outcomes[k],
-                     "links": figures.get(str(r["run_id"]), {})})  # fmt: skip
+                     "links": figures.get(str(r["run_id"]), {})})
     return {"n": n, "metric": metric, "largest": largest, "metrics": metrics, "flag": flag,
             "rows": rows}
 
@@ -273,7 +273,7 @@ def _failed(runs: pd.DataFrame) -> dict[str, list[dict[str, Any]]]:
             "max_abs_lat_err_m": r.get(metric),
             "departed": bool(r.get("departed")) if _finite(r.get("departed")) is not None
             else None,
-            "message": _text(r.get("message")) or _text(r.get("error"))})  # fmt: skip
+            "message": _text(r.get("message")) or _text(r.get("error"))})
     return out
 
 
@@ -316,17 +316,17 @@ def _provenance(manifest: dict[str, Any], runs: pd.DataFrame) -> list[dict[str, 
         ("total run wall time", _duration(wall), False),
         ("report generated", f"{datetime.now(timezone.utc).isoformat(timespec='seconds')} on "
                              f"{socket.gethostname()}", False),
-    ]  # fmt: skip
+    ]
     if "vehicle_preset" in runs:
         items.insert(11, ("vehicle presets of the runs", distinct("vehicle_preset"), False))
     if manifest.get("history"):
         items.append(("spec history", f"{len(manifest['history'])} earlier spec(s) extended",
-                      False))  # fmt: skip
+                      False))
     return [{"label": k, "value": _text(v), "code": c} for k, v, c in items]
 
 
 def _arms(arms: list[str], baseline: str, runs: pd.DataFrame,
-          t1: pd.DataFrame) -> list[dict[str, Any]]:  # fmt: skip
+          t1: pd.DataFrame) -> list[dict[str, Any]]:
     """Per arm its controllers and its finished runs by outcome: ok, ended (by the controller
     or the plant; counted, by status) and lost (left out, by status)."""
     out = []
@@ -344,7 +344,7 @@ def _arms(arms: list[str], baseline: str, runs: pd.DataFrame,
                     "baseline": a == baseline, "n_done": len(mine),
                     "n_ok": int((kinds == "ok").sum()) if len(mine) else 0,
                     "n_ended": len(ended), "ended": _by_status(ended),
-                    "n_lost": len(lost), "lost": _by_status(lost, lost=True)})  # fmt: skip
+                    "n_lost": len(lost), "lost": _by_status(lost, lost=True)})
     return out
 
 
@@ -352,7 +352,7 @@ def _arms(arms: list[str], baseline: str, runs: pd.DataFrame,
 
 
 def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTLIERS,
-                   trace_figures: bool = True) -> dict[str, Any]:  # fmt: skip
+                   trace_figures: bool = True) -> dict[str, Any]:
     """Everything the template shows of the campaign folder ``folder``, as plain dicts, lists,
     strings and numbers (figures as data URIs); writes the outliers' trace figures to
     ``<out stem>_files/`` when ``trace_figures``."""
@@ -375,7 +375,7 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
     failed = _failed(runs)
 
     figures = [{**info, "src": _png_data_uri(fig)}
-               for _, info, fig in cplots.campaign_figures(runs, manifest)]  # fmt: skip
+               for _, info, fig in cplots.campaign_figures(runs, manifest)]
     paired = None
     if baseline in have_counted and have_counted - {baseline}:
         paired = _paired(stats.paired_tests(runs, baseline, paired_metrics, arms))
@@ -405,7 +405,7 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
         "failed": failed,
         "provenance": _provenance(manifest, runs),
         "spec_text": manifest.get("spec_text", ""),
-    }  # fmt: skip
+    }
 
 
 def render_report(context: dict[str, Any]) -> str:
@@ -414,14 +414,14 @@ def render_report(context: dict[str, Any]) -> str:
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=True,
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
-                             lstrip_blocks=True, keep_trailing_newline=True)  # fmt: skip
+                             lstrip_blocks=True, keep_trailing_newline=True)
     env.filters.update(num=_num, signed=_signed, speed=_speed, pvalue=_p)
     return env.get_template("report.html.j2").render(**context)
 
 
 def build_report(folder: str | Path, out: str | Path, n_outliers: int = N_OUTLIERS,
                  trace_figures: bool = True,
-                 log: Callable[[str], None] | None = None) -> Path:  # fmt: skip
+                 log: Callable[[str], None] | None = None) -> Path:
     """Write the HTML report of the campaign folder ``folder`` to ``out`` (and the outliers'
     trace figures to ``<out stem>_files/``). Returns ``out``. No import-path controller is
     imported (:class:`~drifteval.control.registry.CodeNotLoaded` if something would need one);

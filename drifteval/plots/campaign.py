@@ -54,7 +54,7 @@ LABELS = {
 # kind -> (metric of the paired figures, its file-name stem)
 PAIRED_FIGURE = {"s1": ("max_abs_lat_err_m", "max_lat_err"),
                  "s2": ("max_abs_lat_err_m", "max_lat_err"),
-                 "s3": ("min_clearance_m", "min_clearance")}  # fmt: skip
+                 "s3": ("min_clearance_m", "min_clearance")}
 LANE_HALF_WIDTH_M = 1.85  # Table I's departure bound, drawn on the max-error axes
 MAX_WIDTH_IN = 7.16  # two paper columns
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -110,7 +110,7 @@ def _label(metric: str) -> str:
 
 def plot_boxes(runs: pd.DataFrame, v_ref_mps: float,
                metrics: Sequence[str] = tuple(stats.BOX_METRICS),
-               arms: Sequence[str] | None = None, title: str | None = None) -> Figure:  # fmt: skip
+               arms: Sequence[str] | None = None, title: str | None = None) -> Figure:
     """One box-plot panel per metric at ``v_ref_mps``, one box per arm with counted (ok or
     ended) runs; points beyond the whiskers are the outliers, their count under each box."""
     import matplotlib.pyplot as plt
@@ -123,7 +123,7 @@ def plot_boxes(runs: pd.DataFrame, v_ref_mps: float,
     width_in = min(MAX_WIDTH_IN, max(3.5, 0.5 * len(drawn) * len(metrics) + 0.5))
     with plt.rc_context(RC):
         fig = plt.figure(figsize=(width_in, 2.3 + (0.3 if len(drawn) > 2 else 0.0)),
-                         layout="constrained")  # fmt: skip
+                         layout="constrained")
         axes = np.atleast_1d(fig.subplots(1, len(metrics)))
         for ax, metric in zip(axes, metrics):
             data = [at_v.loc[at_v["arm"] == a, metric].dropna().to_numpy(float) for a in drawn]
@@ -151,7 +151,7 @@ def _boxes(ax, data, labels, positions, colours, width=0.6) -> None:
                     tick_labels=labels, whis=1.5,
                     medianprops={"color": "k", "linewidth": 1.0},
                     flierprops={"marker": "o", "markersize": 2.5, "markeredgewidth": 0.5,
-                                "markerfacecolor": "none"})  # fmt: skip
+                                "markerfacecolor": "none"})
     for box, flier, c in zip(bp["boxes"], bp["fliers"], colours):
         box.set_facecolor(c)
         box.set_alpha(0.55)
@@ -168,7 +168,7 @@ def _boxes(ax, data, labels, positions, colours, width=0.6) -> None:
 def plot_boxes_by_speed(runs: pd.DataFrame,
                         metrics: Sequence[str] = tuple(stats.BOX_METRICS),
                         arms: Sequence[str] | None = None,
-                        title: str | None = None) -> Figure:  # fmt: skip
+                        title: str | None = None) -> Figure:
     """The metrics stacked; per speed a group with one box per arm."""
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
@@ -187,7 +187,7 @@ def plot_boxes_by_speed(runs: pd.DataFrame,
             all_values = []
             for j, a in enumerate(drawn):
                 data = [ok.loc[(ok["arm"] == a) & (ok["v_ref_mps"] == v), metric]
-                        .dropna().to_numpy(float) for v in speeds]  # fmt: skip
+                        .dropna().to_numpy(float) for v in speeds]
                 pos = [i + (j - (k - 1) / 2) * width for i in range(len(speeds))]
                 _boxes(ax, data, [""] * len(speeds), pos, [colours[a]] * len(pos),
                        width=0.85 * width)
@@ -206,7 +206,7 @@ def plot_boxes_by_speed(runs: pd.DataFrame,
 
 
 def plot_paired(runs: pd.DataFrame, metric: str, a: str, b: str,
-                title: str | None = None) -> Figure:  # fmt: skip
+                title: str | None = None) -> Figure:
     """``metric`` of arm ``a`` (y) against arm ``b`` (x) on the same units
     (:func:`drifteval.analysis.stats.pair_keys`), one marker per speed, with the diagonal;
     log-log when the values are positive and spread over more than :data:`LOG_RATIO`."""
@@ -233,7 +233,7 @@ def plot_paired(runs: pd.DataFrame, metric: str, a: str, b: str,
                        edgecolors=f"C{i}", linewidths=0.7,
                        label=f"{_speed(v)} (n = {len(common)}, {a} lower in "
                              f"{int(np.sum(y < x))}"
-                             f"{f', {n_ended} ended runs' if n_ended else ''})")  # fmt: skip
+                             f"{f', {n_ended} ended runs' if n_ended else ''})")
             values += [x, y]
         v = np.concatenate(values) if values else np.array([])
         v = v[np.isfinite(v)]
@@ -260,7 +260,7 @@ def plot_paired(runs: pd.DataFrame, metric: str, a: str, b: str,
 
 def plot_vs_patch_length(runs: pd.DataFrame, axle: str = "rear",
                          metric: str = "max_abs_lat_err_m", arms: Sequence[str] | None = None,
-                         title: str | None = None) -> Figure:  # fmt: skip
+                         title: str | None = None) -> Figure:
     """``metric`` against the length of the ice patch on ``axle`` (front, rear, both), one
     panel per speed, a colour per arm."""
     import matplotlib.pyplot as plt
@@ -298,7 +298,7 @@ def plot_vs_patch_length(runs: pd.DataFrame, axle: str = "rear",
 def plot_vs_other(runs: pd.DataFrame, column: str,
                   metrics: Sequence[str] = stats.S3_PAIRED_METRICS,
                   arms: Sequence[str] | None = None,
-                  title: str | None = None) -> Figure:  # fmt: skip
+                  title: str | None = None) -> Figure:
     """S3: each of ``metrics`` (columns of panels) against the oncoming car's parameter
     ``column`` (an ``other_*`` column), one row of panels per speed; a colour per arm, its runs
     as points (side by side at a grid value) and its median per value as a line."""
@@ -342,7 +342,7 @@ def _safe(name: str) -> str:
 
 
 def campaign_figures(runs: pd.DataFrame, spec: Mapping[str, Any] | None = None,
-                     ) -> Iterator[tuple[str, dict[str, Any], Figure]]:  # fmt: skip
+                     ) -> Iterator[tuple[str, dict[str, Any], Figure]]:
     """The figures of the campaign, lazily: ``(file stem, what it shows, figure)``. ``spec``
     (the manifest or its ``spec``) gives the kind, the arm order and the baseline; without it
     they come from ``runs`` (:mod:`drifteval.analysis.stats`). What it shows is a dict with
@@ -356,10 +356,10 @@ def campaign_figures(runs: pd.DataFrame, spec: Mapping[str, Any] | None = None,
     speeds = sorted(ok["v_ref_mps"].unique()) if len(ok) else []
     for v in speeds:
         yield (f"boxes_{v:g}mps", {"kind": "boxes", "v_ref_mps": float(v)},
-               plot_boxes(runs, v, metrics, arms))  # fmt: skip
+               plot_boxes(runs, v, metrics, arms))
     if len(speeds) > 1:
         yield ("boxes_by_speed", {"kind": "boxes_by_speed"},
-               plot_boxes_by_speed(runs, metrics, arms))  # fmt: skip
+               plot_boxes_by_speed(runs, metrics, arms))
     if not len(ok):
         return
     baseline = stats.baseline_arm(spec, arms)
@@ -368,21 +368,21 @@ def campaign_figures(runs: pd.DataFrame, spec: Mapping[str, Any] | None = None,
     for arm in (a for a in arms if a != baseline and {a, baseline} <= with_runs):
         yield (f"paired_{stem}_{_safe(arm)}_vs_{_safe(baseline)}",
                {"kind": "paired", "arm": arm, "baseline": baseline, "metric": metric},
-               plot_paired(runs, metric, arm, baseline))  # fmt: skip
+               plot_paired(runs, metric, arm, baseline))
     if kind == "s3":
         for column in stats.other_columns(ok):
             yield (f"s3_vs_{column.removeprefix('other_')}", {"kind": "vs_other", "column": column},
-                   plot_vs_other(runs, column, arms=arms))  # fmt: skip
+                   plot_vs_other(runs, column, arms=arms))
         return
     for axle in stats.patch_axles(ok):
         yield (f"max_lat_err_vs_{axle}_patch", {"kind": "vs_patch", "axle": axle},
-               plot_vs_patch_length(runs, axle, arms=arms))  # fmt: skip
+               plot_vs_patch_length(runs, axle, arms=arms))
 
 
 def write_campaign_figures(runs: pd.DataFrame, out_dir: str | Path,
                            formats: tuple[str, ...] = ("png", "svg"),
                            spec: Mapping[str, Any] | None = None,
-                           log: Callable[[str], None] | None = None) -> list[Path]:  # fmt: skip
+                           log: Callable[[str], None] | None = None) -> list[Path]:
     """Every figure of :func:`campaign_figures` into ``out_dir``: ``boxes_<v>mps``,
     ``boxes_by_speed`` (more than one speed), ``paired_<metric>_<arm>_vs_<baseline>`` (each arm
     but the baseline), ``max_lat_err_vs_<axle>_patch`` (S1, S2: each axle with patches) or

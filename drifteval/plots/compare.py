@@ -44,7 +44,7 @@ def arm_colours(arms: Sequence[str]) -> dict[str, str]:
     from matplotlib.colors import to_hex
 
     fixed = {a: to_hex(CONTROLLER_COLOURS[str(a).upper()]) for a in arms
-             if str(a).upper() in CONTROLLER_COLOURS}  # fmt: skip
+             if str(a).upper() in CONTROLLER_COLOURS}
     free = [to_hex(c) for c in colormaps["tab10"].colors if to_hex(c) not in fixed.values()]
     rest = [a for a in arms if a not in fixed]
     return {a: fixed.get(a) or free[rest.index(a) % len(free)] for a in arms}
@@ -184,7 +184,7 @@ def plot_runs(traces: dict[str, pd.DataFrame], scenario: Scenario, layout: str =
 
 def plot_stability(tables: dict[str, pd.DataFrame], scenario: Scenario,
                    s_range: tuple[float, float] | None = None,
-                   title: str | None = None) -> Figure:  # fmt: skip
+                   title: str | None = None) -> Figure:
     """Three panels against ``s``: largest Re(eig) of A over the vehicle states (zero line =
     the stability boundary, unstable stretches shaded per run), ``d rdot / d delta`` and
     ``d betadot / d delta``; one line per ``tables`` entry (label -> stability table)."""

@@ -29,7 +29,7 @@ def plot_along_axis(summary: "pd.DataFrame", axis: str, *, title: str = "") -> "
     scale, unit = (1e3, "ms") if axis.endswith("_s") else (1.0, "")
     with plt.rc_context(RC):
         fig, axes = plt.subplots(2, len(speeds), figsize=(4.2 * len(speeds), 6.0), squeeze=False,
-                                 sharex=True, constrained_layout=True)  # fmt: skip
+                                 sharex=True, constrained_layout=True)
         for j, v in enumerate(speeds):
             at_v = frame[frame["v_ref_mps"] == v]
             for arm in arms:

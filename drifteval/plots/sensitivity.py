@@ -45,7 +45,7 @@ def _unit(output: str) -> str:
 def _label(output: str) -> str:
     text = output.replace("_max_abs_beta_deg", r" max $|\beta|$").replace(
         "_max_abs_lat_err_m", r" max $|e - e_\mathrm{ref}|$").replace(
-        "_max_off_road_m", " max off road")  # fmt: skip
+        "_max_off_road_m", " max off road")
     text = {"max_abs_beta_deg": r"max $|\beta|$", "max_abs_lat_err_m": r"max $|e-e_\mathrm{ref}|$",
             "max_off_road_m": "max off road", "departed": "departed (0/1)"}.get(text, text)
     return text
@@ -57,7 +57,7 @@ def _select(result: SensitivityResult, arm: str, output: str, top: int | None):
 
 
 def plot_tornado(result: SensitivityResult, arm: str, output: str, *, top: int | None = 10,
-                 paper: float | None = None, ax=None) -> Figure:  # fmt: skip
+                 paper: float | None = None, ax=None) -> Figure:
     """Tornado of ``mu_star`` for ``arm``'s ``output``, the ``top`` largest (None: all)."""
     import matplotlib.pyplot as plt
 
@@ -65,7 +65,7 @@ def plot_tornado(result: SensitivityResult, arm: str, output: str, *, top: int |
     with plt.rc_context(RC):
         if ax is None:
             fig, ax = plt.subplots(figsize=(WIDTH_IN, 0.6 + 0.17 * max(len(t), 1)),
-                                   layout="constrained")  # fmt: skip
+                                   layout="constrained")
         else:
             fig = ax.figure
         y = np.arange(len(t))
@@ -73,11 +73,11 @@ def plot_tornado(result: SensitivityResult, arm: str, output: str, *, top: int |
         for yi, row in zip(y, t.itertuples(index=False)):
             one_sign = abs(row.mu) >= ONE_SIGN * row.mu_star if row.mu_star > 0 else True
             ax.barh(yi, row.mu_star, color=colour if one_sign else "white", edgecolor=colour,
-                    hatch=None if one_sign else "////", height=0.7)  # fmt: skip
+                    hatch=None if one_sign else "////", height=0.7)
             ax.errorbar(row.mu_star, yi, xerr=row.mu_star_conf, color="k", lw=0.6, capsize=1.5)
             if one_sign and row.mu_star > 0:
                 ax.text(row.mu_star + row.mu_star_conf, yi, " +" if row.mu > 0 else " -",
-                        va="center", fontsize=RC["font.size"] - 1)  # fmt: skip
+                        va="center", fontsize=RC["font.size"] - 1)
         ax.set_yticks(y, list(t["parameter"]))
         unit = _unit(output)
         n = int(t["n_trajectories"].iloc[0]) if len(t) else 0
@@ -92,7 +92,7 @@ def plot_tornado(result: SensitivityResult, arm: str, output: str, *, top: int |
 
 
 def plot_mu_star_sigma(result: SensitivityResult, arm: str, output: str, *, label_top: int = 6,
-                       ax=None) -> Figure:  # fmt: skip
+                       ax=None) -> Figure:
     """Morris's ``sigma`` against ``mu_star`` for ``arm``'s ``output``, the ``label_top``
     largest labelled; the line ``sigma = mu_star`` drawn."""
     import matplotlib.pyplot as plt
@@ -105,13 +105,13 @@ def plot_mu_star_sigma(result: SensitivityResult, arm: str, output: str, *, labe
             fig = ax.figure
         colour = ARM_COLOURS.get(arm, "tab:green")
         ax.errorbar(t["mu_star"], t["sigma"], xerr=t["mu_star_conf"], fmt="o", ms=3,
-                    color=colour, ecolor="0.6", elinewidth=0.6, capsize=0)  # fmt: skip
+                    color=colour, ecolor="0.6", elinewidth=0.6, capsize=0)
         top = max(float(t["mu_star"].max() + t["mu_star_conf"].max()), float(t["sigma"].max()),
-                  1e-12) if len(t) else 1.0  # fmt: skip
+                  1e-12) if len(t) else 1.0
         ax.plot([0, top], [0, top], color="0.5", lw=0.6, ls="--")
         for row in t.head(label_top).itertuples(index=False):
             ax.annotate(row.parameter, (row.mu_star, row.sigma), fontsize=RC["font.size"] - 2,
-                        xytext=(2, 2), textcoords="offset points")  # fmt: skip
+                        xytext=(2, 2), textcoords="offset points")
         unit = _unit(output)
         ax.set_xlabel(rf"$\mu^*$ [{unit}]")
         ax.set_ylabel(rf"$\sigma$ [{unit}]")
@@ -132,7 +132,7 @@ def headline_figures(result: SensitivityResult,
         if not len(result.top(arm, output, 1)):
             continue
         figures[f"tornado_{arm}_{output}"] = plot_tornado(result, arm, output, top=top,
-                                                          paper=paper)  # fmt: skip
+                                                          paper=paper)
         figures[f"mustar_sigma_{arm}_{output}"] = plot_mu_star_sigma(result, arm, output)
     return figures
 
@@ -171,10 +171,10 @@ def plot_reachable(outputs, *, trials=None, paper_beta_deg: float = 40.0,
     with plt.rc_context(RC):
         fig, (a, b) = plt.subplots(1, 2, figsize=(2 * WIDTH_IN, 2.6), layout="constrained")
         a.scatter(mpc["rear_max_abs_lat_err_m"], mpc["rear_max_abs_beta_deg"], s=6,
-                  color="tab:blue", alpha=0.5, label="screening runs")  # fmt: skip
+                  color="tab:blue", alpha=0.5, label="screening runs")
         both = mpc.join(esc, lsuffix="_mpc", rsuffix="_esc", how="inner")
         b.scatter(both["rear_max_abs_lat_err_m_mpc"], both["rear_max_abs_lat_err_m_esc"], s=6,
-                  color="tab:purple", alpha=0.5, label="screening runs")  # fmt: skip
+                  color="tab:purple", alpha=0.5, label="screening runs")
         if trials is not None and len(trials):
             a.scatter(trials["out:s2_mpc_rear_max_abs_lat_err_m"],
                       trials["out:s2_mpc_rear_max_abs_beta_deg"], s=10, marker="s",
@@ -183,9 +183,9 @@ def plot_reachable(outputs, *, trials=None, paper_beta_deg: float = 40.0,
                       trials["out:s2_esc_rear_max_abs_lat_err_m"], s=10, marker="s",
                       facecolor="none", edgecolor="k", lw=0.6, label="calibration trials")
         a.scatter([paper_mpc_err_m], [paper_beta_deg], marker="*", s=120, color="tab:red",
-                  zorder=5, label="paper")  # fmt: skip
+                  zorder=5, label="paper")
         b.scatter([paper_mpc_err_m], [paper_esc_err_m], marker="*", s=120, color="tab:red",
-                  zorder=5, label="paper")  # fmt: skip
+                  zorder=5, label="paper")
         a.set_xlabel(r"MPC max $|e - e_\mathrm{ref}|$ after the rear patch [m]")
         a.set_ylabel(r"MPC max $|\beta|$ after the rear patch [deg]")
         b.set_xlabel(r"MPC max $|e - e_\mathrm{ref}|$ after the rear patch [m]")

@@ -32,7 +32,7 @@ WINDOW_S = (-1.6, 2.4)  # default window around the closest approach
 MARGIN_M = 8.0
 MIN_HALF_SPAN_M = 30.0  # a panel shows at least 60 m of road (a common scale, mostly)
 REQUIRED = ("t_s", "X_m", "Y_m", "psi_rad", "vx_mps", "vy_mps", "beta_rad",
-            "other_X_m", "other_Y_m", "other_psi_rad", "other_beta_rad")  # fmt: skip
+            "other_X_m", "other_Y_m", "other_psi_rad", "other_beta_rad")
 
 
 def default_times(trace: pd.DataFrame, n_panels: int = 3, per_panel: int = 4) -> list[list[float]]:
@@ -71,7 +71,7 @@ def plot_snapshots(
     missing = [c for c in REQUIRED if c not in trace]
     if missing:
         raise ValueError(f"trace has no other car (missing columns {', '.join(missing)}); "
-                         f"snapshots need an S3 run")  # fmt: skip
+                         f"snapshots need an S3 run")
     if times is None:
         panels = default_times(trace, n_panels, per_panel)
     elif len(times) and np.ndim(times[0]) == 0:
@@ -87,7 +87,7 @@ def plot_snapshots(
     half_l, half_w = 0.5 * car.body_length_m, 0.5 * car.body_width_m
     rc = {"font.size": FONTSIZE, "axes.titlesize": FONTSIZE, "axes.labelsize": FONTSIZE,
           "legend.fontsize": FONTSIZE - 1, "xtick.labelsize": FONTSIZE,
-          "ytick.labelsize": FONTSIZE}  # fmt: skip
+          "ytick.labelsize": FONTSIZE}
     with plt.rc_context(rc):
         fig = plt.figure(figsize=(7.0, 1.9 * len(panels) + 0.6), layout="constrained")
         axes = np.atleast_1d(fig.subplots(len(panels), 1))
@@ -97,7 +97,7 @@ def plot_snapshots(
             d = np.hypot(np.r_[rows["X_m"], rows["other_X_m"]][:, None]
                          - np.r_[rows["X_m"], rows["other_X_m"]][None, :],
                          np.r_[rows["Y_m"], rows["other_Y_m"]][:, None]
-                         - np.r_[rows["Y_m"], rows["other_Y_m"]][None, :])  # fmt: skip
+                         - np.r_[rows["Y_m"], rows["other_Y_m"]][None, :])
             spans.append(float(d.max()))
         for k, (ax, instants) in enumerate(zip(axes, panels)):
             half_span = max(0.5 * spans[k] + MARGIN_M + half_l, MIN_HALF_SPAN_M)
@@ -125,7 +125,7 @@ def plot_snapshots(
             y_hi = max(edge_y.max(), py_all.max() + half_l) + 1.5
             s = np.linspace(s_mid + x_lo - 20.0, s_mid + x_hi + 20.0, 400)
             for e_line, style in ((road.left_edge_m, "-"), (road.right_edge_m, "-"),
-                                  (0.0, (0, (4, 3)))):  # fmt: skip
+                                  (0.0, (0, (4, 3)))):
                 ax.plot(*view(*road.frenet_to_xy(s, np.full_like(s, e_line))), color="k",
                         linewidth=0.8 if style == "-" else 0.6, linestyle=style)
             if scenario.other is not None:
@@ -136,7 +136,7 @@ def plot_snapshots(
                 ax.add_patch(Polygon(np.c_[np.r_[outer[0], inner[0][::-1]],
                                            np.r_[outer[1], inner[1][::-1]]],
                                      color=ICE_COLOUR, alpha=0.35, linewidth=0,
-                                     label="ice (other car)" if k == 0 else None))  # fmt: skip
+                                     label="ice (other car)" if k == 0 else None))
             window = (t >= instants[0] - 0.5) & (t <= instants[-1] + 0.5)
             for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
                 ax.plot(*view(trace[f"{prefix}X_m"][window], trace[f"{prefix}Y_m"][window]),
@@ -158,11 +158,11 @@ def plot_snapshots(
                     ax.annotate("", xy=(px + 4.0 * np.cos(chi + rot), py + 4.0 * np.sin(chi + rot)),
                                 xytext=(px, py), zorder=5,
                                 arrowprops=dict(arrowstyle="->", color="k", linewidth=0.7,
-                                                alpha=alpha))  # fmt: skip
+                                                alpha=alpha))
                 px, py = view(row["X_m"], row["Y_m"])
                 ax.text(px, py - 2.6, f"{row['t_s']:.1f} s\n{np.degrees(row['beta_rad']):.0f}°",
                         ha="center", va="top", fontsize=FONTSIZE - 2, color=EGO_COLOUR,
-                        zorder=6)  # fmt: skip
+                        zorder=6)
             ax.set_xlim(x_lo, x_hi)
             ax.set_ylim(y_lo, y_hi)
             ax.set_aspect("equal", adjustable="box")
@@ -176,7 +176,7 @@ def plot_snapshots(
         handles = [Line2D([], [], color=EGO_COLOUR, linewidth=4, label="ego"),
                    Line2D([], [], color=OTHER_COLOUR, linewidth=4, label="other car"),
                    Line2D([], [], color="k", marker=r"$\rightarrow$", linestyle="none",
-                          markersize=8, label="velocity (vs body: sideslip)")]  # fmt: skip
+                          markersize=8, label="velocity (vs body: sideslip)")]
         if scenario.other is not None:
             from matplotlib.patches import Patch
 

@@ -42,7 +42,7 @@ def run_title(trace: pd.DataFrame, scenario: Scenario) -> str:
         title += (f": collided {'yes' if m['collided'] else 'no'}, min clearance "
                   f"{m.get('min_clearance_m') or 0.0:.2f} m, off road "
                   f"{m.get('max_off_road_m') or 0.0:.2f} m, max |beta| "
-                  f"{m.get('max_abs_beta_deg') or 0.0:.0f} deg")  # fmt: skip
+                  f"{m.get('max_abs_beta_deg') or 0.0:.0f} deg")
     return title
 
 
@@ -54,7 +54,7 @@ def plot_trace(trace: pd.DataFrame, scenario: Scenario, title: str | None = None
     s = trace["s_m"].to_numpy()
     rc = {"font.size": FONTSIZE, "axes.titlesize": FONTSIZE, "axes.labelsize": FONTSIZE,
           "legend.fontsize": FONTSIZE - 2, "xtick.labelsize": FONTSIZE,
-          "ytick.labelsize": FONTSIZE}  # fmt: skip
+          "ytick.labelsize": FONTSIZE}
     with plt.rc_context(rc):
         fig = plt.figure(figsize=FIGSIZE_IN, layout="constrained")
         axes = fig.subplots(6, 1, sharex=True)

@@ -196,7 +196,7 @@ class FrictionMap:
         object.__setattr__(self, "patches", patches)
 
     def mu_at(self, s, axle: str, e=None, *, e_ref_m: float | None = None,
-              lane_width_m: float | None = None) -> np.ndarray:  # fmt: skip
+              lane_width_m: float | None = None) -> np.ndarray:
         """Friction coefficient seen by ``axle`` ("front" or "rear") at ``s`` and lateral position
         ``e`` (broadcast together). ``e = None``: by axle only, every patch taken over the full
         width (as :func:`mu_at_jax` without ``e``). Sides need ``e_ref_m`` and ``lane_width_m``
@@ -223,7 +223,7 @@ class FrictionMap:
         return self.mu_at(s, "rear")
 
     def to_arrays(self, max_patches: int = MAX_PATCHES, *, e_ref_m: float | None = None,
-                  lane_width_m: float | None = None) -> FrictionArrays:  # fmt: skip
+                  lane_width_m: float | None = None) -> FrictionArrays:
         """Pack into fixed-size jax arrays, padded with inert patches; at most ``max_patches``.
         Sides become bands of the ego lane centred at ``e_ref_m``, ``lane_width_m`` wide (needed
         only when a patch has a side)."""
@@ -289,7 +289,7 @@ def parse_patch_spec(spec: str, mu: float = ICE_MU) -> IcePatch:
         side = fields.pop().lower()
     elif len(fields) in (4, 5) and fields[-1] and fields[-1][0].isalpha():
         raise ValueError(f"bad ice patch {spec!r}: side {fields[-1]!r} is not one of "
-                         f"{', '.join(SIDES)}")  # fmt: skip
+                         f"{', '.join(SIDES)}")
     if len(fields) not in (3, 4):
         raise ValueError(f"bad ice patch {spec!r}: expected {SPEC_FORMAT}")
     axle = fields[0].lower()
@@ -307,7 +307,7 @@ def parse_patch_spec(spec: str, mu: float = ICE_MU) -> IcePatch:
     patch_mu = numbers[2] if len(numbers) == 3 else mu
     try:
         return IcePatch(axle=axle, start_m=numbers[0], length_m=numbers[1], mu=patch_mu,
-                        side=side)  # fmt: skip
+                        side=side)
     except ValueError as err:
         raise ValueError(f"bad ice patch {spec!r}: {err}") from None
 

@@ -149,7 +149,7 @@ class LoopConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"latency_s": self.latency_s, "noise": dict(self.noise),
-                             "bias": dict(self.bias), "seed": self.seed}  # fmt: skip
+                             "bias": dict(self.bias), "seed": self.seed}
         d["jitter"] = None if self.jitter is None else self.jitter.to_dict()
         return d
 
@@ -159,13 +159,13 @@ class LoopConfig:
         unknown = sorted(set(data) - {"latency_s", "jitter", "noise", "bias", "seed"})
         if unknown:
             raise LoopError("loop", f"unknown loop field(s) {', '.join(unknown)}; allowed: "
-                            "latency_s, jitter, noise, bias, seed")  # fmt: skip
+                            "latency_s, jitter, noise, bias, seed")
         jitter = data.get("jitter")
         return cls(latency_s=data.get("latency_s", 0.0),
                    jitter=None if jitter is None else Jitter.from_dict(jitter),
                    noise=tuple(sorted((data.get("noise") or {}).items())),
                    bias=tuple(sorted((data.get("bias") or {}).items())),
-                   seed=int(data.get("seed", 0)))  # fmt: skip
+                   seed=int(data.get("seed", 0)))
 
 
 def _is_number(value: Any) -> bool:
@@ -175,7 +175,7 @@ def _is_number(value: Any) -> bool:
 def check_latency(key: str, value: Any) -> float:
     """``value`` as seconds if it is a valid latency, else :class:`LoopError` naming ``key``."""
     allowed = (f"a number of seconds in [0, {MAX_LATENCY_S:g}) that is a whole number of "
-               f"{PLANT_STEP_S * 1e3:g} ms plant steps")  # fmt: skip
+               f"{PLANT_STEP_S * 1e3:g} ms plant steps")
     if not _is_number(value) or not math.isfinite(value) or not 0.0 <= value < MAX_LATENCY_S:
         raise LoopError(key, f"{key} must be {allowed}, got {value!r}")
     steps = value / PLANT_STEP_S
@@ -198,11 +198,11 @@ def check_jitter(key: str, jitter: Jitter, latency_s: float = 0.0, shown: str | 
     if not all(_is_number(v) and math.isfinite(v) for v in (jitter.a, jitter.b, low, high)):
         raise LoopError(key, f"{key} needs finite numbers, got {shown}")
     if jitter.kind == "uniform" and jitter.a > jitter.b or jitter.kind == "normal" and (
-            jitter.b < 0.0 or jitter.low > jitter.high):  # fmt: skip
+            jitter.b < 0.0 or jitter.low > jitter.high):
         raise LoopError(key, f"{key} needs low <= high and sd >= 0, got {shown}")
     if latency_s + high >= MAX_LATENCY_S:
         raise LoopError(key, f"latency plus {key} must stay below {MAX_LATENCY_S:g} s, got "
-                        f"{latency_s:g} + up to {high:g}")  # fmt: skip
+                        f"{latency_s:g} + up to {high:g}")
 
 
 def check_channel(key: str, name: str, value: Any, *, noise: bool) -> float:

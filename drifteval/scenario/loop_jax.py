@@ -68,7 +68,7 @@ def queue_length(cfg: LoopConfig, n_sub: int) -> int:
 
 
 def loop_parts(cfg: LoopConfig | None, ideal_actuators: bool,
-               n_sub: int) -> tuple[LoopStatic, LoopData] | None:  # fmt: skip
+               n_sub: int) -> tuple[LoopStatic, LoopData] | None:
     """The static and numeric parts of a run's loop, or None for the ideal loop (no latency,
     jitter or sensing error, ideal actuators: the closed loop's plain program)."""
     if (cfg is None or cfg.ideal) and ideal_actuators:
@@ -78,16 +78,16 @@ def loop_parts(cfg: LoopConfig | None, ideal_actuators: bool,
     jit = cfg.jitter
     static = LoopStatic(queue=queue_length(cfg, n_sub), jitter="" if jit is None else jit.kind,
                         sensing=cfg.has_sensing, actuators=not ideal_actuators,
-                        n_sub=int(n_sub))  # fmt: skip
+                        n_sub=int(n_sub))
     noise, bias = np.zeros(N_CHANNELS), np.zeros(N_CHANNELS)
     for name, v in cfg.noise_si().items():
         noise[_CH[name]] = v
     for name, v in cfg.bias_si().items():
         bias[_CH[name]] = v
     jitter = np.zeros(4) if jit is None else np.array(
-        [jit.a, jit.b, jit.low, min(jit.high, jit.support[1])])  # fmt: skip
+        [jit.a, jit.b, jit.low, min(jit.high, jit.support[1])])
     data = LoopData(np.asarray(float(cfg.latency_steps)), jitter, noise, bias,
-                    np.asarray(float(cfg.seed)))  # fmt: skip
+                    np.asarray(float(cfg.seed)))
     return static, data
 
 
@@ -128,7 +128,7 @@ def push(static: LoopStatic, data: LoopData, queue: Queue, k, us, ue, xp=jnp) ->
     return Queue(xp.concatenate([queue.act[1:], xp.asarray(act, dtype=float)[None]]),
                  xp.concatenate([queue.idx[1:], xp.asarray(k, dtype=float)[None]]),
                  xp.concatenate([queue.us[1:], xp.asarray(us, dtype=float)[None]]),
-                 xp.concatenate([queue.ue[1:], xp.asarray(ue, dtype=float)[None]]))  # fmt: skip
+                 xp.concatenate([queue.ue[1:], xp.asarray(ue, dtype=float)[None]]))
 
 
 def command_on_step(static: LoopStatic, queue: Queue, g):
@@ -161,7 +161,7 @@ def measure(static: LoopStatic, data: LoopData, p, x, u_applied, k):
     z = jax.random.normal(_key(data, 0, k), (_N_DRAWS,), dtype=jnp.float64)
     err = data.noise * z[:N_CHANNELS] + data.bias
     w = x[dt.IW] + data.noise[_CH["omega_radps"]] * jnp.concatenate(
-        [z[_CH["omega_radps"]][None], z[N_CHANNELS:]]) + data.bias[_CH["omega_radps"]]  # fmt: skip
+        [z[_CH["omega_radps"]][None], z[N_CHANNELS:]]) + data.bias[_CH["omega_radps"]]
     r = x_st[0] + err[_CH["r_radps"]]
     beta = x_st[1] + err[_CH["beta_deg"]]
     V = x_st[2] + err[_CH["V_mps"]]

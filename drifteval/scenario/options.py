@@ -113,5 +113,5 @@ def describe_scenario(scenario: Scenario) -> str:
     if o is not None:
         text += (f"; oncoming car at {o.v0_mps:g} m/s, ice {o.ice_s_m - o.ice_length_m:g}-"
                  f"{o.ice_s_m:g} m, delay {o.reaction_delay_s:g} s, brake {o.brake_level:g}, "
-                 f"steer gain {o.steer_gain_radpm:g} rad/m")  # fmt: skip
+                 f"steer gain {o.steer_gain_radpm:g} rad/m")
     return text

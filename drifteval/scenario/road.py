@@ -213,7 +213,7 @@ class Road:
             knots_kappa = tuple(float(v) for v in self.knots_kappa)
         except (TypeError, ValueError):
             raise RoadError("knots_s", f"Road knots must be numbers, got {self.knots_s!r} and "
-                            f"{self.knots_kappa!r}") from None  # fmt: skip
+                            f"{self.knots_kappa!r}") from None
         if len(knots_s) != len(knots_kappa) or len(knots_s) < 2:
             raise RoadError(
                 "knots_s",
@@ -224,7 +224,7 @@ class Road:
             raise RoadError("knots_s", "Road knots must be finite")
         if knots_s[0] != 0.0 or np.any(np.diff(knots_s) <= 0.0):
             raise RoadError("knots_s", f"Road knots_s must start at 0 and increase strictly, "
-                            f"got {knots_s}")  # fmt: skip
+                            f"got {knots_s}")
         for i, k in enumerate(knots_kappa):
             if abs(k) * MIN_ROAD_RADIUS_M > 1.0:
                 raise RoadError(f"knots_kappa[{i}]", _radius_text(k, None))
@@ -232,12 +232,12 @@ class Road:
         width = self.lane_width_m
         if isinstance(width, bool) or not isinstance(width, (int, float)) or not lo <= width <= hi:
             raise RoadError("lane_width_m", f"lane width must be in [{lo:g}, {hi:g}] m, "
-                            f"got {width!r}")  # fmt: skip
+                            f"got {width!r}")
         lanes = self.n_lanes_each_way
         if isinstance(lanes, bool) or not isinstance(lanes, (int, float)) or lanes != int(lanes) \
-                or lanes < 1:  # fmt: skip
+                or lanes < 1:
             raise RoadError("n_lanes_each_way", f"n_lanes_each_way must be a whole number >= 1 "
-                            f"(a two-way road), got {lanes!r}")  # fmt: skip
+                            f"(a two-way road), got {lanes!r}")
         object.__setattr__(self, "knots_s", knots_s)
         object.__setattr__(self, "knots_kappa", knots_kappa)
         object.__setattr__(self, "lane_width_m", float(width))
@@ -246,7 +246,7 @@ class Road:
         name = default if self.name is None else self.name
         if not (isinstance(name, str) and NAME_PATTERN.fullmatch(name)):
             raise RoadError("name", f"road name must be letters, digits, '.', '_' or '-' (not "
-                            f"first), got {name!r}")  # fmt: skip
+                            f"first), got {name!r}")
         if name == PAPER_ROAD_NAME and default != PAPER_ROAD_NAME:
             raise RoadError("name", f"{PAPER_ROAD_NAME!r} names the paper's road (its knots, "
                             f"{LANE_WIDTH_M:g} m lanes, one each way); give this road another name")
@@ -256,7 +256,7 @@ class Road:
     def default_name(self) -> str:
         """The name of this road when none is given: ``"paper"`` for the paper's layout."""
         same = (self.knots_s == _PAPER_S and self.knots_kappa == _PAPER_KAPPA
-                and self.lane_width_m == LANE_WIDTH_M and self.n_lanes_each_way == 1)  # fmt: skip
+                and self.lane_width_m == LANE_WIDTH_M and self.n_lanes_each_way == 1)
         return PAPER_ROAD_NAME if same else CUSTOM_ROAD_NAME
 
     def to_dict(self) -> dict[str, Any]:
@@ -308,7 +308,7 @@ class Road:
         ego direction's outer lane), :attr:`n_lanes` = the leftmost (the oncoming outer lane)."""
         if isinstance(lane, bool) or not isinstance(lane, int) or not 1 <= lane <= self.n_lanes:
             raise RoadError("lane", f"lane must be a whole number in [1, {self.n_lanes}] (1 = "
-                            f"rightmost), got {lane!r}")  # fmt: skip
+                            f"rightmost), got {lane!r}")
         return self.right_edge_m + (lane - 0.5) * self.lane_width_m
 
     @property
@@ -330,7 +330,7 @@ class Road:
         """The circular arcs of the centreline (the stretches between clothoids and straights)."""
         knots = list(zip(self.knots_s, self.knots_kappa))
         return [Arc(s0, s1, k0) for (s0, k0), (s1, k1) in zip(knots[:-1], knots[1:])
-                if k0 == k1 and k0 != 0.0]  # fmt: skip
+                if k0 == k1 and k0 != 0.0]
 
     # -- curvature ------------------------------------------------------------------------------
 
@@ -456,7 +456,7 @@ def mountain_road() -> Road:
     """The 40 mph mountain road: R_min = 135.3 m (444 ft), 3.35 m (11 ft) lanes, five curves left
     and right (two reverse curves) joined by clothoids, 1100 m long."""
     return road_from_segments(_MOUNTAIN_SEGMENTS, lane_width_m=MOUNTAIN_LANE_WIDTH_M,
-                              name=MOUNTAIN_ROAD_NAME)  # fmt: skip
+                              name=MOUNTAIN_ROAD_NAME)
 
 
 # Named roads: name -> a function that builds it (built on first use: the mountain road's check
@@ -470,7 +470,7 @@ def road_preset(name: str) -> Road:
     """The road preset ``name`` (:data:`ROAD_PRESETS`)."""
     if name not in ROAD_PRESETS:
         raise RoadError("preset", f"unknown road preset {name!r}; presets: "
-                        f"{', '.join(ROAD_PRESETS)}")  # fmt: skip
+                        f"{', '.join(ROAD_PRESETS)}")
     return ROAD_PRESETS[name]()
 
 
@@ -512,7 +512,7 @@ def road_from_knots(
         raise RoadError("knots", f"knots must be (s_m, kappa_per_m) pairs, got {knots!r}") from None
     if len(rows) < 2:
         raise RoadError("knots", f"a road needs at least 2 knots (s_m, kappa_per_m), got "
-                        f"{len(rows)}")  # fmt: skip
+                        f"{len(rows)}")
     r_car = min_turn_radius_m(vehicle)
     prev = None
     for i, row in enumerate(rows):
@@ -524,13 +524,13 @@ def road_from_knots(
             raise RoadError(f"knots[{i}].s_m", f"the first knot must be at s = 0 m, got {s:g}")
         if prev is not None and s <= prev:
             raise RoadError(f"knots[{i}].s_m", f"s must increase strictly: {s:g} m after "
-                            f"{prev:g} m")  # fmt: skip
+                            f"{prev:g} m")
         _check_radius(f"knots[{i}].kappa_per_m", k, r_car)
         prev = s
     return Road(knots_s=tuple(float(r[0]) for r in rows),
                 knots_kappa=tuple(float(r[1]) for r in rows),
                 lane_width_m=_layout("lane_width_m", lane_width_m),
-                n_lanes_each_way=n_lanes_each_way, name=name)  # fmt: skip
+                n_lanes_each_way=n_lanes_each_way, name=name)
 
 
 def read_knots_csv(path: str | Path) -> tuple[tuple[float, float], ...]:
@@ -552,7 +552,7 @@ def read_knots_csv(path: str | Path) -> tuple[tuple[float, float], ...]:
     if missing:
         got = ",".join(header) or "none"
         raise RoadError("header", f"road knots file {str(path)!r} needs the columns "
-                        f"{','.join(KNOTS_CSV_COLUMNS)}, got {got}")  # fmt: skip
+                        f"{','.join(KNOTS_CSV_COLUMNS)}, got {got}")
     knots: list[tuple[float, float]] = []
     for row in reader:
         row = {(k or "").strip(): v for k, v in row.items()}
@@ -572,11 +572,11 @@ def read_knots_csv(path: str | Path) -> tuple[tuple[float, float], ...]:
             values.append(value)
         if knots and values[0] <= knots[-1][0]:
             raise RoadError(f"line {line}.s_m", f"{str(path)!r}: s must increase strictly, got "
-                            f"{values[0]:g} m after {knots[-1][0]:g} m")  # fmt: skip
+                            f"{values[0]:g} m after {knots[-1][0]:g} m")
         knots.append((values[0], values[1]))
     if len(knots) < 2:
         raise RoadError("knots", f"road knots file {str(path)!r} has {len(knots)} knot(s); a road "
-                        f"needs at least 2")  # fmt: skip
+                        f"needs at least 2")
     return tuple(knots)
 
 
@@ -615,7 +615,7 @@ def road_from_segments(
         items = list(segments)
     except TypeError:
         raise RoadError("segments", f"segments must be a list of tables, "
-                        f"got {segments!r}") from None  # fmt: skip
+                        f"got {segments!r}") from None
     if not items:
         raise RoadError("segments", "a road needs at least one segment")
     r_car = min_turn_radius_m(vehicle)
@@ -625,15 +625,15 @@ def road_from_segments(
         at = f"segments[{i}]"
         if not isinstance(seg, Mapping):
             raise RoadError(at, f"a segment is a table with kind = {' | '.join(SEGMENT_KINDS)}, "
-                            f"got {seg!r}")  # fmt: skip
+                            f"got {seg!r}")
         kind = seg.get("kind")
         if kind not in SEGMENT_KINDS:
             raise RoadError(f"{at}.kind", f"kind must be one of {', '.join(SEGMENT_KINDS)}, "
-                            f"got {kind!r}")  # fmt: skip
+                            f"got {kind!r}")
         unknown = sorted(set(seg) - set(_SEGMENT_KEYS[kind]))
         if unknown:
             raise RoadError(f"{at}.{unknown[0]}", f"not a key of a {kind}; allowed: "
-                            f"{', '.join(_SEGMENT_KEYS[kind])}")  # fmt: skip
+                            f"{', '.join(_SEGMENT_KEYS[kind])}")
         if "length_m" not in seg:
             raise RoadError(f"{at}.length_m", f"a {kind} needs length_m (> 0 m)")
         length = _number(f"{at}.length_m", seg["length_m"])
@@ -643,7 +643,7 @@ def road_from_segments(
             if kappa != 0.0:
                 raise RoadError(f"{at}.kind", f"a straight right after curvature "
                                 f"{_curvature_text(kappa)} would make the curvature jump; put a "
-                                f"clothoid with to_straight = true before it")  # fmt: skip
+                                f"clothoid with to_straight = true before it")
             target = 0.0
         elif kind == "clothoid":
             target = _clothoid_target(at, seg, r_car)
@@ -656,7 +656,7 @@ def road_from_segments(
         knots.append((s, kappa))
     return Road(knots_s=tuple(k[0] for k in knots), knots_kappa=tuple(k[1] for k in knots),
                 lane_width_m=_layout("lane_width_m", lane_width_m),
-                n_lanes_each_way=n_lanes_each_way, name=name)  # fmt: skip
+                n_lanes_each_way=n_lanes_each_way, name=name)
 
 
 def _clothoid_target(at: str, seg: Mapping[str, Any], r_car: float) -> float:
@@ -665,15 +665,15 @@ def _clothoid_target(at: str, seg: Mapping[str, Any], r_car: float) -> float:
         raise RoadError(f"{at}.{given[1] if len(given) > 1 else 'to_radius_m'}",
                         f"a clothoid needs exactly one of to_radius_m (with turn), "
                         f"to_curvature_per_m or to_straight = true, got "
-                        f"{', '.join(given) or 'none'}")  # fmt: skip
+                        f"{', '.join(given) or 'none'}")
     which = given[0]
     if which != "to_radius_m" and "turn" in seg:
         raise RoadError(f"{at}.turn", f"turn goes with to_radius_m; {which} needs none "
-                        f"(to_curvature_per_m is signed, > 0 left)")  # fmt: skip
+                        f"(to_curvature_per_m is signed, > 0 left)")
     if which == "to_straight":
         if seg["to_straight"] is not True:
             raise RoadError(f"{at}.to_straight", f"to_straight must be true (or left out), got "
-                            f"{seg['to_straight']!r}")  # fmt: skip
+                            f"{seg['to_straight']!r}")
         return 0.0
     if which == "to_curvature_per_m":
         k = _number(f"{at}.to_curvature_per_m", seg["to_curvature_per_m"])
@@ -686,17 +686,17 @@ def _arc_curvature(at: str, seg: Mapping[str, Any], r_car: float, kappa: float, 
     if "radius_m" not in seg:
         if "turn" in seg:
             raise RoadError(f"{at}.turn", "turn goes with radius_m; an arc without radius_m "
-                            "keeps the curvature reached (and its side)")  # fmt: skip
+                            "keeps the curvature reached (and its side)")
         if kappa == 0.0:
             raise RoadError(f"{at}.radius_m", "an arc on a straight needs radius_m and turn, or a "
-                            "clothoid before it that reaches its radius")  # fmt: skip
+                            "clothoid before it that reaches its radius")
         return kappa
     k = _signed_curvature(at, seg, "radius_m", r_car)
     if first or abs(k - kappa) <= 1e-9 * abs(k):
         return k if first else kappa  # the curvature reached, never a round-off step
     raise RoadError(f"{at}.radius_m", f"an arc of {_curvature_text(k)} right after "
                     f"{_curvature_text(kappa)} would make the curvature jump; put a clothoid "
-                    f"before it (or leave radius_m out to keep the curvature)")  # fmt: skip
+                    f"before it (or leave radius_m out to keep the curvature)")
 
 
 def _signed_curvature(at: str, seg: Mapping[str, Any], key: str, r_car: float) -> float:
@@ -743,7 +743,7 @@ def _layout(key: str, value: Any) -> Any:
     """Lane width given as data: a number (the range is :class:`Road`'s to check)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise RoadError(key, f"must be a number in [{LANE_WIDTH_RANGE_M[0]:g}, "
-                        f"{LANE_WIDTH_RANGE_M[1]:g}] m, got {value!r}")  # fmt: skip
+                        f"{LANE_WIDTH_RANGE_M[1]:g}] m, got {value!r}")
     return value
 
 
@@ -819,7 +819,7 @@ def _arc_offset(psi0, kappa0, d):
 
 
 ROAD_TABLE_KEYS = ("preset", "knots", "knots_file", "segments", "lane_width_m",
-                   "n_lanes_each_way", "name")  # fmt: skip
+                   "n_lanes_each_way", "name")
 
 
 def road_from_table(table: Mapping[str, Any], *, base: str | Path = ".", vehicle=None) -> Road:
@@ -835,17 +835,17 @@ def road_from_table(table: Mapping[str, Any], *, base: str | Path = ".", vehicle
     forms = [k for k in ("preset", "knots", "knots_file", "segments") if k in table]
     if len(forms) > 1:
         raise RoadError(forms[1], f"a road is one of preset, knots, knots_file or segments, got "
-                                  f"{' and '.join(forms)}")  # fmt: skip
+                                  f"{' and '.join(forms)}")
     layout = {k: table[k] for k in ("lane_width_m", "n_lanes_each_way") if k in table}
     form = forms[0] if forms else "preset"
     if form == "preset":
         if "name" in table:
             raise RoadError("name", "names a road given by knots or segments; a preset has its "
-                                    "own name")  # fmt: skip
+                                    "own name")
         preset = table.get("preset", PAPER_ROAD_NAME)
         if not isinstance(preset, str):
             raise RoadError("preset", f"must be a preset name ({', '.join(ROAD_PRESETS)}), got "
-                                      f"{preset!r}")  # fmt: skip
+                                      f"{preset!r}")
         road = road_preset(preset)
         if not layout:
             return road
@@ -853,13 +853,13 @@ def road_from_table(table: Mapping[str, Any], *, base: str | Path = ".", vehicle
                                name=f"{preset}-{_layout_label(layout)}",
                                **{"lane_width_m": road.lane_width_m,
                                   "n_lanes_each_way": road.n_lanes_each_way,
-                                  **layout})  # fmt: skip
+                                  **layout})
     options = {**layout, "name": table.get("name"), "vehicle": vehicle}
     if form == "segments":
         segments = table["segments"]
         if not isinstance(segments, list) or not all(isinstance(s, Mapping) for s in segments):
             raise RoadError("segments", "must be a list of tables such as { kind = "
-                                        "\"straight\", length_m = 100 }")  # fmt: skip
+                                        "\"straight\", length_m = 100 }")
         return road_from_segments(segments, **options)
     if form == "knots_file":
         if not isinstance(table["knots_file"], str):
@@ -871,7 +871,7 @@ def road_from_table(table: Mapping[str, Any], *, base: str | Path = ".", vehicle
     else:
         knots = table["knots"]
         if not isinstance(knots, list) or not all(
-                isinstance(k, (list, tuple)) and len(k) == 2 for k in knots):  # fmt: skip
+                isinstance(k, (list, tuple)) and len(k) == 2 for k in knots):
             raise RoadError("knots", "must be a list of [s_m, kappa_per_m] pairs")
     return road_from_knots([tuple(k) for k in knots], **options)
 

@@ -245,7 +245,7 @@ class Scenario:
             raise ScenarioError("road", f"scenario road must be a Road, got {self.road!r}")
         lanes = self.road.n_lanes
         if isinstance(self.ego_lane, bool) or not isinstance(self.ego_lane, int) \
-                or not 1 <= self.ego_lane <= lanes:  # fmt: skip
+                or not 1 <= self.ego_lane <= lanes:
             raise ScenarioError("ego_lane", f"scenario ego_lane must be a whole number in [1, "
                                 f"{lanes}] (1 = the rightmost lane), got {self.ego_lane!r}")
         if self.e_ref_m is None:
@@ -257,7 +257,7 @@ class Scenario:
         if self.road.min_radius_m < r_car:
             raise ScenarioError("road", f"scenario road's smallest radius "
                                 f"{self.road.min_radius_m:.4g} m is below the car's turning "
-                                f"radius {r_car:.4g} m (wheelbase / tan(delta_max))")  # fmt: skip
+                                f"radius {r_car:.4g} m (wheelbase / tan(delta_max))")
         _positive("v_ref_mps", self.v_ref_mps, MAX_V_REF_MPS, "m/s")
         if self.v0_mps is not None:
             _positive("v0_mps", self.v0_mps, MAX_V_REF_MPS, "m/s")
@@ -293,7 +293,7 @@ class Scenario:
         except ValueError as err:
             raise ScenarioError("friction", str(err)) from None
         for name in ("v_ref_mps", "distance_m", "abort_lat_err_m", "control_period_s",
-                     "e_ref_m", "s0_m"):  # fmt: skip
+                     "e_ref_m", "s0_m"):
             object.__setattr__(self, name, float(getattr(self, name)))
         for name in ("v0_mps", "max_time_s"):
             if getattr(self, name) is not None:
@@ -332,7 +332,7 @@ class Scenario:
                 changes["e_ref_m"] = None
             other = changes.get("other", self.other)
             if ("other" not in changes and other is not None
-                    and other.lane_e_m == self.road.oncoming_lane_m):  # fmt: skip
+                    and other.lane_e_m == self.road.oncoming_lane_m):
                 changes["other"] = other.replace(lane_e_m=None)
         return dataclasses.replace(self, **changes)
 

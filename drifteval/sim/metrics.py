@@ -238,7 +238,7 @@ def accumulate(acc, x, lim, params: VehicleParams, gap=None):
         jnp.maximum(acc[2], lat), jnp.maximum(acc[3], beta), jnp.maximum(acc[4], abs_e),
         jnp.maximum(acc[5], beyond), jnp.minimum(acc[6], speed), jnp.minimum(acc[7], gap),
         acc[8] + 1.0,
-    ])  # fmt: skip
+    ])
 
 
 def from_accumulators(

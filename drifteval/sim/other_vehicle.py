@@ -122,7 +122,7 @@ class HumanDriver:
         x_own = self.own_frame(x)
         # the LK-CC keeps running (its memory stays current) but is overridden in the panic
         meas = Measurement(t=t, x_st=np.full(single_track.NX, np.nan), x_plant=x_own,
-                           u_applied=np.asarray(u_applied, dtype=float))  # fmt: skip
+                           u_applied=np.asarray(u_applied, dtype=float))
         cmd, lk_state, _ = self.lk.step(state.lk, meas)
         u_end = np.array(cmd.u_end, dtype=float)
         if panic:

@@ -59,7 +59,7 @@ def wheel_mu(p: VehicleParams, env: Env, x):
     return jnp.concatenate([
         mu_at_jax(env.friction, ws[:2], 1.0, we[:2]),
         mu_at_jax(env.friction, ws[2:], 0.0, we[2:]),
-    ])  # fmt: skip
+    ])
 
 
 def wheel_mu_by_s(p: VehicleParams, env: Env, x):

@@ -29,7 +29,7 @@ from drifteval.vehicle.params import G, VehicleParams
 STATE_NAMES = (
     "X", "Y", "psi", "vx", "vy", "r", "dFz_x", "dFz_y",
     "omega_fl", "omega_fr", "omega_rl", "omega_rr", "s", "e", "theta",
-)  # fmt: skip
+)
 INPUT_NAMES = ("delta", "tau_eng", "tau_brake_fl", "tau_brake_fr", "tau_brake_rl", "tau_brake_rr")
 NX, NU = 15, 6
 IX, IY, IPSI, IVX, IVY, IR, IDFZX, IDFZY = range(8)
@@ -83,7 +83,7 @@ def wheel_loads(p: VehicleParams, x):
         0.5 * (Fzf0 - dx) + chi * dy,
         0.5 * (Fzr0 + dx) - (1.0 - chi) * dy,
         0.5 * (Fzr0 + dx) + (1.0 - chi) * dy,
-    ])  # fmt: skip
+    ])
 
 
 def steer_cos_sin(delta):
@@ -169,7 +169,7 @@ def derivative(p: VehicleParams, x, u, kappa, mu):
         jnp.stack([X_dot, Y_dot, r, vx_dot, vy_dot, r_dot, dFzx_dot, dFzy_dot]),
         omega_dot,
         jnp.stack([s_dot, e_dot, th_dot]),
-    ])  # fmt: skip
+    ])
 
 
 def to_single_track(p: VehicleParams, x):
@@ -181,7 +181,7 @@ def to_single_track(p: VehicleParams, x):
     return jnp.stack([
         x[IR], beta, jnp.hypot(vx, vy), x[IDFZX], 0.5 * (w[0] + w[1]), 0.5 * (w[2] + w[3]),
         x[IS], x[ITHETA] + beta, x[IE],
-    ])  # fmt: skip
+    ])
 
 
 def from_single_track(p: VehicleParams, x_st, X: float, Y: float, psi_road: float):
@@ -192,7 +192,7 @@ def from_single_track(p: VehicleParams, x_st, X: float, Y: float, psi_road: floa
     return jnp.array([
         X, Y, psi_road + theta, V * jnp.cos(beta), V * jnp.sin(beta), r, dFz, 0.0,
         wf, wf, wr, wr, s, e, theta,
-    ])  # fmt: skip
+    ])
 
 
 def brake_split(u_st):

@@ -115,7 +115,7 @@ class VehicleParams:
     def ideal_actuators(self) -> bool:
         """Whether the plant input follows the command at once (no lag, no rate limit)."""
         return (self.steer_tau_s == 0.0 and self.torque_tau_s == 0.0
-                and math.isinf(self.steer_rate_limit_radps))  # fmt: skip
+                and math.isinf(self.steer_rate_limit_radps))
 
     def to_dict(self) -> dict[str, float]:
         """Every field, but the actuator fields only where they differ from ideal (so a car
@@ -151,7 +151,7 @@ BOUNDS.update({
     "f_eng": (0.0, 1.0, True), "roll_share_front": (0.0, 1.0, True),
     "delta_max": (0.0, 1.5, False),
     "steer_tau_s": (0.0, 10.0, True), "torque_tau_s": (0.0, 10.0, True),
-})  # fmt: skip
+})
 
 
 def bounds_text(name: str) -> str:

@@ -44,7 +44,7 @@ class InlineRunner:
                     message = f"no result within {limit_text(run_timeout_s, task)}: stopped"
                     results = [failed_result(spec, TIMEOUT, message, pid=os.getpid(),
                                              started_at=started_at, wall_time_s=wall)
-                               for spec in task]  # fmt: skip
+                               for spec in task]
                 for i, (result, spec) in enumerate(zip(results, task)):
                     deliver(result, spec, len(task) - i)
                 self.stop.check()

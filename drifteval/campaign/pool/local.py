@@ -119,7 +119,7 @@ def discard_prestarted() -> None:
 def _start_worker(ctx, controllers: dict[str, str]) -> _Worker:
     parent, child = ctx.Pipe()
     process = ctx.Process(target=_worker_main, args=(child, controllers),
-                          name="drifteval-worker", daemon=True)  # fmt: skip
+                          name="drifteval-worker", daemon=True)
     process.start()
     child.close()
     return _Worker(process, parent)
@@ -238,7 +238,7 @@ class LocalPool:
         message = f"the worker process (pid {pid}) {describe_exit(exitcode)} during {during}"
         for spec in task:
             deliver(failed_result(spec, WORKER_DIED, message, pid=pid, started_at=w.started_utc,
-                                  wall_time_s=wall), spec, self._running())  # fmt: skip
+                                  wall_time_s=wall), spec, self._running())
 
     def _enforce_limits(self, deliver: Deliver) -> None:
         now = time.monotonic()
@@ -252,14 +252,14 @@ class LocalPool:
             self._retire(w)
             if w.started_at is None:
                 message = (f"the worker process (pid {pid}) did not start the run within "
-                           f"{WORKER_START_ALLOWANCE_S:g} s: killed")  # fmt: skip
+                           f"{WORKER_START_ALLOWANCE_S:g} s: killed")
             else:
                 message = (f"no result within {limit_text(self.run_timeout_s, task)}: its "
-                           f"worker process (pid {pid}) was killed")  # fmt: skip
+                           f"worker process (pid {pid}) was killed")
             wall = (now - (w.started_at or w.handed_at)) / len(task)
             for spec in task:
                 deliver(failed_result(spec, TIMEOUT, message, pid=pid, started_at=w.started_utc,
-                                      wall_time_s=wall), spec, self._running())  # fmt: skip
+                                      wall_time_s=wall), spec, self._running())
 
     def _deadline(self, w: _Worker) -> float | None:
         limit = task_limit(self.run_timeout_s, w.task)

@@ -16,7 +16,7 @@ class Progress:
     """Log lines to ``stream``; :meth:`for_stream` picks a progress bar for a terminal."""
 
     def __init__(self, stream: TextIO | None = None, log_every: int | None = None,
-                 log_seconds: float = 30.0) -> None:  # fmt: skip
+                 log_seconds: float = 30.0) -> None:
         self.stream = stream if stream is not None else sys.stderr
         self.log_every = log_every
         self.log_seconds = log_seconds
@@ -37,14 +37,14 @@ class Progress:
             row = failure.row
             self._line(f"run {failure.run_id} ({row.get('controller')}, "
                        f"{row.get('v_ref_mps'):g} m/s, ice set {row.get('ice_set')}) "
-                       f"{row.get('status')}: {row.get('error')}")  # fmt: skip
+                       f"{row.get('status')}: {row.get('error')}")
         now = time.perf_counter()
         if done == self.total or done % self.every == 0 or now - self.t_last >= self.log_seconds:
             self.t_last = now
             elapsed = now - self.t0
             eta = elapsed / done * (self.total - done) if done else float("nan")
             self._line(f"{done}/{self.total} done, {failed} failed, {running} running, "
-                       f"elapsed {_hms(elapsed)}, ETA {_hms(eta)}")  # fmt: skip
+                       f"elapsed {_hms(elapsed)}, ETA {_hms(eta)}")
 
     def close(self) -> None:
         pass
@@ -58,7 +58,7 @@ class RichProgress(Progress):
     def start(self, total: int, jobs: int) -> None:
         from rich.console import Console
         from rich.progress import (BarColumn, MofNCompleteColumn, Progress as Bar, TextColumn,
-                                   TimeElapsedColumn, TimeRemainingColumn)  # fmt: skip
+                                   TimeElapsedColumn, TimeRemainingColumn)
 
         self.total, self.jobs = total, jobs
         self.console = Console(file=self.stream)
@@ -68,7 +68,7 @@ class RichProgress(Progress):
             TextColumn("{task.fields[running]} running"),
             TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
             console=self.console, speed_estimate_period=600.0,
-        )  # fmt: skip
+        )
         self.bar.start()
         self.task = self.bar.add_task("runs", total=total, failed=0, running=min(jobs, total))
 
@@ -78,7 +78,7 @@ class RichProgress(Progress):
             self.console.print(f"run {failure.run_id} ({row.get('controller')}, "
                                f"{row.get('v_ref_mps'):g} m/s, ice set {row.get('ice_set')}) "
                                f"{row.get('status')}: {row.get('error')}",
-                               highlight=False, markup=False)  # fmt: skip
+                               highlight=False, markup=False)
         self.bar.update(self.task, completed=done, failed=failed, running=running)
 
     def close(self) -> None:

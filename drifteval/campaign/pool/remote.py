@@ -52,7 +52,7 @@ def _registered() -> dict[str, str]:
 
 
 def run_task_remotely(task: list[RunSpec] | RunSpec, controllers: dict[str, str],
-                      run_timeout_s: float | None = None) -> list[RunResult]:  # fmt: skip
+                      run_timeout_s: float | None = None) -> list[RunResult]:
     """The task a Dask or joblib worker runs: :func:`run_task` of ``task`` with this process's
     controllers, in a thread of its own under the task's limit (:func:`task_limit`): past it,
     its runs are ``timeout`` rows, as on the local pool, and the thread is asked to stop
@@ -83,9 +83,9 @@ def run_task_remotely(task: list[RunSpec] | RunSpec, controllers: dict[str, str]
         _stop_thread(thread)
         wall = (time.perf_counter() - t0) / len(task)
         message = (f"no result within {limit_text(run_timeout_s, task)}: stopped (its thread "
-                   f"on the Dask worker was sent RunTimeout)")  # fmt: skip
+                   f"on the Dask worker was sent RunTimeout)")
         return [failed_result(spec, TIMEOUT, message, pid=os.getpid(), started_at=started_at,
-                              wall_time_s=wall) for spec in task]  # fmt: skip
+                              wall_time_s=wall) for spec in task]
     if "error" in box:
         raise box["error"]
     return box["results"]
@@ -97,7 +97,7 @@ def _stop_thread(thread) -> None:
     import ctypes
 
     ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread.ident),
-                                               ctypes.py_object(RunTimeout))  # fmt: skip
+                                               ctypes.py_object(RunTimeout))
 
 
 class DaskBackend:
@@ -120,7 +120,7 @@ class DaskBackend:
         for task in Tasks(specs):
             future = client.submit(run_task_remotely, task, controllers, run_timeout_s,
                                    pure=False, key=f"drifteval-run-{task[0].run_id}-{len(task)}-"
-                                                   f"{os.urandom(4).hex()}")  # fmt: skip
+                                                   f"{os.urandom(4).hex()}")
             by_key[future.key] = task
             futures.append(future)
         running = sum(len(task) for task in by_key.values())
@@ -137,7 +137,7 @@ class DaskBackend:
                         if not isinstance(err, KilledWorker):
                             raise err
                         message = ("the Dask workers running it died (KilledWorker: "
-                                   f"{' '.join(str(err).split())})")  # fmt: skip
+                                   f"{' '.join(str(err).split())})")
                         results = [failed_result(spec, WORKER_DIED, message) for spec in task]
                     future.release()
                     for result, spec in zip(results, task):
@@ -165,7 +165,7 @@ class JoblibBackend:
         tasks = list(Tasks(specs))
         parallel = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1)
         results = parallel(delayed(run_task_remotely)(task, _registered(), self.run_timeout_s)
-                           for task in tasks)  # fmt: skip
+                           for task in tasks)
         by_id = {spec.run_id: spec for task in tasks for spec in task}
         try:
             for batch in results:

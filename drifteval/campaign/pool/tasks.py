@@ -60,7 +60,7 @@ class Tasks:
     go); any other run is a task of its own, at once. ``requeue`` puts a task back in front."""
 
     def __init__(self, specs: Iterable[RunSpec], *, key: Callable[[RunSpec], Any] = batch_key,
-                 lanes: int | None = None, lookahead: int | None = None) -> None:  # fmt: skip
+                 lanes: int | None = None, lookahead: int | None = None) -> None:
         if lanes is None:
             from drifteval.sim.closed_loop import BATCH_LANES
 
@@ -126,7 +126,7 @@ def limit_text(run_timeout_s: float, task: list[RunSpec]) -> str:
 
 def failed_result(spec: RunSpec, status: str, message: str, *, pid: int | None = None,
                   started_at: datetime | None = None,
-                  wall_time_s: float | None = None) -> RunResult:  # fmt: skip
+                  wall_time_s: float | None = None) -> RunResult:
     """The row of a run that gave no result of its own (its worker died or was killed)."""
     import drifteval
 
@@ -134,5 +134,5 @@ def failed_result(spec: RunSpec, status: str, message: str, *, pid: int | None =
     row.update(status=status, error=message, message=message, host=socket.gethostname(),
                worker_pid=pid, worker_core=None, worker_core_shared=None,
                started_at=started_at or datetime.now(timezone.utc), wall_time_s=wall_time_s,
-               drifteval_version=drifteval.__version__)  # fmt: skip
+               drifteval_version=drifteval.__version__)
     return RunResult(run_id=spec.run_id, row=row, trace=None)

@@ -31,7 +31,7 @@ _OCP_CACHE: dict[tuple, OCP] = {}
 
 
 def get_ocp(vp: VehicleParams, mp: MPCParams, knots_s, knots_kappa,
-            edges_m=PAPER_EDGES_M) -> OCP:  # fmt: skip
+            edges_m=PAPER_EDGES_M) -> OCP:
     """The OCP of this car, tuning and road: its curvature knots and its edges ``(left, right)``
     [m] (the default: the paper's road); its compiled functions are shared by all."""
     edges_m = (float(edges_m[0]), float(edges_m[1]))
@@ -40,7 +40,7 @@ def get_ocp(vp: VehicleParams, mp: MPCParams, knots_s, knots_kappa,
         if len(_OCP_CACHE) > 64:  # a parameter sweep in one worker: bound the memory
             _OCP_CACHE.clear()
         _OCP_CACHE[key] = OCP(vp, mp, tuple(map(float, knots_s)), tuple(map(float, knots_kappa)),
-                              edges_m)  # fmt: skip
+                              edges_m)
     return _OCP_CACHE[key]
 
 
@@ -113,7 +113,7 @@ def replan_log(state: MPCState) -> dict[str, np.ndarray]:
         log = log[1]
     records.reverse()
     return {name: np.array([getattr(r, name) for r in records], dtype=float)
-            for name in ReplanRecord._fields}  # fmt: skip
+            for name in ReplanRecord._fields}
 
 
 class MPCController:
@@ -127,7 +127,7 @@ class MPCController:
     def init(self, scenario) -> MPCState:
         road = scenario.road
         ocp = get_ocp(self.vp, self.mp, road.knots_s, road.knots_kappa,
-                      (road.left_edge_m, road.right_edge_m))  # fmt: skip
+                      (road.left_edge_m, road.right_edge_m))
         P = np.zeros((self.mp.N + 1, NP))
         P[:, P_VREF] = scenario.v_ref_mps
         P[:, P_EREF] = scenario.e_ref_m
@@ -139,9 +139,9 @@ class MPCController:
         loop = getattr(scenario, "loop", None)
         if loop is not None and loop.latency_s > self.mp.N * self.mp.dt_s:
             raise ValueError(f"mpc: the loop latency {loop.latency_s:g} s exceeds the horizon "
-                             f"N dt_s = {self.mp.N * self.mp.dt_s:g} s")  # fmt: skip
+                             f"N dt_s = {self.mp.N * self.mp.dt_s:g} s")
         return MPCState(solver=SQPSolver(ocp), P=P, period_s=float(scenario.control_period_s),
-                        obstacle=obstacle, loop=loop if self.mp.compensate_latency else None)  # fmt: skip
+                        obstacle=obstacle, loop=loop if self.mp.compensate_latency else None)
 
     def _cold_guess(self, x, u):
         """Hold the measured state and input, advancing ``s`` at the current speed."""
@@ -161,7 +161,7 @@ class MPCController:
         u_start = u_applied
         if comp is not None:  # plan from the state and input at the instant the command acts
             x, u_applied, u_start = latency.predict(comp, latency.model_of(state.solver.ocp),
-                                                    x, u_applied, state.k)  # fmt: skip
+                                                    x, u_applied, state.k)
         u_meas = plant_to_st_input(u_applied)
         cold = state.Z is None
         guess = self._cold_guess(x, u_meas) if cold else shift_plan(
@@ -174,7 +174,7 @@ class MPCController:
             max_iters=mp.sqp_iters_cold if cold else mp.sqp_iters,
             step_tol=mp.sqp_step_tol,
             osqp_max_iter=10 * mp.osqp_max_iter if cold else mp.osqp_max_iter,
-        )  # fmt: skip
+        )
         fallback = info.status != STATUS_OK and info.sqp_iters == 0
         consecutive = state.consecutive_fallbacks + 1 if fallback else 0
         if consecutive >= mp.max_consecutive_fallbacks:
@@ -185,7 +185,7 @@ class MPCController:
             record = ReplanRecord(
                 1e3 * info.t_total_s, info.sqp_iters, info.osqp_iters, 1e3 * info.t_linearise_s,
                 1e3 * info.t_update_s, 1e3 * info.t_solve_s, info.qp_capped, info.rho_updates,
-            )  # fmt: skip
+            )
             log = (record, log)
         new = state._replace(
             Z=guess if fallback else Z,

@@ -59,13 +59,13 @@ def make(loop: LoopConfig | None, ideal_actuators: bool, n_sub: int, u0) -> Comp
     nominal = LoopConfig(latency_s=loop.latency_s)
     static, data = loop_jax.loop_parts(nominal, ideal_actuators, n_sub)
     return Compensator(static, data, nominal.latency_steps,
-                       loop_jax.initial_queue(static, u0, xp=np))  # fmt: skip
+                       loop_jax.initial_queue(static, u0, xp=np))
 
 
 def sent(comp: Compensator, k: int, u_start, u_end) -> Compensator:
     """The compensator after the command of control step ``k`` was sent."""
     return comp._replace(queue=loop_jax.push(comp.static, comp.data, comp.queue, float(k),
-                                             u_start, u_end, xp=np))  # fmt: skip
+                                             u_start, u_end, xp=np))
 
 
 def predict(comp: Compensator, packed, x_st, u_applied, k: int):
@@ -75,9 +75,9 @@ def predict(comp: Compensator, packed, x_st, u_applied, k: int):
     ``packed``: the OCP's car, tuning and road in small vectors (:func:`model_of`)."""
     data, layout = packed
     inp = np.concatenate([np.asarray(x_st, dtype=float), np.asarray(u_applied, dtype=float),
-                          [float(k)], comp.queue.act, comp.queue.idx])  # fmt: skip
+                          [float(k)], comp.queue.act, comp.queue.idx])
     out = np.asarray(_predict(data, inp, comp.queue.us.ravel(), comp.queue.ue.ravel(),
-                              layout=layout, static=comp.static, steps=comp.steps))  # fmt: skip
+                              layout=layout, static=comp.static, steps=comp.steps))
     return out[:9], out[9:15], out[15:21]
 
 
@@ -95,7 +95,7 @@ def _predict(data, inp, us, ue, layout, static, steps: int):
     q = static.queue
     x, a, k = inp[:9], inp[9:15], inp[15]
     queue = loop_jax.Queue(inp[16 : 16 + q], inp[16 + q : 16 + 2 * q], us.reshape(q, 6),
-                           ue.reshape(q, 6))  # fmt: skip
+                           ue.reshape(q, 6))
     g0 = k * static.n_sub
 
     def f(x, u6, _):

@@ -103,7 +103,7 @@ class ObstaclePredictor:
             P[:, P_OBS_ON] = 0.0
             return P
         s, e, theta = predict(self.road, meas.other.x_plant, meas.other.xdot, self.dt_s,
-                              self.n_stages)  # fmt: skip
+                              self.n_stages)
         P[:, P_OBS_ON] = 1.0
         P[:, P_OBS_S], P[:, P_OBS_E], P[:, P_OBS_THETA] = s, e, theta
         return P

@@ -112,7 +112,7 @@ def stage_residual(mp: MPCParams, z, p, edges=PAPER_EDGES_M):
         jnp.sqrt(mp.W_road) * jnp.concatenate([pen_left, pen_right]),
         jnp.sqrt(mp.W_collision) * pen_obs,
         jnp.sqrt(mp.W_beta) * beta_excess[None],
-    ])  # fmt: skip
+    ])
 
 
 def rate_weights(mp: MPCParams):
@@ -185,7 +185,7 @@ def _model_patterns():
     mp = MPCParams(beta_max_deg=5.0)
     points = _pattern_points(512, road.length_m)
     model = _dependency_pattern(lambda z, d: dynamics(LC500, mp, knots, z[:NX], z[NX:]), points,
-                                np.zeros((len(points), 1)))  # fmt: skip
+                                np.zeros((len(points), 1)))
     # an oncoming car near each point, at every distance from -8 to 8 m along the road
     obs = np.zeros((len(points), NP))
     obs[:, P_VREF], obs[:, P_EREF] = 25.0, -1.85
@@ -296,7 +296,7 @@ def structure(N: int, lm_reg: float) -> Structure:
 
 
 def linearise(S: Structure, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_meas, u_meas,
-              edges=PAPER_EDGES_M):  # fmt: skip
+              edges=PAPER_EDGES_M):
     """QP data at the trajectory ``Z``: ``(Px, q, Ax, l, u, cost, max_defect)``, with ``Px``
     and ``Ax`` in CSC value order of the structure ``S``. Pure JAX in the vehicle ``vp``, the
     MPC's numbers ``mp`` and the road (``knots``, ``edges``), all traced: a new car, new weights
@@ -361,17 +361,17 @@ def linearise(S: Structure, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_mea
         -d.reshape(-1), fix,
         ((lo_u[None, :] - U) / Dz[NX:][None, :]).reshape(-1),
         ((0.0 - W) / Dx[st.IWF]).reshape(-1),
-    ])  # fmt: skip
+    ])
     u = jnp.concatenate([
         -d.reshape(-1), fix,
         ((hi_u[None, :] - U) / Dz[NX:][None, :]).reshape(-1),
         ((vp.omega_max - W) / Dx[st.IWF]).reshape(-1),
-    ])  # fmt: skip
+    ])
     return Px, q, Ax, l, u, J_cost, jnp.max(jnp.abs(d))
 
 
 def pack_data(vp: VehicleParams, mp: MPCParams, knots,
-              edges=PAPER_EDGES_M) -> tuple[np.ndarray, tuple]:  # fmt: skip
+              edges=PAPER_EDGES_M) -> tuple[np.ndarray, tuple]:
     """The linearisation's constant arguments as one flat vector and its (hashable) layout:
     one argument to dispatch per replan instead of ~60 leaves. The solver-only static fields
     of ``mp`` are normalised away, so a change of OSQP settings does not recompile."""
@@ -440,7 +440,7 @@ class OCP:
     @cached_property
     def knots(self):
         return (jnp.asarray(self.knots_s, dtype=jnp.float64),
-                jnp.asarray(self.knots_kappa, dtype=jnp.float64))  # fmt: skip
+                jnp.asarray(self.knots_kappa, dtype=jnp.float64))
 
     @cached_property
     def edges(self):

@@ -117,5 +117,5 @@ OPTIONS = options.from_dataclass(MPCParams, {
     "osqp_rho": {"low": 0.0, "low_open": True}, "osqp_adaptive_rho": {},
     "osqp_check_dualgap": {}, "compensate_latency": {}, "compensate_actuators": {}, "osqp_check_termination": {"low": 1, "high": 1000},
     "osqp_alpha": {"low": 0.0, "high": 2.0, "low_open": True, "high_open": True},
-})  # fmt: skip
+})
 """The MPC's options (:mod:`drifteval.control.options`), from :class:`MPCParams`."""

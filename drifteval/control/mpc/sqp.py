@@ -57,7 +57,7 @@ class SQPSolver:
             # a fixed interval: OSQP's default (0) adapts rho on a fraction of the measured setup
             # TIME, which makes iterates, and so campaign results, depend on machine load
             adaptive_rho_interval=25,
-        )  # fmt: skip
+        )
         self._max_iter = mp.osqp_max_iter
         self._zero = np.zeros(ocp.n_var)
         self._zero_y = np.zeros(ocp.n_con)
@@ -87,7 +87,7 @@ class SQPSolver:
                 self._qp.setup(
                     P=self.ocp.csc("P", Px), q=q, A=self.ocp.csc("A", Ax), l=l, u=u,
                     **self._settings,
-                )  # fmt: skip
+                )
                 self._solver = self._qp._solver
             else:  # the wrapper's update() also keeps derivative caches we never use
                 self._solver.update_data_vec(q=q, l=l, u=u)
