@@ -7,7 +7,9 @@
 - :mod:`~drifteval.campaign.runner`: ``run_task([RunSpec]) -> [RunResult]``, the top-level
   function the workers run (a batch of device runs of one ``batch_key``, or one run), and
   ``run_one(RunSpec)``, a task of one run;
-- :mod:`~drifteval.campaign.pool`: ``run_pool(specs, jobs=, on_result=)`` under joblib (loky);
+- :mod:`~drifteval.campaign.pool`: ``run_pool(specs, jobs=, on_result=)`` on the local pool of
+  spawned workers, inline (``--jobs 1``), or on Dask or another joblib backend;
+- :mod:`~drifteval.campaign.errors`: the errors launch and the Dask backend share;
 - :mod:`~drifteval.campaign.store`: ``CampaignStore(folder)``, atomic files, manifest, lock;
 - :mod:`~drifteval.campaign.aggregate`: Table I, status, DuckDB queries, text/md/csv/json;
 - :mod:`~drifteval.campaign.launch`: ``launch(campaign, results, jobs=)``: lock, resume or

@@ -49,8 +49,8 @@ def main() -> None:
     except SystemExit as exc:
         if exc.code == 130:
             # Interrupted campaign: every result is already stored and the lock released. Skip
-            # the interpreter's teardown, where loky can deadlock on a lock that the
-            # KeyboardInterrupt left held.
+            # the interpreter's teardown, where a lock the KeyboardInterrupt left held (in a
+            # pool's or joblib's threads) can deadlock it.
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(130)
