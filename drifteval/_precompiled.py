@@ -63,6 +63,7 @@ _code_key: str | None = None
 _pruned = False
 _lock = threading.Lock()
 _ALL: weakref.WeakSet = weakref.WeakSet()  # every Precompiled, for clear()
+_generation = 0  # clear()'s count
 
 
 class _NotExact(Exception):
@@ -137,9 +138,10 @@ class Precompiled:
         it calls the executable straight away (which checks the arguments' structure, shapes
         and dtypes itself: another signature is resolved anew)."""
         held: list[Callable] = []
+        held_in: list[int] = [-1]  # the generation (clear()) held[0] was resolved in
 
         def call(*args):
-            if held:
+            if held and held_in[0] == _generation:
                 try:
                     return held[0](*args)
                 except TypeError:  # arguments of another signature
@@ -154,6 +156,7 @@ class Precompiled:
                 fn = self._resolve(None, args, kwargs, named)
             out = fn(*args, **kwargs)
             held[:] = [self._memo.get(sig, fn) if sig is not None else fn]
+            held_in[0] = _generation
             return out
 
         return call
@@ -235,6 +238,8 @@ def clear() -> None:
     """Forget every precompiled function's programs in this process (as ``jax.clear_caches``
     does for jitted ones): their next calls look them up again. A test that patches a function
     the programs call (which no key sees) clears, and turns the store off (``ENV=0``)."""
+    global _generation
+    _generation += 1  # bound callables (bind) resolve again
     for fn in list(_ALL):
         fn._memo.clear()
         fn.__dict__.pop("jit", None)

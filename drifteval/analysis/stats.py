@@ -13,7 +13,7 @@ Notation, used by the report and the campaign figures as well:
   that vary, :func:`pair_keys`). Paired statistics compare arms unit by unit.
 
 Input is the table of run rows of a campaign folder (:func:`load_runs`, columns of
-:func:`drifteval.campaign.store.run_schema`). As in Table I (:mod:`drifteval.campaign.aggregate`)
+:func:`drifteval.campaign.schema.run_schema`). As in Table I (:mod:`drifteval.campaign.aggregate`)
 a failed controller is an outcome, not a missing row: every row has an :func:`outcome`,
 
 - ``ok``: status ``ok``;

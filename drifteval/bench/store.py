@@ -17,8 +17,8 @@ imports included), and in this process:
 
 Also reported: the expansion of the N runs (``expected``: done once per spec and cached in the
 folder), the writing, the check of a row against the campaign's schema
-(:class:`~drifteval.campaign.store.CampaignSchema`, part of each write) and the compaction. ``run_store_bench(n_runs) -> dict``,
-``format_store_bench(d) -> str``.
+(:class:`~drifteval.campaign.schema.CampaignSchema`, part of each write) and the compaction.
+``run_store_bench(n_runs) -> dict``, ``format_store_bench(d) -> str``.
 """
 
 from __future__ import annotations

@@ -11,6 +11,8 @@
   spawned workers, inline (``--jobs 1``), or on Dask or another joblib backend;
 - :mod:`~drifteval.campaign.errors`: the errors launch and the Dask backend share;
 - :mod:`~drifteval.campaign.store`: ``CampaignStore(folder)``, atomic files, manifest, lock;
+- :mod:`~drifteval.campaign.schema`: the run rows' schema (``run_schema``, ``CampaignSchema``)
+  and the checks of a run, part or trace file;
 - :mod:`~drifteval.campaign.aggregate`: Table I, status, DuckDB queries, text/md/csv/json;
 - :mod:`~drifteval.campaign.launch`: ``launch(campaign, results, jobs=)``: lock, resume or
   extend, run what is missing, write the tables.

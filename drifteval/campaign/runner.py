@@ -58,7 +58,7 @@ _RUN_FAILURES = (Exception, SystemExit)
 @dataclass
 class RunResult:
     run_id: str
-    row: dict[str, Any]  # one summary row, the columns of drifteval.campaign.store.run_schema
+    row: dict[str, Any]  # one summary row, the columns of drifteval.campaign.schema.run_schema
     trace: Any  # pandas.DataFrame or None (a run that raised before it started)
 
 
