@@ -78,9 +78,9 @@ def mode() -> str:
 def precompiled(fun: Callable | None = None, *, static_argnames: tuple[str, ...] = (),
                 tag: str = "", name: str | None = None):
     """``jax.jit(fun, static_argnames=...)`` whose compiled programs are stored on disk (see the
-    module docstring). ``tag``: what ``fun``
-    closes over that the source does not fix (a horizon length); ``name``: the key's name of
-    ``fun`` (default its module and qualified name). Usable as a decorator factory."""
+    module docstring). ``tag``: what ``fun`` closes over that the source does not fix (a
+    horizon length); ``name``: the key's name of ``fun`` (default its module and qualified
+    name). Usable as a decorator factory."""
     if fun is None:
         return lambda f: Precompiled(f, tuple(static_argnames), tag, name)
     return Precompiled(fun, tuple(static_argnames), tag, name)

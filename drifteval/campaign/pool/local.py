@@ -104,16 +104,16 @@ def start_early(jobs: int) -> None:
 
 
 def discard_prestarted() -> None:
+    """End the early workers no pool took. They never had a task, so they hold nothing (no
+    core claim, no file): killed at once rather than waited for through their imports."""
     while _EARLY:
         w = _EARLY.pop()
+        w.process.kill()
+        w.process.join(timeout=5)
         try:
-            w.conn.send(None)
             w.conn.close()
         except OSError:
             pass
-        w.process.join(timeout=5)
-        if w.process.is_alive():
-            w.process.kill()
 
 
 def _start_worker(ctx, controllers: dict[str, str]) -> _Worker:
