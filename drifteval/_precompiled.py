@@ -119,15 +119,18 @@ class Precompiled:
             kwargs.update(zip(self._names[self._first_static : len(args)],
                               args[self._first_static :]))
             args = args[: self._first_static]
+        return self._lookup(args, kwargs)[1](*args, **kwargs)
+
+    def _lookup(self, args, kwargs) -> tuple[Any, Callable]:
+        """The signature of a call (None if a static is unhashable) and its callable; takes the
+        static arguments out of ``kwargs``."""
         statics = tuple((k, kwargs.pop(k)) for k in self.static_argnames if k in kwargs)
         try:
             sig = self._signature(args, kwargs, statics)
             fn = self._memo.get(sig)
         except TypeError:  # an unhashable static: jax.jit says what is wrong
             sig, fn = None, None
-        if fn is None:
-            fn = self._resolve(sig, args, kwargs, statics)
-        return fn(*args, **kwargs)
+        return sig, fn or self._resolve(sig, args, kwargs, statics)
 
     def _cache_size(self) -> int:
         """The signatures met so far, each a program of its own (as ``jax.jit``'s)."""
@@ -147,13 +150,7 @@ class Precompiled:
                 except TypeError:  # arguments of another signature
                     pass
             kwargs = dict(statics)
-            named = tuple((k, kwargs.pop(k)) for k in self.static_argnames if k in kwargs)
-            sig = None
-            try:
-                sig = self._signature(args, kwargs, named)
-                fn = self._memo.get(sig) or self._resolve(sig, args, kwargs, named)
-            except TypeError:
-                fn = self._resolve(None, args, kwargs, named)
+            sig, fn = self._lookup(args, kwargs)
             out = fn(*args, **kwargs)
             held[:] = [self._memo.get(sig, fn) if sig is not None else fn]
             held_in[0] = _generation
