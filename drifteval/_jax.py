@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import threading
 from pathlib import Path
 
@@ -70,7 +71,22 @@ lax = _Configured("jax.lax")
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("DRIFTEVAL_JAX_CACHE", Path.home() / ".cache" / "drifteval" / "jax"))
+    """``$DRIFTEVAL_JAX_CACHE``, else ``.cache/drifteval/jax`` in the user's home: ``$HOME`` if
+    it is an absolute path, else the home the password database gives (an empty or relative
+    ``HOME`` would put the cache at ``/.cache`` or under whatever folder a command runs in)."""
+    given = os.environ.get("DRIFTEVAL_JAX_CACHE")
+    if given:
+        return Path(given)
+    return _home() / ".cache" / "drifteval" / "jax"
+
+
+def _home() -> Path:
+    home = os.environ.get("HOME", "")
+    if os.path.isabs(home):
+        return Path(home)
+    import pwd
+
+    return Path(pwd.getpwuid(os.getuid()).pw_dir)
 
 
 def configure_jax() -> None:
@@ -86,12 +102,16 @@ def configure_jax() -> None:
     path = cache_dir()
     try:
         path.mkdir(parents=True, exist_ok=True)
+        if not os.access(path, os.W_OK | os.X_OK):
+            # JAX would warn at every program it fails to write: one line instead
+            raise PermissionError(f"{path} is not writable")
         jax.config.update("jax_compilation_cache_dir", str(path))
         # Cache every compiled function, however small or quick to compile.
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    except OSError:
-        pass  # a read-only home: run without the persistent cache rather than fail
+    except OSError as err:
+        # a read-only home: run without the persistent cache rather than fail
+        sys.stderr.write(f"drifteval: running without JAX's compilation cache: {err}\n")
     _CONFIGURED = True
     for hook in _ON_CONFIGURE:
         hook()

@@ -20,12 +20,25 @@ When a stored program is the same program. A file is keyed by everything its tra
   dataclasses defined in this package) cannot be keyed exactly, say a user's policy class: that
   call is traced as ``jax.jit`` would, never precompiled.
 
-With the key the file stores the fingerprint (SHA-256) of the program's StableHLO text; with
-``DRIFTEVAL_PRECOMPILED=verify`` every load also traces and lowers the function and refuses an
-executable whose fingerprint differs (the tests run closed loops so, and compare their rows with
-``=0``, which turns the store off: same bits). A file whose checksum does not match its contents
-is a miss, removed and written again. The folder of one code key holds one file per signature;
-the oldest folders are removed beyond :data:`KEEP_CODE_VERSIONS`.
+A file records its whole key (the text, not only the digest that names the file) and the
+fingerprint (SHA-256) of the program's StableHLO text, and is loaded only when its key is the
+asked one: a file copied under another signature's name is a miss, removed and written again.
+With ``DRIFTEVAL_PRECOMPILED=verify`` every load also traces and lowers the function and refuses
+an executable whose fingerprint differs (the tests run closed loops so, and compare their rows
+with ``=0``, which turns the store off: same bits). A file whose checksums do not match its
+contents is a miss, removed and written again; so is one whose first call fails for any reason
+(the call is traced instead). The folder of one code key holds one file per signature; the
+oldest folders are removed beyond :data:`KEEP_CODE_VERSIONS`.
+
+Who may write the store. An executable is machine code: whoever can write the store runs code
+in every process that loads from it, as with JAX's own cache. So the store is used only where
+the current user alone can write it: its folders and files must be owned by the user and not
+writable by group or others (:func:`_untrusted`); otherwise one line on stderr says why and the
+process works without it. Nothing is unpickled but the two parts JAX's serialisation needs (the
+executable with its argument descriptions, and the output's pytree structure), each through an
+unpickler that admits only the classes those parts are made of (:data:`_PAYLOAD_CLASSES`,
+:func:`_tree_class`); the input's structure is the call's own. A file is written with mode 0600
+in folders of mode 0700.
 
 What the key cannot see: a function of the package patched at run time (a test's
 ``monkeypatch``) changes the trace but not the source. Such code turns the store off
@@ -38,10 +51,13 @@ import dataclasses
 import enum
 import functools
 import hashlib
+import io
+import json
 import os
 import pickle
 import platform
 import shutil
+import stat
 import sys
 import threading
 import weakref
@@ -52,8 +68,29 @@ from drifteval._io import atomic_write
 from drifteval._jax import cache_dir, configure_jax
 
 ENV = "DRIFTEVAL_PRECOMPILED"  # "1" (default), "0" off, "verify"
+# The values ENV may take, by mode (case and surrounding blanks ignored; unset is "on").
+MODES = {"on": ("1", "on", "true", "yes"), "off": ("0", "off", "false", "no"),
+         "verify": ("verify",)}
 KEEP_CODE_VERSIONS = 4  # code-key folders kept (the newest by use)
-_MAGIC = b"drifteval-precompiled-1\n"
+_MAGIC = b"drifteval-precompiled-2\n"
+_HEADER_LEN = 8  # bytes of the header's length, big-endian, after the magic line
+# The (module, name) pairs JAX's serialised executable is made of (its _JaxPjrtPickler's output
+# for the programs of this package): nothing else is unpickled from a payload. A JAX that needs
+# another class makes every load a miss (traced, as without the store), never a wider door.
+_PAYLOAD_CLASSES = frozenset({
+    ("jax", "P"), ("jax._src.core", "ManualAxisType"), ("jax._src.core", "MemorySpace"),
+    ("jax._src.core", "ShapedArray"), ("jax._src.interpreters.pxla", "AllArgsInfo"),
+    ("jax._src.interpreters.pxla", "UnloadedMeshExecutable"), ("jax._src.layout", "Layout"),
+    ("jax._src.linear_util", "DebugInfo"), ("jax._src.mesh", "AbstractMesh"),
+    ("jax._src.named_sharding", "_unpickle_named_sharding"),
+    ("jax._src.sharding_impls", "_unpickle_single_device_sharding"),
+    ("jax._src.stages", "ArgInfo"), ("jaxlib._jax", "DeviceList"), ("numpy", "dtype"),
+})
+# A pytree structure's pickle: the structure class and JAX's registries, and the node classes
+# (this package's: _tree_class).
+_TREE_CLASSES = frozenset({("jaxlib._jax.pytree", "PyTreeDef"),
+                           ("jax._src.tree_util", "default_registry"),
+                           ("jax._src.tree_util", "tracing_registry")})
 # JAX options that change what a trace or a compile produces.
 _JAX_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
                 "jax_numpy_dtype_promotion", "jax_platforms", "jax_threefry_partitionable",
@@ -61,6 +98,8 @@ _JAX_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_ran
 
 _code_key: str | None = None
 _pruned = False
+_checked: dict[Path, str | None] = {}  # each folder met: why it is not trusted, or None
+_warned: set[str] = set()  # the warnings this process has written (each once)
 _lock = threading.Lock()
 _ALL: weakref.WeakSet = weakref.WeakSet()  # every Precompiled, for clear()
 _generation = 0  # clear()'s count
@@ -70,9 +109,23 @@ class _NotExact(Exception):
     """A value the key cannot encode exactly: the call is traced instead."""
 
 
+class _NoStore(_NotExact):
+    """The store cannot serve this process (:func:`_folder`): the call is traced instead."""
+
+
+class ModeError(ValueError):
+    """``DRIFTEVAL_PRECOMPILED`` holds a value that is none of :data:`MODES`."""
+
+
 def mode() -> str:
+    """``"on"``, ``"off"`` or ``"verify"``, from :data:`ENV`; :class:`ModeError` for a value
+    that is none of :data:`MODES` (a typo must not silently mean "on")."""
     value = os.environ.get(ENV, "1").strip().lower()
-    return {"0": "off", "off": "off", "false": "off", "verify": "verify"}.get(value, "on")
+    for name, values in MODES.items():
+        if value in values:
+            return name
+    allowed = ", ".join(v for values in MODES.values() for v in values)
+    raise ModeError(f"{ENV} must be one of {allowed}, got {os.environ.get(ENV)!r}")
 
 
 def precompiled(fun: Callable | None = None, *, static_argnames: tuple[str, ...] = (),
@@ -183,42 +236,43 @@ class Precompiled:
         return fn
 
     def _executable(self, sig, args, kwargs, statics) -> Callable:
-        key = _digest(self.name, self.tag, _exact(statics), _tree_exact(sig[1]),
-                      _avals_text(sig[2]))
-        path = _folder() / f"{key}.bin"
+        key = _key_text(self.name, self.tag, _exact(statics), _tree_exact(sig[1]),
+                        _avals_text(sig[2]))
+        folder = _folder()
+        if folder is None:  # a store this process may not trust: traced
+            raise _NoStore(store_root())
+        path = folder / f"{_digest(key)}.bin"
         verify = mode() == "verify"
-        stored = _read(path)
+        stored = _read(path, key)
         if stored is not None:
-            fingerprint, payload = stored
+            fingerprint, payload, out_tree = stored
             if verify and fingerprint != self._fingerprint(args, kwargs, statics):
                 raise RuntimeError(f"{path}: the stored executable of {self.name} is not the "
                                    "program its trace gives now (a key misses an input)")
             try:
-                from jax.experimental import serialize_executable
-
-                compiled = serialize_executable.deserialize_and_load(*pickle.loads(payload))
-                self.loaded += 1
-                return self._first_call_checked(sig, compiled, path, dict(statics))
+                compiled = _load(payload, out_tree, _in_tree(args, kwargs))
             except Exception:  # noqa: BLE001 - an unreadable file is a miss, written again
                 path.unlink(missing_ok=True)
+            else:
+                self.loaded += 1
+                return self._first_call_checked(sig, compiled, path, dict(statics))
         lowered = self.jit.lower(*args, **kwargs, **dict(statics))
         # Compiled afresh, not through the persistent cache: such an executable serialises
         # without its machine code (it loads, then fails at its first call with "Function ...
         # not found"). XLA compiles one program to the same code either way.
         compiled = _compile_uncached(lowered)
-        self.stored += _write(path, _fingerprint_of(lowered), compiled)
+        self.stored += _write(path, key, _fingerprint_of(lowered), compiled)
         return compiled
 
     def _first_call_checked(self, sig, compiled, path: Path, static: dict) -> Callable:
-        """``compiled``, whose first call falls back to the jit (and removes the file) if the
-        loaded executable cannot run."""
+        """``compiled``, whose first call falls back to the jit (and removes the file) if it
+        fails for any reason: a loaded executable that cannot run is a miss, and an error of
+        the call itself is raised again by the jit."""
 
         def first(*a, **k):
-            from drifteval._jax import jax
-
             try:
                 out = compiled(*a, **k)
-            except jax.errors.JaxRuntimeError:
+            except Exception:  # noqa: BLE001
                 path.unlink(missing_ok=True)
                 self._memo[sig] = lambda *a, **k: self.jit(*a, **k, **static)
                 return self.jit(*a, **k, **static)
@@ -237,6 +291,7 @@ def clear() -> None:
     the programs call (which no key sees) clears, and turns the store off (``ENV=0``)."""
     global _generation
     _generation += 1  # bound callables (bind) resolve again
+    _checked.clear()  # the store's folders are checked again
     for fn in list(_ALL):
         fn._memo.clear()
         fn.__dict__.pop("jit", None)
@@ -346,8 +401,13 @@ def _tree_exact(tree) -> str:
     return f"{_own_class(kind)}<{_exact(aux)}>({children})"
 
 
-def _digest(*parts: Any) -> str:
-    return hashlib.sha256(repr(parts).encode()).hexdigest()[:40]
+def _key_text(*parts: Any) -> str:
+    """A stored program's whole key: the code key and what names the call's program."""
+    return repr((code_key(), *parts))
+
+
+def _digest(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()[:40]
 
 
 def code_key() -> str:
@@ -390,20 +450,63 @@ def store_root() -> Path:
     return base.with_name(base.name + "-precompiled")
 
 
-def _folder() -> Path:
+def _folder() -> Path | None:
+    """The code key's folder, made private if new; None if this process may not trust it
+    (:func:`_untrusted`, said once on stderr)."""
+    global _pruned
     folder = store_root() / code_key()
     with _lock:
-        global _pruned
-        if not _pruned:
-            _pruned = True
-            _prune(folder)
-    return folder
+        if folder not in _checked:
+            why = _checked[folder] = _prepare(folder)
+            if why:
+                _warn_once(f"drifteval: not using the store of compiled programs: {why}; "
+                           f"make it private to you (chmod 700) or set {ENV}=0")
+            elif not _pruned:
+                _pruned = True
+                _prune(folder)
+    return None if _checked[folder] else folder
+
+
+def _prepare(folder: Path) -> str | None:
+    """Make ``folder`` (and the store's root) if missing, mode 0700; why either may not be
+    trusted, or None."""
+    for path in (folder.parent, folder):
+        try:
+            path.mkdir(mode=0o700, exist_ok=True)
+        except OSError:
+            return None  # cannot be made (a read-only disk): each write fails quietly instead
+        why = _untrusted(path)
+        if why:
+            return why
+    return None
+
+
+def _untrusted(path: Path, *, follow: bool = True) -> str | None:
+    """Why ``path`` may have been written by someone other than the current user (not owned by
+    them, or writable by group or others; without ``follow``, a symbolic link), or None."""
+    try:
+        st = path.stat() if follow else path.lstat()
+    except OSError:
+        return None  # gone: nothing to load
+    if not follow and stat.S_ISLNK(st.st_mode):
+        return f"{path} is a symbolic link"
+    if st.st_uid != os.getuid():
+        return f"{path} is owned by uid {st.st_uid}, not by you (uid {os.getuid()})"
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return f"{path} is writable by group or others (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+def _warn_once(line: str) -> None:
+    if line not in _warned:
+        _warned.add(line)
+        sys.stderr.write(line + "\n")
 
 
 def _prune(keep: Path) -> None:
     """Mark ``keep`` as used, and remove the oldest code-key folders beyond the newest few."""
     try:
-        keep.mkdir(parents=True, exist_ok=True)
+        keep.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.utime(keep)
         folders = sorted((p for p in keep.parent.iterdir() if p.is_dir()),
                          key=lambda p: p.stat().st_mtime, reverse=True)
@@ -414,31 +517,126 @@ def _prune(keep: Path) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def _read(path: Path) -> tuple[str, bytes] | None:
-    """``(fingerprint, payload)`` of a stored file whose checksum holds, else None (removed)."""
+# A stored file: _MAGIC, the header's length (_HEADER_LEN bytes), the header (JSON: the key, the
+# fingerprint, each part's length and SHA-256), then the parts: JAX's serialised executable and
+# the pickled output structure.
+_PARTS = ("payload", "out_tree")
+
+
+def _read(path: Path, key: str) -> tuple[str, bytes, bytes] | None:
+    """``(fingerprint, payload, out_tree)`` of the file stored for ``key``, else None: a file
+    of another key, another format or damaged is removed; one another user could have written
+    is left alone, said once on stderr."""
+    why = _untrusted(path, follow=False)
+    if why:
+        _warn_once(f"drifteval: not loading a stored compiled program: {why}")
+        return None
     try:
         blob = path.read_bytes()
     except OSError:
         return None
-    head = len(_MAGIC)
-    if blob[:head] == _MAGIC and len(blob) > head + 128:
-        digest, fingerprint = blob[head : head + 64], blob[head + 64 : head + 128]
-        payload = blob[head + 128 :]
-        if hashlib.sha256(payload).hexdigest().encode() == digest:
-            return fingerprint.decode(), payload
-    path.unlink(missing_ok=True)
-    return None
+    parts = _parse(blob, key)
+    if parts is None:
+        path.unlink(missing_ok=True)
+    return parts
 
 
-def _write(path: Path, fingerprint: str, compiled) -> bool:
-    """Store ``compiled``; whether it was (best effort: a read-only or full disk, or a program
-    XLA cannot serialise, only loses the saving)."""
+def _parse(blob: bytes, key: str) -> tuple[str, bytes, bytes] | None:
+    header = _header(blob)
+    if header is None or header.get("key") != key:
+        return None
+    try:
+        parts, at = [], header["_end"]
+        for name in _PARTS:
+            n, digest = header[name]
+            part = blob[at : at + n]
+            if len(part) != n or hashlib.sha256(part).hexdigest() != digest:
+                return None
+            parts.append(part)
+            at += n
+        return (str(header["fingerprint"]), *parts) if at == len(blob) else None
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def _header(blob: bytes) -> dict | None:
+    """A stored file's header (its key, fingerprint and parts' lengths and checksums; ``_end``:
+    where the parts begin), or None if ``blob`` is not of this format."""
+    head = len(_MAGIC) + _HEADER_LEN
+    if blob[: len(_MAGIC)] != _MAGIC or len(blob) < head:
+        return None
+    size = int.from_bytes(blob[len(_MAGIC) : head], "big")
+    try:
+        header = json.loads(blob[head : head + size])
+    except ValueError:
+        return None
+    if not isinstance(header, dict):
+        return None
+    header["_end"] = head + size
+    return header
+
+
+def _write(path: Path, key: str, fingerprint: str, compiled) -> bool:
+    """Store ``compiled`` for ``key``; whether it was (best effort: a read-only or full disk, or
+    a program XLA cannot serialise, only loses the saving)."""
     try:
         from jax.experimental import serialize_executable
 
-        payload = pickle.dumps(serialize_executable.serialize(compiled))
-        blob = _MAGIC + hashlib.sha256(payload).hexdigest().encode() + fingerprint.encode() + payload
-        atomic_write(path, lambda f: f.write(blob))
+        payload, _in, out_tree = serialize_executable.serialize(compiled)
+        parts = {"payload": payload, "out_tree": pickle.dumps(out_tree)}
+        header = {"key": key, "fingerprint": fingerprint}
+        header.update({n: [len(b), hashlib.sha256(b).hexdigest()] for n, b in parts.items()})
+        text = json.dumps(header).encode()
+        blob = b"".join([_MAGIC, len(text).to_bytes(_HEADER_LEN, "big"), text, *parts.values()])
+        def private(f) -> None:
+            os.fchmod(f.fileno(), 0o600)
+            f.write(blob)
+
+        atomic_write(path, private)
     except Exception:  # noqa: BLE001
         return False
     return True
+
+
+def _in_tree(args, kwargs):
+    """The input structure of a call's executable: that of its dynamic arguments, as
+    ``jax.stages.Compiled`` has it (``args_info``)."""
+    from drifteval._jax import jax
+
+    return jax.tree_util.tree_structure((args, kwargs))
+
+
+def _load(payload: bytes, out_tree: bytes, in_tree):
+    """The executable of a stored file's parts, each unpickled admitting only its classes."""
+    from drifteval._jax import jax
+    from jax.experimental import serialize_executable as se
+
+    class Payload(se._JaxPjrtUnpickler):
+        def find_class(self, module, name):
+            if (module, name) not in _PAYLOAD_CLASSES:
+                raise pickle.UnpicklingError(f"{module}.{name} is not part of an executable")
+            return super().find_class(module, name)
+
+    class Tree(pickle.Unpickler):
+        def find_class(self, module, name):
+            return _tree_class(module, name, super().find_class)
+
+    backend = jax.devices()[0].client
+    unloaded, args_info_flat, no_kwargs = Payload(io.BytesIO(payload), backend).load()
+    out = Tree(io.BytesIO(out_tree)).load()
+    if not isinstance(out, jax.tree_util.PyTreeDef):
+        raise pickle.UnpicklingError("the stored output structure is not a pytree structure")
+    args_info = in_tree.unflatten(args_info_flat)
+    return jax.stages.Compiled(unloaded.load(), [], args_info, out, no_kwargs=no_kwargs)
+
+
+def _tree_class(module: str, name: str, find: Callable) -> Any:
+    """A class a stored output structure may name: JAX's structure and registries, or a class
+    of this package (a named tuple or pytree node, whose code the code key covers)."""
+    if (module, name) in _TREE_CLASSES:
+        return find(module, name)
+    if module == "drifteval" or module.startswith("drifteval."):
+        found = find(module, name)
+        if isinstance(found, type):
+            return found
+    raise pickle.UnpicklingError(f"{module}.{name} is not part of a pytree structure")

@@ -30,7 +30,7 @@ ALLOWED = {
     "bench": {"_io", "campaign", "sim", "control", "scenario", "vehicle", "_pytree", "_jax", "__init__",
               "_precompiled"},
     "cli": {"_io", "bench", "pages", "analysis", "plots", "campaign", "sim", "control", "scenario",
-            "vehicle", "_pytree", "_jax", "__init__"},
+            "vehicle", "_pytree", "_jax", "__init__", "_precompiled"},
 }
 # Imports against the table that are known, each with where it goes; an entry goes when its
 # import does (test_known_exceptions_are_still_there says when).

@@ -180,11 +180,12 @@ def test_count_ci_is_the_exact_binomial_interval_and_holds_the_count():
     assert all(math.isnan(x) for x in stats.count_ci(0, 0))
     with pytest.raises(ValueError, match=r"count must be in \[0, n\]"):
         stats.count_ci(5, 4)
-    table = stats.with_count_cis(pd.DataFrame({"n_departed": [0, 2], "n_beta_over_10deg": [5, 1],
-                                               "n_ok": [5, 8]}))
+    table = stats.with_exact_intervals(pd.DataFrame({"n_departed": [0, 2],
+                                                     "n_beta_over_10deg": [5, 1], "n_ok": [5, 8]}))
     for col in ("n_departed", "n_beta_over_10deg"):
-        assert (table[f"{col}_ci_low"] <= table[col]).all()
-        assert (table[col] <= table[f"{col}_ci_high"]).all()
+        p, lo, hi = stats.proportion_columns(col)
+        assert (table[lo] <= table[col] / table.n_ok).all()
+        assert (table[col] / table.n_ok <= table[hi]).all()
 
 
 def test_rows_without_an_arm_column_use_the_controller():
@@ -258,13 +259,13 @@ def test_three_arm_report_shows_every_arm_the_holm_family_and_the_failures(three
     for arm in arms:
         assert re.search(rf'<span class="arm"[^>]*>{arm}</span>', table)
     assert table.count("<tr") == 1 + 2 * 3  # header, speed x arm
-    # every count with its exact binomial interval out of the ok runs
+    # every count with its share and the share's exact binomial interval out of the ok runs
     t1 = stats.table_one(three["folder"])
     assert set(t1.n_ok) == {12, 10}
     for r in t1.itertuples():
         for k in (r.n_departed, r.n_beta_over_10deg):
-            lo, hi = stats.count_ci(k, r.n_ok)
-            assert f'{k} <span class="ci">[{lo:.1f}, {hi:.1f}]</span>' in table
+            share, lo, hi = (report._percent(x) for x in stats.proportion_ci(k, r.n_ok))
+            assert f'{k} <span class="ci">{share} [{lo}, {hi}]</span>' in table
     paired = section(page, "Paired tests")
     pt = stats.paired_tests(three["runs"], "esc", arms=list(arms))
     n = int(pt.p_value.notna().sum())

@@ -326,6 +326,26 @@ def test_another_joblib_backend_gives_the_rows_of_the_local_pool(tmp_path):
     pd.testing.assert_frame_equal(got[columns], want[columns], check_exact=True)
 
 
+def test_kept_workers_serve_the_next_pool_and_exit_after(tmp_path):
+    """An adaptive campaign's rounds are one launch each: within keep_workers the second
+    launch's runs are run by the first launch's worker processes (their compiled programs
+    kept), and the workers have exited once the block ends."""
+    from drifteval.campaign.launch import launch
+    from drifteval.campaign.pool import local
+
+    spec = load_campaign(write_spec(tmp_path / "c.toml", sets=2, speeds=(15,), distance_m=300))
+    wider = load_campaign(write_spec(tmp_path / "c.toml", sets=2, speeds=(15, 20),
+                                     distance_m=300))
+    with local.keep_workers():
+        launch(spec, tmp_path / "r", jobs=2, log=lambda _: None)
+        kept = [w.process for w in local._KEPT]
+        assert kept and all(p.is_alive() for p in kept)
+        launch(wider, tmp_path / "r", jobs=2, extend=True, log=lambda _: None)
+    frame = rows(tmp_path / "r" / "c")
+    assert set(frame.worker_pid[frame.v_ref_mps == 20.0]) <= {p.pid for p in kept}
+    assert not local._KEPT and not any(p.is_alive() for p in kept)
+
+
 # -- tables, status, queries ----------------------------------------------------------------------
 
 
@@ -355,7 +375,9 @@ def test_table_counts_and_completeness_of_a_partial_campaign(partial):
     text = run_cli("table", partial).stdout
     assert "5 of 8 runs (PARTIAL)" in text.splitlines()[0]
     written = pq.read_table(partial / "tables" / "summary.parquet").to_pandas()
-    pd.testing.assert_frame_equal(written, table, check_dtype=False)
+    # the files hold the counts; `table` adds their exact intervals after them
+    assert list(table.columns[: len(written.columns)]) == list(written.columns)
+    pd.testing.assert_frame_equal(written, table[written.columns], check_dtype=False)
 
 
 def test_table_formats(partial):

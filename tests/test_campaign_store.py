@@ -81,6 +81,25 @@ def test_rows_follow_the_explicit_schema_with_the_run_spec_in_the_metadata(tmp_p
     assert meta["run_id"] == runs[0].run_id and meta["scenario"]["distance_m"] == 150.0
 
 
+def test_rows_read_by_id_and_column_are_those_of_the_full_read(tmp_path):
+    """read_rows(run_ids, columns) reads only those files' columns: the same values as the
+    full read, and a file under another run's name is skipped by both."""
+    runs = expand(parse_campaign(SPEC))
+    store = CampaignStore(tmp_path / "st")
+    for k, run in enumerate(runs):
+        store.write_result(fake_result(run, max_abs_lat_err_m=0.5 + k), run, spec_hash="abc",
+                           git_commit=None)
+    columns = ["status", "max_abs_lat_err_m"]
+    full = store.read_rows().select(["run_id", *columns]).to_pylist()
+    assert store.read_rows(columns=columns).to_pylist() == full
+    one = store.read_rows([runs[1].run_id], columns=columns).to_pylist()
+    assert one == [r for r in full if r["run_id"] == runs[1].run_id]
+    alien = store.run_path("0" * 16)
+    alien.write_bytes(store.run_path(runs[0].run_id).read_bytes())  # run 0's row, misnamed
+    assert store.read_rows(["0" * 16], columns=columns).num_rows == 0
+    assert store.read_rows(["0" * 16]).num_rows == 0
+
+
 def test_a_second_holder_is_refused_and_a_stale_lock_taken_over(tmp_path):
     first, second = CampaignStore(tmp_path / "c"), CampaignStore(tmp_path / "c")
     assert first.acquire_lock() is None

@@ -65,7 +65,7 @@ def one_error_line(args, start):
         (["resume", "nowhere"], "Error: FOLDER is not a directory (got 'nowhere')"),
         (["status", "nowhere"], "Error: FOLDER is not a directory (got 'nowhere')"),
         (["table", ".", "--format", "xls"], "Error: --format must be one of text, md, csv, json (got 'xls')"),
-        (["table", "."], "Error: FOLDER . is not a campaign folder (no manifest.json)"),
+        (["table", "."], "Error: . is not a campaign folder (no manifest.json)"),
         (["query", ".", "SELECT 1", "--format", "md"], "Error: --format must be one of text, csv, json"),
         (["controllers", "--jsn"], "Error: No such option: --jsn"),
         (["plot", "trace", "missing.parquet"], "Error: TRACE is not a .parquet file (got 'missing.parquet')"),

@@ -298,7 +298,7 @@ def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(
 
 
 def test_a_hanging_run_on_dask_ends_as_timeout_and_the_others_go_on(tmp_path, monkeypatch):
-    """The per-run limit holds on a cluster too (issue 12): the task runs in a thread of its
+    """The per-run limit holds on a cluster too: the task runs in a thread of its
     own and, past the limit, comes back as the local pool's ``timeout`` row; the campaign goes
     on and ends."""
     from drifteval.control.registry import CONTROLLERS

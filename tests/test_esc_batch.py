@@ -1,4 +1,4 @@
-"""Campaigns run their device runs (the ESC) in batches (issue 14), and nothing else changes: the
+"""Campaigns run their device runs (the ESC) in batches, and nothing else changes: the
 pool groups runs of one key into tasks of up to BATCH_LANES, host runs (the MPC) stay one per
 task; rows are bit-identical between --jobs 2, --jobs 1 and a resume that groups the remaining
 runs differently; a worker killed in a batch makes each of its runs worker_died and
@@ -159,7 +159,7 @@ def test_a_batch_past_its_limit_ends_its_runs_as_timeout(tmp_path, jobs):
 
 
 def test_run_on_dask_worker_returns_timeout_rows_past_the_limit(tmp_path, monkeypatch):
-    """The Dask task's own limit (issue 12), in this process: a run that hangs comes back as a
+    """The Dask task's own limit, in this process: a run that hangs comes back as a
     ``timeout`` row after the limit, the one a local pool writes."""
     from drifteval.campaign.pool import run_on_dask_worker
 

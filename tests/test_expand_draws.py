@@ -142,8 +142,9 @@ GOLDEN = {
 
 
 def campaigns() -> dict:
+    # a search's or an estimate's runs are decided by its stages (tests/test_adaptive.py)
     out = {p.stem: load_campaign(p) for p in sorted((REPO / "campaigns").glob("*.toml"))
-           if "[calibration]" not in p.read_text()}
+           if not {"[calibration]", "[search]", "[estimate]"} & set(p.read_text().split())}
     doc = (REPO / "docs" / "interfaces.md").read_text()
     out["docs"] = parse_campaign(doc.split("```toml\n")[1].split("```")[0])
     out.update({name: parse_campaign(text, name) for name, text in SPECS.items()})

@@ -250,10 +250,11 @@ def test_median_cis_and_count_cis_are_over_ok_and_ended_runs(s2):
     assert sel["n"] == 6 and sel["n_ended"] == 1
     mpc = runs[(runs.arm == "mpc") & runs.status.isin(["ok", "solver_failed"])]
     assert sel["median"] == pytest.approx(np.median(mpc.max_abs_lat_err_m))
-    cis = stats.with_count_cis(s2["t1"].reset_index()).set_index("arm")
-    lo, hi = stats.count_ci(1, 6)  # 1 departed out of 5 ok + 1 ended
-    assert cis.loc["mpc", "n_departed_ci_low"] == pytest.approx(lo)
-    assert cis.loc["mpc", "n_departed_ci_high"] == pytest.approx(hi)
+    cis = stats.with_exact_intervals(s2["t1"].reset_index()).set_index("arm")
+    _, lo, hi = stats.proportion_ci(1, 6)  # 1 departed out of 5 ok + 1 ended
+    assert cis.loc["mpc", "p_departed"] == pytest.approx(1 / 6)
+    assert cis.loc["mpc", "p_departed_ci_low"] == pytest.approx(lo)
+    assert cis.loc["mpc", "p_departed_ci_high"] == pytest.approx(hi)
 
 
 # -- the report ----------------------------------------------------------------------------------
@@ -270,8 +271,9 @@ def test_report_per_arm_numbers_count_the_departed_solver_failed_run(s2, page):
     table = section(page, "Table I")
     t1 = s2["t1"]
     for arm in ("mpc", "esc"):
-        lo, hi = stats.count_ci(t1.loc[arm, "n_departed"], 6 if arm == "mpc" else 7)
-        assert f'1 <span class="ci">[{lo:.1f}, {hi:.1f}]</span>' in table
+        share, lo, hi = (report._percent(x) for x in
+                         stats.proportion_ci(t1.loc[arm, "n_departed"], 6 if arm == "mpc" else 7))
+        assert f'1 <span class="ci">{share} [{lo}, {hi}]</span>' in table
         assert f"{t1.loc[arm, 'median_max_abs_lat_err_m']:.3f}" in table
     assert "<th class=\"num\">ended</th>" in table and "<th class=\"num\">lost</th>" in table
     arms = section(page, "Arms").split("<tbody>")[1]

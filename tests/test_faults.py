@@ -1,4 +1,4 @@
-"""Faults a campaign must survive, one test each (issue 12): a worker killed mid-run, a run that
+"""Faults a campaign must survive, one test each: a worker killed mid-run, a run that
 hangs, a damaged run file, other code on resume, a query that tries to write or read outside the
 folder, a full disk, an unusable folder or manifest, and the launcher killed ten times. Runs are
 ESC on 150 m (about a second each); the test controllers are in tests/fault_plugins.py."""

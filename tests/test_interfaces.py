@@ -31,6 +31,13 @@ def test_the_documented_spec_parses_and_expands():
 def test_the_documented_columns_are_in_a_row():
     campaign = parse_campaign(BLOCKS[0])
     row = config_columns(expand(campaign)[0])
+    # an estimate's draw adds its sample columns (drifteval.analysis.adaptive's points)
+    import dataclasses
+    import json
+
+    drawn = dataclasses.replace(expand(campaign)[0], sample_json=json.dumps(
+        {"sample_stage": 0, "sample_log_p": -1.0, "sample_log_q": -1.0}))
+    row.update(config_columns(drawn))
     table = DOC.split("## 3. The columns of a run row")[1].split("\n## ")[0]
     cells = [c for c in re.findall(r"^\| (.*?) \|", table, flags=re.M)
              if not c.startswith("the keys")]  # the controller's own: see test_plugins_arms
@@ -46,7 +53,7 @@ def test_the_documented_columns_are_in_a_row():
             if col and col != "..." and not col.startswith("mpc_") and not col.startswith("esc_"):
                 if col in ("status", "message", "error", "drifteval_version", "host",
                            "worker_pid", "started_at", "wall_time_s", "ok", "diverged",
-                           "solver_failed", "worker_died", "timeout", "worker_core",
+                           "solver_failed", "void", "worker_died", "timeout", "worker_core",
                            "batch_size", "batch_id",
                            *PROVENANCE_ROW_COLUMNS):
                     continue  # set by the runner / store after the run

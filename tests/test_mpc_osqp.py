@@ -48,7 +48,7 @@ def _replans(mp: MPCParams, n: int = 12):
 def test_default_qp_steps_agree_with_the_strictest_solve():
     """The default ADMM settings stop by the residual test alone; the step they return is the
     strictest solve's to within 5e-3 in scaled units (5 mm, 5 mrad, 5 N m; measured: 1.4e-3,
-    and 1.2e-2 with the settings before issue 14: adaptive rho, the duality-gap test)."""
+    and 1.2e-2 with the former settings: adaptive rho, the duality-gap test)."""
     steps, infos = _replans(MPCParams())
     tight, tight_infos = _replans(MPCParams(**TIGHT).replace(osqp_max_iter=20000))
     assert all(i.status == "ok" and i.qp_capped == 0 for i in infos)

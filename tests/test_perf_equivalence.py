@@ -1,4 +1,4 @@
-"""The fast paths of issue 14 compute what the reference paths compute.
+"""The fast paths compute what the reference paths compute.
 
 - The closed loop's running metrics (accumulated on the device, never keeping the plant-rate
   history) equal :func:`drifteval.sim.metrics.state_metrics` over the full history of a

@@ -1,4 +1,4 @@
-"""Bring your own controller, car and friction (issue 11): plugins by import path, arms, the car
+"""Bring your own controller, car and friction: plugins by import path, arms, the car
 and the friction as campaign data, drawn per set; one line for each bad input."""
 
 import json

@@ -98,7 +98,8 @@ def store(tmp_path_factory):
         pd.DataFrame([row]).to_parquet(folder / "runs" / f"{spec.run_id}.parquet", index=False)
     worst = max(specs[:-1], key=lambda r: metrics_of(r)["max_abs_lat_err_m"])
     write_trace(folder / "traces" / f"{worst.run_id}.parquet",
-                synthetic_trace(worst.scenario), worst.scenario, controller=worst.controller)
+                synthetic_trace(worst.scenario), worst.scenario, controller=worst.controller,
+                run_id=worst.run_id)
     return {"folder": folder, "rows": pd.DataFrame(rows), "worst": worst, "skipped": skipped}
 
 
@@ -183,7 +184,7 @@ def test_analyze_stability_and_plot_compare_commands(store, tmp_path):
     "args, start",
     [
         (["report", "nowhere"], "Error: FOLDER is not a directory (got 'nowhere')"),
-        (["report", "{tmp}"], "Error: FOLDER "),
+        (["report", "{tmp}"], "Error: {tmp} is not a campaign folder"),
         (["report", "{store}", "-o", "r.pdf"], "Error: --output must end in .html"),
         (["report", "{store}", "--outliers", "-1"], "Error: --outliers must be >= 0"),
         (["plot", "campaign", "nowhere"], "Error: FOLDER is not a directory"),
@@ -205,7 +206,8 @@ def test_bad_input_is_one_line_exit_2(args, start, store, tmp_path):
     result = runner.invoke(app, args)
     assert result.exit_code == 2, result.output
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(start), result.stderr
+    assert len(lines) == 1 and lines[0].startswith(subs.get(start, start).replace(
+        "{tmp}", str(tmp_path))), result.stderr
     assert "Traceback" not in result.output and result.stdout == ""
 
 

@@ -34,7 +34,7 @@ def test_the_enum_holds_every_documented_status_as_its_plain_string():
 
 
 def test_the_old_names_are_members_of_the_enum():
-    assert closed_loop.STATUSES == ("ok", "diverged", "error", "solver_failed")
+    assert closed_loop.STATUSES == ("ok", "diverged", "error", "solver_failed", "void")
     assert all(isinstance(s, RunStatus) for s in closed_loop.STATUSES)
     assert store.TIMEOUT is RunStatus.TIMEOUT and store.WORKER_DIED is RunStatus.WORKER_DIED
     assert aggregate.LOST_STATUSES == ("worker_died", "timeout")

@@ -1,4 +1,4 @@
-"""Sensitivity study, calibration and the calibrated preset (issue 13).
+"""Sensitivity study, calibration and the calibrated preset.
 
 - the screening design is a function of the spec alone, and a study killed with SIGKILL and
   resumed gives the same design points and the same Morris indices as an uninterrupted one;
@@ -86,7 +86,7 @@ def test_design_is_a_function_of_the_spec():
 
 def test_every_screened_range_names_its_source():
     """Each parameter line of the screening spec sits under a comment block naming a source
-    or saying "estimate" (issue 13: every range justified)."""
+    or saying "estimate" (every range justified)."""
     text = SPEC_S2.read_text()
     body = text.split("[sensitivity.parameters]", 1)[1]
     blocks = re.split(r"\n(?=# ---)", body)

@@ -110,7 +110,7 @@ def test_query_json_gives_lists_blobs_uuids_intervals_and_times_a_json_form(fold
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout) == [{
         "l": [1, None, 3], "b": "qgA=", "u": "12345678-1234-5678-1234-567812345678",
-        "i": "P33DT4H0M0S",  # DuckDB's pandas conversion counts a month as 30 days
+        "i": "P1M3DT4H",  # its month kept (tests/test_query_formats.py has every form)
         "t": "12:34:56", "ts": "2024-01-02T03:04:05", "d": 1.25,
         "s": {"a": 1, "b": [1.5, 2.5]}, "m": {"k": 1, "j": None}, "ls": [{"x": 1}],
         "ll": [[1, 2], [3]]}]
@@ -306,7 +306,7 @@ def test_a_run_timeout_of_a_microsecond_gives_timeout_rows(tmp_path):
                           timeout=300, cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])  # was 142: SIGALRM
     frame = rows(res / "c")
-    assert len(frame) == 4 and (frame.status == "timeout").all()
+    assert len(frame) == 4 and (frame.status == "timeout").all(), list(frame.message)
     assert frame.message.str.startswith("no result within the ").all()
     assert (res / "c" / "tables" / "summary.parquet").exists()
 
@@ -354,6 +354,36 @@ def test_a_timeout_the_task_turned_into_an_error_is_still_a_timeout(monkeypatch)
         assert alarm.run([], 5.0) == ["its own result"]  # within its limit: its own result
     finally:
         alarm.close()
+
+
+def test_a_process_is_prepared_before_its_first_limit_is_armed(monkeypatch, tmp_path):
+    """A limit that interrupts the first run's imports half-way broke JAX for the rest of the
+    process ("Dialect namespace 'mhlo' is already registered" in every later run): the runners
+    import the simulator and JAX's lowering machinery before they arm a limit."""
+    from drifteval.campaign.pool import inline, remote
+    from drifteval.campaign.pool.signals import _StopRequest
+
+    code = ("import sys; from drifteval.campaign.runner import prepare_process; prepare_process();"
+            "print(all(m in sys.modules for m in ('jaxlib.mlir.dialects.mhlo',"
+            " 'drifteval.sim.closed_loop')))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert proc.stdout.strip() == "True", proc.stderr[-1000:]
+    events = []
+    monkeypatch.setattr(inline, "prepare_process", lambda: events.append("prepare"))
+    monkeypatch.setattr(remote, "prepare_process", lambda: events.append("prepare"))
+    monkeypatch.setattr(inline._Alarm, "run", lambda self, task, limit: events.append("run") or [])
+    monkeypatch.setattr(remote, "run_task", lambda task, worker=False: events.append("run") or [])
+    monkeypatch.setattr(inline, "Tasks", lambda specs: [["a task"]])
+    stop = _StopRequest()
+    try:
+        inline.InlineRunner(5.0, stop).run([], lambda *a: None)
+    finally:
+        stop.restore()
+    assert events == ["prepare", "run"]
+    events.clear()
+    remote.run_task_remotely(["a run"], {}, run_timeout_s=5.0)
+    assert events == ["prepare", "run"]
 
 
 # -- 5. output paths the OS refuses ----------------------------------------------------------------

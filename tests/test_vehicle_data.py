@@ -69,7 +69,7 @@ class HostESC(ESCController):
 
 def test_one_compilation_serves_a_five_car_sweep():
     """A sweep over 5 values of C_r in one process compiles the plant period, the device run
-    and the MPC linearisation once (issue 11): the car is traced data, not a static argument."""
+    and the MPC linearisation once: the car is traced data, not a static argument."""
     base = make_scenario("s2", 25.0, patches=(), distance_m=30.0)
     closed_loop.run(base, "esc")  # warm: compiles whatever this process has not yet
     closed_loop.run(base, HostESC(base.vehicle))

@@ -1,4 +1,4 @@
-"""Calibration of drifteval's unknowns against the paper's SINGLE-RUN numbers (issue 13).
+"""Calibration of drifteval's unknowns against the paper's SINGLE-RUN numbers.
 
 The paper publishes no car, tyre, ESC or MPC numbers. A calibration chooses values for the few
 unknowns that the screening (:mod:`drifteval.analysis.sensitivity`) found to matter, each inside
@@ -384,7 +384,8 @@ def trial_outputs(folders: dict[str, Path]) -> dict[str, Any]:
                         "min_speed_mps", "collided", "departed", "wall_time_s"):
                 value = row.get(key)
                 out[pre + key] = float(value) if value is not None else math.nan
-            trace, scenario = read_trace(store.trace_path(row["run_id"]))
+            trace, scenario = read_trace(store.trace_path(row["run_id"]),
+                                          run_id=row["run_id"])
             if kind == "s2":
                 spans = regions(campaign)
                 for k, v in trace_region_outputs(trace, scenario, spans).items():

@@ -1,7 +1,7 @@
 """S3 from the solver's point of view: the cost of the best LEFT and the best RIGHT escape.
 
 The paper's MPC escapes the oncoming car to the right, off the road (6.3 m off, 53 deg of
-sideslip); drifteval's escapes to the left, through the oncoming lane (issue 13). Which side
+sideslip); drifteval's escapes to the left, through the oncoming lane. Which side
 the real-time iteration ends up on depends on the plan it is warm-started from, so the question
 "would the right escape have been better?" is answered here by solving the MPC's own OCP
 (:mod:`drifteval.control.mpc.ocp`, paper eq. (5)) from the same measured state with each side

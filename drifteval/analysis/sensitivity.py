@@ -197,7 +197,7 @@ def run_outputs(folder: str | Path, campaign: Campaign | None = None) -> pd.Data
         region = {f"{n}_{m}": math.nan for n, _, _ in spans for m in REGION_METRICS}
         if path.exists():
             try:
-                trace, scenario = read_trace(path)
+                trace, scenario = read_trace(path, run_id=row["run_id"])
                 region.update(trace_region_outputs(trace, scenario, spans))
             except (OSError, ValueError, KeyError) as err:  # a damaged trace: outputs stay NaN
                 rec["trace_error"] = f"{type(err).__name__}: {err}"

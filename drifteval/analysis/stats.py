@@ -31,8 +31,14 @@ marked (``n_ended`` columns); lost runs are counted, never averaged, and drop th
   (:func:`scipy.stats.bootstrap`, fixed seed, 2000 resamples by default). The percentile
   interval is used rather than BCa because the jackknife acceleration of BCa is unreliable for
   the median of small samples with ties (many runs share a saturated metric).
-- :func:`count_ci`: the exact (Clopper-Pearson) binomial interval of a count of runs (N with
-  ``|beta| > 10 deg``, N departed, N collided) out of the counted (ok and ended) runs, as counts.
+- :func:`proportion_ci`: the share of the counted (ok and ended) runs with an event (``|beta|
+  > 10 deg``, departed, collided) and its exact (Clopper-Pearson) binomial interval
+  (:mod:`drifteval.campaign.intervals`, whose functions this module re-exports, so the stored
+  summary tables carry it too): the runs of a cell are independent
+  draws of the same ice distribution, so the count is binomial; the interval covers the true
+  share with at least the stated confidence for every n, however rare the event (a count of 0
+  of 100 gives [0, 0.036]). :func:`with_exact_intervals` adds it beside every count of a
+  summary table, :func:`count_ci` gives it as counts.
 - :func:`paired_tests`: every arm against the baseline on the same units, per speed (a unit
   pairs when both its runs are counted: an ended run with its metrics; a lost run drops the
   pair): Wilcoxon
@@ -42,6 +48,16 @@ marked (``n_ended`` columns); lost runs are counted, never averaged, and drop th
   attainable two-sided p-value is above 0.05 (n = 5: 2/32 = 0.0625), so the test is not run and
   the row says ``n too small``. The p-values of the whole table (arms x speeds x metrics) are
   one family, corrected by Holm-Bonferroni (:func:`holm`).
+- :func:`paired_event_tests`: the same pairs for the events the summary counts (departed,
+  ``|beta| > 10 deg``, S3: collided): McNemar's exact test
+  (:func:`drifteval.analysis.rare_events.mcnemar_exact`), the two-sided binomial test at 1/2 of
+  ``b`` (the pairs where only the arm's run had the event) out of the ``b + c`` discordant
+  pairs (``c``: only the baseline's); the concordant pairs say nothing about which arm fails
+  more often. It assumes independent units and nothing of the two arms' marginal rates. Its
+  p-value is exact (1 with no discordant pair); below :data:`MIN_PAIRS` discordant pairs the
+  smallest attainable p, 2 / 2^(b + c), is above 0.05, so those tests are left out of the Holm
+  family (Tarone 1990: a test that cannot reject would only make the correction of the others
+  harsher). The family is this table's, apart from the Wilcoxon tests'.
 """
 
 from __future__ import annotations
@@ -49,12 +65,16 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import pandas as pd
 
-from drifteval.campaign.aggregate import ENDED_STATUSES, METRICS_PRESENT_COLUMN
+from drifteval.campaign.aggregate import (BETA_THRESHOLD_DEG, ENDED_STATUSES,
+                                          METRICS_PRESENT_COLUMN)
+from drifteval.campaign.intervals import (CONFIDENCE, COUNT_COLUMNS, interval_columns,  # noqa: F401
+                                          proportion_ci, proportion_columns,
+                                          with_exact_intervals)
 from drifteval.campaign.spec import resolve_baseline
 
 # Metric columns of the figures and confidence-interval tables, per campaign kind; the text is
@@ -76,17 +96,20 @@ KIND_PAIRED_METRICS = {"s1": PAIRED_METRICS, "s2": PAIRED_METRICS, "s3": S3_PAIR
 # The outliers of a kind: (metric, largest first?); S3's worst runs came closest to the other car.
 OUTLIER_METRIC = {"s1": ("max_abs_lat_err_m", True), "s2": ("max_abs_lat_err_m", True),
                   "s3": ("min_clearance_m", False)}
-# Count columns of the summary tables (aggregate.SUMMARY_SCHEMA, S3_SUMMARY_SCHEMA), out of the
-# counted runs n_ok + n_ended.
-COUNT_COLUMNS = ("n_beta_over_10deg", "n_departed", "n_collided")
+# The events of a kind's paired counts (McNemar), headline first.
+KIND_EVENTS = {"s1": ("departed", "beta_over_10deg"), "s2": ("departed", "beta_over_10deg"),
+               "s3": ("collided", "beta_over_10deg")}
 MIN_PAIRS = 6
 ALPHA = 0.05
 N_RESAMPLES = 2000
 SEED = 20250101
-CONFIDENCE = 0.95
 PAIRED_COLUMNS = ["v_ref_mps", "arm", "baseline", "metric", "n_pairs", "n_arm_ended",
                   "n_baseline_ended", "n_lost_pairs", "n_nonzero", "median_diff", "n_arm_lower",
                   "W", "p_value", "note", "p_holm", f"reject_holm_{ALPHA:g}"]
+EVENT_PAIRED_COLUMNS = ["v_ref_mps", "arm", "baseline", "event", "n_pairs", "n_arm_ended",
+                        "n_baseline_ended", "n_lost_pairs", "n_arm_events", "n_baseline_events",
+                        "b_arm_only", "c_baseline_only", "p_value", "note", "p_holm",
+                        f"reject_holm_{ALPHA:g}"]
 
 
 # -- loading (one function each, so the source can be swapped) ----------------------------------
@@ -297,30 +320,10 @@ def median_ci_table(runs: pd.DataFrame, metrics=tuple(BOX_METRICS),
 
 
 def count_ci(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """Exact (Clopper-Pearson) binomial interval of ``k`` runs out of ``n``, as counts
-    ``(low * n, high * n)``; NaNs for ``n = 0``."""
-    from scipy import stats
+    """:func:`proportion_ci`'s interval as counts, ``(low * n, high * n)``; NaNs for ``n = 0``."""
+    _, low, high = proportion_ci(k, n, confidence)
+    return (low * int(n), high * int(n))
 
-    k, n = int(k), int(n)
-    if not 0 <= k <= n:
-        raise ValueError(f"a count must be in [0, n] = [0, {n}], got {k}")
-    if n == 0:
-        return (math.nan, math.nan)
-    ci = stats.binomtest(k, n).proportion_ci(confidence_level=confidence, method="exact")
-    return (float(ci.low) * n, float(ci.high) * n)
-
-
-def with_count_cis(summary: pd.DataFrame, confidence: float = CONFIDENCE) -> pd.DataFrame:
-    """``summary`` (a Table I) with ``<count>_ci_low`` and ``<count>_ci_high`` beside each of its
-    :data:`COUNT_COLUMNS`: :func:`count_ci` of the count out of the runs it counts,
-    ``n_ok + n_ended`` (``n_ok`` in a table without ``n_ended``)."""
-    out = summary.copy()
-    n = summary["n_ok"] + (summary["n_ended"] if "n_ended" in summary else 0)
-    for col in (c for c in COUNT_COLUMNS if c in summary):
-        cis = [count_ci(k, m, confidence) for k, m in zip(summary[col], n)]
-        out[f"{col}_ci_low"] = [lo for lo, _ in cis]
-        out[f"{col}_ci_high"] = [hi for _, hi in cis]
-    return out
 
 
 # -- paired tests ----------------------------------------------------------------------------------
@@ -367,27 +370,30 @@ def holm(p_values) -> np.ndarray:
     return out
 
 
-def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED_METRICS,
-                 arms: Sequence[str] | None = None,
-                 min_pairs: int = MIN_PAIRS) -> pd.DataFrame:
-    """Every arm of ``arms`` (default: the arms of ``runs``, sorted) other than ``baseline``
-    (default :func:`baseline_arm` of ``arms``) against the baseline, per speed and metric,
-    paired by unit (:func:`pair_keys`) over the units where both runs are counted: ok, or ended
-    by the controller or the plant with their metrics (:func:`outcome`); a lost run drops its
-    unit's pair (:func:`wilcoxon_paired`; differences are ``arm - baseline``, ``n_arm_lower``
-    counts the units where the arm's value is lower). ``n_arm_ended``, ``n_baseline_ended``: of
-    the ``n_pairs``, the pairs whose arm's (baseline's) run ended; ``n_lost_pairs``: the units
-    of the speed where the arm's or the baseline's run is lost (no pair there). ``p_holm``: Holm-adjusted over every
-    test of the table; ``reject_holm_0.05``: ``p_holm <= 0.05``."""
+class PairedUnits(NamedTuple):
+    """One arm against the baseline at one speed: ``arm_rows`` and ``baseline_rows``, the two
+    arms' counted runs of the units both have, indexed by unit (:func:`pair_keys`) in the same
+    order, with an ``_ended`` column; ``n_lost_pairs``: the units of the speed where the arm's
+    or the baseline's run is lost (no pair there)."""
+
+    v_ref_mps: float
+    arm: str
+    arm_rows: pd.DataFrame
+    baseline_rows: pd.DataFrame
+    n_lost_pairs: int
+
+
+def paired_units(runs: pd.DataFrame, baseline: str,
+                 arms: Sequence[str]) -> Iterator[PairedUnits]:
+    """Per speed (ascending) and arm of ``arms`` other than ``baseline`` (in that order): the
+    units where both the arm's and the baseline's runs are counted (ok, or ended with their
+    metrics, :func:`outcome`); a lost run drops its unit's pair."""
     runs = with_arm(runs)
     kinds = outcome(runs)
     keep = kinds.isin(("ok", "ended")).to_numpy()
     counted = runs[keep].assign(_ended=(kinds[keep] == "ended").to_numpy())
     lost = runs[(kinds == "lost").to_numpy()]
-    arms = list(arms) if arms is not None else arm_order(None, counted)
-    baseline = baseline if baseline is not None else baseline_arm(None, arms)
     keys = pair_keys(counted)
-    out = []
     for v in sorted(counted["v_ref_mps"].unique()) if len(counted) else []:
         at_v = counted[counted["v_ref_mps"] == v]
         lost_v = lost[lost["v_ref_mps"] == v] if len(lost) else lost
@@ -403,20 +409,100 @@ def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED
         for arm in (a for a in arms if a != baseline):
             rows = units(arm)
             common = rows.index.intersection(base.index).sort_values()
-            n_lost = len(lost_units(arm) | base_lost)
-            for m in metrics:
-                a, b = rows.loc[common, m], base.loc[common, m]
-                used = (np.isfinite(a.to_numpy(float)) & np.isfinite(b.to_numpy(float)))
-                res = wilcoxon_paired(a, b, min_pairs)
-                res["n_arm_lower"] = res.pop("n_a_lower")
-                out.append({"v_ref_mps": float(v), "arm": arm, "baseline": baseline,
-                            "metric": m, **res,
-                            "n_arm_ended": int(rows.loc[common, "_ended"].to_numpy()[used].sum()),
-                            "n_baseline_ended": int(base.loc[common, "_ended"].to_numpy()[used]
-                                                    .sum()),
-                            "n_lost_pairs": n_lost})
+            yield PairedUnits(float(v), arm, rows.loc[common], base.loc[common],
+                              len(lost_units(arm) | base_lost))
+
+
+def _arms_and_baseline(runs: pd.DataFrame, baseline: str | None,
+                       arms: Sequence[str] | None) -> tuple[list[str], str]:
+    arms = list(arms) if arms is not None else arm_order(None, counted_runs(with_arm(runs)))
+    return arms, baseline if baseline is not None else baseline_arm(None, arms)
+
+
+def paired_tests(runs: pd.DataFrame, baseline: str | None = None, metrics=PAIRED_METRICS,
+                 arms: Sequence[str] | None = None,
+                 min_pairs: int = MIN_PAIRS) -> pd.DataFrame:
+    """Every arm of ``arms`` (default: the arms of ``runs``, sorted) other than ``baseline``
+    (default :func:`baseline_arm` of ``arms``) against the baseline, per speed and metric,
+    paired by unit (:func:`pair_keys`) over the units where both runs are counted: ok, or ended
+    by the controller or the plant with their metrics (:func:`paired_units`); a lost run drops
+    its unit's pair (:func:`wilcoxon_paired`; differences are ``arm - baseline``,
+    ``n_arm_lower`` counts the units where the arm's value is lower). ``n_arm_ended``,
+    ``n_baseline_ended``: of the ``n_pairs``, the pairs whose arm's (baseline's) run ended;
+    ``n_lost_pairs``: the units of the speed where the arm's or the baseline's run is lost (no
+    pair there). ``p_holm``: Holm-adjusted over every test of the table;
+    ``reject_holm_0.05``: ``p_holm <= 0.05``."""
+    arms, baseline = _arms_and_baseline(runs, baseline, arms)
+    out = []
+    for pair in paired_units(runs, baseline, arms):
+        rows, base = pair.arm_rows, pair.baseline_rows
+        for m in metrics:
+            a, b = rows[m], base[m]
+            used = (np.isfinite(a.to_numpy(float)) & np.isfinite(b.to_numpy(float)))
+            res = wilcoxon_paired(a, b, min_pairs)
+            res["n_arm_lower"] = res.pop("n_a_lower")
+            out.append({"v_ref_mps": pair.v_ref_mps, "arm": pair.arm, "baseline": baseline,
+                        "metric": m, **res,
+                        "n_arm_ended": int(rows["_ended"].to_numpy()[used].sum()),
+                        "n_baseline_ended": int(base["_ended"].to_numpy()[used].sum()),
+                        "n_lost_pairs": pair.n_lost_pairs})
     table = pd.DataFrame(out, columns=PAIRED_COLUMNS[:-2])
     table["p_holm"] = holm(table["p_value"])
+    table[f"reject_holm_{ALPHA:g}"] = table["p_holm"] <= ALPHA
+    return table
+
+
+def event_flags(runs: pd.DataFrame, event: str) -> np.ndarray:
+    """``(len(runs),)`` bool: the runs that count in the summary's ``n_<event>``: ``departed``
+    and ``collided`` are the rows' flags, ``beta_over_10deg`` is ``max_abs_beta_deg > 10``; a
+    missing value is no event (as the summary's SQL counts it)."""
+    if event == "beta_over_10deg":
+        beta = pd.to_numeric(runs["max_abs_beta_deg"], errors="coerce").to_numpy(float)
+        return np.nan_to_num(beta, nan=-np.inf) > BETA_THRESHOLD_DEG
+    if event in ("departed", "collided"):
+        return runs[event].eq(True).to_numpy(dtype=bool)
+    raise ValueError(f"event must be one of departed, collided, beta_over_10deg, got {event!r}")
+
+
+def paired_event_tests(runs: pd.DataFrame, baseline: str | None = None,
+                       events: Sequence[str] = KIND_EVENTS["s2"],
+                       arms: Sequence[str] | None = None,
+                       min_discordant: int = MIN_PAIRS) -> pd.DataFrame:
+    """McNemar's exact test of every arm against ``baseline`` per speed and event
+    (:func:`event_flags`), on the pairs of :func:`paired_units` (the units the Wilcoxon tests
+    pair): ``n_arm_events``, ``n_baseline_events``, the pairs whose arm's (baseline's) run had
+    the event; ``b_arm_only``, ``c_baseline_only``, the discordant pairs where only the arm's
+    (only the baseline's) run had it; ``p_value``, the two-sided exact binomial test of b out of
+    b + c at 1/2 (:func:`~drifteval.analysis.rare_events.mcnemar_exact`; 1 when b + c = 0).
+    ``p_holm``: Holm-adjusted over the tests of the table with at least ``min_discordant``
+    discordant pairs (below it no p can reach 0.05; their ``p_holm`` is NaN and ``note`` says
+    so). ``n_pairs``, ``n_arm_ended``, ``n_baseline_ended``, ``n_lost_pairs``: as in
+    :func:`paired_tests`."""
+    from drifteval.analysis.rare_events import mcnemar_exact
+
+    arms, baseline = _arms_and_baseline(runs, baseline, arms)
+    out = []
+    for pair in paired_units(runs, baseline, arms):
+        rows, base = pair.arm_rows, pair.baseline_rows
+        for event in events:
+            failed_arm, failed_base = event_flags(rows, event), event_flags(base, event)
+            test = mcnemar_exact(failed_arm, failed_base)
+            n_discordant = test.b + test.c
+            note = ("" if n_discordant >= min_discordant else
+                    f"{n_discordant} discordant pairs (< {min_discordant}): p cannot reach "
+                    f"{ALPHA:g}, left out of the Holm family")
+            out.append({"v_ref_mps": pair.v_ref_mps, "arm": pair.arm, "baseline": baseline,
+                        "event": event, "n_pairs": len(rows),
+                        "n_arm_ended": int(rows["_ended"].sum()),
+                        "n_baseline_ended": int(base["_ended"].sum()),
+                        "n_lost_pairs": pair.n_lost_pairs,
+                        "n_arm_events": int(failed_arm.sum()),
+                        "n_baseline_events": int(failed_base.sum()),
+                        "b_arm_only": test.b, "c_baseline_only": test.c,
+                        "p_value": test.p_value, "note": note})
+    table = pd.DataFrame(out, columns=EVENT_PAIRED_COLUMNS[:-2])
+    in_family = (table["b_arm_only"] + table["c_baseline_only"]) >= min_discordant
+    table["p_holm"] = holm(table["p_value"].where(in_family))
     table[f"reject_holm_{ALPHA:g}"] = table["p_holm"] <= ALPHA
     return table
 

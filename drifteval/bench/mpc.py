@@ -11,9 +11,9 @@ same controller then runs once with a tight QP tolerance and more SQP iterations
 can be compared, and once on S1 at 32 m/s (the slowest replans of Table I's scenarios).
 
 A single S2 run's metrics move by a few percent under ANY round-off-level change (measured on
-the code before issue 14: moving the start by 1 nm moved the RMS lateral error by 1.4% and the
-peak sideslip by 0.7 deg; by 1 um, 1 mm: 1.0%, 4.5%; the tight solve spreads as much, its peak
-sideslip 17-24 deg), because the MPC on ice amplifies round-off. So default and tight are
+the code before the OSQP settings were tuned: moving the start by 1 nm moved the RMS lateral
+error by 1.4% and the peak sideslip by 0.7 deg; by 1 um, 1 mm: 1.0%, 4.5%; the tight solve
+spreads as much, its peak sideslip 17-24 deg), because the MPC on ice amplifies round-off. So default and tight are
 compared by their medians over five starts a round-off apart (``START_OFFSETS_M``), each
 start's values listed. Fresh-process compile time is measured in subprocesses with an empty and
 with a filled persistent cache (never by forking).
@@ -38,7 +38,7 @@ import numpy as np
 from drifteval._jax import pinned_to_one_core
 
 # The reference: a tight tolerance, SQP to convergence, and OSQP's strictest termination (its
-# duality-gap test too, as before issue 14), whatever the default's ADMM settings are.
+# duality-gap test too, which the default leaves out), whatever the default's ADMM settings are.
 TIGHT = dict(
     osqp_eps=1e-6, sqp_iters=8, sqp_step_tol=1e-6, osqp_max_iter=20000,
     osqp_check_dualgap=True, osqp_adaptive_rho=True, osqp_check_termination=10, osqp_alpha=1.6,
@@ -252,7 +252,7 @@ def run_mpc_bench(speed_mps: float = 25.0, tight: bool = True, compile_times: bo
         if tight:
             result["tight"] = {"settings": TIGHT, **_closed_loop(scenario, **TIGHT)}
             result["default_vs_tight"] = _quality_spread(scenario)
-        if s1:  # the slowest case of Table I's scenarios (issue 14)
+        if s1:  # S1's curve at 32 m/s: the slowest replans of the paper's scenarios
             result["s1"] = _closed_loop(make_scenario("s1", S1_SPEED_MPS), trace_every=5)
     if compile_times:
         result["compile"] = _compile_times()
@@ -293,7 +293,7 @@ def format_mpc_bench(d: dict) -> str:
         lines.append(
             f"  default vs tight, medians over starts {v['start_offsets_m']} m: RMS lat err "
             f"{100 * v['relative']['rms_lat_err_m']:+.1f}%, max lat err "
-            f"{100 * v['relative']['max_abs_lat_err_m']:+.1f}% (issue 14 bound: 2%)"
+            f"{100 * v['relative']['max_abs_lat_err_m']:+.1f}% (bound: 2%)"
         )
         for label in ("default", "tight"):
             r = runs[label]

@@ -26,6 +26,13 @@ ended and how many were left out, by status. A table over rows of more than one 
 (``--allow-code-change``) says "mixed provenance" in its title. Tables are derived data: always
 rebuilt from the rows.
 
+Every count has its share of the counted runs with its exact (Clopper-Pearson) interval
+(:func:`drifteval.campaign.intervals.with_exact_intervals`: ``p_departed``,
+``p_departed_ci_low``, ``p_departed_ci_high``, ...), in ``tables/summary.*``
+(:func:`write_summary`), ``drifteval table`` and the report; the title says so
+(:func:`table_title`, from ``frame.attrs["interval"]``) and text and md write those shares to 3
+significant digits (:func:`format_frame`'s ``significant``).
+
 S3 campaigns (an oncoming car, paper Sec. V-C) get their own summary per ``(v_ref_mps, arm)``:
 the number of runs that ``collided``, the median ``min_clearance_m`` (0 for a collision) and
 ``max_off_road_m``, and the runs with ``max_abs_beta_deg > 10``, over the same runs and with the
@@ -42,7 +49,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Collection, Iterator
 
 from typing import TYPE_CHECKING
 
@@ -126,7 +133,12 @@ def arm_names(campaign: Campaign) -> tuple[str, ...]:
 def _expected_key(campaign: Campaign) -> dict[str, Any]:
     from drifteval.campaign.provenance import source_hash
 
-    return {"spec_hash": campaign.spec_hash(), "source_hash": source_hash()}
+    key = {"spec_hash": campaign.spec_hash(), "source_hash": source_hash()}
+    if campaign.points:  # a search's or an estimate's sets so far: not in the spec
+        from drifteval.campaign.hashing import canonical_hash
+
+        key["points_hash"] = canonical_hash(list(campaign.points))
+    return key
 
 
 def expected_runs(campaign: Campaign, store: CampaignStore | None = None, *,
@@ -305,13 +317,19 @@ def _status_label(status: str | None, outcome: str) -> str:
 
 
 def write_summary(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
-    """Rebuild ``tables/summary.{parquet,md,csv}``."""
-    table = summary_table(campaign, store)
+    """Rebuild ``tables/summary.{parquet,md,csv}``: the summary with its counts' exact
+    intervals (:func:`~drifteval.campaign.intervals.with_exact_intervals`)."""
+    from drifteval.campaign.intervals import interval_columns, with_exact_intervals
+
+    table = with_exact_intervals(summary_table(campaign, store))
+    shares = interval_columns(table)
+    schema = summary_schema(campaign)
+    for name in shares:
+        schema = schema.append(pa.field(name, pa.float64()))
     atomic_write_parquet(store.tables_dir / "summary.parquet",
-                         pa.Table.from_pandas(table, schema=summary_schema(campaign),
-                                              preserve_index=False))
-    atomic_write_bytes(store.tables_dir / "summary.md",
-                       (format_frame(table, "md", title=table_title(campaign, table)) + "\n").encode())
+                         pa.Table.from_pandas(table, schema=schema, preserve_index=False))
+    text = format_frame(table, "md", title=table_title(campaign, table), significant=shares)
+    atomic_write_bytes(store.tables_dir / "summary.md", (text + "\n").encode())
     atomic_write_bytes(store.tables_dir / "summary.csv", format_frame(table, "csv").encode())
     return table
 
@@ -319,8 +337,9 @@ def write_summary(campaign: Campaign, store: CampaignStore) -> pd.DataFrame:
 def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
     """The table's title: name, completeness, which runs the medians and counts are over (ok and
     controller-ended, with the ended runs by status) and how many lost runs were left out (by
-    status), and mixed provenance. The by-status breakdowns come from
-    ``table.attrs`` (:func:`summary_table`); a table without them gives the numbers only."""
+    status), the intervals it holds (``table.attrs["interval"]``, if any), and mixed
+    provenance. The by-status breakdowns come from ``table.attrs`` (:func:`summary_table`); a
+    table without them gives the numbers only."""
     done, expected = int(table.n_done.sum()), int(table.n_expected.sum())
     state = "complete" if done == expected else "PARTIAL"
     if "n_ended" in table and "n_lost" in table:
@@ -328,6 +347,11 @@ def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
     else:  # a table of before ended runs counted: every failed run was left out
         ended, lost = 0, int(table.n_failed.sum())
     what = "S3 collisions" if campaign.kind == "s3" else "Table I"
+    interval = f"; {table.attrs['interval']}" if table.attrs.get("interval") else ""
+    if campaign.estimate is not None or campaign.search is not None:  # chosen sets, not drawn
+        interval += ("; NOT A SAMPLE: an estimate's weighted draws, see drifteval estimate"
+                     if campaign.estimate is not None else
+                     "; NOT A SAMPLE: a search's points, see drifteval failures")
     n_prov = int(table.attrs.get("n_provenances", 1))
     mixed = (f"; MIXED PROVENANCE: rows of {n_prov} code versions (manifest.json "
              f"provenance_history)" if n_prov > 1 else "")
@@ -341,7 +365,7 @@ def table_title(campaign: Campaign, table: pd.DataFrame) -> str:
     return (f"{campaign.name}: {what}, {done} of {expected} runs ({state}); medians and counts "
             f"over ok and controller-ended runs, {ended} ended"
             f"{breakdown('ended_by_status', ended)}; {lost} lost run{'s' if lost != 1 else ''} "
-            f"left out{breakdown('lost_by_status', lost)}{mixed}")
+            f"left out{breakdown('lost_by_status', lost)}{interval}{mixed}")
 
 
 def _status_counts(campaign: Campaign, store: CampaignStore,
@@ -440,13 +464,16 @@ def query(store: CampaignStore, sql: str) -> pd.DataFrame:
 
 
 def format_frame(frame: pd.DataFrame, fmt: str, *, title: str | None = None,
-                 digits: int | None = 3, exact: bool = False) -> str:
+                 digits: int | None = 3, exact: bool = False,
+                 significant: Collection[str] = ()) -> str:
     """``frame`` as ``text`` (aligned columns), ``md`` (pipe table), ``csv`` or ``json`` (a list
     of records; NaN as null: in a table a NaN is a missing value, a median over no runs).
     ``exact`` (a query's result, which keeps SQL NULL apart from NaN): json as
     :func:`drifteval._io.json_exact` has it, ``"inf"``, ``"-inf"`` and ``"nan"`` for the
     non-finite floats and null only for NULL. ``digits``: decimals of floats in text and md
-    (None: 6 significant digits); csv and json keep full precision."""
+    (None: 6 significant digits); ``significant``: columns whose floats text and md write to 3
+    significant digits instead (small shares and their interval bounds, which fixed decimals
+    would write as 0); csv and json keep full precision."""
     if fmt == "csv":
         return frame.to_csv(index=False)
     if fmt == "json":
@@ -459,15 +486,18 @@ def format_frame(frame: pd.DataFrame, fmt: str, *, title: str | None = None,
     numeric = [pd.api.types.is_numeric_dtype(frame[c]) and not pd.api.types.is_bool_dtype(frame[c])
                for c in frame.columns]
     return format_cells(list(frame.columns), frame.itertuples(index=False), numeric, fmt,
-                        title=title, digits=digits)
+                        title=title, digits=digits, significant=significant)
 
 
 def format_cells(columns: list, records, numeric: list[bool], fmt: str, *,
-                 title: str | None = None, digits: int | None = 3) -> str:
+                 title: str | None = None, digits: int | None = 3,
+                 significant: Collection[str] = ()) -> str:
     """Rows ``records`` of ``columns`` as ``text`` (aligned, ``numeric`` columns to the right)
     or ``md`` (a pipe table); cells as :func:`format_frame` writes them."""
     header = [str(c) for c in columns]
-    body = [[_cell(v, digits) for v in rec] for rec in records]
+    three = [c in significant for c in columns]
+    body = [[_significant_cell(v) if sig else _cell(v, digits) for v, sig in zip(rec, three)]
+            for rec in records]
     widths = [max([len(h)] + [len(r[k]) for r in body]) for k, h in enumerate(header)]
 
     def line(cells, sep):
@@ -489,6 +519,13 @@ def format_cells(columns: list, records, numeric: list[bool], fmt: str, *,
         lines.append("  ".join("-" * w for w in widths))
         lines += [line(r, "  ") for r in body]
     return "\n".join(lines)
+
+
+def _significant_cell(value: Any) -> str:
+    """A float to 3 significant digits (0.000253, 0.0545, 1); other values as :func:`_cell`."""
+    if isinstance(value, (float, np.floating)) and math.isfinite(value):
+        return f"{float(value):.3g}"
+    return _cell(value, 3)
 
 
 def _cell(value: Any, digits: int | None) -> str:

@@ -3,12 +3,13 @@ would repair, changing nothing.
 
 What it reads, and what each finding costs (the next ``drifteval resume DIR`` does the repair):
 
-- the manifest (it must read, and its spec must parse: else nothing can resume the folder);
+- the manifest (it must read, and its spec must parse: else nothing can resume the folder;
+  the road of a ``knots_file`` is the manifest's, never the file's);
 - every run file and part, in full (:meth:`CampaignStore.scan` with ``full``): a damaged one,
   or one that does not fit the campaign's columns, is set aside and its runs run again;
-- every trace, in full: a damaged one is set aside and its run runs again (a run is
-  deterministic, so its row and trace come back as they were); a trace set aside earlier whose
-  run has not run again yet is listed too;
+- every trace, in full: a damaged one, or one that is the trace of another run than its name
+  says, is set aside and its run runs again (a run is deterministic, so its row and trace come
+  back as they were); a trace set aside earlier whose run has not run again yet is listed too;
 - temporary files of a killed writer (removed), a lock left by a dead process (taken over),
   run files of no run of the spec (left alone), runs not done yet (run; not a repair).
 

@@ -32,9 +32,10 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
-from drifteval.campaign.spec import PATCH_PARAMETER, Campaign, Constant, Uniform, loop_jitter
+from drifteval.campaign.spec import (PATCH_PARAMETER, PATCH_SIDE, Campaign, Constant, Uniform,
+                                    loop_jitter)
 from drifteval.scenario.friction import IcePatch
-from drifteval.scenario.loop import PLANT_STEP_S, LoopConfig
+from drifteval.scenario.loop import LoopConfig, round_latency
 from drifteval.scenario.scenarios import Scenario, make_scenario
 from drifteval.vehicle.params import LC500, preset
 
@@ -61,8 +62,11 @@ class RunSpec:
     arm: str = ""  # the arm's name ("" in runs stored before arms: the controller)
     vehicle_preset: str = "lc500"
     vehicle_fields: tuple[str, ...] = ()  # car fields the campaign sets (row columns)
-    design_json: str = ""  # a [sensitivity] design point, {parameter: value}; "" if none
+    design_json: str = ""  # the set's given values, {parameter: value}; "" if none
     grid_point: str = ""  # its point on the [loop] grid axes (grid_label)
+    # an estimate's draw: {"sample_stage", "sample_log_p", "sample_log_q"} as JSON; "" if none
+    sample_json: str = ""
+    spin_limit_deg: float = 90.0  # [failure] spin_limit_deg: the row's margin_spun_deg
 
     @property
     def scenario(self) -> Scenario:
@@ -98,6 +102,7 @@ class RunSpec:
             "trace_every": self.trace_every, "arm": self.arm_name,
             "vehicle_preset": self.vehicle_preset, "vehicle_fields": list(self.vehicle_fields),
             "design_json": self.design_json, "grid_point": self.grid_point,
+            "sample_json": self.sample_json, "spin_limit_deg": self.spin_limit_deg,
         }
 
     @classmethod
@@ -323,7 +328,7 @@ def loop_seed(seed: int, i: int) -> int:
 def loop_config(campaign: Campaign, values: dict[str, float], seed: int) -> LoopConfig:
     """The scenario's loop of one set and [loop] grid point (``values``: latency_s,
     noise.<channel>, bias.<channel>); a drawn latency rounded to the plant step."""
-    latency = round(values.get("latency_s", 0.0) / PLANT_STEP_S) * PLANT_STEP_S
+    latency = round_latency(values.get("latency_s", 0.0))
     parts: dict[str, dict[str, float]] = {"noise": {}, "bias": {}}
     for name, value in values.items():
         head, _, channel = name.partition(".")
@@ -393,12 +398,54 @@ def design(campaign: Campaign) -> np.ndarray:
     return _DESIGNS[key]
 
 
-def design_point(campaign: Campaign, i: int) -> dict[str, float]:
-    """Parameter values of set ``i`` of a [sensitivity] campaign ({} without one)."""
+def design_point(campaign: Campaign, i: int) -> dict[str, float | str]:
+    """The values set ``i`` is given instead of its draws ({} for a set that keeps them): a
+    [sensitivity] design point, a search's or an estimate's point (``campaign.points``) or a
+    fixed set (``[[fixed_sets]]``, its ``loop.seed`` apart: :func:`set_loop_seed`)."""
+    if campaign.points:
+        return dict(campaign.points[i]["values"])
+    if campaign.fixed_sets:
+        return {k: v for k, v in campaign.fixed_sets[i] if k != LOOP_SEED}
     if campaign.sensitivity is None:
         return {}
     row = design(campaign)[i]
     return {name: float(x) for (name, _, _), x in zip(campaign.sensitivity.parameters, row)}
+
+
+LOOP_SEED = "loop.seed"  # a fixed set's noise seed: the set it was exported from had it
+
+
+def set_loop_seed(campaign: Campaign, i: int, drawn: int) -> int:
+    """The loop's noise seed of set ``i``: a fixed set's own ``loop.seed``, else ``drawn``."""
+    if campaign.fixed_sets:
+        return int(dict(campaign.fixed_sets[i]).get(LOOP_SEED, drawn))
+    return drawn
+
+
+class PointScope(NamedTuple):
+    """Which runs of a point's set there are: a search's or an estimate's point is run at one
+    speed and [loop] grid point, by some arms (its stage's)."""
+
+    v_ref_mps: float
+    grid_point: str
+    arms: frozenset[str]
+
+
+def point_scope(campaign: Campaign, i: int) -> PointScope | None:
+    """The scope of set ``i`` (None: every speed, grid point and arm, as any other set)."""
+    if not campaign.points:
+        return None
+    point = campaign.points[i]
+    return PointScope(float(point["v_ref_mps"]), point["grid_point"], frozenset(point["arms"]))
+
+
+def sample_json(campaign: Campaign, i: int) -> str:
+    """An estimate's point's sample columns as JSON ("" for any other set)."""
+    if not campaign.points or "stage" not in campaign.points[i]:
+        return ""
+    point = campaign.points[i]
+    return json.dumps({"sample_stage": int(point["stage"]), "sample_log_p": point["log_p"],
+                       "sample_log_q": point["log_q"]}, sort_keys=True)
 
 
 def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
@@ -418,6 +465,8 @@ def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
             other[tail] = value
         elif head == "scenario":
             base_mu = value
+        elif head == "ice" and PATCH_SIDE.fullmatch(name):  # a side of a Choice
+            patches[int(PATCH_SIDE.fullmatch(name).group(1))]["side"] = str(value)
         elif head == "ice":
             j, field = PATCH_PARAMETER.fullmatch(name).groups()
             patches[int(j)][field] = float(value)
@@ -619,20 +668,24 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                  f'{canonical_json(options[arm.name])},"ice_set":') for arm in arms]
 
     fixed_arms = arm_parts(base_options) if campaign.sensitivity is None else None
+    given_sets = bool(campaign.points or campaign.fixed_sets)  # values given, options not
+    spin_limit = float(campaign.failure.spin_limit_deg)
     screen_seed = loop_seed(campaign.seed, 0) if campaign.has_loop else 0
     friction_format = _FrictionFormat([p.axle for p in campaign.patches],
                                       any(p.lateral for p in campaign.patches))
     car_json: dict[tuple, tuple[str, str, bool, dict[str, Any]]] = {}
     for i, drawn in enumerate(iter_set_draws(campaign)):
-        if fixed_arms is not None:  # no design: the options are the same for every set
+        scope = point_scope(campaign, i)
+        if fixed_arms is not None and not given_sets:  # the draws, the same options every set
             design_json, arm_info = "", fixed_arms
             d_car, d_other, d_loop, d_mu, patches = {}, {}, {}, None, tuple(drawn.patches)
-        else:
+        else:  # given values: a design point (options too), a fixed set's, a search's point
             dpoint = design_point(campaign, i)
             design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
             d_car, d_other, d_loop, d_mu, patches, options = _apply_design(
                 dpoint, drawn.patches, option_kinds, base_options)
-            arm_info = arm_parts(options)
+            arm_info = fixed_arms if fixed_arms is not None else arm_parts(options)
+        sample = sample_json(campaign, i)
         drawn_other = {**drawn.other, **d_other}
         drawn_car = {**drawn.vehicle, **d_car}
         mu = drawn.base_mu if d_mu is None else d_mu
@@ -658,24 +711,31 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                 runs = []
                 for loop_point in loop_grid:
                     label = grid_label(loop_point)
+                    if scope is not None and label != scope.grid_point:
+                        continue
                     if campaign.has_loop:
                         # a screening's points share one noise stream (paired differences)
-                        seed = drawn.loop_seed if fixed_arms is not None else screen_seed
+                        seed = (set_loop_seed(campaign, i, drawn.loop_seed)
+                                if fixed_arms is not None else screen_seed)
                         loop = loop_config(campaign, {**drawn.loop, **loop_point, **d_loop},
                                            seed).to_dict()
                         open_plain["loop"] = dumps(loop, sort_keys=True)
                         open_canon["loop"] = canonical_json(loop)
                     for v, tmpl in speeds:
+                        if scope is not None and v != scope.v_ref_mps:
+                            continue
+                        in_scope = (arm_info if scope is None else
+                                    [a for a in arm_info if a[0].name in scope.arms])
                         canon_format = tmpl.canon_no_car if default_car else tmpl.canon
                         canon = canon_format.format_map(open_canon)
                         tail = f'{set_json}{canon},"seed":{seed_json}}}'
                         if not specs:
                             runs += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
                                             arm.name, arm.controller, v, i, label)
-                                     for arm, _, head in arm_info]
+                                     for arm, _, head in in_scope]
                             continue
                         scenario_json = tmpl.plain.format_map(open_plain)
-                        for arm, options_plain, head in arm_info:
+                        for arm, options_plain, head in in_scope:
                             rid = sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX]
                             runs.append(RunSpec(
                                 run_id=rid, campaign=campaign.name, seed=campaign.seed,
@@ -684,6 +744,7 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                                 trace_every=campaign.trace_every, arm=arm.name,
                                 vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
                                 design_json=design_json, grid_point=label,
+                                sample_json=sample, spin_limit_deg=spin_limit,
                             ))
                 yield RunGroup(i, patches, base_mu, car, runs)
 

@@ -95,12 +95,17 @@ def load_folder_campaign(folder: str | Path, *, check_controllers: bool = True) 
         raise CampaignError(f"{folder} is not a campaign folder (no manifest.json)")
     manifest = store.read_manifest()
     if not isinstance(manifest.get("spec_text"), str):
-        raise StoreError(f"{store.manifest_path} is damaged (no spec_text); nothing was changed")
+        raise StoreError(f"{store.manifest_path} is damaged (no spec_text); nothing was changed: "
+                         "restore it, or move the folder away to start afresh")
     from drifteval.campaign.spec import stored_road
 
     with stored_road(manifest["spec"].get("road")):
-        return parse_campaign(manifest["spec_text"], source=f"{store.manifest_path} (spec_text)",
-                              check_controllers=check_controllers)
+        campaign = parse_campaign(manifest["spec_text"],
+                                  source=f"{store.manifest_path} (spec_text)",
+                                  check_controllers=check_controllers)
+    if campaign.search is not None or campaign.estimate is not None:
+        campaign = campaign.with_points(tuple(store.read_points()))  # the sets run so far
+    return campaign
 
 
 def spec_diff(old: dict[str, Any], new: dict[str, Any], where: str = "") -> list[str]:
@@ -246,8 +251,8 @@ def check_against_folder(campaign: Campaign, store: CampaignStore, *, extend: bo
         raise CampaignError(f"{store.folder} holds the campaign {named!r} (its manifest), not "
                             f"{campaign.name!r}, and the specs differ in more than the name: "
                             f"{'; '.join(spec_diff(old, new))}; use another --results folder")
-    diffs = spec_diff(old, new)
-    problems = _extension_problems(old, new)
+    diffs = _with_files(spec_diff(old, new), campaign)
+    problems = _with_files(_extension_problems(old, new), campaign)
     where = f"{store.folder} was started with a different spec"
     if resuming:
         where = (f"{store.manifest_path} holds two different specs (its 'spec' and its "
@@ -263,6 +268,18 @@ def check_against_folder(campaign: Campaign, store: CampaignStore, *, extend: bo
         raise CampaignError(f"{where}, and --extend only allows added ice sets, speeds or "
                             f"controllers: {'; '.join(problems)}")
     return f"extending {store.folder}: {'; '.join(diffs)}"
+
+
+def _with_files(diffs: list[str], campaign: Campaign) -> list[str]:
+    """``diffs`` saying, on the first ``[road]`` line, the file the spec's road was read from:
+    a changed knots file shows as a changed road."""
+    if campaign.road_file is None:
+        return diffs
+    for k, line in enumerate(diffs):
+        if line.startswith("[road]"):
+            return [*diffs[:k], f"{line} (the spec's [road] knots_file {campaign.road_file} "
+                                f"is not the file the folder was started with)", *diffs[k + 1:]]
+    return diffs
 
 
 @dataclass
@@ -333,6 +350,13 @@ def dry_run_lines(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
         note = check_against_folder(campaign, store, extend=True)
     except (CampaignError, StoreError) as err:
         note = f"warning: {' '.join(str(err).split())}"
+    if campaign.staged:  # its sets are decided by its stages: those run so far are listed
+        campaign = campaign.with_points(tuple(store.read_points()) if store.exists() else ())
+        staged = ("[estimate]: up to max_runs draws a chain, every arm of 'arms' on its "
+                  "estimation draws" if campaign.estimate is not None else
+                  "[search]: 'runs' points a chain, run by its arm")
+        note = "; ".join(x for x in (note, f"the sets are decided round by round ({staged}): "
+                                          "listed are those decided so far") if x)
     # the folder's run ids, not the expected table, say what is done: one pass over the runs
     done = store.done_ids()
     failed = _failed(store, done) if retry_failed else set()
@@ -423,8 +447,7 @@ def launch(
         raise CampaignError(str(err)) from None
 
     from drifteval.campaign.aggregate import write_expected, write_summary
-    from drifteval.campaign.pool import PoolOutcome, defer_interrupts, run_pool
-    from drifteval.campaign.pool import discard_prestarted, prestart
+    from drifteval.campaign.pool import defer_interrupts, discard_prestarted, prestart
 
     if backend != "dask" and (max_runs is None or max_runs > 1):
         prestart(jobs)  # the workers import while the folder is read and the spec expanded
@@ -433,60 +456,31 @@ def launch(
     t0 = time.perf_counter()
     resuming = folder is not None
     store = CampaignStore(folder if resuming else campaign_folder(campaign, results))
-    created = not store.folder.exists()
+    created = _first_missing(store.folder)  # the folders this launch makes (None: none)
     notes: list[str] = []
     try:
         stale_note = store.acquire_lock()
     except StoreError:
         if created:
-            _remove_if_empty(store.folder)
+            _remove_if_empty(store.folder, created)
         raise
     ok = False
     try:
-        manifest = store.read_manifest() if store.exists() else None
-        prov = provenance.current()
-        extend_note = check_against_folder(campaign, store, extend=extend, manifest=manifest,
-                                           resuming=resuming)
-        if manifest is not None and manifest["spec"] != campaign.to_dict() and not extend_note:
-            # the same spec under another name (a renamed or copied folder): the folder's own
-            campaign = load_folder_campaign(store.folder)
-            notes.append(f"{store.folder} holds this spec as the campaign {campaign.name!r} "
-                         f"(its manifest): its runs go on under that name")
-        prov_note = (check_provenance(manifest, prov, folder=store.folder,
-                                      allow_code_change=allow_code_change)
-                     if manifest is not None else None)
+        campaign, manifest, prov, extend_note, prov_note = _reconcile(
+            campaign, store, extend=extend, resuming=resuming,
+            allow_code_change=allow_code_change, notes=notes)
         notes += [n for n in (stale_note, extend_note, prov_note) if n]
         for note in notes:
             log(note)
-        n_tmp = store.clean_tmp()
-        if n_tmp:
-            log(f"removed {n_tmp} temporary file(s) left by an interrupted writer")
-        n_before = len(store.quarantined_files())
-        store.compact(log=log)  # also sets damaged run files aside
-        bad_traces = store.quarantine_traces(log=log)
-        n_quarantined = len(store.quarantined_files()) - n_before
+        bad_traces, n_quarantined = _tidy(store, log)
         runs = run_source(campaign)
         the_plan = plan(campaign, results, retry_failed=retry_failed, store=store, runs=runs)
         the_plan.rerun = bad_traces & the_plan.done
-        if manifest is None:
-            store.write_manifest(_manifest(campaign, the_plan.n_expected, prov))
-        elif extend_note or prov_note:
-            if extend_note:
-                manifest.setdefault("history", []).append({"spec_hash": manifest["spec_hash"],
-                                            "spec_text": manifest["spec_text"],
-                                            "replaced_at": _now()})
-                manifest.update(spec_source=campaign.source, spec_text=campaign.text,
-                                spec=campaign.to_dict(), spec_hash=campaign.spec_hash(),
-                                n_runs=the_plan.n_expected)
-            if prov_note:
-                manifest.setdefault("provenance_history", []).append(
-                    {**provenance.of_manifest(manifest), "replaced_at": _now()})
-                manifest.update(provenance=prov, mixed_provenance=True,
-                                drifteval_version=prov["drifteval_version"],
-                                git_commit=prov["git_commit"], source_hash=prov["source_hash"])
-            manifest["updated_at"] = _now()
-            store.write_manifest(manifest)
+        _record_manifest(campaign, store, manifest, prov, the_plan.n_expected,
+                         extended=bool(extend_note), new_code=bool(prov_note))
         write_expected(campaign, store, the_plan.expected)
+        if campaign.points:  # a search's or an estimate's sets so far, for the readers
+            store.write_points(list(campaign.points))
         n_todo = the_plan.n_todo if max_runs is None else min(max_runs, the_plan.n_todo)
         todo = the_plan.todo() if max_runs is None else islice(the_plan.todo(), max_runs)
         spec_hash = campaign.spec_hash()
@@ -495,27 +489,12 @@ def launch(
         def on_result(result, spec):
             store.write_result(result, spec, spec_hash=spec_hash, provenance=prov)
 
-        failed = the_plan.failed
-        again = [f"{len(failed)} failed, to retry"] if failed else []
-        again += [f"{len(the_plan.rerun)} with a damaged trace"] if the_plan.rerun else []
-        again_text = f" ({'; '.join(again)})" if again else ""
-        log(f"{campaign.name}: {the_plan.n_expected} runs, {len(the_plan.done)} done{again_text}"
-            f", {n_todo} to run "
-            f"-> {store.folder}")
-        n_workers = jobs
-        outcome = PoolOutcome(0, 0, False, 0.0)
+        log(_plan_line(campaign, the_plan, n_todo, store.folder))
         try:
-            if n_todo and backend == "dask":
-                from drifteval.campaign.dask_backend import dask_parallel
-
-                with dask_parallel(scheduler, jobs=jobs, jax_cache=jax_cache,
-                                   log=log) as n_workers:
-                    outcome = run_pool(todo, jobs=n_workers, on_result=on_result,
-                                       progress=progress, total=n_todo,
-                                       run_timeout_s=limit)
-            elif n_todo:
-                outcome = run_pool(todo, jobs=jobs, on_result=on_result, progress=progress,
-                                   total=n_todo, run_timeout_s=limit)
+            outcome, n_workers = _dispatch(todo, n_todo, jobs=jobs, backend=backend,
+                                           scheduler=scheduler, jax_cache=jax_cache,
+                                           on_result=on_result, progress=progress,
+                                           run_timeout_s=limit, log=log)
         except BaseException:
             _compact(store, log)
             raise
@@ -530,7 +509,7 @@ def launch(
         discard_prestarted()  # those no pool took (nothing to run, or an error before)
         store.release_lock()
         if not ok and created:
-            _remove_if_empty(store.folder)
+            _remove_if_empty(store.folder, created)
     return LaunchReport(folder=store.folder, n_expected=the_plan.n_expected,
                         n_done_before=len(the_plan.done), n_selected=n_todo,
                         n_ran=outcome.n_done, n_failed=outcome.n_failed,
@@ -540,6 +519,93 @@ def launch(
                         n_quarantined=n_quarantined)
 
 
+def _reconcile(campaign: Campaign, store: CampaignStore, *, extend: bool, resuming: bool,
+               allow_code_change: bool, notes: list[str]):
+    """The campaign against the folder's manifest (:func:`check_against_folder`,
+    :func:`check_provenance`): ``(campaign, manifest, provenance, extend_note, prov_note)``,
+    the campaign the folder's own where the same spec is stored under another name (a note
+    added to ``notes``)."""
+    manifest = store.read_manifest() if store.exists() else None
+    prov = provenance.current()
+    extend_note = check_against_folder(campaign, store, extend=extend, manifest=manifest,
+                                       resuming=resuming)
+    if manifest is not None and manifest["spec"] != campaign.to_dict() and not extend_note:
+        # the same spec under another name (a renamed or copied folder): the folder's own
+        campaign = load_folder_campaign(store.folder)
+        notes.append(f"{store.folder} holds this spec as the campaign {campaign.name!r} "
+                     f"(its manifest): its runs go on under that name")
+    prov_note = (check_provenance(manifest, prov, folder=store.folder,
+                                  allow_code_change=allow_code_change)
+                 if manifest is not None else None)
+    return campaign, manifest, prov, extend_note, prov_note
+
+
+def _tidy(store: CampaignStore, log: Callable[[str], None]) -> tuple[set[str], int]:
+    """Clear what interrupted writers left, compact, and set damaged files aside: the runs
+    whose traces are damaged (to run again) and how many files were quarantined."""
+    n_tmp = store.clean_tmp()
+    if n_tmp:
+        log(f"removed {n_tmp} temporary file(s) left by an interrupted writer")
+    n_before = len(store.quarantined_files())
+    store.compact(log=log)  # also sets damaged run files aside
+    bad_traces = store.quarantine_traces(log=log)
+    return bad_traces, len(store.quarantined_files()) - n_before
+
+
+def _record_manifest(campaign: Campaign, store: CampaignStore, manifest: dict | None,
+                     prov: dict, n_expected: int, *, extended: bool, new_code: bool) -> None:
+    """Write a new folder's manifest, or record in the existing one an extension of the spec
+    (its former spec in ``history``) or a change of code (``provenance_history``)."""
+    if manifest is None:
+        store.write_manifest(_manifest(campaign, n_expected, prov))
+        return
+    if not (extended or new_code):
+        return
+    if extended:
+        manifest.setdefault("history", []).append({"spec_hash": manifest["spec_hash"],
+                                                   "spec_text": manifest["spec_text"],
+                                                   "replaced_at": _now()})
+        manifest.update(spec_source=campaign.source, spec_text=campaign.text,
+                        spec=campaign.to_dict(), spec_hash=campaign.spec_hash(),
+                        n_runs=n_expected)
+    if new_code:
+        manifest.setdefault("provenance_history", []).append(
+            {**provenance.of_manifest(manifest), "replaced_at": _now()})
+        manifest.update(provenance=prov, mixed_provenance=True,
+                        drifteval_version=prov["drifteval_version"],
+                        git_commit=prov["git_commit"], source_hash=prov["source_hash"])
+    manifest["updated_at"] = _now()
+    store.write_manifest(manifest)
+
+
+def _plan_line(campaign: Campaign, the_plan, n_todo: int, folder: Path) -> str:
+    """``NAME: 600 runs, 100 done (3 failed, to retry), 500 to run -> FOLDER``."""
+    failed = the_plan.failed
+    again = [f"{len(failed)} failed, to retry"] if failed else []
+    again += [f"{len(the_plan.rerun)} with a damaged trace"] if the_plan.rerun else []
+    again_text = f" ({'; '.join(again)})" if again else ""
+    return (f"{campaign.name}: {the_plan.n_expected} runs, {len(the_plan.done)} done"
+            f"{again_text}, {n_todo} to run -> {folder}")
+
+
+def _dispatch(todo, n_todo: int, *, jobs: int, backend: str, scheduler, jax_cache, on_result,
+              progress, run_timeout_s: float, log: Callable[[str], None]):
+    """Run ``todo`` on the pool (on a Dask cluster for backend ``dask``): ``(PoolOutcome,
+    the number of workers)``."""
+    from drifteval.campaign.pool import PoolOutcome, run_pool
+
+    if not n_todo:
+        return PoolOutcome(0, 0, False, 0.0), jobs
+    if backend == "dask":
+        from drifteval.campaign.dask_backend import dask_parallel
+
+        with dask_parallel(scheduler, jobs=jobs, jax_cache=jax_cache, log=log) as n_workers:
+            return run_pool(todo, jobs=n_workers, on_result=on_result, progress=progress,
+                            total=n_todo, run_timeout_s=run_timeout_s), n_workers
+    return run_pool(todo, jobs=jobs, on_result=on_result, progress=progress, total=n_todo,
+                    run_timeout_s=run_timeout_s), jobs
+
+
 def _compact(store: CampaignStore, log: Callable[[str], None]) -> None:
     try:
         store.compact(log=log)
@@ -547,12 +613,30 @@ def _compact(store: CampaignStore, log: Callable[[str], None]) -> None:
         log(f"warning: {err}")
 
 
-def _remove_if_empty(folder: Path) -> None:
-    """A launch that failed on a new folder leaves nothing behind."""
+def _first_missing(folder: Path) -> Path | None:
+    """The outermost folder on the way to ``folder`` that does not exist yet (``folder`` itself,
+    or a ``--results`` folder above it), None if ``folder`` exists."""
+    missing = None
+    for path in (folder, *folder.parents):
+        if path.exists():
+            break
+        missing = path
+    return missing
+
+
+def _remove_if_empty(folder: Path, created: Path) -> None:
+    """A launch that failed on a new folder leaves nothing behind: ``folder``'s own empty
+    subfolders, then it and the folders above it up to ``created``, the outermost one the
+    launch made, while they are empty."""
     try:
-        for sub in ("runs/parts", "runs", "traces", "tables", "quarantine", ""):
-            path = folder / sub if sub else folder
-            if path.is_dir() and not any(path.iterdir()):
-                path.rmdir()
+        for sub in ("runs/parts", "runs", "traces", "tables", "quarantine"):
+            if (folder / sub).is_dir() and not any((folder / sub).iterdir()):
+                (folder / sub).rmdir()
+        for path in (folder, *folder.parents):
+            if not path.is_dir() or any(path.iterdir()):
+                break
+            path.rmdir()
+            if path == created:
+                break
     except OSError:
         pass

@@ -139,6 +139,31 @@ def run_one(spec: RunSpec, worker: bool = False) -> RunResult:
     return run_task([spec], worker=worker)[0]
 
 
+_PREPARED = False
+
+
+def prepare_process() -> None:
+    """Import what a run needs and load JAX's lowering machinery, once per process, before a
+    time limit is armed: a limit that interrupts an import half-way leaves the process unable to
+    run anything after it (JAX registers its MLIR dialects once per process, and the import
+    retried raises "Dialect namespace 'mhlo' is already registered"). A failure here is left to
+    the task, which reports it as its runs' ``error``."""
+    global _PREPARED
+    if _PREPARED:
+        return
+    try:
+        import drifteval.sim.closed_loop  # noqa: F401 - the simulator and its controllers
+        from drifteval._jax import configure_jax
+
+        configure_jax()
+        import jax
+
+        jax.jit(lambda x: x + 1.0).lower(0.0)  # lowering imports the dialects, no compile
+    except _RUN_FAILURES:  # noqa: BLE001 - run_task meets it again and says so per run
+        return
+    _PREPARED = True
+
+
 def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
     """Simulate ``specs`` (one pool task: a batch of runs of one :func:`batch_key`, or one run)
     through :func:`drifteval.sim.closed_loop.run_prepared`, so device runs share vmapped calls;
@@ -163,6 +188,7 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
     try:
         import drifteval
         from drifteval.sim.closed_loop import prepare, run_prepared
+        from drifteval.sim.metrics import SPIN_LIMIT_DEG, spin_margin
 
         by_trace: dict[int, list[int]] = {}  # one trace_every per batched call
         prepared: dict[int, Any] = {}
@@ -185,6 +211,9 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
             for i, outcome in zip(members, outcomes):
                 row = rows[i]
                 row.update(outcome.metrics)
+                if specs[i].spin_limit_deg != SPIN_LIMIT_DEG:  # [failure] spin_limit_deg
+                    row["margin_spun_deg"] = spin_margin(row["max_abs_beta_deg"],
+                                                         specs[i].spin_limit_deg)
                 row["status"] = str(outcome.status)  # the plain string, as stored
                 row["message"] = outcome.message
                 row["error"] = None if outcome.status == RunStatus.OK else outcome.message
@@ -294,9 +323,11 @@ def config_columns(spec: RunSpec) -> dict[str, Any]:
     for key, value in (scenario.get("other") or {}).items():  # S3: the oncoming car
         row[f"other_{key}"] = value
     row.update(loop_columns(scenario.get("loop")))
-    if spec.design_json:  # a [sensitivity] design point: its parameters as columns
+    if spec.design_json:  # a set's given values (a design point...): its parameters as columns
         for name, value in json.loads(spec.design_json).items():
             row[design_column(name)] = value
+    if spec.sample_json:  # an estimate's draw: what its weight needs
+        row.update(json.loads(spec.sample_json))
     return row
 
 

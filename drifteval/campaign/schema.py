@@ -8,9 +8,10 @@ hold them (:mod:`drifteval.campaign.store` keeps the folder; this module knows n
   (:func:`_promotable`, :func:`_unify`).
 - A run's row as a table of that schema (:func:`_row_table`), and the row stored instead when a
   column would not fit (:func:`_refuse`).
-- The checks of a run file, a compacted part and a trace's Parquet frame
-  (:func:`check_run_file`, :func:`check_part_file`, :func:`check_parquet_frame`), the readers
-  of their tables, and the live row of each run among the tables read (:func:`_live_rows`).
+- The checks of a run file and a compacted part (:func:`check_run_file`,
+  :func:`check_part_file`; a trace's are :func:`drifteval.sim.trace_io.trace_run_id`'s), the
+  readers of their tables, and the live row of each run among the tables read
+  (:func:`_live_rows`).
 """
 
 from __future__ import annotations
@@ -51,9 +52,10 @@ def metric_fields() -> list[tuple[str, pa.DataType]]:
             for name in METRIC_COLUMNS if name not in ("status", "wall_time_s")]
 
 
-# What a run file must have to count (provenance columns grew over time and may be missing).
+# What a run file must have to count (provenance columns grew over time and may be missing, as
+# the failure margins, which rows stored before them lack: they read as null).
 REQUIRED_COLUMNS = tuple(name for name, _ in _CONFIG + metric_fields() + _STATUS
-                         if name != "arm")
+                         if name != "arm" and not name.startswith("margin_"))
 
 
 def run_schema(n_patches: int, extra: dict[str, Any] | None = None) -> pa.Schema:
@@ -198,28 +200,6 @@ def check_part_file(path: Path, *, schema: CampaignSchema | None = None) -> str 
         return _reason(err)
 
 
-def check_parquet_frame(path: Path) -> str | None:
-    """Why ``path`` is not framed as a Parquet file (None: it is): ``PAR1`` at both ends and a
-    footer length that fits inside."""
-    try:
-        size = path.stat().st_size
-        if size < 12:
-            return f"{size} bytes, too short for Parquet"
-        with open(path, "rb") as f:
-            head = f.read(4)
-            f.seek(size - 8)
-            tail = f.read(8)
-    except FileNotFoundError:
-        return None
-    except OSError as err:
-        return _reason(err)
-    if head != b"PAR1" or tail[4:] != b"PAR1":
-        return "not a Parquet file (no magic bytes)"
-    if int.from_bytes(tail[:4], "little") > size - 12:
-        return "truncated (its footer does not fit)"
-    return None
-
-
 def _fits(file_schema: pa.Schema, schema: CampaignSchema | None, origin: str) -> str | None:
     if schema is None:
         return None
@@ -273,9 +253,26 @@ def load_run_file(path: Path) -> tuple[pa.Table | None, str | None]:
     return table, None
 
 
-def _read_loose(path: Path) -> pa.Table | None:
-    """A loose run file's table, None if it is damaged or gone."""
-    return load_run_file(path)[0]
+def _read_loose(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, pa.Schema] | None:
+    """A loose run file's table (all columns, or those of ``columns`` it has) and the file's
+    schema; None if it is damaged or gone. With ``columns`` only they are read (the checks of
+    :func:`load_run_file` on the footer and the run id): an adaptive campaign reads a few
+    columns of every round's runs."""
+    if columns is None:
+        table = load_run_file(path)[0]
+        return None if table is None else (table, table.schema)
+    try:
+        with pq.ParquetFile(path) as f:
+            schema = f.schema_arrow
+            names = set(schema.names)
+            if any(c not in names for c in REQUIRED_COLUMNS) or f.metadata.num_rows != 1:
+                return None
+            table = f.read(columns=[c for c in columns if c in names], use_threads=False)
+    except (OSError, pa.ArrowException, ValueError):
+        return None
+    if "run_id" not in table.column_names or table["run_id"][0].as_py() != path.stem:
+        return None
+    return table, schema
 
 
 def _read_columns(path: Path, columns: list[str] | None) -> pa.Table:

@@ -56,6 +56,24 @@ speeds (paper Sec. VI-B: 100 sets of front / rear / both-axle patches with lengt
     parameters = { "vehicle.C_r" = [80e3, 140e3], "mpc.W_e" = [1, 20],
                    "scenario.base_mu" = [0.3, 0.5], "ice.patches[1].length_m" = [5, 25] }
 
+    [failure]                      # optional: what a failure is (drifteval.sim.metrics.EVENTS)
+    event = ["departed", "spun"]   # one event or a list: any of them; default "departed"
+    spin_limit_deg = 90            # the sideslip beyond which a run has spun
+
+    [search]                       # optional, instead of [sensitivity]: falsification of one
+    arm = "mpc"                    # arm over the random values; default: the grid's first
+    method = "tpe"                 # cmaes, tpe, sobol or random
+    runs = 200                     # points per grid point; batch = 8 per round; seed
+
+    [estimate]                     # or: P(failure) under the spec's distributions
+    arm = "mpc"                    # drives the proposal; arms (default all) run on its draws
+    method = "ce"                  # cross-entropy importance sampling, or "mc"
+    runs_per_stage = 500           # and elite_fraction, target_rel_halfwidth, max_runs, seed
+
+    [[fixed_sets]]                 # or: set 0 given, not drawn (one table per set)
+    "ice.patches[0].length_m" = 12.5              # every random parameter, inside its support
+    "loop.seed" = 1234                            # with a [loop]: the set's noise seed
+
 ``[grid] controller`` lists arms: an ``[arms.X]`` name or a bare controller reference (an arm
 of that controller with the options of ``[controller.NAME]``, if any; an ``[arms.X]`` of a
 controller NAME starts from ``[controller.NAME]`` too, its own options winning).
@@ -68,6 +86,11 @@ forms; a list is a grid axis only in ``[vehicle]``, ``[other]`` and ``[loop]`` (
 is rounded to the 1 ms plant step; a given one must be a whole number of steps). A patch's
 ``side`` is ``full``, ``left``, ``right`` or ``{ choice = [...] }`` of them (drawn per set); or
 its ``e_m`` a band ``[e_from, e_to]`` of lateral offsets in m, each a number or a distribution.
+
+The sets come from one of: random draws (``[ice] sets``), a screening design ([sensitivity]), a
+search's or an estimate's stages (which decide their number: ``sets`` is 0 as parsed and
+``[ice] sets`` is refused) or ``[[fixed_sets]]``; the last three address the random parameters
+(:meth:`Campaign.random_parameters`, named as [sensitivity] names them).
 
 The tables are validated by the pydantic models of :mod:`.spec_models` (shape, types, bounds and
 the value forms), then by the checks of :mod:`.spec_checks` (what joins sections: arms and their
@@ -95,18 +118,21 @@ from typing import Any
 from drifteval.campaign.spec_checks import (check_code, code_arms, code_arms_of_spec, code_note,
                                             controller_option_names, import_line,
                                             other_extremes, stored_road)
-from drifteval.campaign.spec_types import (DEFAULT_BASELINE, DISTRIBUTION_FORMS, MAX_RUN_TIMEOUT_S,
-                                           MAX_SETS, MAX_TIME_S, NAME_PATTERN, PATCH_PARAMETER,
-                                           SECTIONS, SENSITIVITY_METHODS, Arm, Campaign, Choice,
-                                           Constant, Distribution, Normal, PatchSpec,
-                                           Sensitivity, SpecError, Uniform, loop_jitter,
-                                           resolve_baseline)
+from drifteval.campaign.spec_types import (DEFAULT_BASELINE, DISTRIBUTION_FORMS,
+                                           ESTIMATE_METHODS, FAILURE_EVENTS, LOOP_SEED,
+                                           MAX_RUN_TIMEOUT_S, MAX_SETS, MAX_TIME_S, NAME_PATTERN,
+                                           PATCH_PARAMETER, PATCH_SIDE, SEARCH_METHODS, SECTIONS,
+                                           SENSITIVITY_METHODS, Arm, Campaign, Choice, Constant,
+                                           Distribution, EstimateSpec, Failure, Normal,
+                                           PatchSpec, Search, Sensitivity, SpecError, Uniform,
+                                           loop_jitter, resolve_baseline)
 
 __all__ = [
-    "CHECK_ALL", "CHECK_INSTALLED", "DEFAULT_BASELINE", "DISTRIBUTION_FORMS", "MAX_RUN_TIMEOUT_S",
-    "MAX_SETS", "MAX_TIME_S", "NAME_PATTERN", "PATCH_PARAMETER", "SECTIONS",
-    "SENSITIVITY_METHODS", "Arm", "Campaign", "Choice", "Constant", "Distribution", "Normal",
-    "PatchSpec", "Sensitivity", "SpecError", "Uniform", "campaign_from_data", "check_code",
+    "CHECK_ALL", "CHECK_INSTALLED", "DEFAULT_BASELINE", "DISTRIBUTION_FORMS", "ESTIMATE_METHODS",
+    "FAILURE_EVENTS", "LOOP_SEED", "MAX_RUN_TIMEOUT_S", "MAX_SETS", "MAX_TIME_S", "NAME_PATTERN",
+    "PATCH_PARAMETER", "PATCH_SIDE", "SEARCH_METHODS", "SECTIONS", "SENSITIVITY_METHODS", "Arm",
+    "Campaign", "Choice", "Constant", "Distribution", "EstimateSpec", "Failure", "Normal", "PatchSpec",
+    "Search", "Sensitivity", "SpecError", "Uniform", "campaign_from_data", "check_code",
     "code_arms", "code_arms_of_spec", "code_note", "controller_option_names", "import_line",
     "load_campaign", "loop_jitter", "other_extremes", "parse_campaign", "resolve_baseline",
     "stored_road", "to_toml",

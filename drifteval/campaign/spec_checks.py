@@ -1,7 +1,9 @@
 """What a campaign spec's models cannot check field by field: the checks that join its sections
-(arms and the controllers they name, [report] and [sensitivity] against the arms, the scenario
-built at every corner of the varied ranges, the patches on its road), the :class:`Campaign` of a
-validated spec, and the checks of import-path controllers a launch makes.
+(arms and the controllers they name, [report], [sensitivity], [search] and [estimate] against
+the arms, what [failure] needs of the scenario, the random parameters a search, an estimate or
+the [[fixed_sets]] address, the scenario built at every corner of the varied ranges, the patches
+on its road), the :class:`Campaign` of a validated spec, and the checks of import-path
+controllers a launch makes.
 
 Every refusal is :func:`~.spec_types.fail` at a location, worded like the models' errors
 (:func:`drifteval.campaign.spec_models.translate`): ``<file>: <key>: <what is allowed>``.
@@ -11,14 +13,18 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import re
 from contextlib import contextmanager
 from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, Iterator
 
-from drifteval.campaign.spec_types import (MAX_SETS, PATCH_PARAMETER, Arm, Campaign, PatchSpec,
-                                           Sensitivity, SpecError, Uniform, fail, show)
+from drifteval.campaign.spec_types import (LOOP_SEED, MAX_LOOP_SEED, MAX_SETS, MAX_TIME_S,
+                                           MIN_CONTINUOUS_MASS, PATCH_PARAMETER, Arm, Campaign,
+                                           Choice, Constant, EstimateSpec, Failure, Normal,
+                                           PatchSpec, Search, Sensitivity, SpecError, Uniform,
+                                           fail, loop_jitter, show)
 from drifteval.scenario import friction, scenarios
 from drifteval.scenario import loop as loop_config
 from drifteval.vehicle import params as vehicle_params
@@ -30,10 +36,21 @@ def campaign_of(spec: Any, source: str, text: str, *, load_code: bool = True) ->
     ``load_code``: see :func:`sensitivity_of`. Its scenarios and controllers are checked by
     :func:`check_campaign`."""
     road = road_of(spec.road, source)
+    road_file = road_file_of(spec.road, source)
+    _check_exclusive(spec, source)
     ice, screening = spec.ice, spec.sensitivity is not None
-    if ice is not None and screening and "sets" in ice.model_fields_set:
+    staged = spec.search is not None or spec.estimate is not None
+    fixed = spec.fixed_sets or []
+    given_sets = ice is not None and "sets" in ice.model_fields_set
+    if given_sets and screening:
         fail(source, ("ice", "sets"), "is the number of design points of [sensitivity]: remove it")
-    if ice is not None and not screening and "sets" not in ice.model_fields_set:
+    if given_sets and staged:
+        fail(source, ("ice", "sets"), f"must not be given with [{_staged_section(spec)}]: its "
+             "stages decide how many sets there are; remove it")
+    if given_sets and fixed and ice.sets != len(fixed):
+        fail(source, ("ice", "sets"), f"must equal the number of [[fixed_sets]], {len(fixed)}, "
+             f"or be left out; got {ice.sets}")
+    if ice is not None and not (screening or staged or fixed or given_sets):
         fail(source, ("ice", "sets"), "is required")
     patches = tuple(PatchSpec(p.axle, p.start_m, p.length_m, ice.mu if p.mu is None else p.mu,
                               p.side, p.e_m) for p in (ice.patches if ice else ()))
@@ -64,7 +81,11 @@ def campaign_of(spec: Any, source: str, text: str, *, load_code: bool = True) ->
         sets = sensitivity.n_points
         if sets > MAX_SETS:
             fail(source, ("sensitivity",), f"makes {sets} design points, more than {MAX_SETS}")
-    return Campaign(
+    if staged:
+        sets = 0  # the engine adds the points it chose (Campaign.with_points)
+    elif fixed:
+        sets = len(fixed)
+    campaign = Campaign(
         name=spec.campaign.name, seed=spec.campaign.seed, kind=scen.kind,
         scenario_options=tuple(options), sets=sets, patches=patches, controllers=names,
         v_ref_mps=tuple(spec.grid.v_ref_mps), controller_options=controller_options,
@@ -73,7 +94,15 @@ def campaign_of(spec: Any, source: str, text: str, *, load_code: bool = True) ->
         vehicle_preset=vehicle.preset if vehicle else vehicle_params.DEFAULT_PRESET,
         vehicle=_given(vehicle, skip="preset"), loop=tuple(sorted(loop)), loop_jitter=jitter,
         base_mu=scen.base_mu, baseline=baseline, run_timeout_s=spec.campaign.run_timeout_s,
-        sensitivity=sensitivity, road=road, source=source, text=text)
+        sensitivity=sensitivity, road=road, road_file=road_file, source=source, text=text,
+        failure=failure_of(spec.failure, scen.kind, spec.other is not None, source),
+        search=search_of(spec.search, names, spec.campaign.seed, source),
+        estimate=estimate_of(spec.estimate, names, spec.campaign.seed, source))
+    if staged:
+        check_sampled(campaign, spec, source)
+    if fixed:
+        campaign = dataclasses.replace(campaign, fixed_sets=fixed_sets_of(campaign, spec, source))
+    return campaign
 
 
 def _given(table: Any, skip: str = "") -> tuple[tuple[str, Any], ...]:
@@ -99,37 +128,68 @@ def check_campaign(campaign: Campaign, *, check_controllers: bool, load_code: bo
 def road_of(raw: dict | None, source: str):
     """[road]: a :class:`~drifteval.scenario.road.Road` (None without the section), built by
     :func:`~drifteval.scenario.road.road_from_table`; a ``knots_file`` is read relative to the
-    spec's folder, and the road's knots are what the campaign stores (its manifest holds them,
-    so the folder needs no file beside it)."""
+    spec's folder (:func:`road_file_of`), and the road's knots are what the campaign stores (its
+    manifest holds them, so the folder needs no file beside it). Inside :func:`stored_road` (a
+    results folder's spec read back) a ``knots_file`` is never read: the road is the one the
+    manifest stored, wherever the command runs and whatever the file now holds."""
     if raw is None:
         return None
     from drifteval.scenario import road as road_module
 
-    given = raw.get("knots_file")
-    base = Path(source).parent if Path(source).suffix == ".toml" else Path(".")
-    if isinstance(given, str) and _ROAD_FALLBACK.get() is not None and not (base / given).exists():
-        return road_module.Road(**_ROAD_FALLBACK.get())  # a folder's spec: the stored knots
+    stored = _STORED_ROAD.get()
     try:
-        return road_module.road_from_table(raw, base=base)
+        if stored is not _NOT_A_FOLDER and "knots_file" in raw:
+            return _road_of_manifest(stored, source)
+        return road_module.road_from_table(raw, base=_spec_folder(source))
     except road_module.RoadError as err:
         loc = tuple(int(i) if i else name for name, i in
                     re.findall(r"([^.\[\]]+)|\[(\d+)\]", err.key))  # "segments[0].length_m"
         fail(source, ("road", *loc), str(err).removeprefix(f"{err.key}: "))
 
 
-# The road a results folder's manifest stored (its spec's knots_file may not exist any more).
-_ROAD_FALLBACK: ContextVar[dict | None] = ContextVar("drifteval_road_fallback", default=None)
+def road_file_of(raw: dict | None, source: str) -> str | None:
+    """The file a [road] table's ``knots_file`` names, as a path from here (None: no file, or a
+    results folder's spec read back, whose road is the manifest's)."""
+    given = (raw or {}).get("knots_file")
+    if not isinstance(given, str) or _STORED_ROAD.get() is not _NOT_A_FOLDER:
+        return None
+    return str(_spec_folder(source) / given)
+
+
+def _spec_folder(source: str) -> Path:
+    """Where a spec's relative paths start: the folder of its file, else the current one."""
+    return Path(source).parent if Path(source).suffix == ".toml" else Path(".")
+
+
+def _road_of_manifest(stored: Any, source: str):
+    """The road a results folder's manifest stored (a :meth:`Road.to_dict`)."""
+    from drifteval.scenario import road as road_module
+
+    if not isinstance(stored, dict):
+        fail(source, ("road", "knots_file"), "the manifest stores no road for it (its 'spec' has "
+             "no [road] knots): the folder is damaged; restore its manifest.json")
+    try:
+        return road_module.Road(**stored)
+    except (TypeError, road_module.RoadError) as err:
+        fail(source, ("road", "knots_file"), f"the road the manifest stores for it does not "
+             f"read ({err}): the folder is damaged; restore its manifest.json")
+
+
+# The road a results folder's manifest stored, while its spec is read back (:func:`stored_road`).
+_NOT_A_FOLDER = object()
+_STORED_ROAD: ContextVar[Any] = ContextVar("drifteval_stored_road", default=_NOT_A_FOLDER)
 
 
 @contextmanager
 def stored_road(road: dict | None) -> Iterator[None]:
-    """Inside, a spec whose ``[road] knots_file`` does not exist takes ``road`` (a
-    :meth:`Road.to_dict`, what a folder's manifest stored) instead: a folder stands alone."""
-    token = _ROAD_FALLBACK.set(road)
+    """Inside, a spec is a results folder's: its ``[road] knots_file`` is not read, the road
+    is ``road`` (a :meth:`Road.to_dict`, what the folder's manifest stored; None: it stored
+    none, which is damage): a folder stands alone."""
+    token = _STORED_ROAD.set(road)
     try:
         yield
     finally:
-        _ROAD_FALLBACK.reset(token)
+        _STORED_ROAD.reset(token)
 
 
 def arms_of(tables: dict, names: tuple[str, ...], ctrl_opts: dict, source: str
@@ -232,8 +292,10 @@ def _mu_range(source: str, loc: tuple, lo: float, hi: float) -> None:
 def _loop_range(source: str, loc: tuple, tail: str, lo: float, hi: float, shown: str) -> None:
     what, _, channel = tail.partition(".")
     if tail == "latency_s":
-        if not (lo >= 0.0 and hi < loop_config.MAX_LATENCY_S):
-            fail(source, loc, f"must lie in [0, {loop_config.MAX_LATENCY_S:g}) s, got {shown}")
+        try:
+            loop_config.check_drawn_latency(tail, lo, hi, shown)
+        except loop_config.LoopError as err:
+            fail(source, loc, str(err).removeprefix(f"{tail} "))
     elif what in ("noise", "bias") and channel:
         for end in (lo, hi):
             try:
@@ -291,6 +353,200 @@ def _corners(section: tuple[tuple[str, Any], ...]) -> list[dict[str, float]]:
             for combo in itertools.product(*[e for _, e in ends])]
 
 
+# -- how the sets are chosen: [failure], [search], [estimate], [[fixed_sets]] ----------------
+
+
+DEFAULT_BATCH = 8  # [search] points per round
+DEFAULT_STAGE_RUNS = 500  # [estimate] runs_per_stage
+RANDOM_SECTIONS = ("[ice] patches (start_m, length_m, mu) or [ice] mu, [scenario] base_mu, "
+                   "[vehicle], [other], [loop] latency_s, [loop.noise] or [loop.bias]")
+
+
+def _staged_section(spec: Any) -> str:
+    return "search" if spec.search is not None else "estimate"
+
+
+def _check_exclusive(spec: Any, source: str) -> None:
+    """At most one way of choosing the sets: [sensitivity], [search], [estimate] or
+    [[fixed_sets]] (or none: random sets)."""
+    given = [name for name in ("sensitivity", "search", "estimate", "fixed_sets")
+             if getattr(spec, name) is not None]
+    if len(given) < 2:
+        return
+    first, second = given[:2]
+    what = {"sensitivity": "[sensitivity] (a screening design)",
+            "search": "[search] (a falsification)", "estimate": "[estimate] (a rare-event "
+            "estimate)", "fixed_sets": "[[fixed_sets]] (given sets)"}
+    header = "[[fixed_sets]]" if first == "fixed_sets" else f"[{first}]"
+    fail(source, (second,), f"cannot be given with {header}: each decides the sets of the "
+         f"campaign; give either {what[first]} or {what[second]}")
+
+
+def failure_of(raw: Any, kind: str, has_other: bool, source: str) -> Failure:
+    """[failure]: its events (``collided`` only where there is another car to collide with)
+    and the sideslip limit of ``spun``."""
+    if raw is None:
+        return Failure()
+    events = tuple(raw.event)
+    if "collided" in events and kind != "s3" and not has_other:
+        fail(source, ("failure", "event"), f"'collided' needs an oncoming car (kind = \"s3\" or "
+             f"an [other] section), got kind {kind!r} without [other]")
+    return Failure(events, float(raw.spin_limit_deg))
+
+
+def _one_arm(source: str, loc: tuple, given: str | None, names: tuple[str, ...]) -> str:
+    if given is None:
+        return names[0]
+    if given not in names:
+        fail(source, loc, f"must be one of the arms {', '.join(names)}, got {given!r}")
+    return given
+
+
+def search_of(raw: Any, names: tuple[str, ...], seed: int, source: str) -> Search | None:
+    """[search]: its arm (default the grid's first), its batch (default 8, at most ``runs``)
+    and its seed (default the campaign's)."""
+    if raw is None:
+        return None
+    arm = _one_arm(source, ("search", "arm"), raw.arm, names)
+    batch = min(DEFAULT_BATCH, raw.runs) if raw.batch is None else raw.batch
+    if batch > raw.runs:
+        fail(source, ("search", "batch"), f"must be at most runs ({raw.runs}): a round asks "
+             f"no more points than the search makes, got {batch}")
+    return Search(arm, raw.method, raw.runs, batch, seed if raw.seed is None else raw.seed)
+
+
+def estimate_of(raw: Any, names: tuple[str, ...], seed: int,
+                source: str) -> EstimateSpec | None:
+    """[estimate]: its driving arm (default the grid's first) and the arms that run on its
+    draws (default all; the driving arm first, then grid order), a stage no larger than
+    ``max_runs``."""
+    if raw is None:
+        return None
+    arm = _one_arm(source, ("estimate", "arm"), raw.arm, names)
+    given = names if raw.arms is None else tuple(raw.arms)
+    unknown = [a for a in given if a not in names]
+    if unknown:
+        fail(source, ("estimate", "arms"), f"must be arms of [grid].controller "
+             f"({', '.join(names)}), got {unknown[0]!r}")
+    if arm not in given:
+        fail(source, ("estimate", "arms"), f"must include the driving arm {arm!r} ([estimate] "
+             f"arm{'' if raw.arm else ', by default the first arm of the grid'}), got "
+             f"{show(list(given))}")
+    arms = (arm, *(a for a in names if a in given and a != arm))
+    stage = (min(DEFAULT_STAGE_RUNS, raw.max_runs) if raw.runs_per_stage is None
+             else raw.runs_per_stage)
+    if stage > raw.max_runs:
+        fail(source, ("estimate", "runs_per_stage"), f"must be at most max_runs "
+             f"({raw.max_runs}), got {stage}")
+    return EstimateSpec(arm, arms, raw.method, stage, float(raw.elite_fraction),
+                        float(raw.target_rel_halfwidth), raw.max_runs,
+                        seed if raw.seed is None else raw.seed)
+
+
+def parameter_location(name: str, spec: Any) -> tuple:
+    """Where in the spec the random parameter ``name`` (:meth:`Campaign.random_parameters`)
+    was written: a patch's ``mu`` from [ice] mu is ``("ice", "mu")``."""
+    m = PATCH_PARAMETER.fullmatch(name)
+    if m:
+        j, field = int(m.group(1)), m.group(2)
+        if field == "mu" and spec.ice.patches[j].mu is None:
+            return ("ice", "mu")
+        return ("ice", "patches", j, field)
+    return tuple(name.split("."))
+
+
+def check_sampled(campaign: Campaign, spec: Any, source: str) -> None:
+    """What a [search] or an [estimate] samples: at least one random parameter, each with a
+    density, and no patch whose band is drawn (a drawn side is a categorical parameter)."""
+    section = "search" if campaign.search is not None else "estimate"
+    params = campaign.random_parameters()
+    if not params:
+        fail(source, (section,), f"has no random parameter to {section} over: give a "
+             f"distribution ({{ uniform = [low, high] }} or {{ normal = [mean, sd], clip = "
+             f"[low, high] }}) in {RANDOM_SECTIONS}")
+    for name, dist in params:
+        problem = density_problem(dist)
+        if problem:
+            fail(source, parameter_location(name, spec), f"has no density to {section} over "
+                 f"({name}): {problem}, got {show(dist.to_json())}")
+    for j, p in enumerate(campaign.patches):
+        if p.e_m is not None:
+            fail(source, ("ice", "patches", j, "e_m"), f"a band cannot be searched or estimated "
+                 f"over yet ([{section}]): give one side (full, left or right), got "
+                 f"{show([d.to_json() for d in p.e_m])}")
+
+
+def density_problem(dist: Any) -> str | None:
+    """Why ``dist`` (a Uniform or a Normal) has no density to sample or weigh, or None."""
+    if isinstance(dist, Uniform) and not dist.low < dist.high:
+        return "a uniform needs low < high (a point is a constant: write the number)"
+    if isinstance(dist, Normal):
+        if not dist.sd > 0.0:
+            return "a normal needs sd > 0 (sd 0 is a constant: write the number)"
+        if not dist.low < dist.high:
+            return "its clip needs low < high (a point is a constant: write the number)"
+        inside = _continuous_mass(dist)
+        if inside < MIN_CONTINUOUS_MASS:
+            return (f"{inside:.1e} of its mass lies inside its clip, all the rest on a bound "
+                    f"(at least {MIN_CONTINUOUS_MASS:g} must lie inside: move the mean or "
+                    "widen the clip)")
+    return None
+
+
+def _continuous_mass(dist: Normal) -> float:
+    """Phi(b) - Phi(a) of the clip's standardised ends, on the side of the mean the clip lies
+    on, so a far tail does not cancel to 0 before it must."""
+    a, b = (dist.low - dist.mean) / dist.sd, (dist.high - dist.mean) / dist.sd
+    if a > 0.0:  # Phi(-a) - Phi(-b)
+        return 0.5 * (math.erfc(a / math.sqrt(2.0)) - math.erfc(b / math.sqrt(2.0)))
+    return 0.5 * (math.erfc(-b / math.sqrt(2.0)) - math.erfc(-a / math.sqrt(2.0)))
+
+
+def fixed_sets_of(campaign: Campaign, spec: Any, source: str
+                  ) -> tuple[tuple[tuple[str, float], ...], ...]:
+    """[[fixed_sets]]: each set gives every random parameter a value inside its distribution's
+    support (a drawn side one of its choice's sides), and (with a [loop]) may give its noise
+    seed ``loop.seed``; no patch's band may be drawn (a set could not give it)."""
+    params = dict(campaign.random_parameters())
+    allowed = [*params, *([LOOP_SEED] if campaign.has_loop else [])]
+    for j, p in enumerate(campaign.patches):
+        if p.e_m is not None and not all(isinstance(d, Constant) for d in p.e_m):
+            fail(source, ("ice", "patches", j, "e_m"), "a band drawn per set cannot be given by "
+                 "[[fixed_sets]] yet: give its ends as numbers, got "
+                 f"{show([d.to_json() for d in p.e_m])}")
+    out = []
+    for k, values in enumerate(spec.fixed_sets):
+        for name, value in values.items():
+            loc = ("fixed_sets", k, name)
+            if name == LOOP_SEED:
+                if not campaign.has_loop:
+                    fail(source, loc, "needs a [loop] section: it is the noise and jitter seed "
+                         "of the set's runs")
+                if not (isinstance(value, int) and 0 <= value <= MAX_LOOP_SEED):
+                    fail(source, loc, f"must be an integer in [0, {MAX_LOOP_SEED}], got "
+                         f"{show(value)}")
+            elif name not in params:
+                fail(source, loc, "is not a random parameter of the spec; allowed: "
+                     f"{', '.join(allowed) if allowed else 'none (the spec draws nothing)'}")
+            elif isinstance(params[name], Choice):
+                if value not in params[name].values:
+                    fail(source, loc, f"must be one of the sides of its choice "
+                         f"{show(params[name].to_json())}, got {show(value)}")
+            elif isinstance(value, str):
+                fail(source, loc, f"must be a finite number, got {show(value)}")
+            elif not params[name].low <= value <= params[name].high:
+                dist = params[name]
+                fail(source, loc, f"must be inside the support [{dist.low:g}, {dist.high:g}] of "
+                     f"its distribution {show(dist.to_json())}, got {show(value)}")
+        missing = [name for name in params if name not in values]
+        if missing:
+            fail(source, ("fixed_sets", k), "must give every random parameter of the spec; "
+                 f"missing: {', '.join(missing)}")
+        out.append(tuple(sorted((name, value if name == LOOP_SEED or isinstance(value, str)
+                                 else float(value)) for name, value in values.items())))
+    return tuple(out)
+
+
 # -- the scenarios and controllers of a campaign ----------------------------------------------
 
 
@@ -314,6 +570,12 @@ def check_scenarios(campaign: Campaign) -> None:
                 prefix = f"scenario {err.field} "
                 text = text.removeprefix(prefix if text.startswith(prefix) else "scenario ")
                 fail(source, ("scenario", *err.field.split(".")), text)
+        if scen.max_time_s is None and scen.time_limit_s > MAX_TIME_S:
+            fail(source, ("scenario", "max_time_s"), f"is not given, so a run at v_ref_mps = "
+                 f"{speed:g} would last up to max(60 s, 4 distance_m / v_ref_mps) = "
+                 f"{scen.time_limit_s:g} s, more than a run may ({MAX_TIME_S:g} s of simulated "
+                 f"time): give max_time_s <= {MAX_TIME_S:g}")
+        _check_loop_delay(campaign, scen)
         for other in other_extremes(campaign) if campaign.other else ():
             try:
                 scenarios.make_scenario(campaign.kind, speed, patches=(),
@@ -327,6 +589,28 @@ def check_scenarios(campaign: Campaign) -> None:
         except vehicle_params.VehicleParamError as err:
             fail(source, ("vehicle", err.field), f"{err} (with {show(corner)})")
     _check_patches(campaign, scen.road)
+
+
+def _check_loop_delay(campaign: Campaign, scen) -> None:
+    """The longest delay of a command (the highest latency a run gets, rounded to the plant
+    step, plus the jitter's) is shorter than the run ``scen``, as every run's Scenario
+    requires."""
+    latency = dict(campaign.loop).get("latency_s")
+    design = {n: hi for n, _, hi in (campaign.sensitivity.parameters
+                                     if campaign.sensitivity else ())}
+    highest = (0.0 if latency is None else max(latency) if isinstance(latency, tuple) else
+               latency.value if isinstance(latency, Constant) else
+               loop_config.round_latency(latency.high))
+    if "loop.latency_s" in design:
+        highest = max(highest, loop_config.round_latency(design["loop.latency_s"]))
+    jitter = 0.0 if campaign.loop_jitter is None else loop_jitter(campaign.loop_jitter).support[1]
+    if highest + jitter < scen.time_limit_s:
+        return
+    key = ("sensitivity", "parameters", "loop.latency_s") if "loop.latency_s" in design else (
+        ("loop", "latency_s") if latency is not None else ("loop", "jitter_s"))
+    fail(campaign.source, key, f"can delay a command by {highest + jitter:g} s, not shorter "
+         f"than the run's time limit {scen.time_limit_s:g} s at v_ref_mps = "
+         f"{scen.v_ref_mps:g} ([scenario] max_time_s): a command must act before the run ends")
 
 
 def _check_patches(campaign: Campaign, road) -> None:

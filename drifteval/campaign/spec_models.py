@@ -34,12 +34,15 @@ from pydantic.fields import FieldInfo
 from pydantic_core import PydanticCustomError
 from typing_extensions import TypeAliasType
 
-from drifteval.campaign.spec_types import (DISTRIBUTION_FORMS, MAX_RUN_TIMEOUT_S, MAX_SETS,
-                                           MAX_TIME_S, NAME_PATTERN, SENSITIVITY_METHODS,
+from drifteval.campaign.spec_types import (DISTRIBUTION_FORMS, ESTIMATE_METHODS, FAILURE_EVENTS,
+                                           MAX_ESTIMATE_RUNS, MAX_RUN_TIMEOUT_S,
+                                           MAX_SEARCH_RUNS, MAX_SETS, MAX_TIME_S, MIN_STAGE_RUNS,
+                                           NAME_PATTERN, SEARCH_METHODS, SENSITIVITY_METHODS,
                                            TABLES, Choice, Constant, Normal, SpecError, Uniform,
                                            loop_jitter, show, spec_key)
 from drifteval.scenario import friction, scenarios
 from drifteval.scenario import loop as loop_config
+from drifteval.sim import metrics
 from drifteval.vehicle import params as vehicle_params
 
 TAG = "form:"  # the value forms' tags: a location part that names a form, not a key
@@ -321,9 +324,9 @@ def _latency(entry):
     if isinstance(entry, (tuple, Constant)):
         for value in entry if isinstance(entry, tuple) else (entry.value,):
             _loop_check(key, loop_config.check_latency, value)
-    elif not (entry.low >= 0.0 and entry.high < loop_config.MAX_LATENCY_S):
-        raise refuse(f"must lie in [0, {loop_config.MAX_LATENCY_S:g}) s over its whole support, "
-                     f"got {show(entry.to_json())}")
+    else:
+        _loop_check(key, loop_config.check_drawn_latency, entry.low, entry.high,
+                    show(entry.to_json()))
     return entry
 
 
@@ -341,9 +344,10 @@ class _Loop(Table):
             raise refuse("must be a distribution per control step ({ uniform = [low, high] } or "
                          "{ normal = [mean, sd], clip = [low, high] }); a constant delay is "
                          f"latency_s, got {shown}")
-        latency = info.data.get("latency_s")
-        highest = (0.0 if latency is None else
-                   max(latency) if isinstance(latency, tuple) else latency.high)
+        latency = info.data.get("latency_s")  # its highest value as a run gets it
+        highest = (0.0 if latency is None else max(latency) if isinstance(latency, tuple) else
+                   latency.value if isinstance(latency, Constant) else
+                   loop_config.round_latency(latency.high))
         _loop_check(spec_key(("loop", "jitter_s")), loop_config.check_jitter,
                     loop_jitter(jitter), highest, shown)
         return jitter
@@ -376,6 +380,63 @@ class _Sensitivity(Table):
                                         "name = [low, high]")]
 
 
+EVENT_FORMS = f"one of {', '.join(FAILURE_EVENTS)} or a non-empty list of them"
+
+
+def _events(value: Any) -> tuple[str, ...]:
+    """[failure] event: one event, or a list of them meaning "any of them"."""
+    events = [value] if isinstance(value, str) else value
+    if not (isinstance(events, list) and events
+            and all(isinstance(e, str) and e in FAILURE_EVENTS for e in events)):
+        raise refuse(f"must be {EVENT_FORMS}, got {show(value)}")
+    return tuple(_distinct(events))
+
+
+class _Failure(Table):
+    event: Annotated[Any, AfterValidator(_events)] = ("departed",)
+    spin_limit_deg: Annotated[Number, Field(gt=0.0, le=180.0), Unit(" deg")] = (
+        metrics.SPIN_LIMIT_DEG)
+
+
+Seed = integer(0, 2**63 - 1)
+
+
+class _Search(Table):
+    arm: Text = None  # None: the first arm of [grid].controller
+    method: Literal[SEARCH_METHODS] = "tpe"
+    runs: integer(1, MAX_SEARCH_RUNS)
+    batch: integer(1, MAX_SEARCH_RUNS) = None  # None: 8, or runs if fewer
+    seed: Seed = None  # None: [campaign].seed
+
+
+class _Estimate(Table):
+    arm: Text = None  # None: the first arm of [grid].controller
+    arms: Annotated[list[Text], Field(min_length=1, description="a non-empty list of arm names"),
+                    AfterValidator(_distinct)] = None  # None: every arm of the grid
+    method: Literal[ESTIMATE_METHODS] = "ce"
+    runs_per_stage: integer(MIN_STAGE_RUNS, MAX_ESTIMATE_RUNS) = None  # None: 500, or max_runs
+    elite_fraction: Annotated[Number, Field(gt=0.0, le=0.5)] = 0.1
+    target_rel_halfwidth: Annotated[Number, Field(gt=0.0, lt=1.0)] = 0.3
+    max_runs: integer(MIN_STAGE_RUNS, MAX_ESTIMATE_RUNS) = 5000
+    seed: Seed = None  # None: [campaign].seed
+
+
+def _fixed_value(value: Any) -> Any:
+    if isinstance(value, dict):  # TOML read a bare dotted name, vehicle.C_r = 1, as tables
+        raise refuse("must be a finite number; a parameter name is a quoted key, "
+                     f"\"vehicle.C_r\" = 1.0e5, got {show(value)}")
+    if isinstance(value, str):  # a drawn side's value: spec_checks checks it is one of them
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise refuse(f"must be a finite number, got {show(value)}")
+    return value
+
+
+# one fixed set: parameter name -> value (the names are checked against the spec's random
+# parameters by spec_checks)
+FixedSet = dict[str, Annotated[Any, AfterValidator(_fixed_value)]]
+
+
 class CampaignSpec(Table):
     """A campaign spec's tables, in the order of :data:`~.spec_types.SECTIONS`."""
 
@@ -391,6 +452,13 @@ class CampaignSpec(Table):
     report: _Report = None
     sensitivity: _Sensitivity = None
     road: dict[str, Any] = None  # drifteval.scenario.road.road_from_table checks its keys
+    failure: _Failure = None
+    search: _Search = None
+    estimate: _Estimate = None
+    fixed_sets: Annotated[list[FixedSet], Field(
+        min_length=1, max_length=MAX_SETS,
+        description="a non-empty list of tables ([[fixed_sets]]), each mapping parameter names "
+                    "to numbers (a drawn side to one of its sides)")] = None
 
 
 def validate(data: dict, source: str) -> CampaignSpec:

@@ -12,15 +12,32 @@ from dataclasses import dataclass
 from typing import Any
 
 from drifteval.scenario import loop as loop_config
+from drifteval.sim import metrics
 from drifteval.vehicle import params as vehicle_params
 
 SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other", "vehicle", "loop",
-            "arms", "report", "sensitivity", "road")
+            "arms", "report", "sensitivity", "road", "failure", "search", "estimate",
+            "fixed_sets")
 # what a [sensitivity.parameters] name may address: "vehicle.<field>", "<arm>.<option>",
 # "scenario.base_mu", "ice.patches[<j>].<start_m|length_m|mu>", "other.<field>" (S3),
 # "loop.latency_s", "loop.noise.<channel>", "loop.bias.<channel>"
 PATCH_PARAMETER = re.compile(r"ice\.patches\[(\d+)\]\.(start_m|length_m|mu)")
+# a patch's side drawn per set ({ choice = [...] }): a random parameter of a search, an estimate
+# and [[fixed_sets]], whose value is one of the choice's sides
+PATCH_SIDE = re.compile(r"ice\.patches\[(\d+)\]\.side")
 SENSITIVITY_METHODS = ("morris",)
+FAILURE_EVENTS = tuple(metrics.EVENTS)  # departed, off_road, collided, spun
+SEARCH_METHODS = ("cmaes", "tpe", "sobol", "random")  # optuna's samplers
+ESTIMATE_METHODS = ("ce", "mc")  # cross-entropy importance sampling, plain Monte Carlo
+MAX_SEARCH_RUNS = 100_000  # points per grid point
+MIN_STAGE_RUNS = 20  # an elite of 10 % needs a few runs to refit from
+MAX_ESTIMATE_RUNS = 10**7  # per grid point: beyond it a typo, not a study
+# a fixed set's noise and jitter seed (a LoopConfig seed), beside its random parameters
+LOOP_SEED = "loop.seed"
+MAX_LOOP_SEED = 2**32 - 1
+# a clipped normal with less of its mass inside the clip has no density to sample or weigh
+# (drifteval.analysis.proposals.MIN_CONTINUOUS_MASS, which the campaign layer may not import)
+MIN_CONTINUOUS_MASS = 1e-12
 MAX_RUN_TIMEOUT_S = 86_400.0  # a day: beyond it a typo, not a run
 MAX_TIME_S = 3_600.0  # simulated seconds; an 800 m run at 25 m/s lasts 32 s
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # used with fullmatch
@@ -172,6 +189,60 @@ class Sensitivity:
 
 
 @dataclass(frozen=True)
+class Failure:
+    """[failure]: a run fails when any of ``events`` happened (each negative margin,
+    :data:`drifteval.sim.metrics.EVENTS`); ``spin_limit_deg`` is the sideslip beyond which a
+    run has spun."""
+
+    events: tuple[str, ...] = ("departed",)
+    spin_limit_deg: float = metrics.SPIN_LIMIT_DEG
+
+    def to_json(self) -> dict[str, Any]:
+        return {"event": list(self.events), "spin_limit_deg": self.spin_limit_deg}
+
+
+@dataclass(frozen=True)
+class Search:
+    """[search]: falsification of ``arm``, ``runs`` points per grid point over every random
+    parameter (:meth:`Campaign.random_parameters`), ``batch`` asked per round, by ``method``
+    seeded with ``seed``."""
+
+    arm: str
+    method: str
+    runs: int
+    batch: int
+    seed: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"arm": self.arm, "method": self.method, "runs": self.runs, "batch": self.batch,
+                "seed": self.seed}
+
+
+@dataclass(frozen=True)
+class EstimateSpec:
+    """[estimate]: P(failure) per grid point under the spec's own distributions, by ``method``
+    (``ce``: stages of ``runs_per_stage`` draws from a proposal refit to the ``elite_fraction``
+    of ``arm``'s lowest margins; ``mc``: plain Monte Carlo), until the interval's half-width is
+    ``target_rel_halfwidth`` of P or ``max_runs`` draws were made; every arm of ``arms`` (``arm``
+    first, then grid order) runs on the same draws."""
+
+    arm: str
+    arms: tuple[str, ...]
+    method: str
+    runs_per_stage: int
+    elite_fraction: float
+    target_rel_halfwidth: float
+    max_runs: int
+    seed: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"arm": self.arm, "arms": list(self.arms), "method": self.method,
+                "runs_per_stage": self.runs_per_stage, "elite_fraction": self.elite_fraction,
+                "target_rel_halfwidth": self.target_rel_halfwidth, "max_runs": self.max_runs,
+                "seed": self.seed}
+
+
+@dataclass(frozen=True)
 class PatchSpec:
     """One ice patch of every set; ``start_m``, ``length_m`` and ``mu`` may be random."""
 
@@ -228,6 +299,18 @@ class Campaign:
     run_timeout_s: float | None = None  # [campaign] run_timeout_s; None: derived by the pool
     sensitivity: Sensitivity | None = None  # [sensitivity]: sets are its design points
     road: Any = None  # [road]: a drifteval.scenario.road.Road; None: the paper's road
+    failure: Failure = Failure()  # [failure]
+    search: Search | None = None  # [search]: the sets are its points (sets 0 as parsed)
+    estimate: EstimateSpec | None = None  # [estimate]: the sets are its stages' draws
+    # [[fixed_sets]]: set i is given, not drawn: its sorted (parameter name, value) pairs, the
+    # names of random_parameters() and LOOP_SEED
+    fixed_sets: tuple[tuple[tuple[str, float | str], ...], ...] = ()
+    # the sets of a search or an estimate, as the engine chose them (with_points); never parsed,
+    # not part of the spec (to_dict, spec_hash)
+    points: tuple = dataclasses.field(default=(), compare=False)
+    # the file [road] knots_file named, as a path from where the spec was read (None: no file,
+    # or a results folder's spec, whose road is its manifest's); for messages, not the road
+    road_file: str | None = dataclasses.field(default=None, compare=False)
     source: str = dataclasses.field(default="<spec>", compare=False)
     text: str = dataclasses.field(default="", compare=False, repr=False)
 
@@ -237,6 +320,36 @@ class Campaign:
 
     def arm(self, name: str) -> Arm:
         return next(a for a in self.arms if a.name == name)
+
+    @property
+    def staged(self) -> bool:
+        """Whether its sets are chosen while it runs ([search] or [estimate]), not parsed."""
+        return self.search is not None or self.estimate is not None
+
+    def with_points(self, points) -> Campaign:
+        """This campaign with the sets ``points`` (a search's or an estimate's, as the engine
+        defines them): one set per point."""
+        return dataclasses.replace(self, points=tuple(points), sets=len(points))
+
+    def random_parameters(self) -> tuple[tuple[str, Distribution | Choice], ...]:
+        """Every field drawn per set from a distribution (a ``Uniform``, a ``Normal`` or a
+        patch side's ``Choice``; not a constant, a grid axis, a patch's band, or the per-step
+        jitter), named as a [sensitivity] parameter is, in this order:
+        ``ice.patches[<j>].start_m``, ``.length_m``, ``.mu``, ``.side`` for each patch ``j`` in
+        turn, ``scenario.base_mu``, then ``vehicle.<field>``, ``other.<field>``,
+        ``loop.latency_s``, ``loop.noise.<channel>``, ``loop.bias.<channel>``, each group
+        sorted by name."""
+        out = [(f"ice.patches[{j}].{field}", getattr(p, field))
+               for j, p in enumerate(self.patches)
+               for field in ("start_m", "length_m", "mu", "side")]
+        out.append(("scenario.base_mu", self.base_mu))
+        out += [(f"vehicle.{k}", v) for k, v in self.vehicle]
+        out += [(f"other.{k}", v) for k, v in self.other]
+        loop = dict(self.loop)
+        out.append(("loop.latency_s", loop.get("latency_s")))
+        for what in ("noise", "bias"):
+            out += [(f"loop.{k}", v) for k, v in self.loop if k.startswith(f"{what}.")]
+        return tuple((name, d) for name, d in out if isinstance(d, (Uniform, Normal, Choice)))
 
     @property
     def baseline_arm(self) -> str:
@@ -262,6 +375,10 @@ class Campaign:
 
     @property
     def n_runs(self) -> int:
+        """The runs of the spec: every set at every speed, grid point and arm; with a search's
+        or an estimate's points, each point's runs (one speed and grid point, its arms)."""
+        if self.points:
+            return sum(len(point["arms"]) for point in self.points)
         return (self.sets * len(self.other_grid) * len(self.vehicle_grid) * len(self.loop_grid)
                 * len(self.controllers) * len(self.v_ref_mps))
 
@@ -303,7 +420,7 @@ class Campaign:
                          "description": self.description},
             "scenario": scenario,
             "ice": {
-                "sets": self.sets,
+                "sets": 0 if self.staged else self.sets,  # not the engine's points
                 "patches": [p.to_json() for p in self.patches],
             },
             "grid": {"controller": list(self.controllers), "v_ref_mps": list(self.v_ref_mps)},
@@ -329,6 +446,14 @@ class Campaign:
             d["report"] = {"baseline": self.baseline}
         if self.sensitivity is not None:
             d["sensitivity"] = self.sensitivity.to_json()
+        if self.failure != Failure():  # the default is every older spec's: its hash stays
+            d["failure"] = self.failure.to_json()
+        if self.search is not None:
+            d["search"] = self.search.to_json()
+        if self.estimate is not None:
+            d["estimate"] = self.estimate.to_json()
+        if self.fixed_sets:
+            d["fixed_sets"] = [dict(s) for s in self.fixed_sets]
         return d
 
     def spec_hash(self) -> str:

@@ -29,8 +29,10 @@ name, or that does not fit the campaign's columns (a column whose type differs f
 harness or the first stored row gave it), is damaged: readers skip it (it counts as not done) and
 the next launch moves it to ``quarantine/`` (:meth:`CampaignStore.scan`), so it is run again. A
 row that would not fit is never written: the run is stored as ``error`` without the column,
-saying why. A trace file that is not framed as Parquet is skipped by ``query`` and set aside by
-the next launch, which reruns its run. The row schema
+saying why. A trace file that is not framed as Parquet, or whose footer names another run than
+its name (:func:`~drifteval.sim.trace_io.trace_run_id`: its ``drifteval.run_id`` key, or in an
+older trace the row it stores), is skipped by ``query`` and set aside by the next launch, which
+reruns its run. The row schema
 (:class:`~drifteval.campaign.schema.CampaignSchema`, :func:`~drifteval.campaign.schema.run_schema`)
 and the checks of one file are :mod:`drifteval.campaign.schema`'s; the names callers use import
 from here too.
@@ -59,8 +61,8 @@ from drifteval._lock import lock_fd, unlock
 from drifteval.campaign.provenance import git_commit, source_hash  # noqa: F401
 from drifteval.campaign.schema import (CampaignSchema, _live_rows, _read_columns, _read_loose,
                                        _read_part, _read_part_ids, _reason, _refuse, _row_table,
-                                       _unify, check_parquet_frame, check_part_file,
-                                       check_run_file, load_run_file, run_schema)
+                                       _unify, check_part_file, check_run_file, load_run_file,
+                                       run_schema)
 # the row schema's names that callers import from the store
 from drifteval.campaign.schema import REQUIRED_COLUMNS, fixed_type, metric_fields  # noqa: F401
 from drifteval.sim.status import RunStatus
@@ -231,19 +233,21 @@ class CampaignStore:
 
     def damaged_traces(self, files: list[Path] | None = None, *,
                        full: bool = False) -> list[tuple[Path, str]]:
-        """``(path, why)`` of every trace file (of ``files``, default all) that does not read:
-        by its Parquet frame (the magic bytes at both ends, a footer that fits the file: cheap
-        enough for every launch and query), with ``full`` by reading it all."""
+        """``(path, why)`` of every trace file (of ``files``, default all) that does not read,
+        or that is not the trace of the run its name says: by its Parquet frame (the magic
+        bytes at both ends, a footer that fits the file) and the run its footer names
+        (:func:`~drifteval.sim.trace_io.trace_run_id`), cheap enough for every launch and
+        query; with ``full`` also by reading it all."""
         out = []
         for path in self.trace_files() if files is None else files:
-            reason = check_parquet_frame(path)
-            if reason is None and full:
-                try:
+            try:
+                reason = _trace_of_another_run(path)  # reads the frame too: one open a file
+                if reason is None and full:
                     pq.ParquetFile(path).read(use_threads=False)
-                except FileNotFoundError:
-                    continue
-                except (OSError, pa.ArrowException, ValueError) as err:
-                    reason = _reason(err)
+            except FileNotFoundError:
+                continue
+            except (OSError, pa.ArrowException, ValueError) as err:
+                reason = _reason(err)
             if reason is not None:
                 out.append((path, reason))
         return out
@@ -314,8 +318,8 @@ class CampaignStore:
 
             path = self.trace_path(result.run_id)
             _guard(path, lambda: write_trace(path, result.trace, run_spec.scenario,
-                                             metrics=row,
-                                             controller=run_spec.controller))
+                                             metrics=row, controller=run_spec.controller,
+                                             run_id=result.run_id))
         elif self.trace_path(result.run_id).exists():  # a retried run that now failed early
             self.trace_path(result.run_id).unlink()
         meta = {RUN_SPEC_META_KEY: json.dumps(run_spec.to_dict(), sort_keys=True).encode()}
@@ -330,8 +334,8 @@ class CampaignStore:
     def read_rows(self, run_ids: Iterable[str] | None = None,
                   columns: list[str] | None = None) -> pa.Table:
         """The live row of every run (or of ``run_ids``), sorted by run id; all columns of every
-        file (missing ones null), or those of ``columns`` that exist. Damaged loose files are
-        skipped."""
+        file (missing ones null), or those of ``columns`` that exist (only they are read).
+        Damaged loose files are skipped."""
         if columns is not None and "run_id" not in columns:
             columns = ["run_id", *columns]
         tables = []
@@ -347,12 +351,14 @@ class CampaignStore:
             if table is not None:
                 declared.add(schema, part.name)
                 tables.append(table)
+        wanted = None if run_ids is None else set(run_ids)
         for path in self.loose_in_order():
-            table = _read_loose(path)
-            if table is not None and declared.misfit(table.schema) is None:
-                declared.add(table.schema, path.name)
-                tables.append(table if columns is None else
-                              table.select([c for c in columns if c in table.column_names]))
+            if wanted is not None and path.stem not in wanted:
+                continue
+            read = _read_loose(path, columns)
+            if read is not None and declared.misfit(read[1]) is None:
+                declared.add(read[1], path.name)
+                tables.append(read[0])
         tables = [t.replace_schema_metadata(None) for t in tables]
         if not tables:
             empty = run_schema(0).empty_table()
@@ -434,6 +440,30 @@ class CampaignStore:
         fsync_dir(self.parts_dir)
 
     # -- expected runs (a cache of the expansion) ----------------------------------------------
+
+    @property
+    def points_path(self) -> Path:
+        return self.folder / "points.json"
+
+    def read_points(self) -> list[dict[str, Any]]:
+        """The points a search or an estimate has run so far (``points.json``; [] if none), each
+        a set's values and scope (:func:`drifteval.campaign.expand.point_scope`). They are a
+        record: the stages decide them again from the rows on every launch."""
+        if not self.points_path.exists():
+            return []
+        try:
+            points = json.loads(self.points_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as err:
+            raise StoreError(f"{self.points_path} is damaged ({_reason(err)}); nothing was "
+                             "changed: remove it, and the next run decides the points again "
+                             "from the stored rows") from None
+        if not isinstance(points, list):
+            raise StoreError(f"{self.points_path} is damaged (not a list of points); remove it, "
+                             "and the next run decides the points again from the stored rows")
+        return points
+
+    def write_points(self, points: list[dict[str, Any]]) -> None:
+        atomic_write_bytes(self.points_path, (json.dumps(points) + "\n").encode())
 
     def read_expected(self, key: dict[str, Any]) -> pa.Table | None:
         """The cached expected-runs table if it was made for ``key`` (spec and source hash)."""
@@ -536,6 +566,17 @@ class CampaignStore:
 
 
 # -- helpers ---------------------------------------------------------------------------------------
+
+
+def _trace_of_another_run(path: Path) -> str | None:
+    """Why the trace file ``path`` is not the trace of the run its name says (None: it is)."""
+    from drifteval.sim.trace_io import trace_run_id
+
+    named = trace_run_id(path)
+    if named == path.stem:
+        return None
+    return ("names no run (not a trace of a campaign's run)" if named is None else
+            f"is the trace of run {named!r}")
 
 
 def _guard(path: Path, write) -> None:

@@ -6,6 +6,7 @@ module          commands                                              calls
 simulate        ``simulate``, ``road``, ``demo``                      ``sim``, ``scenario``
 campaign        ``run``, ``resume``, ``status``, ``table``, ``query``  ``campaign``
 check           ``check``                                             ``campaign.check``
+failures        ``estimate``, ``failures``                            ``analysis.adaptive``
 controllers     ``controllers``                                       ``control.registry``
 analyze         ``analyze stability``, ``report``                     ``analysis``
 plot            ``plot trace | snapshots | compare | campaign``       ``plots``
@@ -24,7 +25,8 @@ from __future__ import annotations
 import os
 import sys
 
-from drifteval.cli import analyze, bench, campaign, check, controllers, plot, simulate, study
+from drifteval.cli import (analyze, bench, campaign, check, controllers, failures, plot,
+                           simulate, study)
 from drifteval.cli._common import App
 
 app = App(name="drifteval", help="Monte Carlo evaluation of drift-capable vehicle control in winter driving "
@@ -35,6 +37,7 @@ app.add_typer(simulate.app)
 app.add_typer(controllers.app)
 app.add_typer(campaign.app)
 app.add_typer(check.app)
+app.add_typer(failures.app)
 app.add_typer(analyze.report_app)
 app.add_typer(study.app)
 app.add_typer(plot.app, name="plot")
@@ -44,6 +47,13 @@ app.add_typer(bench.app, name="bench")
 
 def main() -> None:
     """Console-script entry point ``drifteval``."""
+    from drifteval import _precompiled
+
+    try:
+        _precompiled.mode()  # a bad environment is bad input, before any command runs
+    except _precompiled.ModeError as err:
+        sys.stderr.write(f"Error: {err}\n")
+        sys.exit(2)
     try:
         app(prog_name="drifteval")
     except SystemExit as exc:

@@ -192,7 +192,7 @@ def load_folder(path: Path, *, check_controllers: bool = True):
     from drifteval.campaign.spec import SpecError
     from drifteval.campaign.store import StoreError
 
-    with bad_input("FOLDER", CampaignError, SpecError, StoreError):
+    with bad_input(None, CampaignError, SpecError, StoreError):  # messages name the folder
         return load_folder_campaign(path, check_controllers=check_controllers)
 
 
@@ -206,7 +206,7 @@ def read_store(path: Path, read: Callable[[], Any]) -> Any:
     try:
         return read()
     except (OSError, pa.ArrowException, duckdb.Error, StoreError) as err:
-        fail("FOLDER", f"{path} does not read ({one_line(err)[:200]})")
+        fail(None, f"{path} does not read ({one_line(err)[:200]})")
 
 
 def read_runs(paths: list[Path]) -> dict[str, tuple[Any, Any]]:

@@ -116,6 +116,7 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
     ``folder``: resume that folder (whatever its name)."""
     from drifteval.campaign.aggregate import format_frame, table_title
     from drifteval.campaign.errors import CampaignError, LaunchArgumentError
+    from drifteval.campaign.intervals import interval_columns
     from drifteval.campaign.launch import campaign_folder, launch
     from drifteval.campaign.pool import default_jobs
     from drifteval.campaign.store import LockError, StoreError
@@ -123,11 +124,22 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
     n_jobs = jobs or default_jobs()
     again = "" if backend == "local" else (
         f" --backend {backend}" + (f" --scheduler {scheduler}" if scheduler else ""))
+    def do_launch(spec, max_runs=max_runs):
+        return launch(spec, results, jobs=n_jobs, extend=extend, retry_failed=retry_failed,
+                      max_runs=max_runs, backend=backend, scheduler=scheduler,
+                      jax_cache=jax_cache, run_timeout_s=run_timeout,
+                      allow_code_change=allow_code_change, folder=folder)
+
     try:
-        report = launch(campaign, results, jobs=n_jobs, extend=extend,
-                        retry_failed=retry_failed, max_runs=max_runs, backend=backend,
-                        scheduler=scheduler, jax_cache=jax_cache, run_timeout_s=run_timeout,
-                        allow_code_change=allow_code_change, folder=folder)
+        if campaign.search is not None or campaign.estimate is not None:
+            from drifteval.cli.failures import run_adaptive
+
+            report = run_adaptive(campaign, do_launch, folder or campaign_folder(campaign, results),
+                                  max_runs=max_runs)
+            if report is None:  # nothing ran: the stages were all stored
+                return
+        else:
+            report = do_launch(campaign)
     except LaunchArgumentError as err:
         fail(LAUNCH_OPTIONS[err.argument], str(err))
     except (CampaignError, StoreError) as err:
@@ -142,8 +154,10 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
                    f"{folder or campaign_folder(campaign, results)}{again}",
              code=130)
     rate = report.n_ran / report.elapsed_s * 3600.0 if report.elapsed_s > 0 and report.n_ran else 0
-    typer.echo(format_frame(report.table, "text", title=table_title(campaign, report.table)))
-    typer.echo(f"tables: {report.folder / 'tables'}/summary.{{parquet,md,csv}}")
+    if campaign.search is None and campaign.estimate is None:  # printed its own summary
+        typer.echo(format_frame(report.table, "text", title=table_title(campaign, report.table),
+                                significant=interval_columns(report.table)))
+        typer.echo(f"tables: {report.folder / 'tables'}/summary.{{parquet,md,csv}}")
     typer.echo(f"this launch: {report.n_ran} run(s) finished ({report.n_failed} failed) in "
                f"{report.elapsed_s:.1f} s on {report.n_workers or n_jobs} worker(s)"
                + (f", {rate:.0f} runs/hour" if rate else ""))
@@ -240,53 +254,64 @@ def table(
     """The paper's Table I per (speed, arm).
 
     Median mean and max |e - e_ref|, runs with max |beta| > 10 deg, runs that left the lane,
-    runs done of runs expected (S3: collisions, clearance, off road)."""
+    runs done of runs expected (S3: collisions, clearance, off road); each count's share of the
+    counted runs with its exact (Clopper-Pearson) 95% interval (p_departed, p_departed_ci_low,
+    p_departed_ci_high, ...)."""
     from drifteval.campaign.aggregate import format_frame, summary_table, table_title
+    from drifteval.campaign.intervals import interval_columns, with_exact_intervals
     from drifteval.campaign.store import CampaignStore
 
     campaign = load_folder(folder, check_controllers=False)
     with without_code(campaign):
-        frame = read_store(folder, lambda: summary_table(campaign, CampaignStore(folder)))
+        frame = read_store(folder, lambda: with_exact_intervals(
+            summary_table(campaign, CampaignStore(folder))))
     title = table_title(campaign, frame) if fmt in ("text", "md") else None
-    typer.echo(format_frame(frame, fmt, title=title))
+    typer.echo(format_frame(frame, fmt, title=title, significant=interval_columns(frame)))
 
 
 @app.command()
 def query(
     folder: FolderArg,
     sql: Annotated[str, typer.Argument(
-        metavar="SQL", help="DuckDB SQL over the views 'runs' (one row per run) and 'traces' "
-        "(every trace row, with run_id).")],
+        metavar="SQL", help="One DuckDB SELECT over the views 'runs' (one row per run) and "
+        "'traces' (every trace row, with run_id).")],
     fmt: Annotated[Literal[QUERY_FORMATS], typer.Option("--format", help="Output format.")] = "text",
 ) -> None:
-    """Query the run rows with read-only SQL.
+    """Query the run rows with one read-only SQL SELECT.
 
     For example: drifteval query results/smoke "SELECT arm, median(max_abs_lat_err_m) FROM runs
-    WHERE v_ref_mps = 25 GROUP BY arm"."""
+    WHERE v_ref_mps = 25 GROUP BY arm".
+
+    Every value is written exactly (docs/interfaces.md, section 3). json: integers of any width
+    as numbers, a DECIMAL of over 15 digits as text, NaN and infinities as "nan", "inf" and
+    "-inf", null only for NULL, dates and times as ISO 8601 text (TIMETZ with its offset),
+    INTERVAL as an ISO 8601 duration that keeps its months (P1M), BLOB as base64. csv: each cell
+    is that form, a LIST, STRUCT or MAP as its JSON text; NULL is an empty cell, an empty text
+    is ""."""
     import duckdb
 
-    from drifteval.campaign.aggregate import format_frame
-    from drifteval.campaign.query import QueryRefused, run_query
+    from drifteval.campaign.aggregate import format_cells
+    from drifteval.campaign.query import QueryRefused, format_result, read_exact, text_cells
     from drifteval.campaign.spec import code_arms_of_spec, code_note
-    from drifteval.campaign.store import CampaignStore
+    from drifteval.campaign.store import CampaignStore, StoreError
     from drifteval.control.registry import no_import_paths
 
     store = CampaignStore(folder)
     if not store.exists():  # no manifest is needed to query, but a folder of no campaign is bad
         load_folder(folder, check_controllers=False)
-    note = code_note(code_arms_of_spec(_manifest_or_none(store)))
+    try:
+        manifest = store.read_manifest()
+    except (StoreError, OSError) as err:  # the rows are still there to read
+        manifest = None
+        typer.echo(f"warning: {one_line(err)}; this query reads the run files without it",
+                   err=True)
+    note = code_note(code_arms_of_spec(manifest))
     if note is not None:
         typer.echo(note, err=True)
     with bad_input(None, QueryRefused), bad_input("SQL", duckdb.Error), no_import_paths():
-        frame = run_query(store, sql, warn=lambda line: typer.echo(line, err=True))
-    typer.echo(format_frame(frame, fmt, digits=None, exact=True))
-
-
-def _manifest_or_none(store) -> dict | None:
-    """The folder's manifest, None if it has none or it does not read (a query needs none)."""
-    from drifteval.campaign.store import StoreError
-
-    try:
-        return store.read_manifest() if store.exists() else None
-    except (StoreError, OSError, ValueError):
-        return None
+        result = read_exact(store, sql, warn=lambda line: typer.echo(line, err=True))
+    if fmt == "text":
+        typer.echo(format_cells(result.columns, text_cells(result), result.numeric, "text",
+                                digits=None))
+    else:
+        typer.echo(format_result(result, fmt))

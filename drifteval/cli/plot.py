@@ -1,4 +1,5 @@
-"""``drifteval plot trace | snapshots | compare | campaign``: figures from stored results."""
+"""``drifteval plot trace | snapshots | compare | campaign | estimate``: figures from stored
+results."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ from typing import Annotated, Literal, Optional
 
 import typer
 
-from drifteval.cli._common import App, bad_input, fail
+from drifteval.cli._common import App, bad_input, fail, one_line
 from drifteval.cli._inputs import (FolderArg, SRange, figure_path, load_folder, not_a_file,
-                                   read_runs, s_range, trace_file, writing)
+                                   read_runs, read_store, s_range, trace_file, writing)
 from drifteval.plots.compare import LAYOUTS
 from drifteval.plots.road import FIGURE_SUFFIXES
 from drifteval.plots.snapshots import WINDOW_S
@@ -144,3 +145,33 @@ def plot_campaign_cmd(
     with writing("--output", output):
         for path in write_campaign_figures(runs, output, tuple(formats.split(",")), spec=spec):
             typer.echo(f"figure: {path}")
+
+
+@app.command("estimate")
+def plot_estimate_cmd(folder: FolderArg, output: FigureOpt = Path("estimate.png")) -> None:
+    """An [estimate] campaign stage by stage: P with its interval against the draws spent.
+
+    A row per speed and grid point. Left: the driving arm's P(failure) and its 95 % interval
+    after each stage (exploring stages shaded), the other arms' final P at the end; right: each
+    stage's failure margins, the line 0 and each exploring stage's cross-entropy level."""
+    from drifteval.analysis import adaptive
+    from drifteval.campaign.store import CampaignStore
+    from drifteval.plots.compare import arm_colours
+    from drifteval.plots.estimate import plot_estimate
+    from drifteval.plots.road import save_figure
+
+    campaign = load_folder(folder, check_controllers=False)
+    if campaign.estimate is None:
+        fail("FOLDER", f"{folder} is not an [estimate] campaign (its spec has no [estimate])")
+    try:
+        stages = read_store(folder, lambda: adaptive.chain_stages(campaign,
+                                                                   CampaignStore(folder)))
+    except (adaptive.AdaptiveError, ValueError) as err:
+        fail(None, one_line(err))
+    figure = plot_estimate(stages, campaign.failure.events,
+                           colours=arm_colours(list(campaign.controllers)),  # as the report's
+                           title=f"{campaign.name}: P({' or '.join(campaign.failure.events)}) "
+                                 "stage by stage, 95 % intervals")
+    with writing("--output", output):
+        save_figure(figure, output)
+    typer.echo(f"figure: {output}")

@@ -75,8 +75,10 @@ def scenario_or_fail(kind: str, **options: Any) -> Scenario:
     """:func:`scenario_from_options`, its errors as bad input of the option they concern."""
     from drifteval.scenario.options import scenario_from_options
 
+    from drifteval.campaign.spec_types import MAX_TIME_S
+
     try:
-        return scenario_from_options(kind, **options)
+        scen = scenario_from_options(kind, **options)
     except vehicle_params.VehicleParamError as err:
         fail("--vehicle-preset" if err.field == "preset" else "--vehicle", str(err))
     except scenarios.ScenarioError as err:
@@ -84,6 +86,12 @@ def scenario_or_fail(kind: str, **options: Any) -> Scenario:
         if option is None and err.field.startswith(("loop.noise", "loop.bias")):
             option = "--" + err.field.split(".")[1]
         fail(option or ("--road" if err.field == "road" else "--scenario"), str(err))
+    if scen.max_time_s is None and scen.time_limit_s > MAX_TIME_S:  # as a spec's check says
+        fail("--speed", f"is too slow for a run of {scen.distance_m:g} m: it would last up to "
+             f"max(60 s, 4 x {scen.distance_m:g} m / speed) = {scen.time_limit_s:g} s, more than "
+             f"a run may ({MAX_TIME_S:g} s of simulated time); give at least "
+             f"{4.0 * scen.distance_m / MAX_TIME_S:.3g} m/s, got {scen.v_ref_mps:g}")
+    return scen
 
 
 SIMULATE_HELP = f"""Simulate one closed-loop run and print its metrics.

@@ -1,11 +1,17 @@
 """The campaign report: one self-contained HTML page from a results folder, for any arms.
 
 Sections: what was run (completeness ``n_done`` of ``n_expected``, run statuses, the arms and
-the baseline), the summary table of the campaign's kind (S1, S2: the paper's Table I; S3:
-collisions with the oncoming car) with exact binomial 95% intervals of its counts, box plots per
-speed, medians with bootstrap 95% confidence intervals, paired Wilcoxon tests of every arm
-against the baseline on the same units with Holm-corrected p-values, the paired and
-patch-length (S3: oncoming-car parameter) figures, the outlier runs with links to their trace
+the baseline); for an ``[estimate]`` campaign its estimate (the table ``drifteval estimate``
+prints, its warnings, and the stage-by-stage figure of :mod:`drifteval.plots.estimate`, also
+written to ``<report stem>_files/estimate.png``), for a ``[search]`` campaign its worst sets (the
+runs ``drifteval failures`` lists, with their parameters, and the command that exports them),
+each saying that the tables after it are over chosen sets, not a sample; the summary table of
+the campaign's kind (S1, S2: the paper's Table I; S3: collisions with the oncoming car) with
+each count's share of the counted runs and its exact (Clopper-Pearson) 95% interval, box plots
+per speed, medians with bootstrap 95% confidence intervals, paired Wilcoxon tests of every arm
+against the baseline on the same units with Holm-corrected p-values, the paired and patch-length (S3: oncoming-car parameter) figures,
+McNemar's exact tests of the counted events on the same pairs (the discordant pairs b and c
+shown, Holm-corrected as their own family), the outlier runs with links to their trace
 figures, the failed runs (those the controller or the plant ended, counted, and the lost ones,
 left out), provenance (manifest and run rows) and the spec. Arms, baseline, units and run
 outcomes are those of :mod:`drifteval.analysis.stats`: every statistic is over the ok and the
@@ -44,6 +50,9 @@ TEMPLATES = Path(__file__).with_name("templates")
 # trace figures of an earlier report of this name (also the pair_* names of reports before arms)
 _FIGURE_NAME = re.compile(r"^((arms_)?[0-9a-f]{16}|pair_[0-9.]+mps_set[0-9]+)\.png$")
 _FLAG_COLUMNS = {"s1": "departed", "s2": "departed", "s3": "collided"}
+# the estimate's fields a chain without a completed stage has none of
+_NOT_STARTED = {"failures": 0, "max_weight_share": math.nan, "plain_mc_runs": math.nan,
+                "interval": "no stage has run yet", "warnings": []}
 
 
 # -- formatting, as template filters -------------------------------------------------------------
@@ -70,6 +79,30 @@ def _speed(value: Any) -> str:
 def _signed(value: Any, digits: int = 3) -> str:
     x = _finite(value)
     return "–" if x is None else f"{x:+.{digits}f}"
+
+
+def _percent(value: Any) -> str:
+    """A share as per cent: one decimal from 1% up, else two significant digits (a small
+    interval bound is not rounded to 0)."""
+    x = _finite(value)
+    if x is None:
+        return "–"
+    pct = 100.0 * x
+    if pct == 0.0:
+        return "0%"
+    return f"{pct:.1f}%" if pct >= 1.0 else f"{pct:.2g}%"
+
+
+def _sig(value: Any, digits: int = 3) -> str:
+    """A probability, a ratio or a difference to ``digits`` significant digits."""
+    x = _finite(value)
+    return "–" if x is None else f"{x:.{digits}g}"
+
+
+def _count(value: Any) -> str:
+    """A number of runs, rounded, with thousands separated."""
+    x = _finite(value)
+    return "–" if x is None else f"{x:,.0f}"
 
 
 def _p(value: Any) -> str:
@@ -104,13 +137,23 @@ def _digits(metric: str) -> int:
     return 1 if metric.endswith("_deg") else 3
 
 
-def _png_data_uri(fig) -> str:
+def _png(fig) -> bytes:
+    """``fig`` as PNG at 200 dpi (as :func:`drifteval.plots.road.save_figure` writes it),
+    closed."""
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=200)
     plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+    return buf.getvalue()
+
+
+def _data_uri(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+
+
+def _png_data_uri(fig) -> str:
+    return _data_uri(_png(fig))
 
 
 # -- sections ------------------------------------------------------------------------------------
@@ -129,8 +172,10 @@ def _summary(t1: pd.DataFrame, arms: list[str]) -> dict[str, Any]:
     skip = {"v_ref_mps", "arm", "controller"}
     if {"n_ended", "n_lost"} <= set(t1.columns):
         skip.add("n_failed")  # = n_ended + n_lost, both shown
-    columns = [c for c in t1.columns
-               if c not in skip and not c.endswith(("_ci_low", "_ci_high"))]
+    shares = {c: stats.proportion_columns(c) for c in stats.COUNT_COLUMNS
+              if stats.proportion_columns(c)[0] in t1}  # count -> its share, low, high
+    shown = {name for names in shares.values() for name in names}  # in the count's cell
+    columns = [c for c in t1.columns if c not in skip and c not in shown]
     rank = {a: i for i, a in enumerate(arms)}
     t1 = t1.assign(_rank=t1["arm"].map(rank)).sort_values(["v_ref_mps", "_rank"], kind="stable")
     rows = []
@@ -138,8 +183,9 @@ def _summary(t1: pd.DataFrame, arms: list[str]) -> dict[str, Any]:
         cells = []
         for c in columns:
             cell = {"key": c, "value": r[c]}
-            if f"{c}_ci_low" in t1:
-                cell.update(lo=r[f"{c}_ci_low"], hi=r[f"{c}_ci_high"])
+            if c in shares:
+                share, low, high = shares[c]
+                cell.update(share=r[share], lo=r[low], hi=r[high])
             cells.append(cell)
         rows.append({"v_ref_mps": float(r["v_ref_mps"]), "arm": str(r["arm"]), "cells": cells})
     return {"columns": columns, "rows": _by_speed(rows)}
@@ -172,6 +218,19 @@ def _paired(pt: pd.DataFrame) -> dict[str, Any]:
             "n_arms": int(pt["arm"].nunique()), "n_metrics": int(pt["metric"].nunique())}
 
 
+def _paired_events(pe: pd.DataFrame) -> dict[str, Any]:
+    reject = f"reject_holm_{stats.ALPHA:g}"
+    rows = [{"v_ref_mps": float(r["v_ref_mps"]), "arm": str(r["arm"]), "event": r["event"],
+             "n_pairs": int(r["n_pairs"]), "n_arm_ended": int(r["n_arm_ended"]),
+             "n_baseline_ended": int(r["n_baseline_ended"]),
+             "n_lost_pairs": int(r["n_lost_pairs"]), "n_arm_events": int(r["n_arm_events"]),
+             "n_baseline_events": int(r["n_baseline_events"]), "b": int(r["b_arm_only"]),
+             "c": int(r["c_baseline_only"]), "p": r["p_value"], "p_holm": r["p_holm"],
+             "reject": bool(r[reject]), "note": r["note"]} for _, r in pe.iterrows()]
+    return {"rows": _by_speed(rows), "n_tests": int(pe["p_holm"].notna().sum()),
+            "n_rows": len(pe)}
+
+
 def _outlier_figures(folder: Path, runs: pd.DataFrame, top: pd.DataFrame, files_dir: Path,
                      kind: str, arms: list[str]) -> dict[str, dict[str, str]]:
     """Trace figure of each outlier and, when other arms' traces of the same unit exist, an
@@ -188,7 +247,7 @@ def _outlier_figures(folder: Path, runs: pd.DataFrame, top: pd.DataFrame, files_
     def load(run_id: str):
         path = store.trace_path(run_id)
         try:
-            return read_trace(path) if path.is_file() else None
+            return read_trace(path, run_id=run_id) if path.is_file() else None
         except Exception:  # noqa: BLE001 - an unreadable trace only loses its figure
             return None
 
@@ -348,6 +407,92 @@ def _arms(arms: list[str], baseline: str, runs: pd.DataFrame,
     return out
 
 
+def _estimate(folder: Path, out: Path, campaign, colours: dict[str, str]) -> dict[str, Any]:
+    """The section of an [estimate] campaign: the table of
+    :func:`~drifteval.analysis.adaptive.estimate_rows` (what ``drifteval estimate`` prints),
+    its warnings, and the figure of :mod:`drifteval.plots.estimate`, embedded and written to
+    ``<out stem>_files/estimate.png``; ``error`` instead where the stages cannot be replayed
+    (a lost run)."""
+    from drifteval.analysis import adaptive
+    from drifteval.campaign.store import CampaignStore, atomic_write_bytes
+    from drifteval.plots.estimate import plot_estimate
+
+    est = campaign.estimate
+    section = {"event": " or ".join(campaign.failure.events), "method": est.method,
+               "driving": est.arm, "arms": list(est.arms), "runs_per_stage": est.runs_per_stage,
+               "elite_fraction": est.elite_fraction,
+               "target_rel_halfwidth": est.target_rel_halfwidth, "max_runs": est.max_runs,
+               "error": None, "rows": [], "warnings": [], "figure": None}
+    store = CampaignStore(folder)
+    try:
+        rows = adaptive.estimate_rows(campaign, adaptive.advance(campaign, store))
+        stages = adaptive.chain_stages(campaign, store)
+    except (adaptive.AdaptiveError, ValueError) as err:
+        section["error"] = str(err)
+        return section
+    for r in rows:
+        where = f"{_speed(r['v_ref_mps'])} m/s" + (f", {r['grid_point']}" if r["grid_point"]
+                                                  else "")
+        section["warnings"] += [{"arm": r["arm"], "where": where, "text": w}
+                                for w in r.get("warnings") or ()]
+        section["rows"].append({**_NOT_STARTED, **r, "driving": r["arm"] == est.arm})
+    section["grid"] = any(r["grid_point"] for r in rows)
+    section["chains"] = [{"v_ref_mps": c.chain.v_ref_mps, "grid_point": c.chain.grid_point,
+                          "stages": len(c.stages),
+                          "exploring": sum(s.record.kind == "explore" for s in c.stages)}
+                         for c in stages]
+    _by_speed(section["rows"])
+    fig = plot_estimate(stages, campaign.failure.events, colours=colours,
+                        title=f"{campaign.name}: P({section['event']}) stage by stage, "
+                              "95 % intervals")
+    png, files_dir = _png(fig), out.parent / f"{out.stem}_files"
+    files_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(files_dir / "estimate.png", png)
+    section["figure"] = {"src": _data_uri(png), "file": f"{files_dir.name}/estimate.png"}
+    return section
+
+
+def _worst_sets(folder: Path, campaign) -> dict[str, Any]:
+    """The section of a [search] campaign: the runs with a negative failure margin and the
+    closest calls, lowest margin first, with their parameters
+    (:func:`~drifteval.analysis.failures.ranked_runs`, what ``drifteval failures`` lists), the
+    points searched per chain, and the command that exports them as fixed sets."""
+    from drifteval.analysis.failures import CLOSEST, ranked_runs
+    from drifteval.campaign.store import CampaignStore
+    from drifteval.plots.estimate import margin_scale
+
+    ranked = ranked_runs(campaign, CampaignStore(folder), closest=sys.maxsize)  # every run
+    listed = [r for r in ranked if r["failed"]] + [r for r in ranked if not r["failed"]][:CLOSEST]
+    scale, unit = margin_scale(campaign.failure.events)
+    names = list(listed[0]["parameters"]) if listed else []
+    chains: dict[tuple, dict[str, Any]] = {}
+    for r in ranked:
+        key = (r["v_ref_mps"], r["grid_point"])
+        chain = chains.setdefault(key, {"v_ref_mps": r["v_ref_mps"], "grid_point": key[1],
+                                        "points": 0, "failed": 0, "lowest": r["margin"] * scale})
+        chain["points"] += 1
+        chain["failed"] += int(r["failed"])
+    return {"arm": campaign.search.arm, "method": campaign.search.method,
+            "runs": campaign.search.runs, "event": " or ".join(campaign.failure.events),
+            "unit": unit, "closest": CLOSEST, "parameters": names,
+            "n_failed": sum(r["failed"] for r in listed),
+            "chains": sorted(chains.values(), key=lambda c: (c["v_ref_mps"], c["grid_point"])),
+            "rows": [{**r, "margin": r["margin"] * scale,
+                      "values": [r["parameters"].get(n) for n in names]} for r in listed],
+            "export": f"drifteval failures {folder} --export worst.toml"}
+
+
+def _adaptive_campaign(folder: Path, manifest: dict[str, Any]):
+    """The campaign of a folder whose spec has [estimate] or [search] (with the points run so
+    far); None for any other, whose page has neither section."""
+    from drifteval.campaign.launch import load_folder_campaign
+
+    spec = manifest.get("spec") or {}
+    if "estimate" not in spec and "search" not in spec:
+        return None
+    return load_folder_campaign(folder, check_controllers=False)
+
+
 # -- the page ------------------------------------------------------------------------------------
 
 
@@ -361,7 +506,7 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
     folder, out = Path(folder), Path(out)
     manifest = stats.load_manifest(folder)
     runs = stats.load_runs(folder)
-    t1 = stats.with_count_cis(stats.table_one(folder))
+    t1 = stats.with_exact_intervals(stats.table_one(folder))
     kind = stats.campaign_kind(manifest, runs)
     arms = stats.arm_order(manifest, runs)
     arms += [a for a in dict.fromkeys(t1["arm"].astype(str)) if a not in arms]
@@ -376,10 +521,13 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
 
     figures = [{**info, "src": _png_data_uri(fig)}
                for _, info, fig in cplots.campaign_figures(runs, manifest)]
-    paired = None
+    paired = paired_events = None
     if baseline in have_counted and have_counted - {baseline}:
         paired = _paired(stats.paired_tests(runs, baseline, paired_metrics, arms))
+        paired_events = _paired_events(stats.paired_event_tests(
+            runs, baseline, stats.KIND_EVENTS[kind], arms))
     spec = manifest.get("spec") or {}
+    adaptive = _adaptive_campaign(folder, manifest)
     return {
         "name": manifest.get("campaign", folder.name),
         "description": (spec.get("campaign") or {}).get("description", ""),
@@ -391,6 +539,10 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
         "colours": colours,
         "baseline": baseline,
         "baseline_given": bool((spec.get("report") or {}).get("baseline")),
+        "estimate": (_estimate(folder, out, adaptive, colours)
+                     if adaptive is not None and adaptive.estimate is not None else None),
+        "search": (_worst_sets(folder, adaptive)
+                   if adaptive is not None and adaptive.search is not None else None),
         "summary": _summary(t1, arms),
         "confidence": stats.CONFIDENCE,
         "n_resamples": stats.N_RESAMPLES, "seed": stats.SEED, "min_pairs": stats.MIN_PAIRS,
@@ -399,6 +551,7 @@ def report_context(folder: str | Path, out: str | Path, n_outliers: int = N_OUTL
         "ci_rows": _ci_rows(stats.median_ci_table(runs, box_metrics, arms), box_metrics),
         "paired_metrics": paired_metrics,
         "paired": paired,
+        "paired_events": paired_events,
         "figures": figures,
         "outliers": _outliers(folder, out, runs, kind, arms, n_outliers, trace_figures),
         "files_dir": f"{out.stem}_files",
@@ -415,7 +568,8 @@ def render_report(context: dict[str, Any]) -> str:
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=True,
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True, keep_trailing_newline=True)
-    env.filters.update(num=_num, signed=_signed, speed=_speed, pvalue=_p)
+    env.filters.update(num=_num, signed=_signed, speed=_speed, pvalue=_p, percent=_percent,
+                       sig=_sig, count=_count)
     return env.get_template("report.html.j2").render(**context)
 
 

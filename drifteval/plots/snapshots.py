@@ -72,15 +72,7 @@ def plot_snapshots(
     if missing:
         raise ValueError(f"trace has no other car (missing columns {', '.join(missing)}); "
                          f"snapshots need an S3 run")
-    if times is None:
-        panels = default_times(trace, n_panels, per_panel)
-    elif len(times) and np.ndim(times[0]) == 0:
-        panels = [list(map(float, c)) for c in np.array_split(np.asarray(times, float), n_panels)]
-    else:
-        panels = [list(map(float, c)) for c in times]
-    panels = [p for p in panels if p]
-    if not panels:
-        raise ValueError("no snapshot instants")
+    panels = _panel_times(trace, times, n_panels, per_panel)
     t = trace["t_s"].to_numpy()
     road = scenario.road
     car = scenario.vehicle  # the run's own car (both cars of S3 are the same car)
@@ -144,21 +136,7 @@ def plot_snapshots(
             for i, (_, row) in enumerate(rows.iterrows()):
                 alpha = 0.25 + 0.75 * (i + 1) / len(rows)
                 for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
-                    X, Y = row[f"{prefix}X_m"], row[f"{prefix}Y_m"]
-                    psi = row[f"{prefix}psi_rad"]
-                    corners_x = np.array([half_l, -half_l, -half_l, half_l])
-                    corners_y = np.array([half_w, half_w, -half_w, -half_w])
-                    gx = X + corners_x * np.cos(psi) - corners_y * np.sin(psi)
-                    gy = Y + corners_x * np.sin(psi) + corners_y * np.cos(psi)
-                    vx, vy = view(gx, gy)
-                    ax.add_patch(Polygon(np.c_[vx, vy], closed=True, facecolor=colour,
-                                         edgecolor="k", linewidth=0.5, alpha=alpha, zorder=4))
-                    chi = psi + row[f"{prefix}beta_rad"]  # velocity direction
-                    px, py = view(X, Y)
-                    ax.annotate("", xy=(px + 4.0 * np.cos(chi + rot), py + 4.0 * np.sin(chi + rot)),
-                                xytext=(px, py), zorder=5,
-                                arrowprops=dict(arrowstyle="->", color="k", linewidth=0.7,
-                                                alpha=alpha))
+                    _draw_car(ax, row, prefix, colour, alpha, (half_l, half_w), view, rot)
                 px, py = view(row["X_m"], row["Y_m"])
                 ax.text(px, py - 2.6, f"{row['t_s']:.1f} s\n{np.degrees(row['beta_rad']):.0f}°",
                         ha="center", va="top", fontsize=FONTSIZE - 2, color=EGO_COLOUR,
@@ -171,18 +149,59 @@ def plot_snapshots(
                          loc="left")
             ax.grid(True, linewidth=0.3, color="0.9")
         axes[-1].set_xlabel("[m] along the road (view rotated; ego drives left to right)")
-        from matplotlib.lines import Line2D
-
-        handles = [Line2D([], [], color=EGO_COLOUR, linewidth=4, label="ego"),
-                   Line2D([], [], color=OTHER_COLOUR, linewidth=4, label="other car"),
-                   Line2D([], [], color="k", marker=r"$\rightarrow$", linestyle="none",
-                          markersize=8, label="velocity (vs body: sideslip)")]
-        if scenario.other is not None:
-            from matplotlib.patches import Patch
-
-            handles.append(Patch(color=ICE_COLOUR, alpha=0.35, label="ice (other car)"))
+        handles = _legend_handles(scenario.other is not None)
         fig.legend(handles=handles, loc="outside lower center", ncol=len(handles),
                    frameon=False)
         if title:
             fig.suptitle(title)
     return fig
+
+
+def _panel_times(trace: pd.DataFrame, times, n_panels: int, per_panel: int) -> list[list[float]]:
+    """The instants of each panel (:func:`plot_snapshots`' ``times``), empty panels dropped;
+    ValueError if none is left."""
+    if times is None:
+        panels = default_times(trace, n_panels, per_panel)
+    elif len(times) and np.ndim(times[0]) == 0:
+        panels = [list(map(float, c)) for c in np.array_split(np.asarray(times, float), n_panels)]
+    else:
+        panels = [list(map(float, c)) for c in times]
+    panels = [p for p in panels if p]
+    if not panels:
+        raise ValueError("no snapshot instants")
+    return panels
+
+
+def _draw_car(ax, row, prefix: str, colour, alpha: float, half_size, view, rot: float) -> None:
+    """One car (``prefix`` "" the ego, "other_" the other car) of a trace row: its body
+    rectangle and an arrow along its velocity, in the panel's rotated ``view``."""
+    from matplotlib.patches import Polygon
+
+    half_l, half_w = half_size
+    X, Y = row[f"{prefix}X_m"], row[f"{prefix}Y_m"]
+    psi = row[f"{prefix}psi_rad"]
+    corners_x = np.array([half_l, -half_l, -half_l, half_l])
+    corners_y = np.array([half_w, half_w, -half_w, -half_w])
+    gx = X + corners_x * np.cos(psi) - corners_y * np.sin(psi)
+    gy = Y + corners_x * np.sin(psi) + corners_y * np.cos(psi)
+    vx, vy = view(gx, gy)
+    ax.add_patch(Polygon(np.c_[vx, vy], closed=True, facecolor=colour, edgecolor="k",
+                         linewidth=0.5, alpha=alpha, zorder=4))
+    chi = psi + row[f"{prefix}beta_rad"]  # velocity direction
+    px, py = view(X, Y)
+    ax.annotate("", xy=(px + 4.0 * np.cos(chi + rot), py + 4.0 * np.sin(chi + rot)),
+                xytext=(px, py), zorder=5,
+                arrowprops=dict(arrowstyle="->", color="k", linewidth=0.7, alpha=alpha))
+
+
+def _legend_handles(with_ice: bool) -> list:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Line2D([], [], color=EGO_COLOUR, linewidth=4, label="ego"),
+               Line2D([], [], color=OTHER_COLOUR, linewidth=4, label="other car"),
+               Line2D([], [], color="k", marker=r"$\rightarrow$", linestyle="none",
+                      markersize=8, label="velocity (vs body: sideslip)")]
+    if with_ice:
+        handles.append(Patch(color=ICE_COLOUR, alpha=0.35, label="ice (other car)"))
+    return handles

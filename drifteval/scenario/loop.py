@@ -184,6 +184,25 @@ def check_latency(key: str, value: Any) -> float:
     return float(value)
 
 
+def round_latency(value_s: float) -> float:
+    """A drawn latency as a run gets it: rounded to the plant step (a finite ``value_s``)."""
+    return round(value_s / PLANT_STEP_S) * PLANT_STEP_S
+
+
+def check_drawn_latency(key: str, low: float, high: float, shown: str) -> float:
+    """A latency drawn from ``[low, high]`` lies in ``[0, MAX_LATENCY_S)`` once rounded to the
+    plant step (:func:`round_latency`); its highest value as a run gets it, else
+    :class:`LoopError` naming ``key`` (``shown``: the distribution as the user wrote it)."""
+    allowed = f"must lie in [0, {MAX_LATENCY_S:g}) s over its whole support"
+    if not (math.isfinite(low) and math.isfinite(high) and low >= 0.0 and high < MAX_LATENCY_S):
+        raise LoopError(key, f"{key} {allowed}, got {shown}")
+    highest = round_latency(high)
+    if highest >= MAX_LATENCY_S:
+        raise LoopError(key, f"{key} {allowed} once rounded to the {PLANT_STEP_S * 1e3:g} ms "
+                        f"plant step: a draw of {high:g} s runs as {highest:g} s; got {shown}")
+    return highest
+
+
 def check_jitter(key: str, jitter: Jitter, latency_s: float = 0.0, shown: str | None = None) -> None:
     """A jitter distribution never below 0 s, and with the latency below :data:`MAX_LATENCY_S`
     (``shown``: the value as the user wrote it, for the message)."""

@@ -18,13 +18,16 @@ from __future__ import annotations
 import csv
 import functools
 import math
+import os
+import stat
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Callable, Iterable, Mapping
 
 from drifteval.scenario.road_geometry import (_PAPER_KAPPA, _PAPER_S, LANE_WIDTH_M,
-                                              LANE_WIDTH_RANGE_M, MIN_ROAD_RADIUS_M,
-                                              PAPER_ROAD_NAME, Road, RoadError, _radius_text)
+                                              LANE_WIDTH_RANGE_M, MAX_ROAD_LENGTH_M,
+                                              MIN_ROAD_RADIUS_M, PAPER_ROAD_NAME, Road,
+                                              RoadError, _radius_text, length_text)
 # the geometry's names that callers import from here
 from drifteval.scenario.road_geometry import (_PAPER_KNOTS, CUSTOM_ROAD_NAME,  # noqa: F401
                                               MIN_RADIUS_M, NAME_PATTERN, ROAD_HASH_HEX,
@@ -76,6 +79,11 @@ _MOUNTAIN_SEGMENTS = (
 SEGMENT_KINDS = ("straight", "clothoid", "arc")
 TURNS = ("left", "right")
 KNOTS_CSV_COLUMNS = ("s_m", "kappa_per_m")
+# Largest knots file: about 25 000 knots of 40 characters (a knot every 8 m of the longest road,
+# MAX_ROAD_LENGTH_M). A spec check reads the file whole, and its knots travel in every run's
+# scenario (its run id's hash, its row's metadata, its trace's), so 1 MiB of knots is 1 MiB in
+# each run file.
+MAX_KNOTS_FILE_BYTES = 1 << 20
 
 
 def paper_road() -> Road:
@@ -146,7 +154,7 @@ def road_from_knots(
         raise RoadError("knots", f"a road needs at least 2 knots (s_m, kappa_per_m), got "
                         f"{len(rows)}")
     r_car = min_turn_radius_m(vehicle)
-    prev = None
+    prev = prev_k = None
     for i, row in enumerate(rows):
         if len(row) != 2:
             raise RoadError(f"knots[{i}]", f"a knot is a pair (s_m, kappa_per_m), got {row!r}")
@@ -157,8 +165,12 @@ def road_from_knots(
         if prev is not None and s <= prev:
             raise RoadError(f"knots[{i}].s_m", f"s must increase strictly: {s:g} m after "
                             f"{prev:g} m")
+        if s > MAX_ROAD_LENGTH_M:
+            raise RoadError(f"knots[{i}].s_m", f"{length_text(s)}, got s = {s:g}")
         _check_radius(f"knots[{i}].kappa_per_m", k, r_car)
-        prev = s
+        if prev is not None:
+            _check_rate(f"knots[{i}].s_m", prev, prev_k, s, k)
+        prev, prev_k = s, k
     return Road(knots_s=tuple(float(r[0]) for r in rows),
                 knots_kappa=tuple(float(r[1]) for r in rows),
                 lane_width_m=_layout("lane_width_m", lane_width_m),
@@ -168,16 +180,20 @@ def road_from_knots(
 def read_knots_csv(path: str | Path) -> tuple[tuple[float, float], ...]:
     """The knots of a CSV file with a header and the columns ``s_m,kappa_per_m`` (any others are
     ignored), one knot a line: ``((s_m, kappa_per_m), ...)`` for :func:`road_from_knots`.
-    Raises :class:`RoadError`: ``key`` ``path`` (no such file), ``header`` (a column missing),
-    ``line N.s_m`` / ``line N.kappa_per_m`` (not a number, not finite, ``s`` not increasing
-    strictly) or ``knots`` (fewer than 2)."""
+    Raises :class:`RoadError`: ``key`` ``path`` (no such file, not a regular file, more than
+    :data:`MAX_KNOTS_FILE_BYTES`), ``header`` (a column missing), ``line N.s_m`` /
+    ``line N.kappa_per_m`` (not a number, not finite, ``s`` not increasing strictly or beyond
+    :data:`MAX_ROAD_LENGTH_M`) or ``knots`` (fewer than 2)."""
     path = Path(path)
+    text = _read_knots_file(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise RoadError("path", f"no road knots file {str(path)!r}") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise RoadError("path", f"cannot read road knots file {str(path)!r}: {err}") from None
+        return _knots_of_csv(text, path)
+    except csv.Error as err:  # a field past the csv module's limit (128 KiB), a NUL byte...
+        raise RoadError("path", f"road knots file {str(path)!r} does not read as CSV: "
+                        f"{err}") from None
+
+
+def _knots_of_csv(text: str, path: Path) -> tuple[tuple[float, float], ...]:
     reader = csv.DictReader(text.splitlines())
     header = [h.strip() for h in (reader.fieldnames or [])]
     missing = [c for c in KNOTS_CSV_COLUMNS if c not in header]
@@ -205,11 +221,50 @@ def read_knots_csv(path: str | Path) -> tuple[tuple[float, float], ...]:
         if knots and values[0] <= knots[-1][0]:
             raise RoadError(f"line {line}.s_m", f"{str(path)!r}: s must increase strictly, got "
                             f"{values[0]:g} m after {knots[-1][0]:g} m")
+        if values[0] > MAX_ROAD_LENGTH_M:
+            raise RoadError(f"line {line}.s_m", f"{str(path)!r}: {length_text(values[0])}, got "
+                            f"s = {values[0]:g}")
         knots.append((values[0], values[1]))
     if len(knots) < 2:
         raise RoadError("knots", f"road knots file {str(path)!r} has {len(knots)} knot(s); a road "
                         f"needs at least 2")
     return tuple(knots)
+
+
+def _read_knots_file(path: Path) -> str:
+    """The text of a knots file: a regular file of at most :data:`MAX_KNOTS_FILE_BYTES`.
+    Opened without blocking and checked on the open file, so a device (``/dev/zero``), a FIFO
+    or a file swapped in after a check is refused, never read without end."""
+    shown = repr(str(path))
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        raise RoadError("path", f"no road knots file {shown}") from None
+    except OSError as err:
+        raise RoadError("path", f"cannot read road knots file {shown}: "
+                        f"{err.strerror or err}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = ("a folder" if stat.S_ISDIR(mode) else "a device" if stat.S_ISCHR(mode)
+                    or stat.S_ISBLK(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a socket"
+                    if stat.S_ISSOCK(mode) else "not a file")
+            raise RoadError("path", f"road knots file {shown} is {kind}, not a regular file "
+                            f"(a CSV of s_m,kappa_per_m)")
+        with os.fdopen(os.dup(fd), "rb") as f:
+            data = f.read(MAX_KNOTS_FILE_BYTES + 1)
+    except OSError as err:
+        raise RoadError("path", f"cannot read road knots file {shown}: "
+                        f"{err.strerror or err}") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_KNOTS_FILE_BYTES:
+        raise RoadError("path", f"road knots file {shown} is larger than "
+                        f"{MAX_KNOTS_FILE_BYTES} bytes (1 MiB), the most a knots file may hold")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise RoadError("path", f"cannot read road knots file {shown}: {err}") from None
 
 
 _SEGMENT_KEYS = {
@@ -283,6 +338,10 @@ def road_from_segments(
             target = _arc_curvature(at, seg, r_car, kappa, first=i == 0)
             if i == 0:
                 knots[0] = (0.0, target)
+        if s + length > MAX_ROAD_LENGTH_M:
+            raise RoadError(f"{at}.length_m", f"{length_text(s + length)}, got {length:g} m for "
+                            f"this segment")
+        _check_rate(f"{at}.length_m", s, kappa, s + length, target)
         s += length
         kappa = target
         knots.append((s, kappa))
@@ -346,6 +405,20 @@ def _check_radius(key: str, kappa: float, r_car: float | None) -> None:
     """A curvature is refused beyond the road-rules floor and beyond the car's turning circle."""
     if abs(kappa) * MIN_ROAD_RADIUS_M > 1.0 or (r_car is not None and abs(kappa) * r_car > 1.0):
         raise RoadError(key, _radius_text(kappa, r_car))
+
+
+def _check_rate(key: str, s0: float, kappa0: float, s1: float, kappa1: float) -> None:
+    """The knot at ``s1`` lies beyond the one at ``s0`` in float64, and the curvature's rate
+    between them is a float: knots closer than about 1e-300 m would overflow it, and every run
+    on the road would start from NaN."""
+    try:
+        rate = (kappa1 - kappa0) / (s1 - s0)
+    except (ZeroDivisionError, OverflowError):
+        rate = math.inf
+    if not math.isfinite(rate):
+        raise RoadError(key, f"the next knot is {s1 - s0:g} m after s = {s0:g} m, too close for "
+                        f"the curvature to change by {kappa1 - kappa0:g} 1/m (its rate overflows "
+                        f"a float, or the step vanishes beside s): put the knots further apart")
 
 
 def _curvature_text(kappa: float) -> str:
@@ -419,7 +492,7 @@ def road_from_table(table: Mapping[str, Any], *, base: str | Path = ".", vehicle
         try:
             knots = read_knots_csv(Path(base) / table["knots_file"])
         except RoadError as err:
-            raise RoadError("knots_file", str(err)) from None
+            raise RoadError("knots_file", str(err).removeprefix("path: ")) from None
     else:
         knots = table["knots"]
         if not isinstance(knots, list) or not all(

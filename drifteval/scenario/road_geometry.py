@@ -21,8 +21,9 @@ Beyond the ends the road continues with its end curvature (``jnp.interp`` clamps
 
 ``kappa`` runs on numpy arrays and inside ``jax.jit``; everything else here is numpy.
 
-Every road obeys :data:`LANE_WIDTH_RANGE_M` and :data:`MIN_ROAD_RADIUS_M` and is named by
-:data:`NAME_PATTERN`: :class:`Road` checks them itself and raises :class:`RoadError`.
+Every road obeys :data:`LANE_WIDTH_RANGE_M`, :data:`MIN_ROAD_RADIUS_M` and
+:data:`MAX_ROAD_LENGTH_M` and is named by :data:`NAME_PATTERN`: :class:`Road` checks them itself
+and raises :class:`RoadError`.
 """
 
 from __future__ import annotations
@@ -74,6 +75,13 @@ LANE_WIDTH_RANGE_M = (2.5, 5.0)  # narrower is no car lane (the car is 1.92 m wi
 # road needs R > 20 m with margin. The car's own limit L / tan(delta_max) (5 m for the LC500) is
 # checked against the scenario's car.
 MIN_ROAD_RADIUS_M = 30.0
+# Longest road: a campaign's run lasts at most 3600 s of simulated time (its max_time_s, given
+# or derived from its distance and speed) and the car tops out near 37 m/s (omega_max R =
+# 100 rad/s x 0.368 m), so no run drives 133 km; 200 km holds that with room for the MPC's
+# horizon. Every run builds the road's centreline table (a node every TABLE_STEP_M, five float64
+# columns): 800 001 nodes, 31 MiB kept and 62 MiB at the peak while it is built, in 0.3 s.
+# A 1e12 m road would ask for 29 TiB.
+MAX_ROAD_LENGTH_M = 200_000.0
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # used with fullmatch
 ROAD_HASH_HEX = 12
 
@@ -147,8 +155,9 @@ def kappa_at(knots_s, knots_kappa, s):
 class Road:
     """Centreline curvature as a piecewise-linear profile, plus the lane layout.
 
-    ``knots_s`` [m] strictly increasing from 0; ``knots_kappa`` [1/m] at those knots, every
-    ``|kappa| <= 1 / MIN_ROAD_RADIUS_M``; ``lane_width_m`` in :data:`LANE_WIDTH_RANGE_M`;
+    ``knots_s`` [m] strictly increasing from 0 to at most :data:`MAX_ROAD_LENGTH_M`;
+    ``knots_kappa`` [1/m] at those knots, every ``|kappa| <= 1 / MIN_ROAD_RADIUS_M``;
+    ``lane_width_m`` in :data:`LANE_WIDTH_RANGE_M`;
     ``n_lanes_each_way >= 1``. ``name``: None = ``"paper"`` for the paper's road (its knots and
     lanes), ``"custom"`` for any other; ``"paper"`` names the paper's road only. Bad values raise
     :class:`RoadError`.
@@ -178,6 +187,12 @@ class Road:
         if knots_s[0] != 0.0 or np.any(np.diff(knots_s) <= 0.0):
             raise RoadError("knots_s", f"Road knots_s must start at 0 and increase strictly, "
                             f"got {knots_s}")
+        if knots_s[-1] > MAX_ROAD_LENGTH_M:
+            raise RoadError("knots_s", length_text(knots_s[-1]))
+        with np.errstate(over="ignore"):
+            if not np.all(np.isfinite(np.diff(knots_kappa) / np.diff(knots_s))):
+                raise RoadError("knots_s", "Road knots are too close: the curvature's rate "
+                                "between two of them overflows a float")
         for i, k in enumerate(knots_kappa):
             if abs(k) * MIN_ROAD_RADIUS_M > 1.0:
                 raise RoadError(f"knots_kappa[{i}]", _radius_text(k, None))
@@ -399,6 +414,12 @@ class Road:
 # (Road.default_name); drifteval.scenario.road.paper_road builds it.
 _PAPER_S = tuple(float(s) for s, _ in _PAPER_KNOTS)
 _PAPER_KAPPA = tuple(k / MIN_RADIUS_M for _, k in _PAPER_KNOTS)
+
+
+def length_text(s_m: float) -> str:
+    """Why a road reaching ``s = s_m`` is refused (:data:`MAX_ROAD_LENGTH_M`)."""
+    return (f"the road would be {s_m:.6g} m long, more than the longest road allowed, "
+            f"{MAX_ROAD_LENGTH_M:.6g} m (a run drives at most 3600 s at up to 37 m/s)")
 
 
 def _radius_text(kappa: float, r_car: float | None) -> str:

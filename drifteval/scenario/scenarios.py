@@ -94,8 +94,8 @@ class OtherVehicle:
     ice_length_m: float = 30.0
     ice_mu: float = 0.1  # paper Sec. IV-C
     # Driver (estimates; the paper describes the reaction qualitatively): reaction time from
-    # both axles on the ice to the panic response (0.2-0.3 s, issue 5); panic brake torque as
-    # a fraction of the brake limits (no ABS; 0.15 decelerates at about 0.3 g on snow without
+    # both axles on the ice to the panic response (0.2-0.3 s, a typical human reaction); panic
+    # brake torque as a fraction of the brake limits (no ABS; 0.15 decelerates at about 0.3 g on snow without
     # locking, about 0.4 locks the wheels and the car slides straight off the road); steering
     # back toward its lane centre, rad per m of lateral offset.
     reaction_delay_s: float = 0.25
@@ -292,12 +292,53 @@ class Scenario:
             self.friction.validate_on_road(self.road, e_ref_m=self.e_ref_m)
         except ValueError as err:
             raise ScenarioError("friction", str(err)) from None
+        self._validate_start()
         for name in ("v_ref_mps", "distance_m", "abort_lat_err_m", "control_period_s",
                      "e_ref_m", "s0_m"):
             object.__setattr__(self, name, float(getattr(self, name)))
         for name in ("v0_mps", "max_time_s"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, float(getattr(self, name)))
+
+    def _validate_start(self) -> None:
+        """Refuse a run that would end at its start: its lane beyond the abort distance, a run
+        shorter than one control period, or an oncoming car that starts inside the ego car.
+        (The closed loop marks any other run that ends before its first period ``void``.)"""
+        if abs(self.e_ref_m) >= self.abort_lat_err_m:
+            raise ScenarioError(
+                "abort_lat_err_m",
+                f"scenario abort_lat_err_m {self.abort_lat_err_m:g} m must exceed the ego lane's "
+                f"offset |e_ref_m| = {abs(self.e_ref_m):g} m from the road's reference line "
+                "(a run aborts when |e| passes it, so every run would abort at its start): "
+                "raise it or choose a lane nearer the reference line"
+            )
+        travel = self.initial_speed_mps * self.control_period_s
+        if self.distance_m < travel:
+            raise ScenarioError(
+                "distance_m",
+                f"scenario distance_m must cover at least one control period at the initial "
+                f"speed ({travel:g} m), got {self.distance_m:g}"
+            )
+        if self.max_time_s is not None and self.max_time_s < self.control_period_s:
+            raise ScenarioError(
+                "max_time_s",
+                f"scenario max_time_s must be at least one control period "
+                f"({self.control_period_s:g} s), got {self.max_time_s:g}"
+            )
+        other = self.other
+        if other is None:
+            return
+        gap_s = abs(self.other_start_s_m - self.s0_m)
+        gap_e = abs(other.lane_e_m - self.e_ref_m)
+        car = self.vehicle
+        if gap_s < car.body_length_m and gap_e < car.body_width_m:
+            raise ScenarioError(
+                "other.encounter_s_m",
+                f"scenario other car would start inside the ego car (at s = "
+                f"{self.other_start_s_m:g} m, e = {other.lane_e_m:g} m; the ego at s = "
+                f"{self.s0_m:g} m, e = {self.e_ref_m:g} m): its encounter_s_m "
+                f"{other.encounter_s_m:g} m must lie ahead of the ego's start"
+            )
 
     # -- derived -------------------------------------------------------------------------------
 

@@ -21,7 +21,8 @@ from drifteval.scenario.scenarios import Scenario
 from drifteval.sim import metrics as run_metrics
 from drifteval.sim import plant
 from drifteval.sim.outcome import (LOOP_COLUMNS, _MEAS_INDEX, RunOutcome, _diverged_message,
-                                   _end_message, _info_trace, _summary, _trace_frame, _where)
+                                   _end_message, _info_trace, _summary, _trace_frame, _where,
+                                   never_ran)
 from drifteval.sim.period import (_DIVERGED_EGO, _DIVERGED_OTHER, _NU, _NX, _RUNNING,
                                   _integrate, _loop_inputs, _LoopPeriod)
 from drifteval.sim.start import _input_limits_jax, _limits, initial_input, initial_state
@@ -57,6 +58,61 @@ def _rows_bucket(n: int) -> int:
     return max(4096, 1 << (int(n) - 1).bit_length())
 
 
+def _lane_period(policy, loop: loop_jax.LoopStatic | None, n_steps: int, k, p, env, lim,
+                 t_limit, cdata, ldata, lane: _Lane):
+    """One control period of one lane of :func:`_device_run` (vmapped over the lanes): the
+    policy's command (from the measurement through the real loop, if any), ``n_steps`` plant
+    steps, and the lane moved on: ``(moved lane, its trace row, whether the command was
+    finite)``."""
+    dt_period = plant.DT_PLANT_S * n_steps
+    dt_plant = plant.DT_PLANT_S
+    x, t, u_app = lane.x, lane.t, lane.u
+    x_st = dt.to_single_track(p, x)
+    mu = plant.wheel_mu(p, env, x)
+    if loop is None:
+        u0, u1, cstate, info = policy.step(cdata, lane.cstate, x, u_app)
+    else:
+        x_m, x_st_m, u_m = loop_jax.measure(loop, ldata, p, x, u_app, k)
+        u0, u1, cstate, info = policy.step(cdata, lane.cstate, x_m, u_m)
+    finite = jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(u1))
+    lo, hi = _input_limits_jax(p)
+    u0c, u1c = jnp.minimum(jnp.maximum(u0, lo), hi), jnp.minimum(jnp.maximum(u1, lo), hi)
+    envs = plant.Env(env.knots_s, env.knots_kappa,
+                     jax.tree_util.tree_map(lambda a: a[None], env.friction))
+    if loop is None:
+        row = jnp.concatenate([t[None], x, x_st, u0c, mu, info])
+        x_stop, code, i_stop, acc = _integrate(p, envs, lim, x[None], u0c[None], u1c[None],
+                                               lane.acc, n_steps)
+        lane_loop = None
+    else:
+        queue, a = lane.loop
+        if loop.queue:
+            queue = loop_jax.push(loop, ldata, queue, k, u0c, u1c)
+        lp = _LoopPeriod(loop, ldata, queue, a, k * n_steps)
+        u_now = _loop_inputs(p, lp, a, u0c[None], u1c[None], 0.0, n_steps)[0][0]
+        seen = jnp.stack([x_st_m[i] for i in _MEAS_INDEX])
+        row = jnp.concatenate([t[None], x, x_st, u_now, mu, info, u1c, seen])
+        x_stop, code, i_stop, acc, a, u_stop = _integrate(
+            p, envs, lim, x[None], u0c[None], u1c[None], lane.acc, n_steps, lp)
+        lane_loop = (queue, a)
+    running = code == _RUNNING
+    bad = (code == _DIVERGED_EGO) | (code == _DIVERGED_OTHER)
+    t_event = jnp.where(bad, t + dt_plant * i_stop, t + dt_plant * (i_stop + 1.0))
+    t_new = jnp.where(running, t + dt_period, t_event)
+    if loop is None:
+        u_event = jnp.where(bad, u_app, u0c + (i_stop + 1.0) / n_steps * (u1c - u0c))
+        u_new = jnp.where(running, u1c, u_event)
+    else:
+        u_new = jnp.where(bad & ~running, u_app, u_stop)
+    end = jnp.where(running, jnp.where(t_new >= t_limit - 1e-9, _END_TIME, _END_RUNNING),
+                    _END_EVENT)
+    end = jnp.where(finite, end, _END_NONFINITE)
+    moved = _Lane(x=x_stop[0], u=u_new, t=t_new, end=end, code=code, i_stop=i_stop,
+                  acc=acc, cstate=cstate, info=info, n_rows=lane.n_rows, u_bad=u1,
+                  loop=lane_loop)
+    return moved, row, finite
+
+
 @precompiled(static_argnames=("layout", "policy", "n_steps", "max_rows", "trace_every", "loop"))
 def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
                 trace_every: int, loop: loop_jax.LoopStatic | None = None):
@@ -74,8 +130,6 @@ def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
     n_batch = data.shape[0]
     n_info = len(policy.info_keys)
     n_cols = 1 + _NX + single_track.NX + _NU + 4 + n_info + (len(LOOP_COLUMNS) if loop else 0)
-    dt_period = plant.DT_PLANT_S * n_steps
-    dt_plant = plant.DT_PLANT_S
 
     def lane_init(p, lim, x0, cdata):
         return run_metrics.init_accumulators(x0, lim[2:], p), policy.init(cdata)
@@ -92,52 +146,7 @@ def _device_run(data, max_periods, layout, policy, n_steps: int, max_rows: int,
                   u_bad=jnp.zeros((n_batch, _NU)), loop=lane_loop)
     trace = jnp.zeros((max_rows + 1, n_batch, n_cols))
 
-    def period(k, p, env, lim, t_limit, cdata, ldata, lane: _Lane):
-        x, t, u_app = lane.x, lane.t, lane.u
-        x_st = dt.to_single_track(p, x)
-        mu = plant.wheel_mu(p, env, x)
-        if loop is None:
-            u0, u1, cstate, info = policy.step(cdata, lane.cstate, x, u_app)
-        else:
-            x_m, x_st_m, u_m = loop_jax.measure(loop, ldata, p, x, u_app, k)
-            u0, u1, cstate, info = policy.step(cdata, lane.cstate, x_m, u_m)
-        finite = jnp.all(jnp.isfinite(u0)) & jnp.all(jnp.isfinite(u1))
-        lo, hi = _input_limits_jax(p)
-        u0c, u1c = jnp.minimum(jnp.maximum(u0, lo), hi), jnp.minimum(jnp.maximum(u1, lo), hi)
-        envs = plant.Env(env.knots_s, env.knots_kappa,
-                         jax.tree_util.tree_map(lambda a: a[None], env.friction))
-        if loop is None:
-            row = jnp.concatenate([t[None], x, x_st, u0c, mu, info])
-            x_stop, code, i_stop, acc = _integrate(p, envs, lim, x[None], u0c[None], u1c[None],
-                                                   lane.acc, n_steps)
-            lane_loop = None
-        else:
-            queue, a = lane.loop
-            if loop.queue:
-                queue = loop_jax.push(loop, ldata, queue, k, u0c, u1c)
-            lp = _LoopPeriod(loop, ldata, queue, a, k * n_steps)
-            u_now = _loop_inputs(p, lp, a, u0c[None], u1c[None], 0.0, n_steps)[0][0]
-            seen = jnp.stack([x_st_m[i] for i in _MEAS_INDEX])
-            row = jnp.concatenate([t[None], x, x_st, u_now, mu, info, u1c, seen])
-            x_stop, code, i_stop, acc, a, u_stop = _integrate(
-                p, envs, lim, x[None], u0c[None], u1c[None], lane.acc, n_steps, lp)
-            lane_loop = (queue, a)
-        running = code == _RUNNING
-        bad = (code == _DIVERGED_EGO) | (code == _DIVERGED_OTHER)
-        t_event = jnp.where(bad, t + dt_plant * i_stop, t + dt_plant * (i_stop + 1.0))
-        t_new = jnp.where(running, t + dt_period, t_event)
-        if loop is None:
-            u_event = jnp.where(bad, u_app, u0c + (i_stop + 1.0) / n_steps * (u1c - u0c))
-            u_new = jnp.where(running, u1c, u_event)
-        else:
-            u_new = jnp.where(bad & ~running, u_app, u_stop)
-        end = jnp.where(running, jnp.where(t_new >= t_limit - 1e-9, _END_TIME, _END_RUNNING),
-                        _END_EVENT)
-        end = jnp.where(finite, end, _END_NONFINITE)
-        moved = _Lane(x=x_stop[0], u=u_new, t=t_new, end=end, code=code, i_stop=i_stop,
-                      acc=acc, cstate=cstate, info=info, n_rows=lane.n_rows, u_bad=u1,
-                      loop=lane_loop)
-        return moved, row, finite
+    period = partial(_lane_period, policy, loop, n_steps)
 
     def body(carry):
         k, lanes, trace = carry
@@ -231,6 +240,7 @@ def _run_device(scenarios: list[Scenario], devices: list, trace_every: int, wall
             message = _end_message(x, t, sc.s_end_m, sc.abort_lat_err_m)
         else:
             message = f"time limit {sc.time_limit_s:g} s reached at {_where(t, x)}"
+        status, message = never_ran(status, message, t, sc.control_period_s)
         rows = trace[: int(lane.n_rows), b, :]
         if rows.shape[0] == 0 or rows[-1, 0] != t:  # the last instant
             last = np.concatenate([[t], x, x_st_end[b], lane.u, mu_end[b], lane.info])

@@ -21,7 +21,7 @@ from drifteval.sim import metrics as run_metrics
 from drifteval.sim import other_vehicle, plant
 from drifteval.sim.outcome import (LOOP_COLUMNS, _MEAS_INDEX, RunOutcome, _diverged_message,
                                    _end_message, _info_columns, _info_trace, _summary,
-                                   _trace_frame, _where)
+                                   _trace_frame, _where, never_ran)
 from drifteval.sim.period import (_DIVERGED_EGO, _DIVERGED_OTHER, _HIT, _NACC, _NU, _NX,
                                   _RUNNING, _loop_state_jax, _period, _period_loop, _start,
                                   _start_loop)
@@ -177,25 +177,7 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
     status, message = RunStatus.OK, ""
     t, k = 0.0, 0
     while True:
-        U = np.empty((2, cars.n, dt.NU))  # [u_start, u_end] of each car
-        for j, driver in enumerate(drivers):
-            try:
-                cmd, infos[j] = driver.decide(t, cars)
-                U[0, j] = np.asarray(cmd.u_start, dtype=float).reshape(dt.NU)
-                U[1, j] = np.asarray(cmd.u_end, dtype=float).reshape(dt.NU)
-            except Exception as exc:  # noqa: BLE001 - any failure inside a step ends the run
-                # an exception may name the status it ends the run with (an MPC's
-                # "solver_failed"); any other failure is an error
-                named = getattr(exc, "status", None)
-                status = RunStatus(named) if named in CLOSED_LOOP[1:] else RunStatus.ERROR
-                message = (f"{driver.what} step failed at {_where(t, cars.x[j])}: "
-                           f"{type(exc).__name__}: {exc}")
-                break
-            if not np.isfinite(U[:, j]).all():
-                status = RunStatus.ERROR
-                message = (f"{driver.what} returned a non-finite command at "
-                           f"{_where(t, cars.x[j])}: {U[1, j]}")
-                break
+        U, status, message = _decide(drivers, t, cars, infos)
         if status != RunStatus.OK:
             break
         np.minimum(np.maximum(U, lo, out=U), hi, out=U)
@@ -247,15 +229,45 @@ def _run_host(scenario: Scenario, ctrl, trace_every: int, wall0: float) -> RunOu
             message = _end_message(cars.x[0], t, scenario.s_end_m, scenario.abort_lat_err_m)
         break
 
+    status, message = never_ran(status, message, t, dt_period)
+    return _outcome(scenario, ctrl, drivers[0].state, status, message, t, cars, rows, infos,
+                    acc, x_first, loop is not None, wall0)
+
+
+def _decide(drivers, t: float, cars: "_Cars", infos: list[dict[str, float]]):
+    """Every car's command for the period from ``t``: ``(U, status, message)``, ``U: (2, cars,
+    NU)`` the ``[u_start, u_end]`` of each car (``infos[j]`` set to driver j's info); a step
+    that raises or returns a non-finite command ends the run with its status (an exception may
+    name it: an MPC's ``solver_failed``; any other failure is an ``error``)."""
+    U = np.empty((2, cars.n, dt.NU))
+    for j, driver in enumerate(drivers):
+        try:
+            cmd, infos[j] = driver.decide(t, cars)
+            U[0, j] = np.asarray(cmd.u_start, dtype=float).reshape(dt.NU)
+            U[1, j] = np.asarray(cmd.u_end, dtype=float).reshape(dt.NU)
+        except Exception as exc:  # noqa: BLE001 - any failure inside a step ends the run
+            named = getattr(exc, "status", None)
+            status = RunStatus(named) if named in CLOSED_LOOP[1:] else RunStatus.ERROR
+            return U, status, (f"{driver.what} step failed at {_where(t, cars.x[j])}: "
+                               f"{type(exc).__name__}: {exc}")
+        if not np.isfinite(U[:, j]).all():
+            return U, RunStatus.ERROR, (f"{driver.what} returned a non-finite command at "
+                                        f"{_where(t, cars.x[j])}: {U[1, j]}")
+    return U, RunStatus.OK, ""
+
+
+def _outcome(scenario: Scenario, ctrl, cstate, status, message: str, t: float, cars: "_Cars",
+             rows: "_Rows", infos, acc, x_first, looped: bool, wall0: float) -> RunOutcome:
+    """The ended run's outcome: its last instant in the trace, the metrics from the
+    accumulators, the controller's summary and info columns, the trace frame."""
     if not rows.t or rows.t[-1] != t:  # the last instant
-        rows.add(t, cars, cars.u[0], infos, None if loop is None else np.full(_NU, np.nan))
+        rows.add(t, cars, cars.u[0], infos, np.full(_NU, np.nan) if looped else None)
     other = cars.n == 2
     result = run_metrics.from_accumulators(
         acc, x_first, cars.x[0], dt_s=plant.DT_PLANT_S,
         lane_half_width_m=scenario.lane_half_width_m, abort_lat_err_m=scenario.abort_lat_err_m,
         other=other,
     )
-    cstate = drivers[0].state
     status, message, summary = _summary(ctrl, cstate, status, message)
     info, status, message = _info_trace(ctrl, _info_columns(rows.info, raw=True), status, message)
     result["wall_time_s"] = math.nan  # set below, once the trace is built

@@ -9,10 +9,27 @@ Collisions (S3): each body is its ``body_length_m x body_width_m`` rectangle cen
 and aligned with the body heading ``psi``, in the global frame (exact, also off the road). Two
 rectangles overlap unless one of their four edge normals separates them (separating axis
 theorem); the clearance between disjoint rectangles is the smallest vertex-to-edge distance.
+
+Failure margins: every event a run can fail by has a signed, continuous margin, positive when
+safe and negative exactly when the event happened (:data:`EVENTS`), so a search can minimise it
+and an estimator can rank runs by it:
+
+- ``margin_departed_m``: half a lane minus the max lane error (``departed`` iff negative);
+- ``margin_off_road_m``: the smallest distance of a body corner inside the road edges over the
+  run, minus the largest distance beyond them once a corner left the road (off the road iff
+  ``max_off_road_m > 0`` iff negative);
+- ``margin_collided_m``: the signed distance between the two bodies at their closest: the
+  clearance while apart, minus the penetration depth (the least overlap along the separating
+  axis theorem's axes) once they overlapped (``collided`` iff negative; nan alone). A body
+  touching exactly counts as a collision at margin 0, a case of probability zero;
+- ``margin_spun_deg``: a sideslip limit (default :data:`SPIN_LIMIT_DEG`, a campaign's
+  ``[failure] spin_limit_deg``) minus the max ``|beta|`` (spun iff negative).
 """
 
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -28,12 +45,60 @@ METRIC_COLUMNS = (
     "max_off_road_m",  # largest distance of a body corner beyond a road edge; 0 if never
     "collided",  # the two cars' body rectangles overlapped at some instant (S3; False alone)
     "min_clearance_m",  # smallest gap between the two bodies, 0 if they touched (nan alone)
+    "margin_departed_m",  # the failure margins (module docstring): negative iff the event
+    "margin_off_road_m",
+    "margin_collided_m",
+    "margin_spun_deg",
     "min_speed_mps",
     "distance_m",  # path length covered, s_end - s_start
     "sim_time_s",
     "wall_time_s",
-    "status",  # ok | diverged | error | solver_failed
+    "status",  # ok | diverged | error | solver_failed | void
 )
+SPIN_LIMIT_DEG = 90.0  # the default sideslip limit of the event "spun"
+# The failure events: each event's margin column and its unit (the module docstring).
+EVENTS = {"departed": ("margin_departed_m", "m"), "off_road": ("margin_off_road_m", "m"),
+          "collided": ("margin_collided_m", "m"), "spun": ("margin_spun_deg", "deg")}
+
+
+# What one unit of each margin's unit weighs in a failure margin over several events: 10 deg of
+# sideslip weigh as 1 m of lateral distance (a car sliding 10 deg further is about as close to
+# losing it as one 1 m nearer the lane's edge: a stated convention, not a physical law).
+MARGIN_UNITS = {"m": 1.0, "deg": 10.0}
+
+
+def failure_margin(row, events: tuple[str, ...]) -> float:
+    """The margin of the failure "any of ``events``": the smallest of their margins, each in
+    its unit (:data:`MARGIN_UNITS`); negative exactly when one of them happened. NaN when a
+    margin is missing (a run with no metrics)."""
+    margins = []
+    for event in events:
+        column, unit = EVENTS[event]
+        value = row[column]
+        value = math.nan if value is None else float(value)
+        if math.isnan(value):
+            return math.nan
+        margins.append(value / MARGIN_UNITS[unit])
+    return min(margins)
+
+
+def spin_margin(max_abs_beta_deg: float, spin_limit_deg: float = SPIN_LIMIT_DEG) -> float:
+    """``margin_spun_deg``: the sideslip limit minus the max ``|beta|``."""
+    return float(spin_limit_deg - max_abs_beta_deg)
+
+
+def event_happened(row, event: str, spin_limit_deg: float = SPIN_LIMIT_DEG) -> bool:
+    """Whether a row's metrics say ``event`` happened, from its flags and maxima (not from its
+    margin): what the margins' sign is tested against."""
+    if event == "departed":
+        return bool(row["departed"])
+    if event == "off_road":
+        return bool(row["max_off_road_m"] > 0.0)
+    if event == "collided":
+        return bool(row["collided"])
+    if event == "spun":
+        return bool(row["max_abs_beta_deg"] > spin_limit_deg)
+    raise ValueError(f"unknown event {event!r}: one of {', '.join(EVENTS)}")
 
 
 def state_metrics(
@@ -65,23 +130,30 @@ def state_metrics(
         mean_lat = float(lat_err[0])
     max_lat = float(np.max(lat_err))
     beta = np.arctan2(X[:, dt.IVY], X[:, dt.IVX])
+    max_beta_deg = float(np.degrees(np.max(np.abs(beta))))
+    beyond = _max_beyond(X, left_edge_m, right_edge_m, params)
     if X_other is None:
-        collided, min_clearance = False, float("nan")
+        collided, min_clearance, margin_collided = False, float("nan"), float("nan")
     else:
         X_other = np.asarray(X_other, dtype=float)
         if X_other.shape != X.shape:
             raise ValueError(f"X_other must have the shape of X {X.shape}, got {X_other.shape}")
-        gap = clearance(X, X_other, params, params_other or params)
-        collided, min_clearance = bool(np.any(gap <= 0.0)), float(np.min(gap))
+        signed = signed_distance(X, X_other, params, params_other or params)
+        margin_collided = float(np.min(signed))
+        collided, min_clearance = bool(margin_collided <= 0.0), max(0.0, margin_collided)
     return {
         "mean_abs_lat_err_m": mean_lat,
         "max_abs_lat_err_m": max_lat,
-        "max_abs_beta_deg": float(np.degrees(np.max(np.abs(beta)))),
+        "max_abs_beta_deg": max_beta_deg,
         "departed": bool(max_lat > lane_half_width_m),
         "aborted": bool(np.max(np.abs(X[:, dt.IE])) > abort_lat_err_m),
-        "max_off_road_m": max_off_road(X, left_edge_m, right_edge_m, params),
+        "max_off_road_m": max(0.0, beyond),
         "collided": collided,
         "min_clearance_m": min_clearance,
+        "margin_departed_m": float(lane_half_width_m - max_lat),
+        "margin_off_road_m": -beyond,
+        "margin_collided_m": margin_collided,
+        "margin_spun_deg": spin_margin(max_beta_deg),
         "min_speed_mps": float(np.min(np.hypot(X[:, dt.IVX], X[:, dt.IVY]))),
         "distance_m": float(X[-1, dt.IS] - X[0, dt.IS]),
         "sim_time_s": float(duration),
@@ -107,9 +179,13 @@ def max_off_road(
     X: np.ndarray, left_edge_m: float, right_edge_m: float, params: VehicleParams
 ) -> float:
     """Largest distance [m] of any body corner beyond a road edge over the run; 0 if never."""
+    return max(0.0, _max_beyond(X, left_edge_m, right_edge_m, params))
+
+
+def _max_beyond(X, left_edge_m: float, right_edge_m: float, params: VehicleParams) -> float:
+    """Largest signed distance [m] of a body corner beyond a road edge (negative: inside)."""
     e_c = corner_offsets(np.asarray(X, dtype=float), params)
-    beyond = np.maximum(e_c - left_edge_m, right_edge_m - e_c)
-    return float(max(0.0, np.max(beyond)))
+    return float(np.max(np.maximum(e_c - left_edge_m, right_edge_m - e_c)))
 
 
 # -- two bodies -----------------------------------------------------------------------------------
@@ -163,6 +239,33 @@ def rectangle_clearance(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.where(rectangles_overlap(A, B), 0.0, dist)
 
 
+def penetration_depth(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """How deep convex quadrilaterals ``A, B: (N, 4, 2)`` overlap, ``(N,)``: the least overlap of
+    their projections on the unit edge normals of both (separating axis theorem); <= 0 where
+    one axis separates them."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    depth = np.full(A.shape[0], np.inf)
+    for poly in (A, B):
+        edges = np.roll(poly, -1, axis=1) - poly
+        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)
+        normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+        pa = np.einsum("nkd,njd->nkj", normals, A)
+        pb = np.einsum("nkd,njd->nkj", normals, B)
+        overlap = np.minimum(pa.max(-1) - pb.min(-1), pb.max(-1) - pa.min(-1))
+        depth = np.minimum(depth, overlap.min(-1))
+    return depth
+
+
+def signed_distance(
+    X: np.ndarray, X_other: np.ndarray, params: VehicleParams, params_other: VehicleParams
+) -> np.ndarray:
+    """The two bodies' signed distance at every instant, ``(N,)`` [m]: the clearance while they
+    are apart, minus the penetration depth while they overlap."""
+    A, B = body_rectangle(X, params), body_rectangle(X_other, params_other)
+    return np.where(rectangles_overlap(A, B), -np.maximum(penetration_depth(A, B), 0.0),
+                    rectangle_clearance(A, B))
+
+
 def clearance(
     X: np.ndarray, X_other: np.ndarray, params: VehicleParams, params_other: VehicleParams
 ) -> np.ndarray:
@@ -186,7 +289,7 @@ ACC_FIELDS = (
     "max_abs_e",  # max |e| (the abort test)
     "max_beyond",  # max distance of a body corner beyond a road edge (negative: inside)
     "min_speed",
-    "min_gap",  # smallest body clearance to the other car (inf without one)
+    "min_gap",  # smallest signed distance to the other car's body (inf without one)
     "n_states",  # states accumulated, the initial one included
 )
 N_ACC = len(ACC_FIELDS)
@@ -266,7 +369,11 @@ def from_accumulators(
         "aborted": bool(acc[4] > abort_lat_err_m),
         "max_off_road_m": float(max(0.0, acc[5])),
         "collided": bool(other and acc[7] <= 0.0),
-        "min_clearance_m": float(acc[7]) if other else float("nan"),
+        "min_clearance_m": float(max(0.0, acc[7])) if other else float("nan"),
+        "margin_departed_m": float(lane_half_width_m - max_lat),
+        "margin_off_road_m": float(-acc[5]),
+        "margin_collided_m": float(acc[7]) if other else float("nan"),
+        "margin_spun_deg": spin_margin(float(np.degrees(acc[3]))),
         "min_speed_mps": float(acc[6]),
         "distance_m": float(x_last[dt.IS] - x_first[dt.IS]),
         "sim_time_s": float(duration),
@@ -285,8 +392,9 @@ def body_rectangle_jax(x, params: VehicleParams):
 
 
 def rectangle_clearance_jax(A, B):
-    """:func:`rectangle_clearance` of two quadrilaterals ``A, B: (4, 2)``: ``(gap, overlap)``,
-    gap 0 where they overlap. JAX."""
+    """The signed distance (:func:`signed_distance`) of two quadrilaterals ``A, B: (4, 2)`` and
+    whether they overlap: ``(gap, overlap)``, gap minus the penetration depth where they
+    overlap. JAX."""
     from drifteval._jax import jnp
 
     def separated(poly):
@@ -297,6 +405,13 @@ def rectangle_clearance_jax(A, B):
 
     overlap = ~(separated(A) | separated(B))
 
+    def depth(poly):  # the least overlap of the projections on poly's unit edge normals
+        edges = jnp.roll(poly, -1, axis=0) - poly
+        normals = jnp.stack([-edges[:, 1], edges[:, 0]], axis=-1)
+        normals = normals / jnp.maximum(jnp.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+        pa, pb = normals @ A.T, normals @ B.T
+        return jnp.min(jnp.minimum(pa.max(-1) - pb.min(-1), pb.max(-1) - pa.min(-1)))
+
     def point_segment(P, S0, S1):
         d = S1 - S0  # (1, 4, 2)
         length2 = jnp.maximum(jnp.sum(d * d, axis=-1), 1e-12)
@@ -306,4 +421,5 @@ def rectangle_clearance_jax(A, B):
     d_ab = point_segment(A[:, None], B[None], jnp.roll(B, -1, axis=0)[None])
     d_ba = point_segment(B[:, None], A[None], jnp.roll(A, -1, axis=0)[None])
     dist = jnp.minimum(d_ab.min(), d_ba.min())
-    return jnp.where(overlap, 0.0, dist), overlap
+    inside = jnp.maximum(jnp.minimum(depth(A), depth(B)), 0.0)
+    return jnp.where(overlap, -inside, dist), overlap

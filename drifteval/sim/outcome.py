@@ -88,6 +88,18 @@ def _diverged_message(code: int, t_bad: float, t: float, x: np.ndarray) -> str:
             f"(non-finite or beyond {V_DIVERGED_MPS:g} m/s, {R_DIVERGED_RADPS:g} rad/s)")
 
 
+def never_ran(status: RunStatus, message: str, t_end: float,
+              period_s: float) -> tuple[RunStatus, str]:
+    """``(status, message)`` of a run that ended at ``t_end``: ``void`` if the plant ended it
+    (its end, the abort distance, a collision, a divergence) before the first control period
+    was over, since the controller's first command never acted in full; the controller's own
+    failures (``error``, ``solver_failed``) keep their status."""
+    if status in (RunStatus.OK, RunStatus.DIVERGED) and t_end < period_s - 1e-9:
+        return RunStatus.VOID, (f"the run never ran: it ended at t = {t_end:.3f} s, before its "
+                                f"first control period of {period_s:g} s was over: {message}")
+    return status, message
+
+
 def _end_message(x: np.ndarray, t: float, s_end: float, abort: float) -> str:
     if abs(x[dt.IE]) > abort:
         return f"aborted: |e| = {abs(x[dt.IE]):.2f} m > {abort:g} m at {_where(t, x)}"

@@ -27,9 +27,15 @@ class RunStatus(enum.StrEnum):
     WORKER_DIED = "worker_died"
     # no result within the run's (or its batch's) wall-clock limit
     TIMEOUT = "timeout"
+    # the run never ran: the closed loop ended it before its first control period was over (it
+    # started at its end, beyond its abort distance, inside the other car, or in a state the
+    # plant cannot hold). A failure of the harness, never a result: every table leaves it out
+    # and counts it with the lost runs.
+    VOID = "void"
 
 
 # The statuses the closed loop itself ends a run with, ``ok`` first.
-CLOSED_LOOP = (RunStatus.OK, RunStatus.DIVERGED, RunStatus.ERROR, RunStatus.SOLVER_FAILED)
+CLOSED_LOOP = (RunStatus.OK, RunStatus.DIVERGED, RunStatus.ERROR, RunStatus.SOLVER_FAILED,
+               RunStatus.VOID)
 # The statuses of a run the pool lost: no row of its own came back.
 LOST = (RunStatus.WORKER_DIED, RunStatus.TIMEOUT)

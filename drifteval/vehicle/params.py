@@ -175,7 +175,7 @@ def check_field(name: str, value: Any) -> float:
 
 
 LC500 = VehicleParams()
-# The car of the calibration against the paper's single runs (issue 13;
+# The car of the calibration against the paper's single runs (drifteval calibrate;
 # campaigns/calibration-lc500-paper.toml, optuna TPE, 40 trials, best trial 38; the S2 patch
 # lengths, ESC gains and MPC weights of that trial are campaign data, in
 # campaigns/paper-table1-lc500-paper.toml). Every other field is LC500's.

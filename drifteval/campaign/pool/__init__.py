@@ -38,7 +38,7 @@ from typing import Callable, Iterable
 from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.pool.inline import InlineRunner, _raise_timeout  # noqa: F401
 from drifteval.campaign.pool.local import LocalPool, describe_exit, discard_prestarted  # noqa: F401
-from drifteval.campaign.pool.local import start_early, warm_up  # noqa: F401
+from drifteval.campaign.pool.local import keep_workers, start_early, warm_up  # noqa: F401
 from drifteval.campaign.pool.progress import Progress, RichProgress  # noqa: F401
 from drifteval.campaign.pool.remote import DaskBackend, JoblibBackend, run_task_remotely
 from drifteval.campaign.pool.remote import active_backend as _backend

@@ -15,7 +15,8 @@ from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.pool.signals import _StopRequest
 from drifteval.campaign.pool.tasks import Deliver, RunTimeout, Tasks, failed_result, limit_text
 from drifteval.campaign.pool.tasks import task_limit
-from drifteval.campaign.runner import RunResult, pin_to_free_core, release_core, run_task
+from drifteval.campaign.runner import RunResult, pin_to_free_core, prepare_process, release_core
+from drifteval.campaign.runner import run_task
 from drifteval.campaign.store import TIMEOUT
 
 
@@ -31,6 +32,8 @@ class InlineRunner:
         run_timeout_s = self.run_timeout_s
         pin_to_free_core()
         alarm = _Alarm() if run_timeout_s is not None and _can_alarm() else None
+        if alarm is not None:
+            prepare_process()
         try:
             for task in Tasks(specs):
                 started_at, t0 = datetime.now(timezone.utc), time.perf_counter()

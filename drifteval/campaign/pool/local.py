@@ -16,13 +16,16 @@ compiled functions for every later run, and gets the controllers registered in t
 (:data:`drifteval.control.registry.CONTROLLERS`, e.g. a plugin added at run time). Workers can be
 started before the pool that uses them (:func:`start_early`), so that they import while this
 process reads the folder and expands the spec; such a worker gets the controllers in a
-``("controllers", mapping)`` message before its first task.
+``("controllers", mapping)`` message before its first task. Within :func:`keep_workers` (the
+rounds of an adaptive campaign, one pool each), a pool that ends without an interruption leaves
+its idle workers to the next pool, with their compiled programs and pinned cores.
 """
 
 from __future__ import annotations
 
 import signal
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any, Iterable
@@ -91,29 +94,69 @@ def warm_up() -> None:
 _EARLY: list[_Worker] = []
 
 
+# Workers a pool left for the next one (:func:`keep_workers`): they have run tasks, so they
+# hold a core each and have their compiled programs.
+_KEPT: list[_Worker] = []
+_KEEPING = [0]  # how many keep_workers() blocks are open
+
+
 def start_early(jobs: int) -> None:
-    """Start ``jobs`` workers now, for the next local pool of this process (unless some wait
-    already); :func:`discard_prestarted` ends those no pool took."""
+    """Start workers now, up to ``jobs`` with those kept or started before, for the next local
+    pool of this process; :func:`discard_prestarted` ends those no pool took."""
     if _EARLY:
         return
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")
-    for _ in range(jobs):
+    for _ in range(jobs - len(_KEPT)):
         _EARLY.append(_start_worker(ctx, {}))
+
+
+@contextmanager
+def keep_workers():
+    """Within this block, a local pool that ends without an interruption leaves its idle
+    workers to the next pool of this process instead of ending them: an adaptive campaign's
+    rounds, one launch each, so pay for starting and loading a worker once. On leaving the
+    block the kept workers are told to exit."""
+    _KEEPING[0] += 1
+    try:
+        yield
+    finally:
+        _KEEPING[0] -= 1
+        if not _KEEPING[0]:
+            _end_kept()
+
+
+def _end_kept() -> None:
+    """Ask every kept worker to exit, then wait for them together (each takes about a second
+    to shut its JAX down)."""
+    for w in _KEPT:
+        try:
+            w.conn.send(None)
+        except OSError:
+            pass
+    while _KEPT:
+        _end(_KEPT.pop(), ask_first=True)
 
 
 def discard_prestarted() -> None:
     """End the early workers no pool took. They never had a task, so they hold nothing (no
     core claim, no file): killed at once rather than waited for through their imports."""
     while _EARLY:
-        w = _EARLY.pop()
+        _end(_EARLY.pop(), ask_first=False)
+
+
+def _end(w: _Worker, ask_first: bool) -> None:
+    """End an idle worker: given 10 s to exit once asked (``ask_first``), else killed."""
+    if ask_first:
+        w.process.join(timeout=10)
+    if w.process.is_alive():
         w.process.kill()
         w.process.join(timeout=5)
-        try:
-            w.conn.close()
-        except OSError:
-            pass
+    try:
+        w.conn.close()
+    except OSError:
+        pass
 
 
 def _start_worker(ctx, controllers: dict[str, str]) -> _Worker:
@@ -172,8 +215,10 @@ class LocalPool:
     def _spawn(self) -> _Worker:
         from drifteval.control.registry import CONTROLLERS
 
-        while _EARLY:  # one started early, told the controllers registered since
-            worker = _EARLY.pop(0)
+        while _KEPT or _EARLY:  # kept or started early: told the controllers registered since
+            worker = (_KEPT or _EARLY).pop(0)
+            if not worker.process.is_alive():
+                continue
             try:
                 worker.conn.send(("controllers", dict(CONTROLLERS)))
             except OSError:
@@ -285,9 +330,14 @@ class LocalPool:
             self.workers.remove(w)
 
     def _stop(self) -> None:
-        """Idle workers are told to exit; busy ones (an interruption) are killed. A Ctrl-C from
-        here on is noted, not raised: cut short, the stop would leave workers running."""
+        """Idle workers are told to exit, or kept for the next pool (:func:`keep_workers`);
+        busy ones (an interruption) are killed. A Ctrl-C from here on is noted, not raised:
+        cut short, the stop would leave workers running."""
         self.stop.stopping = True
+        if _KEEPING[0] and not self.stop.requested:
+            for w in [w for w in self.workers if w.task is None and w.process.is_alive()]:
+                self.workers.remove(w)
+                _KEPT.append(w)
         for w in list(self.workers):
             if w.task is None:
                 try:

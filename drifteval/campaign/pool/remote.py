@@ -26,7 +26,7 @@ from drifteval.campaign.expand import RunSpec
 from drifteval.campaign.pool.signals import _StopRequest
 from drifteval.campaign.pool.tasks import Deliver, RunTimeout, Tasks, failed_result, limit_text
 from drifteval.campaign.pool.tasks import task_limit
-from drifteval.campaign.runner import RunResult, run_task
+from drifteval.campaign.runner import RunResult, prepare_process, run_task
 from drifteval.campaign.store import TIMEOUT, WORKER_DIED
 
 
@@ -64,6 +64,7 @@ def run_task_remotely(task: list[RunSpec] | RunSpec, controllers: dict[str, str]
     limit = task_limit(run_timeout_s, task)
     if limit is None:
         return run_task(task, worker=False)
+    prepare_process()  # outside the limit: an import it interrupts would break this worker
     import threading
 
     box: dict[str, Any] = {}

@@ -41,7 +41,7 @@ class MPCParams:
     # W_beta (|beta| - beta_max)^2 on the exceedance (an exact-penalty slack would need extra
     # QP variables; at 1e5 one degree over costs as much as 0.55 m of lateral error). 180 deg
     # (the default) never binds: drifting stays free to emerge, as in the paper. A bound of
-    # e.g. 10 deg gives "the same MPC with drifting forbidden" (issue 11).
+    # e.g. 10 deg gives "the same MPC with drifting forbidden" (campaigns/drift-vs-nodrift.toml).
     beta_max_deg: float = 180.0  # deg, soft bound on |beta| (180 = off)
     W_beta: float = 1e5  # 1/rad^2, penalty on |beta| beyond beta_max_deg
     # Latency compensation: with a loop latency (scenario.loop), predict the measured state over
@@ -72,8 +72,8 @@ class MPCParams:
     # A run ends as solver_failed after this many failed replans in a row (each falls back to
     # the shifted previous plan): 25 periods = 0.5 s without a solution. None in paper-table1.
     max_consecutive_fallbacks: int = static_field(25)
-    # OSQP's ADMM settings, chosen on S1 at 32 m/s and S2 at 25 m/s (issue 14; bench mpc and
-    # replays of the QPs of those runs). OSQP 1.x also requires the duality gap below eps
+    # OSQP's ADMM settings, chosen on S1 at 32 m/s and S2 at 25 m/s (measured with bench mpc
+    # and replays of the QPs of those runs). OSQP 1.x also requires the duality gap below eps
     # (check_dualgap): on these RTI QPs that test alone took S1 from 29 to 100 iterations per
     # QP on average (S2: 29 to 40) and capped 114 of S1's 1330 QPs at 200 iterations; without
     # it the criterion is OSQP 0.6's (primal and dual residuals below eps). Adaptive rho moved
