@@ -29,6 +29,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/drifteval bench plant
 	$(BIN)/drifteval bench mpc
+	$(BIN)/drifteval bench qp
 	$(BIN)/drifteval bench loop
 	$(BIN)/drifteval bench store 100000
 	$(BIN)/drifteval bench startup

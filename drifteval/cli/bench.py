@@ -1,16 +1,16 @@
-"""``drifteval bench plant | mpc | loop | store | startup``: thin wrappers of
+"""``drifteval bench plant | mpc | qp | loop | store | startup``: thin wrappers of
 :mod:`drifteval.bench`."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
-from drifteval.cli._common import App
-from drifteval.cli._inputs import JsonOpt
+from drifteval.cli._common import App, bad_input, fail
+from drifteval.cli._inputs import JsonOpt, KeyValue, as_dict, ending_in, key_value, writing
 
 app = App(help="Benchmarks of this machine: plant throughput, MPC real-time performance, the "
                "campaign store at scale (measured, never asserted; quote medians from one run).")
@@ -48,6 +48,71 @@ def bench_mpc_cmd(
 
     d = run_mpc_bench(speed_mps=speed, tight=tight, compile_times=compile_times, s1=s1)
     typer.echo(json.dumps(d, indent=2) if as_json else format_mpc_bench(d))
+
+
+@app.command("qp")
+def bench_qp_cmd(
+    as_json: JsonOpt = False,
+    scenario: Annotated[Optional[Literal["s1", "s2"]], typer.Option(
+        help="The recorded run: s1 (curves on snow) or s2 (the paper's ice patches); default "
+        "s2.")] = None,
+    speed: Annotated[Optional[float], typer.Option(
+        metavar="M/S", help="V_ref of the recorded run (default 25).")] = None,
+    distance: Annotated[Optional[float], typer.Option(
+        metavar="M", help="Length of the recorded run (default: the scenario's, 800 m); S2's "
+        "first ice patch starts at 147 m.")] = None,
+    record: Annotated[Optional[Path], typer.Option(
+        metavar="FILE.npz", parser=ending_in(".npz"),
+        help="Also save the recording to this compressed .npz file.")] = None,
+    from_file: Annotated[Optional[Path], typer.Option(
+        "--from", metavar="FILE.npz", help="Replay a recording saved with --record instead of "
+        "running the closed loop.")] = None,
+    reps: Annotated[int, typer.Option(
+        metavar="N", min=1, help="Passes over the QPs; each QP's time is their median.")] = 3,
+    osqp_setting: Annotated[Optional[list[KeyValue]], typer.Option(
+        "--osqp", metavar="KEY=VALUE", parser=key_value, help="Replay the QPs once more with "
+        "this OSQP setting replacing the run's (repeatable), as a second route, e.g. --osqp "
+        "max_iter=200 --osqp eps_abs=1e-4.")] = None,
+) -> None:
+    """The MPC's QPs, recorded in one closed-loop run and replayed: time and accuracy per QP.
+
+    Records every QP that the SQP hands to OSQP during one MPC run (the run itself unchanged),
+    replays them with the run's OSQP settings as the SQP solves them (update, warm start, solve;
+    one core, median over the passes) and solves each one alone with OSQP at eps 1e-10 with
+    polishing as the reference. Prints ms per QP (median, p90, p99, max), iterations, QPs at the
+    iteration cap, and the largest primal difference (in the QP's scaled units) and relative
+    cost difference to the reference."""
+    from drifteval.bench.qp import (RecordingError, build_run, format_qp_bench, load,
+                                    route_settings, run_qp_bench)
+    from drifteval.scenario.scenarios import ScenarioError
+
+    with bad_input("--osqp", ValueError):
+        osqp_settings = route_settings(as_dict("--osqp", osqp_setting))
+    recording = None
+    if from_file is not None:
+        given = {"--scenario": scenario, "--speed": speed, "--distance": distance,
+                 "--record": record}
+        for option, value in given.items():
+            if value is not None:
+                fail(option, "cannot be combined with --from (the recording fixes the run)")
+        with bad_input("--from", RecordingError):
+            recording = load(from_file)
+    else:
+        scenario, speed = scenario or "s2", 25.0 if speed is None else speed
+        try:  # bad values as the option's error, before the run
+            build_run(scenario, speed, distance)
+        except ScenarioError as err:
+            option = {"v_ref_mps": "--speed", "distance_m": "--distance"}.get(err.field)
+            fail(option or "--scenario", str(err))
+    run = dict(scenario=scenario, speed_mps=speed, distance_m=distance, reps=reps,
+               record_path=record, from_path=from_file, recording=recording,
+               osqp_settings=osqp_settings or None)
+    if record is not None:
+        with writing("--record", record):
+            d = run_qp_bench(**run)
+    else:
+        d = run_qp_bench(**run)
+    typer.echo(json.dumps(d, indent=2) if as_json else format_qp_bench(d))
 
 
 @app.command("startup")
