@@ -19,7 +19,11 @@ def test_the_documented_spec_parses_and_expands():
     assert campaign.arm_names == ("mpc", "mpc-nodrift", "esc") and campaign.baseline_arm == "esc"
     assert campaign.options_for("mpc-nodrift") == {"W_e": 5.0, "beta_max_deg": 10}
     runs = expand(campaign)
-    assert len(runs) == 20 * 2 * 3 * 2 * 3 == campaign.n_runs  # sets, car, arms, speeds, latencies
+    # sets, car, arms, speeds, latencies, believed yaw inertias
+    assert len(runs) == 20 * 2 * 3 * 2 * 3 * 2 == campaign.n_runs
+    assert campaign.belief_fields == ("C_r", "I_z", "a", "b")
+    assert {r.grid_point for r in runs} == {f"loop.latency_s={x:g}, belief.I_z=x{f:g}"
+                                            for x in (0, 0.02, 0.04) for f in (0.75, 1.25)}
     s3 = full.replace('kind = "s2"', 'kind = "s3"').replace("distance_m = 800", "distance_m = 380")
     s3 = s3.replace("s0_m, v0_mps,", "v0_mps,").replace("[vehicle]", other + "\n[vehicle]")
     assert parse_campaign(s3).other_grid == [{"ice_s_m": 480.0}, {"ice_s_m": 500.0}]

@@ -36,7 +36,7 @@ from drifteval.analysis.proposals import Nominal
 from drifteval.analysis.rare_events import Estimate
 from drifteval.analysis.rare_plan import (NextStage, RareEventConfig, RareEventResult,
                                           StageRecord, final_estimate, plan_next)
-from drifteval.campaign.expand import grid_label, iter_run_keys
+from drifteval.campaign.expand import grid_labels, iter_run_keys
 from drifteval.campaign.spec import Campaign, Choice
 from drifteval.campaign.store import CampaignStore
 from drifteval.sim.metrics import EVENTS, failure_margin
@@ -74,7 +74,7 @@ def chains_of(campaign: Campaign) -> list[Chain]:
         raise AdaptiveError(f"{campaign.source}: a search or an estimate runs one car and one "
                             f"oncoming car per speed: {' and '.join(pooled)} has a grid axis "
                             "(a list); make one campaign per grid point")
-    labels = [grid_label(point) for point in campaign.loop_grid]
+    labels = grid_labels(campaign)
     return [Chain(k, float(v), label) for k, (v, label) in
             enumerate((v, label) for v in campaign.v_ref_mps for label in labels)]
 

@@ -120,7 +120,8 @@ def summary_schema(campaign: Campaign) -> pa.Schema:
 
 
 def has_grid_points(campaign: Campaign) -> bool:
-    return len(getattr(campaign, "loop_grid", [{}])) > 1
+    return (len(getattr(campaign, "loop_grid", [{}]))
+            * len(getattr(campaign, "belief_grid", [{}]))) > 1
 
 
 def arm_names(campaign: Campaign) -> tuple[str, ...]:

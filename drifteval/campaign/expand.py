@@ -31,6 +31,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from drifteval.campaign.expand_beliefs import ArmBeliefs, belief_label
 from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
 from drifteval.campaign.spec import (PATCH_PARAMETER, PATCH_SIDE, Campaign, Constant, Uniform,
                                     loop_jitter)
@@ -62,6 +63,7 @@ class RunSpec:
     arm: str = ""  # the arm's name ("" in runs stored before arms: the controller)
     vehicle_preset: str = "lc500"
     vehicle_fields: tuple[str, ...] = ()  # car fields the campaign sets (row columns)
+    belief_fields: tuple[str, ...] = ()  # car fields some arm believes otherwise (row columns)
     design_json: str = ""  # the set's given values, {parameter: value}; "" if none
     grid_point: str = ""  # its point on the [loop] grid axes (grid_label)
     # an estimate's draw: {"sample_stage", "sample_log_p", "sample_log_q"} as JSON; "" if none
@@ -103,6 +105,7 @@ class RunSpec:
             "vehicle_preset": self.vehicle_preset, "vehicle_fields": list(self.vehicle_fields),
             "design_json": self.design_json, "grid_point": self.grid_point,
             "sample_json": self.sample_json, "spin_limit_deg": self.spin_limit_deg,
+            **({"belief_fields": list(self.belief_fields)} if self.belief_fields else {}),
         }
 
     @classmethod
@@ -112,6 +115,7 @@ class RunSpec:
         data["controller_options_json"] = json.dumps(data.pop("controller_options"),
                                                      sort_keys=True)
         data["vehicle_fields"] = tuple(data.get("vehicle_fields", ()))
+        data["belief_fields"] = tuple(data.get("belief_fields", ()))
         return cls(**data)
 
 
@@ -450,15 +454,18 @@ def sample_json(campaign: Campaign, i: int) -> str:
 
 def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
                   option_kinds: dict[str, dict[str, str]], options):
-    """Split a design point into car fields, base_mu, patches, other-car fields, [loop] values
-    and per-arm options (integer options rounded; ``option_kinds``: arm -> option -> declared
-    kind)."""
+    """Split a design point into car fields, base_mu, patches, other-car fields, [loop] values,
+    per-arm options (integer options rounded; ``option_kinds``: arm -> option -> declared
+    kind) and belief factors."""
     car, other, loop, base_mu, patches, options = {}, {}, {}, None, [dict(p) for p in patches], {
         k: dict(v) for k, v in options.items()}
+    belief = {}
     for name, value in point.items():
         head, _, tail = name.partition(".")
         if head == "vehicle":
             car[tail] = value
+        elif head == "belief":
+            belief[tail] = value
         elif head == "loop":
             loop[tail] = value
         elif head == "other":
@@ -473,7 +480,7 @@ def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
         elif head in options:  # an option of an arm
             kind = option_kinds[head].get(tail)
             options[head][tail] = int(round(value)) if kind == "int" else value
-    return car, other, loop, base_mu, tuple(patches), options
+    return car, other, loop, base_mu, tuple(patches), options, belief
 
 
 def _option_kinds(campaign: Campaign, *, load_code: bool = True) -> dict[str, dict[str, str]]:
@@ -527,8 +534,10 @@ class _Template:
     OPEN = ("friction", "vehicle", "other")
 
     def __init__(self, scenario: dict[str, Any]) -> None:
-        # "loop" is open only where the scenario has one: a campaign without [loop] keeps its JSON
-        marks = {key: f"\x00{key}\x00" for key in self.OPEN + (("loop",) * ("loop" in scenario))}
+        # "loop" and "belief" are open only where the scenario has them: a campaign without
+        # [loop] keeps its JSON, a run whose controller knows the true car has no "belief"
+        optional = tuple(key for key in ("loop", "belief") if key in scenario)
+        marks = {key: f"\x00{key}\x00" for key in self.OPEN + optional}
         filled = {**scenario, **marks}
         self.plain = self._format(json.dumps(filled, sort_keys=True), marks)
         self.canon = self._format(canonical_json(filled), marks)
@@ -590,17 +599,25 @@ class RunKey(NamedTuple):
         return self.arm
 
 
-def grid_label(loop: dict) -> str:
-    """A [loop] grid point's label, ``"loop.latency_s=0.02"``, "" for a campaign without [loop]
-    grid axes: the summary's ``grid_point`` column. The loop's settings are conditions of the
-    study, each with its own table rows; [vehicle] and [other] grid points are pooled in the
-    summary (their values are row columns: ``drifteval query`` splits them)."""
-    return ", ".join(f"loop.{k}={v:g}" for k, v in loop.items())
+def grid_label(loop: dict, belief: str = "") -> str:
+    """A [loop] and [belief] grid point's label, ``"loop.latency_s=0.02"``, "" for a campaign
+    without such grid axes: the summary's ``grid_point`` column (``belief``: the [belief]
+    point's part, :func:`~.expand_beliefs.belief_label`). The loop's settings and the beliefs
+    are conditions of the study, each with its own table rows; [vehicle] and [other] grid points
+    are pooled in the summary (their values are row columns: ``drifteval query`` splits them)."""
+    return ", ".join([f"loop.{k}={v:g}" for k, v in loop.items()] + ([belief] if belief else []))
+
+
+def condition_grid(campaign: Campaign) -> list[tuple[dict, dict, str]]:
+    """Every [loop] and [belief] grid point, ``(loop point, belief point, label)``, in
+    expansion order (the loop's axes outermost)."""
+    return [(loop, belief, grid_label(loop, belief_label(campaign, belief)))
+            for loop in campaign.loop_grid for belief in campaign.belief_grid]
 
 
 def grid_labels(campaign: Campaign) -> list[str]:
     """Every grid point's label, in expansion order."""
-    return [grid_label(loop) for loop in campaign.loop_grid]
+    return [label for _, _, label in condition_grid(campaign)]
 
 
 class RunGroup(NamedTuple):
@@ -645,17 +662,20 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
     design_fields = tuple(n.partition(".")[2] for n, _, _ in (
         campaign.sensitivity.parameters if campaign.sensitivity else ()) if n.startswith("vehicle."))
     fields = tuple(sorted({*campaign.vehicle_fields, *design_fields}))
+    belief_fields = campaign.belief_fields
     base_options = {a.name: campaign.options_for(a.name) for a in arms}
     option_kinds = _option_kinds(campaign, load_code=specs)
     scen_opts = campaign.scenario_kwargs()
     speeds, other0, base_mu0 = [], None, None
     loop0 = {"loop": LoopConfig()} if campaign.has_loop else {}
+    beliefs = ArmBeliefs(campaign) if campaign.has_belief else None
     for v in campaign.v_ref_mps:  # validated (spec), then opened
         scenario = make_scenario(campaign.kind, v, patches=(), **scen_opts, **loop0).to_dict()
-        speeds.append((float(v), _Template(scenario)))
+        believing = _Template({**scenario, "belief": {}}) if beliefs else None
+        speeds.append((float(v), _Template(scenario), believing))
         other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
-    vehicle_grid, other_grid, loop_grid = (campaign.vehicle_grid, campaign.other_grid,
-                                           campaign.loop_grid)
+    vehicle_grid, other_grid, conditions = (campaign.vehicle_grid, campaign.other_grid,
+                                            condition_grid(campaign))
     dumps, sha256 = json.dumps, hashlib.sha256
     seed_json = f"{float(campaign.seed)!r}"
 
@@ -679,10 +699,11 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
         if fixed_arms is not None and not given_sets:  # the draws, the same options every set
             design_json, arm_info = "", fixed_arms
             d_car, d_other, d_loop, d_mu, patches = {}, {}, {}, None, tuple(drawn.patches)
+            d_belief = {}
         else:  # given values: a design point (options too), a fixed set's, a search's point
             dpoint = design_point(campaign, i)
             design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
-            d_car, d_other, d_loop, d_mu, patches, options = _apply_design(
+            d_car, d_other, d_loop, d_mu, patches, options, d_belief = _apply_design(
                 dpoint, drawn.patches, option_kinds, base_options)
             arm_info = fixed_arms if fixed_arms is not None else arm_parts(options)
         sample = sample_json(campaign, i)
@@ -709,10 +730,11 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                 else:
                     open_plain["other"] = open_canon["other"] = "null"
                 runs = []
-                for loop_point in loop_grid:
-                    label = grid_label(loop_point)
+                for loop_point, belief_point, label in conditions:
                     if scope is not None and label != scope.grid_point:
                         continue
+                    believed = (beliefs.of_set(car, i, belief_point, d_belief) if beliefs
+                                else None)
                     if campaign.has_loop:
                         # a screening's points share one noise stream (paired differences)
                         seed = (set_loop_seed(campaign, i, drawn.loop_seed)
@@ -721,32 +743,50 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                                            seed).to_dict()
                         open_plain["loop"] = dumps(loop, sort_keys=True)
                         open_canon["loop"] = canonical_json(loop)
-                    for v, tmpl in speeds:
+                    for v, plain_tmpl, belief_tmpl in speeds:
                         if scope is not None and v != scope.v_ref_mps:
                             continue
                         in_scope = (arm_info if scope is None else
                                     [a for a in arm_info if a[0].name in scope.arms])
-                        canon_format = tmpl.canon_no_car if default_car else tmpl.canon
-                        canon = canon_format.format_map(open_canon)
-                        tail = f'{set_json}{canon},"seed":{seed_json}}}'
-                        if not specs:
-                            runs += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
-                                            arm.name, arm.controller, v, i, label)
-                                     for arm, _, head in in_scope]
-                            continue
-                        scenario_json = tmpl.plain.format_map(open_plain)
-                        for arm, options_plain, head in in_scope:
-                            rid = sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX]
-                            runs.append(RunSpec(
-                                run_id=rid, campaign=campaign.name, seed=campaign.seed,
-                                ice_set=i, controller=arm.controller, v_ref_mps=v,
-                                scenario_json=scenario_json, controller_options_json=options_plain,
-                                trace_every=campaign.trace_every, arm=arm.name,
-                                vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
-                                design_json=design_json, grid_point=label,
-                                sample_json=sample, spin_limit_deg=spin_limit,
-                            ))
+                        for belief_json, arms_of_it in _by_belief(in_scope, believed):
+                            tmpl = plain_tmpl if belief_json is None else belief_tmpl
+                            if belief_json is not None:
+                                open_plain["belief"], open_canon["belief"] = belief_json
+                            canon_format = tmpl.canon_no_car if default_car else tmpl.canon
+                            canon = canon_format.format_map(open_canon)
+                            tail = f'{set_json}{canon},"seed":{seed_json}}}'
+                            if not specs:
+                                runs += [RunKey(sha256((head + tail).encode()).hexdigest()
+                                                [:RUN_ID_HEX], arm.name, arm.controller, v, i,
+                                                label)
+                                         for arm, _, head in arms_of_it]
+                                continue
+                            scenario_json = tmpl.plain.format_map(open_plain)
+                            for arm, options_plain, head in arms_of_it:
+                                rid = sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX]
+                                runs.append(RunSpec(
+                                    run_id=rid, campaign=campaign.name, seed=campaign.seed,
+                                    ice_set=i, controller=arm.controller, v_ref_mps=v,
+                                    scenario_json=scenario_json,
+                                    controller_options_json=options_plain,
+                                    trace_every=campaign.trace_every, arm=arm.name,
+                                    vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
+                                    belief_fields=belief_fields, design_json=design_json,
+                                    grid_point=label, sample_json=sample,
+                                    spin_limit_deg=spin_limit,
+                                ))
                 yield RunGroup(i, patches, base_mu, car, runs)
+
+
+def _by_belief(arm_info: list, believed: dict | None) -> list[tuple[Any, list]]:
+    """The arms of ``arm_info`` grouped by their believed car's JSON parts (None: the true
+    car), in their order; one group of every arm without beliefs."""
+    if believed is None:
+        return [(None, arm_info)]
+    groups: dict[Any, list] = {}
+    for part in arm_info:
+        groups.setdefault(believed[part[0].name], []).append(part)
+    return list(groups.items())
 
 
 def expand(campaign: Campaign) -> list[RunSpec]:

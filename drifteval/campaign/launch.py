@@ -388,7 +388,8 @@ def dry_run_lines(campaign: Campaign, results: str | Path = DEFAULT_RESULTS, *,
             if key not in arm_speed:
                 arm_speed[key] = f"{r.arm_name:14}  {r.v_ref_mps:9g}"
             yield f"{r.run_id:16}  {arm_speed[key]}  {ice}  {state:6}  {described}"
-    points = len(campaign.vehicle_grid) * len(campaign.other_grid) * len(campaign.loop_grid)
+    points = (len(campaign.vehicle_grid) * len(campaign.other_grid) * len(campaign.loop_grid)
+              * len(campaign.belief_grid))
     grid = f" x {points} grid points" if points > 1 else ""
     yield (f"{campaign.name}: {n_expected} runs ({campaign.sets} sets x "
            f"{len(campaign.v_ref_mps)} speeds x {len(campaign.arm_names)} arms{grid}), "

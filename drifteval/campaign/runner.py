@@ -295,7 +295,8 @@ def _error(row: dict[str, Any], exc: BaseException) -> None:
 def config_columns(spec: RunSpec) -> dict[str, Any]:
     """The configuration part of a row: ids, arm and controller, grid point, the drawn patches,
     the snow friction, the car (its preset, a short hash of every field, and the value of each
-    field the campaign sets) and, in S3, the oncoming car's parameters."""
+    field the campaign sets), the car the controller believes in (each field some arm believes
+    otherwise) and, in S3, the oncoming car's parameters."""
     scenario = json.loads(spec.scenario_json)
     row: dict[str, Any] = {
         "run_id": spec.run_id, "campaign": spec.campaign, "scenario": scenario["kind"],
@@ -320,6 +321,10 @@ def config_columns(spec: RunSpec) -> dict[str, Any]:
     row["vehicle_hash"] = car.hash()
     for name in spec.vehicle_fields:
         row[f"vehicle_{name}"] = float(getattr(car, name))
+    if spec.belief_fields:  # what the controller was built with (the true car where no belief)
+        believed = VehicleParams.from_dict(scenario["belief"]) if "belief" in scenario else car
+        for name in spec.belief_fields:
+            row[f"belief_{name}"] = float(getattr(believed, name))
     for key, value in (scenario.get("other") or {}).items():  # S3: the oncoming car
         row[f"other_{key}"] = value
     row.update(loop_columns(scenario.get("loop")))

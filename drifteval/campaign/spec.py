@@ -34,6 +34,10 @@ speeds (paper Sec. VI-B: 100 sets of front / rear / both-axle patches with lengt
     C_r = { uniform = [90e3, 130e3] }          # any field: a number, a list (grid axis) or a
     h_cg = { normal = [0.48, 0.03], clip = [0.4, 0.56] }   # distribution drawn per set
 
+    [belief]                       # optional: the car the controllers are built with
+    C_r = { relative = 0.8 }       # a factor on the true value; { add = D } adds D, { value =
+    m = { relative = [0.9, 1.1] }  # V } is V (drifteval.vehicle.belief); same value forms
+
     [loop]                         # optional: the control loop (drifteval.scenario.loop)
     latency_s = [0, 0.02, 0.04]    # a number, a list (grid axis) or a distribution per set
     jitter_s = { uniform = [0, 0.005] }        # per control step, from the set's loop seed
@@ -45,6 +49,7 @@ speeds (paper Sec. VI-B: 100 sets of front / rear / both-axle patches with lengt
     [arms.mpc-nodrift]             # optional: a named (controller, options) pair
     controller = "mpc"             # a built-in name, an entry point or "package.module:factory"
     options = { beta_max_deg = 10 }
+    belief = {}                    # optional: the arm's own beliefs ({}: the true car)
 
     [report]
     baseline = "esc"               # the arm every other arm is tested against (default: esc)

@@ -25,6 +25,7 @@ from drifteval.campaign.spec_types import (LOOP_SEED, MAX_LOOP_SEED, MAX_SETS, M
                                            Choice, Constant, EstimateSpec, Failure, Normal,
                                            PatchSpec, Search, Sensitivity, SpecError, Uniform,
                                            fail, loop_jitter, show)
+from drifteval.campaign.spec_beliefs import beliefs_of, check_beliefs
 from drifteval.scenario import friction, scenarios
 from drifteval.scenario import loop as loop_config
 from drifteval.vehicle import params as vehicle_params
@@ -65,7 +66,8 @@ def campaign_of(spec: Any, source: str, text: str, *, load_code: bool = True) ->
     controller_options = tuple(sorted((name, tuple(sorted(opts.items())))
                                       for name, opts in spec.controller.items()))
     names = tuple(spec.grid.controller)
-    arms = arms_of(spec.arms, names, dict(controller_options), source)
+    belief = beliefs_of(spec.belief) or ()
+    arms = arms_of(spec.arms, names, dict(controller_options), source, belief=belief)
     for name, _ in controller_options:
         if not any(a.controller == name for a in arms):
             fail(source, ("controller", name), "sets options of a controller no arm uses; "
@@ -92,7 +94,8 @@ def campaign_of(spec: Any, source: str, text: str, *, load_code: bool = True) ->
         trace_every=spec.campaign.trace_every, description=spec.campaign.description,
         other=_given(spec.other), arms=arms, arm_tables=tuple(sorted(spec.arms)),
         vehicle_preset=vehicle.preset if vehicle else vehicle_params.DEFAULT_PRESET,
-        vehicle=_given(vehicle, skip="preset"), loop=tuple(sorted(loop)), loop_jitter=jitter,
+        vehicle=_given(vehicle, skip="preset"), belief=belief, loop=tuple(sorted(loop)),
+        loop_jitter=jitter,
         base_mu=scen.base_mu, baseline=baseline, run_timeout_s=spec.campaign.run_timeout_s,
         sensitivity=sensitivity, road=road, road_file=road_file, source=source, text=text,
         failure=failure_of(spec.failure, scen.kind, spec.other is not None, source),
@@ -102,6 +105,7 @@ def campaign_of(spec: Any, source: str, text: str, *, load_code: bool = True) ->
         check_sampled(campaign, spec, source)
     if fixed:
         campaign = dataclasses.replace(campaign, fixed_sets=fixed_sets_of(campaign, spec, source))
+    check_beliefs(campaign, source)
     return campaign
 
 
@@ -192,9 +196,10 @@ def stored_road(road: dict | None) -> Iterator[None]:
         _STORED_ROAD.reset(token)
 
 
-def arms_of(tables: dict, names: tuple[str, ...], ctrl_opts: dict, source: str
-            ) -> tuple[Arm, ...]:
-    """One :class:`Arm` per name of the grid: an ``[arms.X]`` table or a bare controller."""
+def arms_of(tables: dict, names: tuple[str, ...], ctrl_opts: dict, source: str, *,
+            belief: tuple = ()) -> tuple[Arm, ...]:
+    """One :class:`Arm` per name of the grid: an ``[arms.X]`` table or a bare controller
+    (``belief``: the campaign's, which an arm without its own has)."""
     from drifteval.control.registry import ControllerError, resolve, valid_name
 
     for name in tables:
@@ -210,7 +215,7 @@ def arms_of(tables: dict, names: tuple[str, ...], ctrl_opts: dict, source: str
             table = tables[name]
             loc = ("arms", name, "controller")
             arm = Arm(name, table.controller, tuple(sorted(table.options.items())),
-                      table.description)
+                      table.description, beliefs_of(table.belief))
         else:
             loc, arm = ("grid", "controller"), Arm(name, name)
         try:
@@ -221,11 +226,12 @@ def arms_of(tables: dict, names: tuple[str, ...], ctrl_opts: dict, source: str
     seen: dict[tuple, str] = {}
     for arm in arms:
         same = (arm.controller, tuple(sorted({**dict(ctrl_opts.get(arm.controller, ())),
-                                             **dict(arm.options)}.items())))
+                                             **dict(arm.options)}.items())),
+                belief if arm.belief is None else arm.belief)
         if same in seen:
             fail(source, ("grid", "controller"), f"arms {seen[same]!r} and {arm.name!r} are the "
-                 f"same controller {arm.controller!r} with the same options: they would be the "
-                 "same runs")
+                 f"same controller {arm.controller!r} with the same options and beliefs: they "
+                 "would be the same runs")
         seen[same] = arm.name
     return tuple(arms)
 
@@ -251,6 +257,12 @@ def sensitivity_of(raw: Any, arms: tuple[Arm, ...], n_patches: int, kind: str, s
             if head == "vehicle":
                 for end in (lo, hi):
                     vehicle_params.check_field(tail, end)
+            elif head == "belief":  # a relative factor on the true car's field
+                if tail not in vehicle_params.FIELDS:
+                    fail(source, loc, "belief.<field> must name a vehicle field; allowed: "
+                         f"{', '.join(vehicle_params.FIELDS)}")
+                if not lo > 0.0:
+                    fail(source, loc, f"a belief is a relative factor here, > 0, got {shown}")
             elif head == "scenario" and tail == "base_mu":
                 _mu_range(source, loc, lo, hi)
             elif head == "ice":
@@ -274,7 +286,8 @@ def sensitivity_of(raw: Any, arms: tuple[Arm, ...], n_patches: int, kind: str, s
                 if load_code or not resolve(arm_by_name[head].controller).is_import_path:
                     check_option_range(source, loc, arm_by_name[head], tail, lo, hi)
             else:
-                fail(source, loc, "must be vehicle.<field>, <arm>.<option>, scenario.base_mu, "
+                fail(source, loc, "must be vehicle.<field>, belief.<field>, <arm>.<option>, "
+                     "scenario.base_mu, "
                      "ice.patches[j].<field>, loop.<field> or other.<field>; arms: "
                      f"{', '.join(arm_by_name)}")
         except (vehicle_params.VehicleParamError, OptionError) as err:

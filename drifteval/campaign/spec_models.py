@@ -50,6 +50,9 @@ AXIS_FORMS = ("a number, { uniform = [low, high] }, { normal = [mean, sd], clip 
               "or a list of numbers (a grid axis)")
 SIDE_FORMS = f"one of {', '.join(friction.SIDES)} or {{ choice = [...] }} of them"
 OPTION_FORMS = "a number, a boolean or a string"
+BELIEF_FORMS = ("one of { relative = F }, { add = D } or { value = V } (F a factor on the true "
+                "value, D added to it, V the value; each a number, a grid axis or a "
+                "distribution)")
 
 
 class Unit(str):
@@ -286,6 +289,51 @@ _Vehicle = create_model(
     "_Vehicle", __base__=Table,
     preset=(Literal[tuple(vehicle_params.PRESETS)], vehicle_params.DEFAULT_PRESET),
     **{name: (Annotated[Axis, _car_field(name)], None) for name in vehicle_params.FIELDS})
+def _ends(entry) -> tuple:
+    """The values an Axis entry reaches at its ends: a grid's values, a support's ends."""
+    return entry if isinstance(entry, tuple) else (entry.low, entry.high)
+
+
+class _Change(Table):
+    """One field's belief: exactly one of ``relative`` (a factor on the true value), ``add``
+    (added to it) and ``value`` (the believed value itself), each a number, a grid axis or a
+    distribution per set (drifteval.vehicle.belief)."""
+
+    relative: Axis = None
+    add: Axis = None
+    value: Axis = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one(cls, data):
+        if not (isinstance(data, dict) and len(data) == 1):
+            raise refuse(f"must be {BELIEF_FORMS}, got {show(data)}")
+        return data
+
+    @model_validator(mode="after")
+    def _positive(self):
+        op = self.op
+        entry = getattr(self, op)
+        if op == "relative" and not all(end > 0.0 for end in _ends(entry)):
+            what = "every value" if isinstance(entry, tuple) else "the whole support"
+            shown = show(entry if isinstance(entry, tuple) else entry.to_json())
+            raise refuse(f"a relative factor must be > 0 over {what}, got {{ relative = "
+                         f"{shown} }}")
+        return self
+
+    @property
+    def op(self) -> str:
+        return next(iter(self.model_fields_set))
+
+    @property
+    def entry(self):
+        return getattr(self, self.op)
+
+
+_Belief = create_model("_Belief", __base__=Table,
+                       **{name: (_Change, None) for name in vehicle_params.FIELDS})
+
+
 # any kind: S3's own oncoming car, or traffic on S1's and S2's road
 _Other = create_model("_Other", __base__=Table,
                       **{f.name: (Axis, None) for f in dataclasses.fields(scenarios.OtherVehicle)})
@@ -357,6 +405,7 @@ class _Arm(Table):
     controller: Text  # a built-in name, an entry point or "package.module:factory"
     options: Options = {}
     description: Text = ""
+    belief: _Belief = None  # replaces the campaign's [belief] for this arm ({}: the true car)
 
 
 class _Report(Table):
@@ -447,6 +496,7 @@ class CampaignSpec(Table):
     controller: dict[str, Options] = {}
     other: _Other = None
     vehicle: _Vehicle = None
+    belief: _Belief = None
     loop: _Loop = None
     arms: dict[str, _Arm] = {}
     report: _Report = None

@@ -15,7 +15,8 @@ from drifteval.scenario import loop as loop_config
 from drifteval.sim import metrics
 from drifteval.vehicle import params as vehicle_params
 
-SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other", "vehicle", "loop",
+SECTIONS = ("campaign", "scenario", "ice", "grid", "controller", "other", "vehicle", "belief",
+            "loop",
             "arms", "report", "sensitivity", "road", "failure", "search", "estimate",
             "fixed_sets")
 # what a [sensitivity.parameters] name may address: "vehicle.<field>", "<arm>.<option>",
@@ -167,6 +168,9 @@ class Arm:
     controller: str  # a controller reference (drifteval.control.registry)
     options: tuple[tuple[str, Any], ...] = ()  # sorted (name, value) pairs
     description: str = ""
+    # the arm's own beliefs, replacing the campaign's [belief] (None: the campaign's; (): the
+    # true car): as Campaign.belief
+    belief: tuple[tuple[str, tuple[str, Any]], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -290,6 +294,9 @@ class Campaign:
     vehicle_preset: str = vehicle_params.DEFAULT_PRESET
     # [vehicle]: sorted (VehicleParams field, Distribution or tuple of grid values) pairs
     vehicle: tuple[tuple[str, Any], ...] = ()
+    # [belief]: sorted (VehicleParams field, (op, Distribution or tuple of grid values)) pairs,
+    # op one of drifteval.vehicle.belief.OPS
+    belief: tuple[tuple[str, tuple[str, Any]], ...] = ()
     # [loop]: sorted ("latency_s" | "noise.<channel>" | "bias.<channel>", Distribution or tuple
     # of grid values) pairs, and the per-step jitter distribution
     loop: tuple[tuple[str, Any], ...] = ()
@@ -380,7 +387,7 @@ class Campaign:
         if self.points:
             return sum(len(point["arms"]) for point in self.points)
         return (self.sets * len(self.other_grid) * len(self.vehicle_grid) * len(self.loop_grid)
-                * len(self.controllers) * len(self.v_ref_mps))
+                * len(self.belief_grid) * len(self.controllers) * len(self.v_ref_mps))
 
     @property
     def other_grid(self) -> list[dict[str, float]]:
@@ -396,6 +403,36 @@ class Campaign:
     def loop_grid(self) -> list[dict[str, float]]:
         """Every combination of the [loop] grid axes (lists); ``[{}]`` if none."""
         return _grid(self.loop)
+
+    @property
+    def belief_grid(self) -> list[dict[str, float]]:
+        """Every combination of the [belief] grid axes, ``{field: value}`` (the op's number);
+        ``[{}]`` if none. Like the [loop] axes, each is a condition with its own table rows."""
+        return _grid(tuple((k, entry) for k, (_, entry) in self.belief))
+
+    def belief_of(self, arm: str) -> tuple[tuple[str, tuple[str, Any]], ...]:
+        """The beliefs of ``arm``: its own, else the campaign's [belief]."""
+        own = self.arm(arm).belief if self.arms else None
+        return self.belief if own is None else own
+
+    @property
+    def has_belief(self) -> bool:
+        """Whether some arm's controller may be built with another car than the true one."""
+        screened = self.sensitivity is not None and any(
+            n.startswith("belief.") for n, _, _ in self.sensitivity.parameters)
+        return bool(self.belief) or any(a.belief for a in self.arms) or screened
+
+    @property
+    def belief_fields(self) -> tuple[str, ...]:
+        """The car's fields some arm believes otherwise (the row's ``belief_<field>`` columns):
+        those a belief names, ``a`` and ``b`` both if it names either (one moves the other)."""
+        names = {k for k, _ in self.belief} | {k for a in self.arms for k, _ in a.belief or ()}
+        if self.sensitivity is not None:
+            names |= {n.partition(".")[2] for n, _, _ in self.sensitivity.parameters
+                      if n.startswith("belief.")}
+        if names & {"a", "b"}:
+            names |= {"a", "b"}
+        return tuple(sorted(names))
 
     @property
     def has_loop(self) -> bool:
@@ -434,13 +471,17 @@ class Campaign:
             d["other"] = _section_json(self.other)
         if self.vehicle or self.vehicle_preset != vehicle_params.DEFAULT_PRESET:
             d["vehicle"] = {"preset": self.vehicle_preset, **_section_json(self.vehicle)}
+        if self.belief:  # only then, so the hash of a campaign without [belief] stays
+            d["belief"] = _belief_json(self.belief)
         if self.has_loop:
             d["loop"] = _section_json(self.loop)
             if self.loop_jitter is not None:
                 d["loop"]["jitter_s"] = self.loop_jitter.to_json()
         if self.arm_tables:
             d["arms"] = {a.name: {"controller": a.controller, "options": dict(a.options),
-                                  "description": a.description}
+                                  "description": a.description,
+                                  **({} if a.belief is None else
+                                     {"belief": _belief_json(a.belief)})}
                          for a in self.arms if a.name in self.arm_tables}
         if self.baseline is not None:
             d["report"] = {"baseline": self.baseline}
@@ -481,6 +522,11 @@ def _grid(section: tuple[tuple[str, Any], ...]) -> list[dict[str, float]]:
 
 def _section_json(section: tuple[tuple[str, Any], ...]) -> dict[str, Any]:
     return {k: list(v) if isinstance(v, tuple) else v.to_json() for k, v in section}
+
+
+def _belief_json(belief: tuple[tuple[str, tuple[str, Any]], ...]) -> dict[str, Any]:
+    return {field: {op: list(e) if isinstance(e, tuple) else e.to_json()}
+            for field, (op, e) in belief}
 
 
 

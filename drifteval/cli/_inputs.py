@@ -264,3 +264,34 @@ def road_or_fail(preset: str | None, path: Path | None):
         if preset is not None:
             fail("--road-preset", str(err).removeprefix("preset: "))
         fail("--road", f"{path}: [road].{err}")
+
+
+BELIEF_HELP = ("A field of the car the controller is built with, as a model error "
+               "(repeatable): FIELD=F a factor on the true value (--belief m=1.1), FIELD+=D or "
+               "FIELD-=D added to it (--belief a+=0.05), FIELD:=V the value itself (--belief "
+               "m:=1800). The plant, the metrics and the trace keep the true car; a believed a "
+               "alone moves b with it (the wheelbase stays).")
+
+
+def believed_scenario(scenario, texts: list[str] | None):
+    """``scenario`` whose controller believes in the car ``--belief`` texts describe."""
+    from drifteval.vehicle import belief as belief_model
+
+    if not texts:
+        return scenario
+    changes: dict[str, tuple[str, float]] = {}
+    with bad_input("--belief", belief_model.BeliefError):
+        for text in texts:
+            field, op, x = belief_model.parse_change(text)
+            if field in changes:
+                fail("--belief", f"{field} is given twice; give each field once")
+            changes[field] = (op, x)
+        return scenario.replace(belief=belief_model.believed_car(scenario.vehicle, changes))
+
+
+def belief_columns(scenario) -> dict[str, float]:
+    """``belief_<field>`` of each field the controller believes otherwise ({}: none)."""
+    if scenario.belief is None:
+        return {}
+    true, believed = scenario.vehicle.to_dict(), scenario.belief.to_dict()
+    return {f"belief_{k}": v for k, v in believed.items() if true.get(k) != v}

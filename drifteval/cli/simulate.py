@@ -15,9 +15,9 @@ from typing import Annotated, Any, Literal, Optional
 import typer
 
 from drifteval.cli._common import App, bad_input, fail
-from drifteval.cli._inputs import (KeyValue, RoadFileOpt, RoadPresetOpt, as_dict, ending_in,
-                                   figure_path, key_value, number_or_text, road_or_fail,
-                                   writing)
+from drifteval.cli._inputs import (BELIEF_HELP, KeyValue, RoadFileOpt, RoadPresetOpt, as_dict,
+                                   belief_columns, believed_scenario, ending_in, figure_path,
+                                   key_value, number_or_text, road_or_fail, writing)
 from drifteval.scenario import friction, scenarios
 from drifteval.scenario import loop as loop_config
 from drifteval.scenario.scenarios import OtherVehicle, Scenario
@@ -121,6 +121,8 @@ def simulate(
     vehicle: Annotated[Optional[list[KeyValue]], typer.Option(
         "--vehicle", metavar="FIELD=VALUE", parser=key_value, help="Change one field of the "
         "car (repeatable), e.g. --vehicle C_r=95000; any VehicleParams field, SI units.")] = None,
+    belief: Annotated[Optional[list[str]], typer.Option(
+        "--belief", metavar="FIELD=F", help=BELIEF_HELP)] = None,
     vehicle_preset: Annotated[Optional[str], typer.Option(
         "--vehicle-preset", metavar="NAME", help=f"Start from this parameter set, one of "
         f"{', '.join(vehicle_params.PRESETS)} (default {vehicle_params.DEFAULT_PRESET}).")] = None,
@@ -185,6 +187,7 @@ def simulate(
         vehicle={k: number_or_text(v) for k, v in as_dict("--vehicle", vehicle).items()},
         loop=_loop_options(latency, jitter, noise, bias, loop_seed),
         road=road_or_fail(road_preset, road_file))
+    scenario_obj = believed_scenario(scenario_obj, belief)
     options = _controller_options(controller, as_dict("--option", option))
     with bad_input("--option", OptionError), bad_input("--controller", ControllerError):
         outcome = run(scenario_obj, controller, trace_every=trace_every, **options)
@@ -239,7 +242,7 @@ def _print_run(outcome, scenario_obj: Scenario, controller: str, trace: Path | N
     from drifteval.sim.closed_loop import write_trace
 
     row = {"scenario": scenario_obj.kind, "controller": controller,
-           "v_ref_mps": scenario_obj.v_ref_mps,
+           "v_ref_mps": scenario_obj.v_ref_mps, **belief_columns(scenario_obj),
            **json_safe(outcome.metrics)}
     if trace is not None:
         with writing("--trace", trace):

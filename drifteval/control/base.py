@@ -7,7 +7,10 @@ entry point of the group ``drifteval.controllers``, or ``"package.module:factory
 - ``scenario`` is a :class:`drifteval.scenario.scenarios.Scenario`: the road, the friction the
   controller may assume (``scenario.friction.base_mu``; the ice is NOT known to it), the
   reference speed ``v_ref_mps``, the lane ``e_ref_m``, the control period and the car
-  (``scenario.vehicle``, a :class:`drifteval.vehicle.params.VehicleParams`).
+  (``scenario.vehicle``, a :class:`drifteval.vehicle.params.VehicleParams`): the car the
+  controller believes in, the true one unless a campaign's ``[belief]`` says otherwise
+  (:mod:`drifteval.vehicle.belief`; ``init`` and ``device_policy`` get the same scenario, the
+  plant drives the true car).
 - ``options`` are the controller's options from a spec's ``[arms.X] options`` /
   ``[controller.NAME]`` table or ``drifteval simulate --option KEY=VALUE``. Declare them as
   ``factory.options = (Option(...), ...)`` (:mod:`drifteval.control.options`: type, default,

@@ -40,7 +40,7 @@ _KEY = re.compile(r"[A-Za-z0-9_]+")
 # design points, grid points) and traces (states, inputs, frictions, the loop's commands and
 # measurements, the other car). "patch<j>" is matched apart.
 RESERVED = frozenset("""
-    aborted arm base batch beta campaign clearance cmd collided controller delta departed design
+    aborted arm base batch belief beta campaign clearance cmd collided controller delta departed design
     dfz distance dphi drifteval duckdb e error failure git grid host ice jax jaxlib lat loop margin
     max mean meas message min mu numpy omega osqp other psi pyarrow python r road run s scenario scipy seed sim
     sample source spec started status t tau theta v vehicle vx vy wall worker x y

@@ -178,11 +178,20 @@ class Scenario:
     # The ego's lane, counted from the right edge: 1 = the rightmost (the paper's), up to
     # road.n_lanes (2 n_lanes_each_way; the lanes beyond n_lanes_each_way are the oncoming ones).
     ego_lane: int = 1
+    # The car the controller is built with (drifteval.vehicle.belief): its factory, init and
+    # device policy see it as ``vehicle`` (:meth:`controller_view`); the plant, the metrics and
+    # the trace use ``vehicle``. None: the controller knows the true car.
+    belief: VehicleParams | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.vehicle, VehicleParams):
             raise ScenarioError("vehicle", f"scenario vehicle must be a VehicleParams, got {self.vehicle!r}")
         self.vehicle.validate()
+        if self.belief is not None:
+            if not isinstance(self.belief, VehicleParams):
+                raise ScenarioError("belief", f"scenario belief must be a VehicleParams or None, "
+                                    f"got {self.belief!r}")
+            self.belief.validate()
         self._validate()
         if self.loop is not None:
             if isinstance(self.loop, dict):
@@ -364,6 +373,13 @@ class Scenario:
     def lane_half_width_m(self) -> float:
         return 0.5 * self.road.lane_width_m
 
+    def controller_view(self) -> Scenario:
+        """The scenario as its controller is given it: the believed car as ``vehicle`` (itself
+        when the controller knows the true car)."""
+        if self.belief is None:
+            return self
+        return dataclasses.replace(self, vehicle=self.belief, belief=None)
+
     def replace(self, **changes: Any) -> Scenario:
         """A copy with ``changes``. A new road or lane moves ``e_ref_m`` and the oncoming car's
         ``lane_e_m`` with it where they were the old lane centres (unless ``changes`` sets
@@ -400,6 +416,7 @@ class Scenario:
             "vehicle": self.vehicle.to_dict(),
             **({} if self.loop is None else {"loop": self.loop.to_dict()}),
             **({} if self.ego_lane == 1 else {"ego_lane": self.ego_lane}),
+            **({} if self.belief is None else {"belief": self.belief.to_dict()}),
         }
 
     @classmethod
@@ -433,6 +450,8 @@ class Scenario:
         vehicle = data.get("vehicle")  # traces written before the car was data: LC500
         if isinstance(vehicle, dict):
             data["vehicle"] = VehicleParams.from_dict(vehicle)
+        if isinstance(data.get("belief"), dict):
+            data["belief"] = VehicleParams.from_dict(data["belief"])
         return cls(**data)
 
 

@@ -214,7 +214,8 @@ def _prepare(scenario, controller, trace_every, params, controller_options):
     if isinstance(controller, str):
         from drifteval.control.registry import make_controller
 
-        ctrl = make_controller(controller, scenario, **controller_options)  # reads the car
+        # the factory reads the car the controller believes in (the true one without a belief)
+        ctrl = make_controller(controller, scenario.controller_view(), **controller_options)
     else:
         if controller_options:
             raise TypeError("controller options are only accepted with a controller name")
@@ -227,4 +228,4 @@ def _device_policy(ctrl, scenario: Scenario):
     offer = getattr(ctrl, "device_policy", None)
     if offer is None or scenario.other is not None:  # S3: the other car's driver is host-side
         return None
-    return offer(scenario)
+    return offer(scenario.controller_view())

@@ -71,7 +71,7 @@ class _ControllerDriver:
     what = "controller"
 
     def __init__(self, ctrl: Controller, scenario: Scenario) -> None:
-        self.ctrl, self.state = ctrl, ctrl.init(scenario)
+        self.ctrl, self.state = ctrl, ctrl.init(scenario.controller_view())
 
     def decide(self, t: float, cars: "_Cars"):
         other = None if cars.n == 1 else OtherMeasurement(x_plant=cars.x[1], xdot=cars.xdot_other)
