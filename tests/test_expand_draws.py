@@ -133,6 +133,11 @@ GOLDEN = {
     # added them; without them it gives the digests before (test below)
     "docs": (720, "f9e20d66cfa1b2897af1b689", "670774da6c2a109e969e0e6e"),
     "split-mu": (180, "534c9ce7885af3196341785f", "640a967f8a2e9c1617a573af"),
+    # the docs' spec with its [belief] (without it: "docs" above) and the model-error studies:
+    # from the commit that added beliefs
+    "docs-belief": (1440, "9050afe18903d3cd8e720f16", "61f2493cc885dfe8408cecfe"),
+    "model-error": (1680, "bc3745b303282509f755c5dd", "5ac647f49b5bf0ffb2278096"),
+    "model-error-screening": (220, "cd9e9efbcbe97722a29bcd73", "2fbcef3faaf231b67a7f1046"),
     "vehicle-dists": (320, "d3100f1e0fa2d0edb08a9787", "c1a25c424573136119b4c094"),
     "normal-mu-big-seed": (30, "69db24ca61ee0f3ce3215d57", "9c757ffc6a68a4b7c76bd7ed"),
     "seed-2-words": (120, "f6c9a88d31f14962d9913d83", "08b2416e5e586d9471378a1c"),
@@ -145,8 +150,11 @@ def campaigns() -> dict:
     # a search's or an estimate's runs are decided by its stages (tests/test_adaptive.py)
     out = {p.stem: load_campaign(p) for p in sorted((REPO / "campaigns").glob("*.toml"))
            if not {"[calibration]", "[search]", "[estimate]"} & set(p.read_text().split())}
-    doc = (REPO / "docs" / "interfaces.md").read_text()
-    out["docs"] = parse_campaign(doc.split("```toml\n")[1].split("```")[0])
+    doc = (REPO / "docs" / "interfaces.md").read_text().split("```toml\n")[1].split("```")[0]
+    out["docs-belief"] = parse_campaign(doc)
+    # without its [belief] section the docs' spec keeps the runs it had before beliefs existed
+    belief = doc[doc.index("[belief]"):doc.index("[loop]")]
+    out["docs"] = parse_campaign(doc.replace(belief, ""))
     out.update({name: parse_campaign(text, name) for name, text in SPECS.items()})
     return out
 

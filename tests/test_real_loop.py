@@ -322,7 +322,8 @@ def test_the_docs_spec_without_its_loop_keeps_the_ids_it_had_before_the_loop_exi
 
     doc = (__import__("pathlib").Path(__file__).parent.parent / "docs" / "interfaces.md")
     spec = doc.read_text().split("```toml\n")[1].split("```")[0]
-    without = spec[: spec.index("[loop]")] + spec[spec.index("[arms.mpc-nodrift]"):]
+    # [belief] and [loop] out (they stand together, before the arms)
+    without = spec[: spec.index("[belief]")] + spec[spec.index("[arms.mpc-nodrift]"):]
     without = without[: without.index("[road]")] + without[without.index("[ice]"):]
     without = "\n".join(line for line in without.split("\n")  # and without roads and sides
                         if "side =" not in line and "e_m = [" not in line)
