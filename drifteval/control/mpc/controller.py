@@ -3,8 +3,10 @@
 Each replan (every control period, 20 ms by default): shift the previous plan forward in time by
 the control period (linear interpolation between stages, the last stage held), pin
 ``(x^0, u^0) = (x_meas, u_meas)``, run ``sqp_iters`` SQP iterations, and send the plant the
-first-order hold from ``u^0`` toward ``u^1`` over the control period. A failed QP falls back to
-the shifted previous plan; the count and the longest run of consecutive fallbacks go into the
+first-order hold from ``u^0`` toward ``u^1`` over the control period, its steering move within
+the car's rate limit and its lags inverted (``MPCController._command``; both are in the plan
+too: :func:`drifteval.control.mpc.ocp.actuator_rows`). A failed QP falls back to the shifted
+previous plan; the count and the longest run of consecutive fallbacks go into the
 run's metrics. After ``max_consecutive_fallbacks`` fallbacks in a row the MPC has been flying
 blind for that many periods: it raises :class:`SolverFailed` and the run ends with status
 ``solver_failed`` (:mod:`drifteval.sim.closed_loop`).
@@ -24,7 +26,7 @@ from drifteval.control.mpc.params import OPTIONS, MPCParams
 from drifteval.control.options import check_all
 from drifteval.control.mpc.sqp import STATUS_OK, SQPSolver
 from drifteval.scenario.loop import PLANT_STEP_S
-from drifteval.vehicle.actuators import held_command_for
+from drifteval.vehicle.actuators import command_bounds, held_command_for, held_command_within
 from drifteval.vehicle.params import LC500, VehicleParams
 
 _OCP_CACHE: dict[tuple, OCP] = {}
@@ -196,15 +198,7 @@ class MPCController:
             log=log,
             k=state.k + 1,
         )
-        Z = new.Z
-        # first-order hold from u^0 = u_meas toward u^1 over one control period
-        frac = min(state.period_s / mp.dt_s, 1.0)
-        u_end = st_to_plant_input(u_meas + frac * (Z[1, NX:] - u_meas))
-        if mp.compensate_actuators and not self.vp.ideal_actuators:
-            held = held_command_for(self.vp, u_applied, u_end, state.period_s)
-            cmd = Command(u_start=held, u_end=held)
-        else:
-            cmd = Command(u_start=u_start, u_end=u_end)
+        cmd = self._command(state, new.Z, u_meas, u_applied, u_start)
         if comp is not None:
             new = new._replace(compensator=latency.sent(comp, state.k, cmd.u_start, cmd.u_end))
         diag = {
@@ -218,6 +212,28 @@ class MPCController:
             diag.update(mpc_plan_r_radps=x[0], mpc_plan_beta_rad=x[1], mpc_plan_V_mps=x[2],
                         mpc_plan_s_m=x[6], mpc_plan_e_m=x[8])
         return cmd, new, diag
+
+    def _command(self, state: MPCState, Z, u_meas, u_applied, u_start) -> Command:
+        """The command of the plan ``Z``: the first-order hold from ``u^0 = u_meas`` toward
+        ``u^1`` over one control period, as a held command that inverts the actuators' lags
+        where the MPC compensates them."""
+        mp, rows, period = self.mp, state.solver.ocp.rows, state.period_s
+        frac = min(period / mp.dt_s, 1.0)
+        move = frac * (Z[1, NX:] - u_meas)
+        if rows.steer_rate:  # no farther than the steering can go in a period (the plan's
+            # first stage respects the rate to within OSQP's tolerance; a fallback's shifted
+            # plan need not start at the input applied now)
+            reach = self.vp.steer_rate_limit_radps * period
+            move[0] = min(max(move[0], -reach), reach)
+        u_end = st_to_plant_input(u_meas + move)
+        if not (mp.compensate_actuators and not self.vp.ideal_actuators):
+            return Command(u_start=u_start, u_end=u_end)
+        if rows.steer_rate or rows.lagged:
+            held = held_command_within(self.vp, u_applied, u_end, period, rate=rows.steer_rate,
+                                       bounds=command_bounds(self.vp) if rows.lagged else None)
+        else:
+            held = held_command_for(self.vp, u_applied, u_end, period)
+        return Command(u_start=held, u_end=held)
 
     def summary(self, state: MPCState) -> dict[str, float]:
         log = replan_log(state)

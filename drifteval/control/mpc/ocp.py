@@ -13,7 +13,11 @@ QP rows (493 for N = 32):
 - ``N*9`` implicit-trapezoid defects ``x_{i+1} - x_i - dt/2 (f_i + f_{i+1}) = 0``, linearised;
 - 13 rows fixing ``(x_0, u_0) = (x_meas, u_meas)``;
 - ``N*4`` input bounds on ``u_1..u_N``;
-- ``N*2`` wheel-speed bounds ``0 <= omega_{f,r} <= omega_max`` on ``x_1..x_N``.
+- ``N*2`` wheel-speed bounds ``0 <= omega_{f,r} <= omega_max`` on ``x_1..x_N``;
+- only for a car with actuator limits the MPC plans with (:func:`actuator_rows`, after the
+  rows above, so that without them the QP is the one above entry for entry): ``N`` steering
+  rate rows ``|delta_{i+1} - delta_i| <= rate dt`` and ``N`` command rows per lagged input
+  (:func:`lag_gains`).
 
 Cost Hessian: Gauss-Newton ``2 J'J`` of the stacked least-squares residuals (all cost terms are
 squares, the safety penalties included), so the QP is convex. Gradient: ``jax.grad`` of the cost.
@@ -27,6 +31,7 @@ Values are computed in JAX directly in CSC order, so the host side is a copy.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property, lru_cache, partial
 from typing import NamedTuple
@@ -57,6 +62,110 @@ PAPER_EDGES_M = (LANE_WIDTH_M, -LANE_WIDTH_M)
 def input_bounds(vp: VehicleParams):
     lo = jnp.stack([-vp.delta_max, 0.0, -vp.tau_brake_f_max, -vp.tau_brake_r_max])
     hi = jnp.stack([vp.delta_max, vp.tau_eng_max, 0.0, 0.0])
+    return lo, hi
+
+
+class ActuatorRows(NamedTuple):
+    """Which actuator rows the QP has: part of its structure, so of its compiled programs' keys.
+    ``steer_rate``: the steering rate rows; ``lagged``: the inputs (single-track order, 0..3)
+    whose lag bounds the command their planned values need. The default, none, is the QP of a
+    car the MPC plans for as if its actuators were ideal."""
+
+    steer_rate: bool = False
+    lagged: tuple[int, ...] = ()
+
+    @property
+    def inputs(self) -> tuple[int, ...]:
+        """The input of each block of ``N`` rows, in row order: the steering's rate rows first,
+        then each lagged input's command rows."""
+        return ((0,) if self.steer_rate else ()) + self.lagged
+
+
+def actuator_rows(vp: VehicleParams, mp: MPCParams) -> ActuatorRows:
+    """The actuator rows of the MPC ``mp`` planning for the car ``vp`` (concrete numbers): rate
+    rows for a finite ``steer_rate_limit_radps`` (if ``mp.plan_steer_rate``), command rows for
+    each input with a lag (if ``mp.plan_lags``). An ideal car gets none: its QP, its pattern
+    and its compiled programs are the ones of the MPC without these options."""
+    rate = bool(mp.plan_steer_rate) and math.isfinite(float(vp.steer_rate_limit_radps))
+    lagged: tuple[int, ...] = ()
+    if mp.plan_lags:
+        lagged = (((0,) if float(vp.steer_tau_s) > 0.0 else ())
+                  + ((1, 2, 3) if float(vp.torque_tau_s) > 0.0 else ()))
+    return ActuatorRows(rate, lagged)
+
+
+def lag_gains(vp: VehicleParams, dt: float):
+    """``g = tau / (tau + dt)`` of each input ``(4,)``, for the command rows
+    ``(1 - g) lo <= u_{i+1} - g u_i <= (1 - g) hi`` of a lagged input.
+
+    The OCP's inputs are the APPLIED inputs (after the lag: an input filter whose state is the
+    input itself). The controller drives the applied input along the plan's straight line from
+    ``u_i`` to ``u_{i+1}`` (the first-order hold, each period's command inverting the lag); a
+    lag ``a' = (c - a) / tau`` follows a ramp of slope ``k`` under the command ``c = a + tau k``,
+    which lies beyond ``a`` in the direction of the move and is farthest at the ramp's end:
+    ``c = u_{i+1} + tau (u_{i+1} - u_i) / dt`` (the lag's implicit-Euler step), the row divided
+    by ``1 + tau / dt``. Within the actuator's bounds at every stage's end, the command is within
+    them all along the plan; on the first stage too, whose first period's command (at the
+    ramp's start) lies between the applied input and the row's. What it forbids: steering
+    toward full lock faster than the lag allows (at 100 ms and 0.12 s stages, from 0 at most
+    0.28 rad in one stage), and torques falling faster than the lag lets them (an engine torque
+    cannot reach 0 faster than ``exp(-t / tau)`` even under a zero command)."""
+    tau = jnp.stack([vp.steer_tau_s, vp.torque_tau_s, vp.torque_tau_s, vp.torque_tau_s])
+    return tau / (tau + dt)
+
+
+def _actuator_coo(N: int, rows: ActuatorRows, row0: int):
+    """COO ``(rows, cols)`` of the actuator rows from row ``row0``: per block of ``N`` rows (one
+    per input of ``rows.inputs``) and per stage ``i = 0..N-1``, the entries on ``u_i`` and
+    ``u_{i+1}`` (in that order)."""
+    r, c = [], []
+    for b, j in enumerate(rows.inputs):
+        i = np.arange(N)
+        r.append(np.repeat(row0 + b * N + i, 2))
+        c.append(np.stack([NZ * i + NX + j, NZ * (i + 1) + NX + j], axis=1).ravel())
+    if not r:
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    return np.concatenate(r), np.concatenate(c)
+
+
+def _actuator_values(S: "Structure", vp: VehicleParams, dt: float):
+    """The actuator rows' entries of A ``(2 N n_blocks,)`` in :func:`_actuator_coo`'s order, in
+    scaled units (each row divided by its input's scale): ``(-1, 1)`` for a rate row,
+    ``(-g, 1)`` for a command row."""
+    if not S.rows.inputs:
+        return jnp.zeros(0)
+    g = lag_gains(vp, dt)
+    coef = [jnp.ones(())] * int(S.rows.steer_rate) + [g[j] for j in S.rows.lagged]
+    return jnp.concatenate([jnp.tile(jnp.stack([-c, jnp.ones(())]), S.N) for c in coef])
+
+
+def _actuator_bounds(S: "Structure", vp: VehicleParams, dt: float, U):
+    """Lower and upper bounds ``(N n_blocks,)`` of the actuator rows on the scaled step from the
+    plan's inputs ``U: (N+1, 4)``.
+
+    Rate rows: ``|delta_{i+1} - delta_i| <= rate dt`` for ``i = 0..N-1``, the first row bounding
+    ``u_1`` against the pinned ``u_0`` (the applied steering where the command acts). The first
+    stage lasts ``dt`` too, though only its first control period is executed before the next
+    replan: the controller sends the first-order hold toward ``u_1``, which moves the steering
+    by ``(period / dt) (delta_1 - delta_0)`` in that period, at the stage's own mean rate. So
+    ``rate dt`` on the first stage is exactly what the car can do now (the controller clips the
+    sent move to ``rate period`` all the same). ``rate period`` on it would mistake the replan
+    interval for the stage length and hold the whole first stage to a sixth of the rate; a
+    looser bound would let the plan count on a first move the car cannot make (both measured:
+    docs/models.md, "The car's actuators in the plan")."""
+    D_u = jnp.asarray(D_STAGE[NX:])
+    lo_u, hi_u = input_bounds(vp)
+    g = lag_gains(vp, dt)
+    lo, hi = [], []
+    if S.rows.steer_rate:
+        step = vp.steer_rate_limit_radps * dt
+        move = U[1:, 0] - U[:-1, 0]
+        lo.append((-step - move) / D_u[0])
+        hi.append((step - move) / D_u[0])
+    for j in S.rows.lagged:
+        c = U[1:, j] - g[j] * U[:-1, j]
+        lo.append(((1.0 - g[j]) * lo_u[j] - c) / D_u[j])
+        hi.append(((1.0 - g[j]) * hi_u[j] - c) / D_u[j])
     return lo, hi
 
 
@@ -218,13 +327,48 @@ class Structure(NamedTuple):
     res_cols: np.ndarray  # the stage variables the cost reads
     hess_on_used: np.ndarray  # which stage entries lie in the Gauss-Newton block of res_cols
     hess_ab: tuple[np.ndarray, np.ndarray]  # their positions in that (used x used) block
+    rows: ActuatorRows = ActuatorRows()  # the actuator rows, after every other row of A
+
+
+def _a_pattern(N: int, model: np.ndarray, rows: ActuatorRows, n_con: int, n_var: int):
+    """A's pattern: ``(blk_r, blk_c)`` of a defect block's nonzeros in ``(9, 26)``, the number
+    of identity rows, and the CSC structure with its COO->CSC permutation. COO order: the
+    defect blocks, the identity rows (``z_0`` fixed, input and wheel-speed bounds), the
+    actuator rows (:func:`_actuator_coo`)."""
+    half = model | np.eye(NX, NZ, dtype=bool)
+    blk_r, blk_c = np.nonzero(np.concatenate([half, half], axis=1))  # (nnz,) into (9, 26)
+    i = np.arange(N)[:, None]
+    a_rows = [(NX * i + blk_r[None, :]).ravel()]
+    a_cols = [(NZ * i + blk_c[None, :]).ravel()]
+    row0 = N * NX
+    ident_cols = list(range(NZ))  # z_0 fixed
+    for k in range(1, N + 1):
+        ident_cols += [NZ * k + NX + j for j in range(NU)]  # u_k bounds
+    for k in range(1, N + 1):
+        ident_cols += [NZ * k + st.IWF, NZ * k + st.IWR]  # omega bounds
+    a_rows.append(row0 + np.arange(len(ident_cols)))
+    a_cols.append(np.array(ident_cols))
+    act_r, act_c = _actuator_coo(N, rows, row0 + len(ident_cols))
+    if len(act_r):  # only then: without actuator rows the arrays are exactly the plain QP's
+        a_rows.append(act_r)
+        a_cols.append(act_c)
+    a_rows, a_cols = np.concatenate(a_rows), np.concatenate(a_cols)
+    perm, ind, ptr = _csc_permutation(a_rows, a_cols, (n_con, n_var))
+    return blk_r, blk_c, len(ident_cols), perm, ind, ptr
+
+
+def structure(N: int, lm_reg: float, rows: ActuatorRows = ActuatorRows()) -> Structure:
+    """:func:`_structure`, one object per structure however it is asked for (``rows`` given
+    or left out)."""
+    return _structure(N, lm_reg, rows)
 
 
 @lru_cache(maxsize=None)
-def structure(N: int, lm_reg: float) -> Structure:
+def _structure(N: int, lm_reg: float, rows: ActuatorRows) -> Structure:
     """Fixed CSC patterns of P (upper triangle) and A for ``N`` stages, the COO->CSC
     permutations, and the constant parts: the identity rows of A, the Levenberg-Marquardt
     diagonal, and the input-rate Hessian pattern per unit weight (its weights are data).
+    ``rows``: the actuator rows, appended after all others (none: the QP without them).
 
     Only structural nonzeros are stored (:func:`model_patterns`): a defect block
     ``[z_i, z_{i+1}]`` holds the model Jacobian's pattern plus the state identity (60 of
@@ -233,23 +377,9 @@ def structure(N: int, lm_reg: float) -> Structure:
     halves OSQP's KKT matrix, and its factorisation and solves with it."""
     model, residual = model_patterns()
     used = residual.any(axis=0)  # the stage variables the cost reads
-    n_var, n_con = (N + 1) * NZ, N * NX + NZ + N * NU + N * 2
-    # --- A: defect rows [z_i, z_{i+1}], then identity rows.
-    half = model | np.eye(NX, NZ, dtype=bool)
-    blk_r, blk_c = np.nonzero(np.concatenate([half, half], axis=1))  # (nnz,) into (9, 26)
-    i = np.arange(N)[:, None]
-    rows = [(NX * i + blk_r[None, :]).ravel()]
-    cols = [(NZ * i + blk_c[None, :]).ravel()]
-    row0 = N * NX
-    ident_cols = list(range(NZ))  # z_0 fixed
-    for k in range(1, N + 1):
-        ident_cols += [NZ * k + NX + j for j in range(NU)]  # u_k bounds
-    for k in range(1, N + 1):
-        ident_cols += [NZ * k + st.IWF, NZ * k + st.IWR]  # omega bounds
-    rows.append(row0 + np.arange(len(ident_cols)))
-    cols.append(np.array(ident_cols))
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    A_perm, A_ind, A_ptr = _csc_permutation(rows, cols, (n_con, n_var))
+    n_var, n_con = (N + 1) * NZ, N * NX + NZ + N * NU + N * 2 + N * len(rows.inputs)
+    # --- A: defect rows [z_i, z_{i+1}], then identity rows, then the actuator rows.
+    blk_r, blk_c, n_ident, A_perm, A_ind, A_ptr = _a_pattern(N, model, rows, n_con, n_var)
     # --- P: stage blocks (upper triangle of the Gauss-Newton pattern and the diagonal), plus the
     # (u_k, u_{k+1}) rate coupling.
     gauss_newton = (residual.T.astype(int) @ residual.astype(int)) > 0  # of 2 J'J
@@ -288,10 +418,11 @@ def structure(N: int, lm_reg: float) -> Structure:
     return Structure(
         N=N, n_var=n_var, n_con=n_con,
         A_perm=A_perm, A_ind=A_ind, A_ptr=A_ptr, blk=(blk_r, blk_c),
-        n_ident=len(ident_cols), P_perm=P_perm, P_ind=P_ind, P_ptr=P_ptr,
+        n_ident=n_ident, P_perm=P_perm, P_ind=P_ind, P_ptr=P_ptr,
         P_lm=lm[P_perm], P_rate_unit=rate_unit[:, P_perm], n_stage=n_stage, n_cross=N * NU,
         triu=(a, b), res_cols=res_cols,
         hess_on_used=on_used, hess_ab=(where_used[a[on_used]], where_used[b[on_used]]),
+        rows=rows,
     )
 
 
@@ -322,7 +453,10 @@ def linearise(S: Structure, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_mea
     blk = jnp.concatenate([blk0, blk1], axis=2)  # (N, 9, 26)
     blk = blk * jnp.tile(Dz, 2)[None, None, :] / Dx[None, :, None]
     br, bc = S.blk
-    A_coo = jnp.concatenate([blk[:, br, bc].reshape(-1), jnp.ones(S.n_ident)])
+    A_parts = [blk[:, br, bc].reshape(-1), jnp.ones(S.n_ident)]
+    if S.rows.inputs:  # only then: without actuator rows the program is the plain QP's
+        A_parts.append(_actuator_values(S, vp, dt))
+    A_coo = jnp.concatenate(A_parts)
     Ax = A_coo[S.A_perm]
 
     # cost: stage residuals and their Jacobian along the variables the cost reads
@@ -352,29 +486,43 @@ def linearise(S: Structure, vp: VehicleParams, mp: MPCParams, knots, Z, P, x_mea
 
     # constraint bounds on the scaled step
     d = (Z[1:, :NX] - Z[:-1, :NX] - 0.5 * dt * (F[1:] + F[:-1])) / Dx[None, :]
+    l, u = _row_bounds(S, vp, dt, Z, d, x_meas, u_meas)
+    return Px, q, Ax, l, u, J_cost, jnp.max(jnp.abs(d))
+
+
+def _row_bounds(S: Structure, vp: VehicleParams, dt: float, Z, d, x_meas, u_meas):
+    """Lower and upper bounds ``(n_con,)`` of every row on the scaled step at ``Z``, from the
+    scaled defects ``d: (N, 9)``, in row order."""
+    Dz = jnp.asarray(D_STAGE)
+    Dx = Dz[:NX]
     lo_u, hi_u = input_bounds(vp)
     U = Z[1:, NX:]
     W = Z[1:, [st.IWF, st.IWR]]
     z0 = jnp.concatenate([x_meas, u_meas])
     fix = (z0 - Z[0]) / Dz
-    l = jnp.concatenate([
+    l = [
         -d.reshape(-1), fix,
         ((lo_u[None, :] - U) / Dz[NX:][None, :]).reshape(-1),
         ((0.0 - W) / Dx[st.IWF]).reshape(-1),
-    ])
-    u = jnp.concatenate([
+    ]
+    u = [
         -d.reshape(-1), fix,
         ((hi_u[None, :] - U) / Dz[NX:][None, :]).reshape(-1),
         ((vp.omega_max - W) / Dx[st.IWF]).reshape(-1),
-    ])
-    return Px, q, Ax, l, u, J_cost, jnp.max(jnp.abs(d))
+    ]
+    if S.rows.inputs:  # only then: without actuator rows the program is the plain QP's
+        lo_act, hi_act = _actuator_bounds(S, vp, dt, Z[:, NX:])
+        l, u = l + lo_act, u + hi_act
+    return jnp.concatenate(l), jnp.concatenate(u)
 
 
 def pack_data(vp: VehicleParams, mp: MPCParams, knots,
               edges=PAPER_EDGES_M) -> tuple[np.ndarray, tuple]:
     """The linearisation's constant arguments as one flat vector and its (hashable) layout:
-    one argument to dispatch per replan instead of ~60 leaves. The solver-only static fields
-    of ``mp`` are normalised away, so a change of OSQP settings does not recompile."""
+    one argument to dispatch per replan instead of ~60 leaves. The static fields of ``mp`` the
+    linearisation does not read are normalised away (the solver's settings, and the switches
+    that act through the controller or through the structure, which keys the programs), so a
+    change of them does not recompile."""
     return pack((vp, mp.replace(**_SOLVER_ONLY), knots, np.asarray(edges, dtype=float)))
 
 
@@ -382,7 +530,7 @@ _SOLVER_ONLY = dict(
     sqp_iters=1, sqp_iters_cold=1, sqp_step_tol=1e-3, osqp_eps=1e-3, osqp_warm_duals=True,
     osqp_max_iter=1, osqp_scaling=0, osqp_rho=1.0, osqp_adaptive_rho=True,
     osqp_check_dualgap=True, osqp_check_termination=10, osqp_alpha=1.6, compensate_latency=True,
-    compensate_actuators=True,
+    compensate_actuators=True, plan_steer_rate=True, plan_lags=True,
 )
 
 
@@ -409,16 +557,24 @@ def split_packed(S: Structure, out: np.ndarray):
     return parts[:5] + [parts[5][0], parts[6][0]]
 
 
+def _compiled(N: int, lm_reg: float, rows: ActuatorRows = ActuatorRows()) -> dict:
+    """:func:`_compiled_for`, one set of programs per structure however it is asked for."""
+    return _compiled_for(N, lm_reg, rows)
+
+
 @lru_cache(maxsize=None)
-def _compiled(N: int, lm_reg: float) -> dict:
-    """The jitted functions for one horizon length: one compilation serves every vehicle,
-    weight set and road of that length (the knots are data too)."""
-    S = structure(N, lm_reg)
+def _compiled_for(N: int, lm_reg: float, rows: ActuatorRows) -> dict:
+    """The jitted functions for one horizon length and set of actuator rows: one compilation
+    serves every vehicle, weight set and road of that structure (the knots are data too; the
+    rate limit and the lags are data of the rows)."""
+    S = structure(N, lm_reg, rows)
+    tag = f"N={N},lm_reg={float(lm_reg).hex()}"
+    if rows.inputs:  # the plain QP keeps its tag (and its stored programs)
+        tag += f",steer_rate={int(rows.steer_rate)},lagged={','.join(map(str, rows.lagged))}"
     return {
-        # S is fixed by the source and (N, lm_reg): the tag keys the stored programs by them
+        # S is fixed by the source, (N, lm_reg) and the rows: the tag keys the stored programs
         "linearise": precompiled(partial(linearise_packed, S), static_argnames=("layout",),
-                                 tag=f"N={N},lm_reg={float(lm_reg).hex()}",
-                                 name=f"{__name__}.linearise_packed"),
+                                 tag=tag, name=f"{__name__}.linearise_packed"),
         "cost": jax.jit(cost),
         "defects": jax.jit(defects),
     }
@@ -449,9 +605,14 @@ class OCP:
     def f(self, x, u):
         return dynamics(self.vp, self.mp, self.knots, x, u)
 
+    @cached_property
+    def rows(self) -> ActuatorRows:
+        """The actuator rows of this car and tuning (:func:`actuator_rows`)."""
+        return actuator_rows(self.vp, self.mp)
+
     @property
     def structure(self) -> Structure:
-        return structure(self.mp.N, self.mp.sqp_lm_reg)
+        return structure(self.mp.N, self.mp.sqp_lm_reg, self.rows)
 
     @property
     def n_var(self) -> int:
@@ -469,7 +630,7 @@ class OCP:
 
     @property
     def _fns(self) -> dict:
-        return _compiled(self.mp.N, self.mp.sqp_lm_reg)
+        return _compiled(self.mp.N, self.mp.sqp_lm_reg, self.rows)
 
     @cached_property
     def packed(self):

@@ -52,6 +52,22 @@ class MPCParams:
     # the lagged input to the plan's value at the period's end (the lag's exact inverse), so
     # the plan's first input move happens in the car. Off: send the plan's input as it is.
     compensate_actuators: bool = static_field(True)
+    # The car's steering rate limit (steer_rate_limit_radps, when finite) in the plan: QP rows
+    # |delta_{i+1} - delta_i| <= rate dt_s on every stage (ocp.py), the sent first move clipped
+    # to what the steering can do in one period, and a held command (compensate_actuators)
+    # that inverts the lag and the rate limit together. Without it the plan counts on steering
+    # the car cannot apply, and on ice the car spins (docs/models.md, "The car's actuators in
+    # the plan"). A car without a rate limit gets no rows (the same QP, bit for bit). Off: the
+    # plan ignores the limit (the plant still applies it).
+    plan_steer_rate: bool = static_field(True)
+    # The actuator lags (steer_tau_s, torque_tau_s) in the plan, as an input filter: the plan's
+    # inputs are the applied ones, and QP rows keep the command each lagged input needs to
+    # follow the plan within the actuator's bounds (full steering lock; no negative engine
+    # torque, so a torque cannot fall faster than its lag lets it); the held command that
+    # inverts the lag (compensate_actuators) is clipped to those bounds, so that the latency
+    # prediction sees the command the car gets. A car without lags gets no rows. Off: the plan
+    # takes every input change as reachable, the inverted command unclipped.
+    plan_lags: bool = static_field(True)
     # The car as two circles, from the 4.76 m x 1.92 m body (docs/design.md, "Parameters and
     # where they come from").
     circle_radius_m: float = 1.53
@@ -115,7 +131,8 @@ OPTIONS = options.from_dataclass(MPCParams, {
     "osqp_max_iter": {"low": 1, "high": 100_000}, "osqp_scaling": {"low": 0, "high": 100},
     "max_consecutive_fallbacks": {"low": 1, "high": 1_000_000},
     "osqp_rho": {"low": 0.0, "low_open": True}, "osqp_adaptive_rho": {},
-    "osqp_check_dualgap": {}, "compensate_latency": {}, "compensate_actuators": {}, "osqp_check_termination": {"low": 1, "high": 1000},
+    "osqp_check_dualgap": {}, "compensate_latency": {}, "compensate_actuators": {},
+    "plan_steer_rate": {}, "plan_lags": {}, "osqp_check_termination": {"low": 1, "high": 1000},
     "osqp_alpha": {"low": 0.0, "high": 2.0, "low_open": True, "high_open": True},
 })
 """The MPC's options (:mod:`drifteval.control.options`), from :class:`MPCParams`."""
