@@ -138,6 +138,7 @@ GOLDEN = {
     "docs-belief": (1440, "9050afe18903d3cd8e720f16", "61f2493cc885dfe8408cecfe"),
     "model-error": (1680, "bc3745b303282509f755c5dd", "5ac647f49b5bf0ffb2278096"),
     "model-error-screening": (220, "cd9e9efbcbe97722a29bcd73", "2fbcef3faaf231b67a7f1046"),
+    "slow-steering": (120, "8c08e86c9a0153e0094cea93", "4f17f936c25d0f99cb083007"),
     "vehicle-dists": (320, "d3100f1e0fa2d0edb08a9787", "c1a25c424573136119b4c094"),
     "normal-mu-big-seed": (30, "69db24ca61ee0f3ce3215d57", "9c757ffc6a68a4b7c76bd7ed"),
     "seed-2-words": (120, "f6c9a88d31f14962d9913d83", "08b2416e5e586d9471378a1c"),
