@@ -227,3 +227,16 @@ def test_study_commands_refuse_bad_input_in_one_line(tmp_path):
         lines = result.stderr.strip().splitlines()
         assert result.exit_code == 2, (args, result.output)
         assert len(lines) == 1 and lines[0].startswith("Error: "), (args, result.stderr)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--vehicle", "zz=1"], "--vehicle vehicle zz is not a vehicle field"),
+    (["--vehicle", "steer_rate_limit_radps=-1"], "steer_rate_limit_radps must be > 0"),
+    (["--option", "plan_x=1"], "--option plan_x is not an MPC option; allowed: N, dt_s"),
+    (["--option", "plan_steer_rate=maybe"], "plan_steer_rate: must be true or false"),
+])
+def test_bench_mpc_refuses_a_bad_car_or_option_in_one_line(args, words):
+    result = runner.invoke(app, ["bench", "mpc", "--no-tight", "--no-s1", "--no-compile-times",
+                                 *args])
+    assert result.exit_code == 2 and words in result.output, result.output
+    assert "Traceback" not in result.output

@@ -232,35 +232,48 @@ def _quality_spread(scenario) -> dict:
 
 
 def run_mpc_bench(speed_mps: float = 25.0, tight: bool = True, compile_times: bool = True,
-                  s1: bool = True) -> dict:
+                  s1: bool = True, vehicle: dict | None = None,
+                  options: dict | None = None) -> dict:
+    """``vehicle``: fields of the car to change (e.g. a steering rate limit, which the MPC then
+    plans with); ``options``: MPC options of every run (the tight one's settings on top)."""
     from drifteval.control.mpc import MPCParams
     from drifteval.scenario.scenarios import make_scenario
 
-    scenario = make_scenario("s2", speed_mps)
-    default = MPCParams()
+    def scenario_of(kind: str, speed: float):
+        sc = make_scenario(kind, speed)
+        return sc.replace(vehicle=sc.vehicle.replace(**vehicle)) if vehicle else sc
+
+    options = dict(options or {})
+    scenario = scenario_of("s2", speed_mps)
+    default = MPCParams(**options)
     result = {
         "scenario": "s2", "v_ref_mps": speed_mps,
         "osqp_eps": default.osqp_eps, "sqp_iters_per_replan": default.sqp_iters,
         "control_period_s": scenario.control_period_s,
+        "vehicle": dict(vehicle or {}), "options": options,
     }
     # Every thread on one core, XLA's pool thread included, as in a campaign worker
     # (campaign.runner.pin_to_free_core): pinning only the calling thread left the pool thread
     # free to run on the other core, a machine the campaigns never see (an ESC batch measured
     # that way took 42 or 62-66 ms of CPU per run depending on the process, 42-44 pinned whole).
     with pinned_to_one_core():
-        result["default"] = _closed_loop(scenario)
+        result["default"] = _closed_loop(scenario, **options)
         if tight:
-            result["tight"] = {"settings": TIGHT, **_closed_loop(scenario, **TIGHT)}
+            result["tight"] = {"settings": TIGHT, **_closed_loop(scenario, **{**options, **TIGHT})}
             result["default_vs_tight"] = _quality_spread(scenario)
         if s1:  # S1's curve at 32 m/s: the slowest replans of the paper's scenarios
-            result["s1"] = _closed_loop(make_scenario("s1", S1_SPEED_MPS), trace_every=5)
+            result["s1"] = _closed_loop(scenario_of("s1", S1_SPEED_MPS), trace_every=5,
+                                        **options)
     if compile_times:
         result["compile"] = _compile_times()
     return result
 
 
 def format_mpc_bench(d: dict) -> str:
-    lines = [f"MPC closed loop, S2 at {d['v_ref_mps']:g} m/s (paper ice patches), one core"]
+    changed = ", ".join(f"{k}={v}" for k, v in {**d.get("vehicle", {}),
+                                                 **d.get("options", {})}.items())
+    lines = [f"MPC closed loop, S2 at {d['v_ref_mps']:g} m/s (paper ice patches), one core"
+             + (f"; {changed}" if changed else "")]
     for label in ("default", "tight"):
         if label not in d:
             continue

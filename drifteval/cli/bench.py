@@ -39,14 +39,34 @@ def bench_mpc_cmd(
         help="Also run S1, the slowest replans of Table I's scenarios.")] = True,
     compile_times: Annotated[bool, typer.Option(
         help="Also measure fresh-process start-up with an empty and a filled JAX cache.")] = True,
+    vehicle: Annotated[Optional[list[KeyValue]], typer.Option(
+        "--vehicle", metavar="FIELD=VALUE", parser=key_value, help="Change a field of the car "
+        "(repeatable), e.g. --vehicle steer_rate_limit_radps=0.6 (the MPC plans with it).")] = None,
+    option: Annotated[Optional[list[KeyValue]], typer.Option(
+        "--option", metavar="KEY=VALUE", parser=key_value, help="An MPC option of every run "
+        "(repeatable), e.g. --option plan_steer_rate=false.")] = None,
 ) -> None:
     """MPC closed loop on S2: solve times per replan and where the time goes.
 
     Median, p90, p99 and max solve time, SQP and OSQP iterations, the split of each control
     period, solution quality against a tight solve, compile time."""
     from drifteval.bench.mpc import format_mpc_bench, run_mpc_bench
+    from drifteval.cli._inputs import number_or_text
+    from drifteval.control.mpc.params import OPTIONS
+    from drifteval.control.options import OptionError
+    from drifteval.vehicle.params import VehicleParamError, check_field
 
-    d = run_mpc_bench(speed_mps=speed, tight=tight, compile_times=compile_times, s1=s1)
+    declared = {o.name: o for o in OPTIONS}
+    with bad_input("--vehicle", VehicleParamError):
+        car = {k: check_field(k, number_or_text(v)) for k, v in as_dict("--vehicle", vehicle).items()}
+    with bad_input("--option", OptionError):
+        opts = {}
+        for k, v in as_dict("--option", option).items():
+            if k not in declared:
+                fail("--option", f"{k} is not an MPC option; allowed: {', '.join(declared)}")
+            opts[k] = declared[k].parse(v)
+    d = run_mpc_bench(speed_mps=speed, tight=tight, compile_times=compile_times, s1=s1,
+                      vehicle=car, options=opts)
     typer.echo(json.dumps(d, indent=2) if as_json else format_mpc_bench(d))
 
 
