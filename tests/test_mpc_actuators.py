@@ -29,6 +29,7 @@ from drifteval.vehicle.params import LC500
 
 ROAD = paper_road()
 MP = MPCParams()
+LAGS = MP.replace(plan_lags=True)  # the lag rows are off by default
 # OSQP's tolerance on a row of the scaled step (eps_abs = eps_rel = 1e-3, the steering's
 # scale 0.1 rad), with a margin: 2e-4 rad
 TOL_RAD = 2.0 * MP.osqp_eps * 0.1
@@ -67,7 +68,7 @@ def test_the_plan_respects_the_steering_rate_limit_at_every_stage(lags):
     car = LC500.replace(steer_rate_limit_radps=0.6)
     if lags:
         car = car.replace(steer_tau_s=0.1, torque_tau_s=0.1)
-    ocp, plans = _plans(car)
+    ocp, plans = _plans(car, LAGS)
     assert ocp.rows.steer_rate and ocp.rows.lagged == ((0, 1, 2, 3) if lags else ())
     step = 0.6 * MP.dt_s
     for Z in plans:  # stages 0..N: the first row bounds u_1 against the pinned u_0
@@ -91,7 +92,7 @@ def test_the_command_a_lagged_input_needs_stays_within_its_bounds():
         U = Z[:, NX:]
         return U[1:] + 0.1 / MP.dt_s * np.diff(U, axis=0)
 
-    ocp, plans = _plans(car)
+    ocp, plans = _plans(car, LAGS)
     assert ocp.rows == ActuatorRows(False, (0, 1, 2, 3))
     for Z in plans:
         c = commands(Z)
@@ -148,14 +149,15 @@ def test_without_a_rate_limit_or_lags_the_qp_and_the_runs_are_unchanged():
             assert np.array_equal(getattr(S, name), getattr(base, name)), name
     # a car with lags but no rate limit: no rate rows, whatever plan_steer_rate says
     lagged = LC500.replace(steer_tau_s=0.1)
-    a = get_ocp(lagged, MP, ROAD.knots_s, ROAD.knots_kappa)
-    b = get_ocp(lagged, MP.replace(plan_steer_rate=False), ROAD.knots_s, ROAD.knots_kappa)
+    a = get_ocp(lagged, LAGS, ROAD.knots_s, ROAD.knots_kappa)
+    b = get_ocp(lagged, LAGS.replace(plan_steer_rate=False), ROAD.knots_s, ROAD.knots_kappa)
     assert a.rows == b.rows == ActuatorRows(False, (0,)) and a.n_con == b.n_con == 493 + 32
     # the compiled programs: the plain QP's keep their key, a QP with rows gets its own
     plain_tag = plain._fns["linearise"].tag
     assert plain_tag == f"N={MP.N},lm_reg={float(MP.sqp_lm_reg).hex()}"
     assert get_ocp(LC500, MP, ROAD.knots_s, ROAD.knots_kappa)._fns["linearise"].tag == plain_tag
-    tags = {get_ocp(car, MP, ROAD.knots_s, ROAD.knots_kappa)._fns["linearise"].tag
+    assert get_ocp(lagged, MP, ROAD.knots_s, ROAD.knots_kappa).rows == ActuatorRows()
+    tags = {get_ocp(car, LAGS, ROAD.knots_s, ROAD.knots_kappa)._fns["linearise"].tag
             for car in (lagged, LC500.replace(steer_rate_limit_radps=0.6),
                         LC500.replace(steer_rate_limit_radps=0.6, torque_tau_s=0.1))}
     assert len(tags) == 3 and plain_tag not in tags
@@ -185,7 +187,7 @@ def test_the_options_off_are_the_mpc_that_ignores_the_rate_limit_and_inverts_the
     today = _TodaysMPC(off.mp, car)
     assert _bits(closed_loop.run(sc, off)) == _bits(closed_loop.run(sc, today))
     # and the options on change the run
-    assert _bits(closed_loop.run(sc, "mpc")) != _bits(closed_loop.run(sc, today))
+    assert _bits(closed_loop.run(sc, "mpc", plan_lags=True)) != _bits(closed_loop.run(sc, today))
 
 
 def test_the_held_command_inverts_the_lag_and_the_rate_limit_and_stays_within_the_bounds():
@@ -215,10 +217,11 @@ def test_the_held_command_inverts_the_lag_and_the_rate_limit_and_stays_within_th
     assert held_command_within(car, a, down, 0.02, bounds=(lo, hi))[1] == 0.0
 
 
-def test_the_options_are_declared_bools_on_by_default():
-    for name in ("plan_steer_rate", "plan_lags"):
+def test_the_options_are_declared_bools_the_rate_rows_on_the_lag_rows_off():
+    for name, default in (("plan_steer_rate", True), ("plan_lags", False)):
         option = next(o for o in OPTIONS if o.name == name)
-        assert option.kind == "bool" and option.default is True and option.doc
-        assert make_mpc(None, **{name: False}).mp == MPCParams(**{name: False})
+        assert option.kind == "bool" and option.default is default and option.doc
+        flipped = not default
+        assert make_mpc(None, **{name: flipped}).mp == MPCParams(**{name: flipped})
         with pytest.raises(OptionError):
             make_mpc(None, **{name: 1.5})

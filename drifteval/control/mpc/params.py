@@ -65,9 +65,12 @@ class MPCParams:
     # follow the plan within the actuator's bounds (full steering lock; no negative engine
     # torque, so a torque cannot fall faster than its lag lets it); the held command that
     # inverts the lag (compensate_actuators) is clipped to those bounds, so that the latency
-    # prediction sees the command the car gets. A car without lags gets no rows. Off: the plan
-    # takes every input change as reachable, the inverted command unclipped.
-    plan_lags: bool = static_field(True)
+    # prediction sees the command the car gets. A car without lags gets no rows. Off (the
+    # default): the plan takes every input change as reachable, the inverted command unclipped.
+    # Off because the rows changed no run's outcome for the better and, with a torque lag, made
+    # QPs fail where the plan without them did not (docs/models.md, "The car's actuators in the
+    # plan").
+    plan_lags: bool = static_field(False)
     # The car as two circles, from the 4.76 m x 1.92 m body (docs/design.md, "Parameters and
     # where they come from").
     circle_radius_m: float = 1.53
