@@ -662,7 +662,6 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
     design_fields = tuple(n.partition(".")[2] for n, _, _ in (
         campaign.sensitivity.parameters if campaign.sensitivity else ()) if n.startswith("vehicle."))
     fields = tuple(sorted({*campaign.vehicle_fields, *design_fields}))
-    belief_fields = campaign.belief_fields
     base_options = {a.name: campaign.options_for(a.name) for a in arms}
     option_kinds = _option_kinds(campaign, load_code=specs)
     scen_opts = campaign.scenario_kwargs()
@@ -676,8 +675,9 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
         other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
     vehicle_grid, other_grid, conditions = (campaign.vehicle_grid, campaign.other_grid,
                                             condition_grid(campaign))
-    dumps, sha256 = json.dumps, hashlib.sha256
-    seed_json = f"{float(campaign.seed)!r}"
+    dumps = json.dumps
+    form = _RunForm(campaign, specs, fields, campaign.belief_fields,
+                    f"{float(campaign.seed)!r}", float(campaign.failure.spin_limit_deg))
 
     def arm_parts(options: dict[str, dict[str, Any]]) -> list[tuple[Any, str, str]]:
         """Per arm: the arm, its options' JSON and the head of its id's canonical JSON: the
@@ -689,7 +689,6 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
 
     fixed_arms = arm_parts(base_options) if campaign.sensitivity is None else None
     given_sets = bool(campaign.points or campaign.fixed_sets)  # values given, options not
-    spin_limit = float(campaign.failure.spin_limit_deg)
     screen_seed = loop_seed(campaign.seed, 0) if campaign.has_loop else 0
     friction_format = _FrictionFormat([p.axle for p in campaign.patches],
                                       any(p.lateral for p in campaign.patches))
@@ -748,34 +747,56 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
                             continue
                         in_scope = (arm_info if scope is None else
                                     [a for a in arm_info if a[0].name in scope.arms])
-                        for belief_json, arms_of_it in _by_belief(in_scope, believed):
-                            tmpl = plain_tmpl if belief_json is None else belief_tmpl
-                            if belief_json is not None:
-                                open_plain["belief"], open_canon["belief"] = belief_json
-                            canon_format = tmpl.canon_no_car if default_car else tmpl.canon
-                            canon = canon_format.format_map(open_canon)
-                            tail = f'{set_json}{canon},"seed":{seed_json}}}'
-                            if not specs:
-                                runs += [RunKey(sha256((head + tail).encode()).hexdigest()
-                                                [:RUN_ID_HEX], arm.name, arm.controller, v, i,
-                                                label)
-                                         for arm, _, head in arms_of_it]
-                                continue
-                            scenario_json = tmpl.plain.format_map(open_plain)
-                            for arm, options_plain, head in arms_of_it:
-                                rid = sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX]
-                                runs.append(RunSpec(
-                                    run_id=rid, campaign=campaign.name, seed=campaign.seed,
-                                    ice_set=i, controller=arm.controller, v_ref_mps=v,
-                                    scenario_json=scenario_json,
-                                    controller_options_json=options_plain,
-                                    trace_every=campaign.trace_every, arm=arm.name,
-                                    vehicle_preset=campaign.vehicle_preset, vehicle_fields=fields,
-                                    belief_fields=belief_fields, design_json=design_json,
-                                    grid_point=label, sample_json=sample,
-                                    spin_limit_deg=spin_limit,
-                                ))
+                        runs += form.runs(
+                            (plain_tmpl, belief_tmpl), _by_belief(in_scope, believed),
+                            open_plain, open_canon, default_car, set_json, v, i, label,
+                            design_json, sample)
                 yield RunGroup(i, patches, base_mu, car, runs)
+
+
+@dataclass(frozen=True)
+class _RunForm:
+    """What every run of an expansion shares, and the step that makes one speed's runs of one
+    set and grid point from the scenario's open parts (:meth:`runs`)."""
+
+    campaign: Campaign
+    specs: bool  # RunSpec (True) or RunKey (False)
+    fields: tuple[str, ...]  # the row's vehicle_<field> columns
+    belief_fields: tuple[str, ...]  # the row's belief_<field> columns
+    seed_json: str
+    spin_limit: float
+
+    def runs(self, templates: tuple, groups: list, open_plain: dict, open_canon: dict,
+             default_car: bool, set_json: str, v: float, i: int, label: str,
+             design_json: str, sample: str) -> list:
+        """The runs of ``groups`` (arms grouped by their believed car's JSON parts,
+        :func:`_by_belief`) at speed ``v`` of set ``i`` and grid point ``label``:
+        ``templates`` the speed's scenario without and with a belief, ``set_json`` the id's
+        canonical JSON from the set index on."""
+        sha256, c = hashlib.sha256, self.campaign
+        out: list = []
+        for belief_json, arms_of_it in groups:
+            tmpl = templates[0] if belief_json is None else templates[1]
+            if belief_json is not None:
+                open_plain["belief"], open_canon["belief"] = belief_json
+            canon_format = tmpl.canon_no_car if default_car else tmpl.canon
+            tail = f'{set_json}{canon_format.format_map(open_canon)},"seed":{self.seed_json}}}'
+            if not self.specs:
+                out += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
+                               arm.name, arm.controller, v, i, label)
+                        for arm, _, head in arms_of_it]
+                continue
+            scenario_json = tmpl.plain.format_map(open_plain)
+            out += [RunSpec(
+                run_id=sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
+                campaign=c.name, seed=c.seed, ice_set=i, controller=arm.controller,
+                v_ref_mps=v, scenario_json=scenario_json, controller_options_json=options_plain,
+                trace_every=c.trace_every, arm=arm.name, vehicle_preset=c.vehicle_preset,
+                vehicle_fields=self.fields, belief_fields=self.belief_fields,
+                design_json=design_json, grid_point=label, sample_json=sample,
+                spin_limit_deg=self.spin_limit,
+            ) for arm, options_plain, head in arms_of_it]
+        return out
 
 
 def _by_belief(arm_info: list, believed: dict | None) -> list[tuple[Any, list]]:
