@@ -66,19 +66,22 @@ def _finite(value: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _num(value: Any, digits: int = 3) -> str:
+def _formatted(value: Any, spec: str) -> str:
+    """``value`` in the format ``spec``, "–" where it is no finite number."""
     x = _finite(value)
-    return "–" if x is None else f"{x:.{digits}f}"
+    return "–" if x is None else format(x, spec)
+
+
+def _num(value: Any, digits: int = 3) -> str:
+    return _formatted(value, f".{digits}f")
 
 
 def _speed(value: Any) -> str:
-    x = _finite(value)
-    return "–" if x is None else f"{x:g}"
+    return _formatted(value, "g")
 
 
 def _signed(value: Any, digits: int = 3) -> str:
-    x = _finite(value)
-    return "–" if x is None else f"{x:+.{digits}f}"
+    return _formatted(value, f"+.{digits}f")
 
 
 def _percent(value: Any) -> str:
@@ -95,14 +98,12 @@ def _percent(value: Any) -> str:
 
 def _sig(value: Any, digits: int = 3) -> str:
     """A probability, a ratio or a difference to ``digits`` significant digits."""
-    x = _finite(value)
-    return "–" if x is None else f"{x:.{digits}g}"
+    return _formatted(value, f".{digits}g")
 
 
 def _count(value: Any) -> str:
     """A number of runs, rounded, with thousands separated."""
-    x = _finite(value)
-    return "–" if x is None else f"{x:,.0f}"
+    return _formatted(value, ",.0f")
 
 
 def _p(value: Any) -> str:
