@@ -14,7 +14,7 @@ from __future__ import annotations
 import itertools
 from typing import Any
 
-from drifteval.campaign.spec_types import Campaign, fail, show
+from drifteval.campaign.spec_types import Campaign, axis_ends, entry_json, fail, show
 from drifteval.vehicle import belief as belief_model
 from drifteval.vehicle import params as vehicle_params
 
@@ -27,10 +27,6 @@ def beliefs_of(table: Any) -> Belief | None:
         return None
     return tuple(sorted((name, (getattr(table, name).op, getattr(table, name).entry))
                         for name in table.model_fields_set))
-
-
-def _ends(entry: Any) -> tuple[float, ...]:
-    return tuple(entry) if isinstance(entry, tuple) else (entry.low, entry.high)
 
 
 def check_beliefs(campaign: Campaign, source: str) -> None:
@@ -50,7 +46,7 @@ def check_beliefs(campaign: Campaign, source: str) -> None:
                 fail(source, (*loc, field), "{ value = V } is refused for a field [vehicle] "
                      "varies (a grid axis or a distribution): the model error would differ "
                      "from car to car; give { relative = F } or { add = D }, got "
-                     f"{{ value = {show(_json(entry))} }}")
+                     f"{{ value = {show(entry_json(entry))} }}")
         if loc[0] == "arms" and gridded:
             fail(source, loc, f"is refused while [belief] has grid axes ({', '.join(gridded)}): "
                  "at each of their points this arm's runs would repeat; give the arm a "
@@ -78,18 +74,14 @@ def _constant(entry: Any) -> bool:
     return not isinstance(entry, tuple) and entry.low == entry.high
 
 
-def _json(entry: Any) -> Any:
-    return list(entry) if isinstance(entry, tuple) else entry.to_json()
-
-
 def _check_cars(campaign: Campaign, belief: Belief, loc_of, source: str) -> None:
     """The believed car is a car at every end of the belief's and the true car's ranges
     (``loc_of(field)``: the location of a refusal)."""
     if not belief:
         return
     base = vehicle_params.preset(campaign.vehicle_preset)
-    true_ends = [[(k, x) for x in _ends(v)] for k, v in campaign.vehicle]
-    belief_ends = [[(k, (op, x)) for x in _ends(e)] for k, (op, e) in belief]
+    true_ends = [[(k, x) for x in axis_ends(v)] for k, v in campaign.vehicle]
+    belief_ends = [[(k, (op, x)) for x in axis_ends(e)] for k, (op, e) in belief]
     for true_corner in itertools.product(*true_ends):
         try:
             car = base.replace(**dict(true_corner)).validate()

@@ -39,7 +39,7 @@ from drifteval.campaign.spec_types import (DISTRIBUTION_FORMS, ESTIMATE_METHODS,
                                            MAX_SEARCH_RUNS, MAX_SETS, MAX_TIME_S, MIN_STAGE_RUNS,
                                            NAME_PATTERN, SEARCH_METHODS, SENSITIVITY_METHODS,
                                            TABLES, Choice, Constant, Normal, SpecError, Uniform,
-                                           loop_jitter, show, spec_key)
+                                           axis_ends, loop_jitter, show, spec_key)
 from drifteval.scenario import friction, scenarios
 from drifteval.scenario import loop as loop_config
 from drifteval.sim import metrics
@@ -272,7 +272,7 @@ def _car_field(name: str):
     the field's range."""
 
     def check(entry):
-        for end in entry if isinstance(entry, tuple) else (entry.low, entry.high):
+        for end in axis_ends(entry):
             try:
                 vehicle_params.check_field(name, end)
             except vehicle_params.VehicleParamError as err:
@@ -289,9 +289,7 @@ _Vehicle = create_model(
     "_Vehicle", __base__=Table,
     preset=(Literal[tuple(vehicle_params.PRESETS)], vehicle_params.DEFAULT_PRESET),
     **{name: (Annotated[Axis, _car_field(name)], None) for name in vehicle_params.FIELDS})
-def _ends(entry) -> tuple:
-    """The values an Axis entry reaches at its ends: a grid's values, a support's ends."""
-    return entry if isinstance(entry, tuple) else (entry.low, entry.high)
+
 
 
 class _Change(Table):
@@ -314,7 +312,7 @@ class _Change(Table):
     def _positive(self):
         op = self.op
         entry = getattr(self, op)
-        if op == "relative" and not all(end > 0.0 for end in _ends(entry)):
+        if op == "relative" and not all(end > 0.0 for end in axis_ends(entry)):
             what = "every value" if isinstance(entry, tuple) else "the whole support"
             shown = show(entry if isinstance(entry, tuple) else entry.to_json())
             raise refuse(f"a relative factor must be > 0 over {what}, got {{ relative = "
@@ -352,7 +350,7 @@ def _channel(what: str, name: str):
 
     def check(entry):
         key = spec_key(("loop", what, name))
-        for end in entry if isinstance(entry, tuple) else (entry.low, entry.high):
+        for end in axis_ends(entry):
             _loop_check(key, loop_config.check_channel, name, end, noise=what == "noise")
         return entry
 

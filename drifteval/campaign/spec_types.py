@@ -520,13 +520,23 @@ def _grid(section: tuple[tuple[str, Any], ...]) -> list[dict[str, float]]:
             for combo in itertools.product(*[v for _, v in axes])]
 
 
+def axis_ends(entry: Any) -> tuple:
+    """The values an Axis entry (a grid's tuple or a distribution) reaches at its ends: the
+    grid's values, the distribution's support's ends."""
+    return tuple(entry) if isinstance(entry, tuple) else (entry.low, entry.high)
+
+
+def entry_json(entry: Any) -> Any:
+    """An Axis entry as a spec writes it: a grid as a list, a distribution as its JSON."""
+    return list(entry) if isinstance(entry, tuple) else entry.to_json()
+
+
 def _section_json(section: tuple[tuple[str, Any], ...]) -> dict[str, Any]:
-    return {k: list(v) if isinstance(v, tuple) else v.to_json() for k, v in section}
+    return {k: entry_json(v) for k, v in section}
 
 
 def _belief_json(belief: tuple[tuple[str, tuple[str, Any]], ...]) -> dict[str, Any]:
-    return {field: {op: list(e) if isinstance(e, tuple) else e.to_json()}
-            for field, (op, e) in belief}
+    return {field: {op: entry_json(e)} for field, (op, e) in belief}
 
 
 
