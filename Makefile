@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 LOCK := requirements.lock
 UV_VERSION := 0.13.15
 
-.PHONY: install test demo bench lock clean
+.PHONY: install test lint demo bench lock clean
 
 install: $(STAMP)
 
@@ -22,6 +22,9 @@ $(STAMP): pyproject.toml $(LOCK) Makefile
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check drifteval tests examples
 
 demo: $(STAMP)
 	$(BIN)/drifteval demo
@@ -38,7 +41,7 @@ bench: $(STAMP)
 lock:
 	$(PYTHON) -m venv .venv-lock
 	.venv-lock/bin/python -m pip install --quiet uv==$(UV_VERSION)
-	.venv-lock/bin/uv pip compile pyproject.toml --extra test --extra dask --generate-hashes \
+	.venv-lock/bin/uv pip compile pyproject.toml --extra test --extra dask --extra lint --generate-hashes \
 	    --python-version 3.11 --python-platform x86_64-unknown-linux-gnu -o $(LOCK)
 	rm -rf .venv-lock
 
