@@ -12,63 +12,23 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from typer.testing import CliRunner
 
 from drifteval.campaign.store import CampaignStore
-from drifteval.cli import app
-from tests.test_dask import loopback_cluster, loopback_scheduler  # noqa: F401 - fixtures
+from tests.helpers import (
+    ADAPTIVE_BASE,
+    ADAPTIVE_SEARCH,
+    ADAPTIVE_STAGES,
+    reproducible_rows,
+    run_cli,
+)
 
-runner = CliRunner()
-BASE = """
-[campaign]
-name = "{name}"
-seed = 5
-[scenario]
-kind = "s2"
-distance_m = 150
-[ice]
-patches = [{{ axle = "front", start_m = 40, length_m = {{ uniform = [5, 40] }} }}]
-[grid]
-controller = ["esc"]
-v_ref_mps = [25]
-"""
-# a sideslip limit of 2 deg: most runs 'fail', so the estimate reaches its estimation stages
-STAGES = """
-[failure]
-event = "spun"
-spin_limit_deg = 2
-[estimate]
-runs_per_stage = 20
-max_runs = 60
-target_rel_halfwidth = 0.05
-"""
-ESTIMATE = BASE + STAGES
-SEARCH = BASE + """
-[search]
-method = "tpe"
-runs = 8
-batch = 4
-"""
-# what differs between two runs of the same row: where, when and how fast it ran
-VOLATILE = {"host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
-            "wall_time_s", "batch_size", "batch_id", "esc_solve_ms_median", "git_commit",
-            "source_hash"}
-
-
-def run_cli(*args):
-    return runner.invoke(app, [str(a) for a in args])
+ESTIMATE = ADAPTIVE_BASE + ADAPTIVE_STAGES
 
 
 def spec(tmp_path: Path, text: str, name: str) -> Path:
     path = tmp_path / f"{name}.toml"
     path.write_text(text.format(name=name))
     return path
-
-
-def rows(folder: Path) -> pd.DataFrame:
-    frame = CampaignStore(folder).read_rows().to_pandas()
-    keep = [c for c in frame.columns if c not in VOLATILE]
-    return frame[keep].sort_values("run_id").reset_index(drop=True)
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +40,7 @@ def estimated(tmp_path_factory):
 
 
 def test_an_estimate_row_stores_what_its_weight_needs(estimated):
-    frame = rows(estimated)
+    frame = reproducible_rows(estimated)
     assert len(frame) == 60 and set(frame.sample_stage) == {0, 1, 2}
 
     # the nominal density of a length uniform on [5, 40]: 1/35 wherever it was drawn
@@ -97,7 +57,7 @@ def test_the_estimate_follows_from_the_store_alone(estimated):
     assert {"arm", "v_ref_mps", "event", "method", "p", "ci_low", "ci_high", "runs",
             "ess"} <= set(record)
     assert record["arm"] == "esc" and record["event"] == "spun" and record["method"] == "ce"
-    frame = rows(estimated)
+    frame = reproducible_rows(estimated)
     estimating = frame[frame.sample_stage >= record["exploration_runs"] // 20]
     assert len(estimating) == record["estimation_runs"] > 0
     weights = np.exp(estimating.sample_log_p - estimating.sample_log_q)
@@ -110,32 +70,31 @@ def test_a_stopped_estimate_resumes_to_the_same_rows(estimated, tmp_path):
     path = spec(tmp_path, ESTIMATE, "est")
     stopped = run_cli("run", path, "--results", tmp_path / "r", "--jobs", 1, "--max-runs", 25)
     assert stopped.exit_code == 0, stopped.output
-    assert len(rows(tmp_path / "r" / "est")) < 60
+    assert len(reproducible_rows(tmp_path / "r" / "est")) < 60
     status = run_cli("status", tmp_path / "r" / "est")
     assert "PARTIAL" in status.output or "left" in status.output
     resumed = run_cli("resume", tmp_path / "r" / "est", "--jobs", 1)
     assert resumed.exit_code == 0, resumed.output
-    pd.testing.assert_frame_equal(rows(tmp_path / "r" / "est"), rows(estimated))
+    pd.testing.assert_frame_equal(reproducible_rows(tmp_path / "r" / "est"),
+                                  reproducible_rows(estimated))
 
 
-@pytest.fixture(scope="module")
-def searched(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("search")
-    result = run_cli("run", spec(tmp, SEARCH, "srch"), "--results", tmp / "r", "--jobs", 1)
-    assert result.exit_code == 0, result.output
-    return tmp / "r" / "srch"
+@pytest.fixture
+def searched(adaptive_search_folder):
+    """The TPE search ``srch`` (:data:`tests.helpers.ADAPTIVE_SEARCH`), finished."""
+    return adaptive_search_folder
 
 
 def test_a_search_runs_its_points_as_rows_and_resumes_to_them(searched, tmp_path):
-    frame = rows(searched)
+    frame = reproducible_rows(searched)
     assert len(frame) == 8 and sorted(frame.ice_set) == list(range(8))
     again = tmp_path / "again.toml"
-    again.write_text(SEARCH.format(name="srch"))
+    again.write_text(ADAPTIVE_SEARCH.format(name="srch"))
     stopped = run_cli("run", again, "--results", tmp_path / "r", "--jobs", 1, "--max-runs", 6)
     assert stopped.exit_code == 0, stopped.output
     resumed = run_cli("resume", tmp_path / "r" / "srch", "--jobs", 1)
     assert resumed.exit_code == 0, resumed.output
-    pd.testing.assert_frame_equal(rows(tmp_path / "r" / "srch"), frame)
+    pd.testing.assert_frame_equal(reproducible_rows(tmp_path / "r" / "srch"), frame)
 
 
 def test_an_exported_failure_runs_again_to_the_same_margin(searched, tmp_path):
@@ -146,7 +105,7 @@ def test_an_exported_failure_runs_again_to_the_same_margin(searched, tmp_path):
     assert len(worst) >= 3 and worst == sorted(worst, key=lambda r: (r["margin"], r["run_id"]))
     rerun = run_cli("run", export, "--results", tmp_path / "r", "--jobs", 1)
     assert rerun.exit_code == 0, rerun.output
-    again = rows(tmp_path / "r" / "srch-failures").set_index("patch0_length_m")
+    again = reproducible_rows(tmp_path / "r" / "srch-failures").set_index("patch0_length_m")
     for run in worst:
         row = again.loc[run["parameters"]["ice.patches[0].length_m"]]
         assert row.margin_departed_m == run["margin"]  # bit for bit
@@ -182,7 +141,7 @@ def test_an_estimate_killed_mid_round_resumes_to_the_same_rows(estimated, tmp_pa
     assert len(CampaignStore(folder).done_ids()) < 60
     resumed = run_cli("resume", folder, "--jobs", 1)
     assert resumed.exit_code == 0, resumed.output
-    pd.testing.assert_frame_equal(rows(folder), rows(estimated))
+    pd.testing.assert_frame_equal(reproducible_rows(folder), reproducible_rows(estimated))
 
 
 @pytest.mark.slow
@@ -190,25 +149,26 @@ def test_an_estimate_on_a_dask_cluster_has_the_local_rows(estimated, tmp_path, l
     from drifteval._jax import cache_dir
 
     result = run_cli("run", spec(tmp_path, ESTIMATE, "est"), "--results", tmp_path / "r",
-                     "--backend", "dask", "--scheduler", loopback_cluster.address,
+                     "--executor", "dask", "--scheduler", loopback_cluster.address,
                      "--jax-cache", cache_dir())
     assert result.exit_code == 0, result.output
-    pd.testing.assert_frame_equal(rows(tmp_path / "r" / "est"), rows(estimated))
+    pd.testing.assert_frame_equal(reproducible_rows(tmp_path / "r" / "est"),
+                                  reproducible_rows(estimated))
 
 
 # a patch whose side is drawn per set ({ choice = [...] }): a categorical parameter
-SIDED = BASE.replace('length_m = {{ uniform = [5, 40] }} }}]',
+SIDED = ADAPTIVE_BASE.replace('length_m = {{ uniform = [5, 40] }} }}]',
                      'length_m = {{ uniform = [5, 40] }}, '
                      'side = {{ choice = ["left", "right"] }} }}]')
 
 
 def test_a_drawn_side_is_estimated_searched_and_exported_as_a_categorical(tmp_path):
-    assert SIDED != BASE
-    estimate = SIDED + STAGES.replace("max_runs = 60", "max_runs = 40")
+    assert SIDED != ADAPTIVE_BASE
+    estimate = SIDED + ADAPTIVE_STAGES.replace("max_runs = 60", "max_runs = 40")
     result = run_cli("run", spec(tmp_path, estimate, "est"), "--results", tmp_path / "r",
                      "--jobs", 1)
     assert result.exit_code == 0, result.output
-    frame = rows(tmp_path / "r" / "est")
+    frame = reproducible_rows(tmp_path / "r" / "est")
     assert len(frame) == 40 and set(frame.patch0_side) <= {"left", "right"}
     assert frame.design_ice_patches_0_side.equals(frame.patch0_side)  # the point's side ran
     # the nominal density: a uniform length on [5, 40] times an equal choice of two sides
@@ -217,7 +177,7 @@ def test_a_drawn_side_is_estimated_searched_and_exported_as_a_categorical(tmp_pa
     result = run_cli("run", spec(tmp_path, search, "srch"), "--results", tmp_path / "r",
                      "--jobs", 1)
     assert result.exit_code == 0, result.output
-    searched = rows(tmp_path / "r" / "srch")
+    searched = reproducible_rows(tmp_path / "r" / "srch")
     assert len(searched) == 6 and set(searched.patch0_side) <= {"left", "right"}
     export = tmp_path / "worst.toml"
     listed = run_cli("failures", tmp_path / "r" / "srch", "--json", "--closest", 6,
@@ -229,7 +189,8 @@ def test_a_drawn_side_is_estimated_searched_and_exported_as_a_categorical(tmp_pa
         '"ice.patches[0].side" = ' in export.read_text()
     rerun = run_cli("run", export, "--results", tmp_path / "r", "--jobs", 1)
     assert rerun.exit_code == 0, rerun.output
-    again = rows(tmp_path / "r" / "srch-failures").set_index(["patch0_length_m", "patch0_side"])
+    again = reproducible_rows(tmp_path / "r" / "srch-failures").set_index(
+        ["patch0_length_m", "patch0_side"])
     for run in worst:
         p = run["parameters"]
         row = again.loc[(p["ice.patches[0].length_m"], p["ice.patches[0].side"])]

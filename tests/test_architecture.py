@@ -3,6 +3,7 @@ its own), and no modules import each other in a circle, directly or through othe
 count every import statement: at module level, inside functions and under ``TYPE_CHECKING``."""
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -21,8 +22,9 @@ ALLOWED = {
                  "__init__"},
     "analysis": {"_io", "_lock", "campaign", "sim", "control", "scenario", "vehicle", "_pytree",
                  "_jax"},
-    # figures of the numbers: plots/campaign.py draws analysis.stats' tables, plots/grid.py and
-    # plots/compare.py analysis.grid's and analysis.stability's; analysis never imports plots
+    # figures of the numbers: plots/campaign.py draws analysis.stats' tables, plots/grid.py,
+    # plots/compare.py and plots/s3_sides.py analysis.grid's, analysis.stability's and
+    # analysis.s3_sides'; analysis never imports plots
     "plots": {"_io", "analysis", "campaign", "sim", "control", "scenario", "vehicle", "_pytree"},
     # what composes the numbers and the figures into pages (the report, the screening's output)
     "pages": {"_io", "plots", "analysis", "campaign", "sim", "control", "scenario", "vehicle",
@@ -32,13 +34,14 @@ ALLOWED = {
     "cli": {"_io", "bench", "pages", "analysis", "plots", "campaign", "sim", "control", "scenario",
             "vehicle", "_pytree", "_jax", "__init__", "_precompiled"},
 }
+# The one form of a deprecation warning is a leaf every layer may use.
+ALLOWED["_deprecation"] = set()
+for _imports in list(ALLOWED.values()):
+    _imports.add("_deprecation")
+ALLOWED["_deprecation"] = set()
 # Imports against the table that are known, each with where it goes; an entry goes when its
 # import does (test_known_exceptions_are_still_there says when).
-KNOWN_EXCEPTIONS = {
-    # plot_costs is a figure of the escape sides' costs (it takes the figures' rc settings): it
-    # moves to plots, beside the other figures of analysis' numbers
-    ("drifteval.analysis.s3_sides", "drifteval.plots.compare"),
-}
+KNOWN_EXCEPTIONS: set[tuple[str, str]] = set()
 
 
 def _layer(module: str) -> str:
@@ -165,3 +168,27 @@ def test_a_circle_through_imports_inside_functions_is_caught(tmp_path):
     assert cycles(graph(pkg, top_level_only=True)) == []  # invisible at module level
     assert cycles(graph(pkg)) == [["drifteval.vehicle.a", "drifteval.vehicle.b",
                                    "drifteval.vehicle.a"]]
+
+
+def _documented_layers() -> dict[str, set[str]]:
+    """docs/architecture.md's layer table: ``{layer: what it may import}``, read from the names in
+    backticks of each row's last column ("every layer but X" spelled out); the leaf
+    ``_deprecation``, which the text says every layer may use, added."""
+    text = (ROOT.parent / "docs" / "architecture.md").read_text()
+    table = text[text.index("| layer | what | may import |"):].split("\n\n")[0]
+    out = {}
+    for row in table.splitlines()[2:]:
+        layers, _, may = row.strip().strip("|").split(" | ")
+        names = {n.strip("/") for n in re.findall(r"`([^`]+)`", may)}
+        if may.startswith("every layer but"):
+            names = set(ALLOWED) - names - {"cli"}
+        for layer in re.findall(r"`([^`]+)`", layers):
+            out[layer.strip("/")] = names | {"_deprecation"}
+    return out
+
+
+def test_the_documented_layer_table_is_the_tested_one():
+    documented = _documented_layers()
+    for layer in ("vehicle", "scenario", "control", "sim", "campaign", "analysis", "plots",
+                  "pages", "bench", "cli"):
+        assert documented[layer] == ALLOWED[layer], layer

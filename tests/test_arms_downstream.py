@@ -19,6 +19,7 @@ from drifteval.campaign.spec import parse_campaign
 from drifteval.campaign.store import metric_fields
 from drifteval.pages import report
 from drifteval.plots import campaign as cplots
+from tests.helpers import page_section
 
 THREE_ARMS = """
 [campaign]
@@ -108,14 +109,6 @@ def three(tmp_path_factory):
     return {"folder": folder, "runs": stats.load_runs(folder), "spec": campaign.to_dict()}
 
 
-def section(page: str, title: str) -> str:
-    """The page from the heading starting with ``title`` to the next heading, whitespace
-    collapsed."""
-    start = page.index(f"<h2>{title}")
-    end = page.find("<h2>", start + 4)
-    return " ".join(page[start:end if end > 0 else None].split())
-
-
 # -- statistics ----------------------------------------------------------------------------------
 
 
@@ -201,7 +194,7 @@ def test_rows_without_an_arm_column_use_the_controller():
     assert pt.arm.tolist() == ["mpc", "mpc"] and (pt.baseline == "esc").all()
     assert pt.set_index("metric").loc["max_abs_lat_err_m", "n_arm_lower"] == 9
     assert set(stats.median_ci_table(old).arm) == {"esc", "mpc"}
-    # a folder with rows from before and after arms: the old rows' arm is their controller
+    # a folder with rows with and without an arm column: a row without one has its controller's arm
     mixed = pd.concat([old, esc.assign(arm="esc-soft")])
     assert set(stats.with_arm(mixed).arm) == {"esc", "mpc", "esc-soft"}
 
@@ -255,7 +248,7 @@ def test_three_arm_report_shows_every_arm_the_holm_family_and_the_failures(three
                               trace_figures=False)
     page = out.read_text(encoding="utf-8")
     arms = ("mpc", "esc-soft", "esc")
-    table = section(page, "Table I")
+    table = page_section(page, "Table I")
     for arm in arms:
         assert re.search(rf'<span class="arm"[^>]*>{arm}</span>', table)
     assert table.count("<tr") == 1 + 2 * 3  # header, speed x arm
@@ -266,7 +259,7 @@ def test_three_arm_report_shows_every_arm_the_holm_family_and_the_failures(three
         for k in (r.n_departed, r.n_beta_over_10deg):
             share, lo, hi = (report._percent(x) for x in stats.proportion_ci(k, r.n_ok))
             assert f'{k} <span class="ci">{share} [{lo}, {hi}]</span>' in table
-    paired = section(page, "Paired tests")
+    paired = page_section(page, "Paired tests")
     pt = stats.paired_tests(three["runs"], "esc", arms=list(arms))
     n = int(pt.p_value.notna().sum())
     assert n == 8 and f"Holm–Bonferroni correction was applied across the family of {n} tests" \
@@ -276,8 +269,8 @@ def test_three_arm_report_shows_every_arm_the_holm_family_and_the_failures(three
     assert "against esc" in paired
     for p in pt.p_holm:
         assert report._p(p) in paired  # the Holm-adjusted p of every test, as printed
-    assert section(page, "Arms").count("baseline</span>") == 1
-    failed = section(page, "Failed runs")
+    assert page_section(page, "Arms").count("baseline</span>") == 1
+    failed = page_section(page, "Failed runs")
     assert "timeout" in failed and "worker_died" in failed and "run ended: timeout" in failed
 
 
@@ -286,14 +279,14 @@ def test_s3_report_has_the_collision_table(tmp_path):
     rows = [{**config_columns(s), **s3_metrics(s)} for s in expand(campaign)]
     folder = write_folder(tmp_path / "s3syn", S3_SPEC, campaign.to_dict(), rows)
     page = report.build_report(folder, tmp_path / "s3.html", trace_figures=False).read_text()
-    table = section(page, "S3: collisions")
+    table = page_section(page, "S3: collisions")
     for column in ("N<sub>collided</sub>", "median min clearance [m]", "median max off road [m]",
                    "N<sub>|β|max &gt; 10°</sub>"):
         assert column in table
     assert "<h2>Table I" not in page
-    assert "0 of 12" in section(page, "Paired tests")  # mpc's clearance is never lower
+    assert "0 of 12" in page_section(page, "Paired tests")  # mpc's clearance is never lower
     assert "smallest min clearance" in page
-    assert "<h2>Outliers" in page and "ice_s_m 500" in section(page, "Outliers")
+    assert "<h2>Outliers" in page and "ice_s_m 500" in page_section(page, "Outliers")
 
 
 def test_report_escapes_what_it_shows(tmp_path, monkeypatch):
@@ -326,4 +319,4 @@ def test_report_escapes_what_it_shows(tmp_path, monkeypatch):
     assert "<b>x</b>" not in page and "&lt;b&gt;x&lt;/b&gt;" in page
     assert "<script>" not in page and "&lt;script&gt;" in page
     assert "&lt;i&gt;" in page  # the spec text
-    assert "&lt;b&gt;x&lt;/b&gt;" in section(page, "Paired tests")
+    assert "&lt;b&gt;x&lt;/b&gt;" in page_section(page, "Paired tests")

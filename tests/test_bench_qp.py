@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from drifteval.bench import qp
 from drifteval.cli import app
-from tests.test_cli import one_error_line
+from tests.helpers import one_error_line, run_cli
 
 # S2 at 25 m/s to 180 m: past the first ice patch (front axle, 147-157 m), about 375 QPs
 SPEED_MPS, DISTANCE_M = 25.0, 180.0
@@ -142,7 +142,7 @@ def test_bad_input_is_one_line(tmp_path):
         (["--osqp", "polishing=maybe"], "Error: --osqp polishing must be true or false"),
         (["--osqp", "rho=1", "--osqp", "rho=2"], "Error: --osqp gives rho twice"),
     ]:
-        one_error_line(["bench", "qp", *args], start)
+        one_error_line(run_cli("bench", "qp", *args), start)
 
 
 def test_json_has_the_documented_keys_and_a_file_replays_as_the_run(tmp_path):

@@ -1,64 +1,24 @@
-"""Campaigns end to end on tiny specs (ESC, 150-300 m; one with the MPC at 200 m): resume runs
+"""Campaigns end to end on tiny specs (ESC, 150-300 m; one with the MPC): resume runs
 only what is missing, --extend only adds runs, --retry-failed reruns failures, a raising run is a
-row, a busy folder is refused, Ctrl-C keeps what finished, and the metrics are bit-identical for
---jobs 1, --jobs 2 and a campaign killed with SIGKILL and resumed. Tables say how complete they
-are; queries go through DuckDB."""
+row, a busy folder is refused, and the metrics are bit-identical for --jobs 1, --jobs 2, another
+joblib backend and a campaign killed with SIGKILL and resumed. Tables say how complete they are;
+queries go through DuckDB. Ctrl-C is tests/test_ctrl_c.py's."""
 
 import json
 import os
 import signal
 import subprocess
-import sys
-import time
-from pathlib import Path
 
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from typer.testing import CliRunner
 
-from drifteval.campaign.expand import expand
 from drifteval.campaign.spec import load_campaign
 from drifteval.campaign.store import CampaignStore
-from drifteval.cli import app
 from drifteval.sim.metrics import METRIC_COLUMNS
+from tests.helpers import DRIFTEVAL, rows, run_cli, wait_for_run_file, write_spec
 
-runner = CliRunner()
-DRIFTEVAL = [sys.executable, "-m", "drifteval.cli"]
 SIMULATED_METRICS = [m for m in METRIC_COLUMNS if m != "wall_time_s"]  # all but the timing
-
-
-def write_spec(path: Path, *, name="c", seed=1, sets=3, speeds=(20, 25), controllers=("esc",),
-               distance_m=150) -> Path:
-    path.write_text(f"""
-[campaign]
-name = "{name}"
-seed = {seed}
-[scenario]
-kind = "s2"
-distance_m = {distance_m}
-[ice]
-sets = {sets}
-patches = [
-  {{ axle = "front", start_m = 40, length_m = {{ uniform = [5, 15] }} }},
-  {{ axle = "rear", start_m = 90, length_m = {{ uniform = [5, 15] }} }},
-]
-[grid]
-controller = {json.dumps(list(controllers))}
-v_ref_mps = {json.dumps(list(speeds))}
-""")
-    return path
-
-
-def run_cli(*args: str):
-    result = runner.invoke(app, [str(a) for a in args])
-    return result
-
-
-def rows(folder: Path) -> pd.DataFrame:
-    return CampaignStore(folder).read_rows().to_pandas().sort_values("run_id").reset_index(drop=True)
-
-
 
 
 # -- resume, extend, retry ------------------------------------------------------------------------
@@ -181,18 +141,10 @@ def test_a_busy_folder_is_refused(tmp_path):
 # -- bit-identical metrics: --jobs 1, --jobs 2, killed and resumed --------------------------------
 
 
-def _wait_for_run_file(folder: Path, proc: subprocess.Popen, timeout_s: float = 180.0) -> None:
-    t0 = time.monotonic()
-    while not list((folder / "runs").glob("*.parquet")):
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() - t0 < timeout_s, "no run finished in time"
-        time.sleep(0.02)
-
-
 @pytest.mark.slow
 def test_metrics_are_bit_identical_for_jobs_1_jobs_2_and_kill_and_resume(tmp_path):
-    spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(20, 25), controllers=("mpc", "esc"),
-                      distance_m=200)
+    # 150 m: both patches (40-55 m, 90-105 m) and the recovery after them
+    spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(20, 25), controllers=("mpc", "esc"))
     one, two, killed = tmp_path / "one", tmp_path / "two", tmp_path / "killed"
     result = run_cli("run", spec, "--results", one, "--jobs", 1)
     assert result.exit_code == 0, result.output
@@ -201,7 +153,7 @@ def test_metrics_are_bit_identical_for_jobs_1_jobs_2_and_kill_and_resume(tmp_pat
 
     proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(killed),
                              "--jobs", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _wait_for_run_file(killed / "c", proc)
+    wait_for_run_file(killed / "c", proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     n_before = len(CampaignStore(killed / "c").done_ids())
@@ -228,85 +180,6 @@ def test_metrics_are_bit_identical_for_jobs_1_jobs_2_and_kill_and_resume(tmp_pat
     cores = pinned.groupby("worker_pid").worker_core.agg(set)
     assert all(len(c) == 1 for c in cores) and len(set.union(set(), *cores)) == len(cores)
     assert frames[0].worker_core.notna().all()  # --jobs 1: this process, pinned for the pool
-
-
-def test_ctrl_c_keeps_finished_runs_and_says_how_to_resume(tmp_path):
-    spec = write_spec(tmp_path / "c.toml", sets=8, distance_m=300)  # 16 ESC runs
-    res = tmp_path / "results"
-    # Python's Ctrl-C handler in the launcher even where the suite itself runs with SIGINT
-    # ignored (a background job of a non-interactive shell), or Python would keep ignoring it;
-    # set by the launcher itself, not by a preexec_fn, which would run Python in a fork of this
-    # JAX-loaded process (a deadlock risk; Python warns of it)
-    launcher = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
-                "from drifteval.cli import main; main()")
-    proc = subprocess.Popen([sys.executable, "-c", launcher, "run", str(spec), "--results",
-                             str(res), "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_for_run_file(res / "c", proc)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
-    store = CampaignStore(res / "c")
-    done = store.done_ids()
-    assert proc.returncode == 130, err
-    assert f"interrupted: {len(done)} runs done of 16, resume with: drifteval resume {res / 'c'}" \
-        in err
-    assert not store.lock_path.exists() and not list(store.folder.rglob(".*.tmp"))
-    for run_id in done:  # every file that counts is complete
-        assert pq.read_table(store.run_path(run_id)).num_rows == 1
-    summary = pq.read_table(store.tables_dir / "summary.parquet").to_pandas()
-    assert summary.n_done.sum() == len(done) < 16 and summary.n_expected.sum() == 16
-
-
-class _InterruptInFinalizer:
-    """Ctrl-C pressed while Python runs a finalizer (pyarrow's ParquetWriter.__del__ in the
-    launcher, once): the KeyboardInterrupt is raised inside ``__del__`` and dropped."""
-
-    def __del__(self):
-        os.kill(os.getpid(), signal.SIGINT)
-        for _ in range(10_000):  # the handler runs at a bytecode boundary, still in here
-            pass
-
-
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the dropped one
-@pytest.mark.parametrize("ignored", [False, True], ids=["sigint", "sigint-ignored"])
-def test_ctrl_c_dropped_in_a_finalizer_still_stops_the_pool(tmp_path, monkeypatch, ignored):
-    import io
-
-    import drifteval.campaign.pool as pool
-    import drifteval.campaign.pool.inline as inline
-    from drifteval.campaign.runner import RunResult
-
-    spec = write_spec(tmp_path / "c.toml", sets=4, speeds=(15, 20, 25))
-    specs = list(expand(load_campaign(spec)))
-    monkeypatch.setattr(inline, "run_task", lambda task, worker=False: [
-        RunResult(run_id=s.run_id, row={"status": "ok"}, trace=None) for s in task])
-    stored = []
-
-    def on_result(result, spec):
-        stored.append(result.run_id)
-        if len(stored) == 1:
-            if ignored:
-                assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
-                os.kill(os.getpid(), signal.SIGINT)
-            else:
-                _InterruptInFinalizer()  # dropped at once: "Exception ignored in ..."
-
-    before = signal.signal(signal.SIGINT, signal.SIG_IGN if ignored else signal.default_int_handler)
-    term = signal.getsignal(signal.SIGTERM)
-    try:
-        outcome = pool.run_pool(specs, jobs=1, on_result=on_result,
-                                progress=pool.Progress(io.StringIO()))
-        assert signal.getsignal(signal.SIGINT) is (
-            signal.SIG_IGN if ignored else signal.default_int_handler)  # given back
-        assert signal.getsignal(signal.SIGTERM) is term
-    finally:
-        signal.signal(signal.SIGINT, before)
-    by_id = {s.run_id: s for s in specs}
-    if ignored:  # an ignored SIGINT stays ignored: nothing stops the pool
-        assert not outcome.interrupted and len(stored) == len(specs) == 12
-    else:  # stopped once the task running when the key was pressed is stored: 4 runs at 15 m/s
-        assert outcome.interrupted and len(stored) == outcome.n_done == 4
-        assert {by_id[i].v_ref_mps for i in stored} == {15.0}
 
 
 def test_another_joblib_backend_gives_the_rows_of_the_local_pool(tmp_path):

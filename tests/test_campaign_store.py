@@ -7,45 +7,19 @@ import os
 import subprocess
 import sys
 import textwrap
-from datetime import datetime, timezone
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from drifteval.campaign.expand import expand
-from drifteval.campaign.runner import RunResult, config_columns
 from drifteval.campaign.spec import parse_campaign
 from drifteval.campaign.store import CampaignStore, LockError, run_schema
-
-SPEC = """
-[campaign]
-name = "st"
-seed = 1
-[scenario]
-kind = "s2"
-distance_m = 150
-[ice]
-sets = 2
-patches = [ { axle = "rear", start_m = 60, length_m = { uniform = [5, 15] } } ]
-[grid]
-controller = ["esc"]
-v_ref_mps = [20]
-"""
-
-
-def fake_result(run, **metrics) -> RunResult:
-    row = config_columns(run)
-    row.update(mean_abs_lat_err_m=0.1, max_abs_lat_err_m=0.5, max_abs_beta_deg=3.0,
-               departed=False, aborted=False, status="ok", message="reached", error=None,
-               host="h", worker_pid=1, worker_core=0, worker_core_shared=False,
-               started_at=datetime.now(timezone.utc), wall_time_s=0.1, drifteval_version="0")
-    row.update(metrics)
-    return RunResult(run_id=run.run_id, row=row, trace=None)
+from tests.helpers import TWO_RUN_SPEC, fake_result
 
 
 def test_a_run_is_done_when_its_file_exists_and_temporary_files_never_count(tmp_path):
-    runs = expand(parse_campaign(SPEC))
+    runs = expand(parse_campaign(TWO_RUN_SPEC))
     store = CampaignStore(tmp_path / "st")
     store.runs_dir.mkdir(parents=True)
     # what a writer killed mid-write leaves behind
@@ -60,7 +34,7 @@ def test_a_run_is_done_when_its_file_exists_and_temporary_files_never_count(tmp_
 
 
 def test_rows_follow_the_explicit_schema_with_the_run_spec_in_the_metadata(tmp_path):
-    runs = expand(parse_campaign(SPEC))
+    runs = expand(parse_campaign(TWO_RUN_SPEC))
     store = CampaignStore(tmp_path / "st")
     store.write_result(fake_result(runs[0], esc_intervention_time_s=1.5), runs[0],
                        spec_hash="abc", git_commit="deadbeef")
@@ -84,7 +58,7 @@ def test_rows_follow_the_explicit_schema_with_the_run_spec_in_the_metadata(tmp_p
 def test_rows_read_by_id_and_column_are_those_of_the_full_read(tmp_path):
     """read_rows(run_ids, columns) reads only those files' columns: the same values as the
     full read, and a file under another run's name is skipped by both."""
-    runs = expand(parse_campaign(SPEC))
+    runs = expand(parse_campaign(TWO_RUN_SPEC))
     store = CampaignStore(tmp_path / "st")
     for k, run in enumerate(runs):
         store.write_result(fake_result(run, max_abs_lat_err_m=0.5 + k), run, spec_hash="abc",
@@ -134,7 +108,7 @@ def test_two_workers_get_two_cores_and_a_third_shares(tmp_path):
         import os, sys, time
         from drifteval.campaign import runner
         core = runner.pin_to_free_core()
-        print(core, sorted(os.sched_getaffinity(0)), runner._CORE["shared"], flush=True)
+        print(core, sorted(os.sched_getaffinity(0)), runner.CORE["shared"], flush=True)
         sys.stdin.read()  # hold the claim until the test closes stdin
     """)
     env = dict(os.environ, DRIFTEVAL_CORE_LOCKS=str(tmp_path / "cores"))

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from drifteval.cli import app
 from drifteval.sim.metrics import METRIC_COLUMNS
+from tests.helpers import one_error_line, run_cli
 
 runner = CliRunner()
 
@@ -20,15 +21,6 @@ COMMANDS = (
     ["plot", "compare"], ["plot", "campaign"], ["analyze", "stability"], ["bench", "plant"],
     ["bench", "mpc"], ["bench", "store"],
 )
-
-
-def one_error_line(args, start):
-    result = runner.invoke(app, args)
-    assert result.exit_code == 2, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(start), result.stderr
-    assert "Traceback" not in result.output and result.stdout == ""
-    return lines[0]
 
 
 @pytest.mark.parametrize(
@@ -80,12 +72,12 @@ def one_error_line(args, start):
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, start):
-    one_error_line(args, start)
+    one_error_line(run_cli(*args), start)
 
 
 def test_other_car_options_are_checked_in_any_scenario():
     for kind in ("s2", "s3"):  # an oncoming car may drive on any scenario's road
-        line = one_error_line(["simulate", "--scenario", kind, "--other-brake", "2"],
+        line = one_error_line(run_cli("simulate", "--scenario", kind, "--other-brake", "2"),
                               "Error: --other-brake ")
         assert "brake_level must be in [0, 1]" in line
 
@@ -99,13 +91,13 @@ def test_other_car_options_are_checked_in_any_scenario():
     (["table", ".", "extra"], "Error: Got unexpected extra argument(s) (extra)"),
 ])
 def test_unknown_options_and_missing_arguments_are_one_line(args, start):
-    one_error_line(args, start)
+    one_error_line(run_cli(*args), start)
 
 
 def test_plot_trace_rejects_a_non_trace_file(tmp_path):
     bogus = tmp_path / "x.parquet"
     bogus.write_text("not parquet")
-    line = one_error_line(["plot", "trace", str(bogus), "-o", str(tmp_path / "x.png")],
+    line = one_error_line(run_cli("plot", "trace", bogus, "-o", tmp_path / "x.png"),
                           f"Error: TRACE '{bogus}' is not a drifteval trace")
     assert not (tmp_path / "x.png").exists() and line
 

@@ -18,13 +18,13 @@ import pytest
 pytest.importorskip(
     "vehiclemodels", reason="the reference model needs the PyPI package commonroad-vehicle-models"
 )
-from scipy.integrate import solve_ivp  # noqa: E402
-from vehiclemodels.parameters_vehicle2 import parameters_vehicle2  # noqa: E402
-from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st  # noqa: E402
+from scipy.integrate import solve_ivp
+from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
+from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st
 
-from drifteval.vehicle import integrators  # noqa: E402
-from drifteval.vehicle import single_track as st  # noqa: E402
-from drifteval.vehicle.params import LC500  # noqa: E402
+from drifteval.vehicle import integrators
+from drifteval.vehicle import single_track as st
+from drifteval.vehicle.params import LC500
 
 C_PER_LOAD = 10.0  # 1/rad: axle cornering stiffness per newton of axle load, both axles
 MU = 1.0

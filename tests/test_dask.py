@@ -2,16 +2,13 @@
 processes) gives the rows of the local pool, bit for bit, also when a worker is killed with
 SIGKILL in the middle of a run: the scheduler reruns its run elsewhere and the parent stores it
 once. Workers are set up by the plugin (compilation cache, float64, core pinning), must run the
-parent's code, and the CLI refuses bad backend options in one line."""
+parent's code, and the CLI refuses bad executor options in one line."""
 
-import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import pandas as pd
 import pyarrow.parquet as pq
@@ -19,81 +16,12 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from drifteval.campaign.store import CampaignStore  # noqa: E402
-from tests.test_campaign_runs import rows, run_cli, write_spec  # noqa: E402
+from drifteval.campaign.store import CampaignStore
+from tests.helpers import DRIFTEVAL, rows, run_cli, wait_until, write_spec
 
-DRIFTEVAL = [sys.executable, "-m", "drifteval.cli"]
-DASK = [sys.executable, "-m", "dask"]
 # Provenance: where and when a run ran, not what it computed.
 PROVENANCE = ["host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
               "wall_time_s", "batch_size", "batch_id"]
-
-
-def _wait(condition, what: str, timeout_s: float = 60.0, procs=()) -> None:
-    t0 = time.monotonic()
-    while not condition():
-        for proc in procs:
-            assert proc.poll() is None, f"{proc.args} exited while waiting for {what}"
-        assert time.monotonic() - t0 < timeout_s, f"timed out waiting for {what}"
-        time.sleep(0.02)
-
-
-@pytest.fixture
-def loopback_scheduler(tmp_path):
-    """A `dask scheduler` on 127.0.0.1 and ``add_workers(n)``, which starts one-thread
-    `dask worker` processes (no nanny, so a killed worker stays dead), as on a cluster's nodes."""
-    work = tmp_path / "cluster"
-    work.mkdir()
-    log = open(work / "cluster.log", "wb")
-    procs: list[subprocess.Popen] = []
-    cluster = SimpleNamespace(address=None, workers=[])
-
-    def start(*args) -> subprocess.Popen:
-        proc = subprocess.Popen([*DASK, *map(str, args)], cwd=work, stdout=log,
-                                stderr=subprocess.STDOUT)
-        procs.append(proc)
-        return proc
-
-    def add_workers(n: int) -> None:
-        for _ in range(n):
-            i = len(cluster.workers)
-            cluster.workers.append(start(
-                "worker", cluster.address, "--nthreads", "1", "--no-nanny", "--host",
-                "127.0.0.1", "--no-dashboard", "--name", f"w{i}", "--local-directory",
-                work / f"w{i}"))
-
-    cluster.add_workers = add_workers
-    try:
-        scheduler_file = work / "scheduler.json"
-        start("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-              "--scheduler-file", scheduler_file)
-        _wait(lambda: scheduler_file.is_file() and scheduler_file.stat().st_size > 0,
-              "the scheduler", procs=procs)
-        cluster.address = json.loads(scheduler_file.read_text())["address"]
-        assert cluster.address.startswith("tcp://127.0.0.1:")
-        yield cluster
-    finally:
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        log.close()
-
-
-@pytest.fixture
-def loopback_cluster(loopback_scheduler):
-    """The scheduler with two workers, both registered."""
-    from distributed import Client
-
-    loopback_scheduler.add_workers(2)
-    with Client(loopback_scheduler.address, timeout=30) as client:
-        client.wait_for_workers(2, timeout=90)
-    return loopback_scheduler
 
 
 def _traces(folder: Path) -> dict[str, pd.DataFrame]:
@@ -113,7 +41,7 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
     # batches for 2 workers, so one is still running when the first batch's rows appear
     spec = write_spec(tmp_path / "c.toml", sets=3, speeds=(15, 20, 25), distance_m=600)
     on_dask, local = tmp_path / "dask", tmp_path / "local"
-    dask_options = ["--backend", "dask", "--scheduler", loopback_cluster.address,
+    dask_options = ["--executor", "dask", "--scheduler", loopback_cluster.address,
                     "--jax-cache", cache_dir()]
 
     # a first launch on the cluster stops after 2 runs; the next one resumes it
@@ -129,7 +57,7 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_pool_bit_for_bit(tmp_
                              *map(str, dask_options), "--allow-code-change"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        _wait(lambda: len(store.done_ids()) > 2, "a run of the resumed launch", timeout_s=120,
+        wait_until(lambda: len(store.done_ids()) > 2, "a run of the resumed launch", timeout_s=120,
               procs=[proc])
         # SIGKILL a worker in the middle of a run
         # (a lambda: cloudpickle sends it by value, the workers cannot import this module)
@@ -182,7 +110,7 @@ def test_workers_are_set_up_by_the_plugin(tmp_path, loopback_cluster):
     from distributed import Client
     from joblib.parallel import get_active_backend
 
-    from drifteval.campaign.dask_backend import dask_parallel, worker_info
+    from drifteval.campaign.pool.dask import dask_parallel, worker_info
 
     cache = tmp_path / "jax-cache"
     logs: list[str] = []
@@ -203,7 +131,7 @@ def test_workers_are_set_up_by_the_plugin(tmp_path, loopback_cluster):
 
 
 def test_workers_with_other_code_are_refused():
-    from drifteval.campaign.dask_backend import check_workers, environment
+    from drifteval.campaign.pool.dask import check_workers, environment
 
     mine = environment()
     same = {"tcp://127.0.0.1:1": {"host": "a", "environment": dict(mine)}}
@@ -213,23 +141,23 @@ def test_workers_with_other_code_are_refused():
     assert "tcp://127.0.0.1:2 on b" in problem and "jax 0.0.1" in problem
 
 
-def test_bad_backend_options_are_one_line_errors(tmp_path, monkeypatch):
-    import drifteval.campaign.dask_backend as dask_backend
+def test_bad_executor_options_are_one_line_errors(tmp_path, monkeypatch):
+    import drifteval.campaign.pool.dask as dask_pool
 
     spec = write_spec(tmp_path / "c.toml", sets=1, speeds=(20,))
     res = tmp_path / "results"
     cases = [
-        (["--backend", "spark"], "--backend must be one of local, dask"),
-        (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler needs the backend dask"),
-        (["--jax-cache", tmp_path], "--jax-cache needs the backend dask"),
-        (["--backend", "dask", "--scheduler", "127.0.0.1:8786"], "like tcp://HOST:PORT"),
+        (["--executor", "spark"], "--executor must be one of local, dask"),
+        (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler needs the executor dask"),
+        (["--jax-cache", tmp_path], "--jax-cache needs the executor dask"),
+        (["--executor", "dask", "--scheduler", "127.0.0.1:8786"], "like tcp://HOST:PORT"),
     ]
     for options, message in cases:
         result = run_cli("run", spec, "--results", res, *options)
         assert result.exit_code == 2 and message in result.output, result.output
         assert not res.exists()
-    monkeypatch.setattr(dask_backend, "CONNECT_TIMEOUT_S", 1.0)
-    result = run_cli("run", spec, "--results", res, "--backend", "dask", "--scheduler",
+    monkeypatch.setattr(dask_pool, "CONNECT_TIMEOUT_S", 1.0)
+    result = run_cli("run", spec, "--results", res, "--executor", "dask", "--scheduler",
                      "tcp://127.0.0.1:9")
     assert result.exit_code == 2, result.output
     assert "cannot reach a Dask scheduler at tcp://127.0.0.1:9" in result.output
@@ -240,7 +168,7 @@ def test_bad_backend_options_are_one_line_errors(tmp_path, monkeypatch):
 def test_workers_that_join_later_take_part(tmp_path, loopback_scheduler):
     spec = write_spec(tmp_path / "c.toml", sets=5, speeds=(20, 25), distance_m=600)  # 10 runs
     proc = subprocess.Popen([*DRIFTEVAL, "run", str(spec), "--results", str(tmp_path / "r"),
-                             "--backend", "dask", "--scheduler", loopback_scheduler.address],
+                             "--executor", "dask", "--scheduler", loopback_scheduler.address],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         head = []  # the launch finds no worker and waits
@@ -261,23 +189,22 @@ def test_workers_that_join_later_take_part(tmp_path, loopback_scheduler):
 
 @pytest.mark.slow
 def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(tmp_path,
-                                                                               monkeypatch):
+                                                                               monkeypatch, register_controller):
     """The end state of a killed worker is the local pool's: the scheduler may retry the run
     (``allowed-failures``); once it gives up (KilledWorker), the run is a ``worker_died`` row, the
     campaign goes on, and --retry-failed reruns it."""
     import dask
 
-    from drifteval.control.registry import CONTROLLERS
     from tests.fault_plugins import DIE_ONCE_MARKER
 
-    monkeypatch.setitem(CONTROLLERS, "esc_die_once", "tests.fault_plugins:make_esc_die_once")
+    register_controller("esc_die_once", "tests.fault_plugins:make_esc_die_once")
     marker = tmp_path / "died"
     monkeypatch.setenv(DIE_ONCE_MARKER, str(marker))
     spec = write_spec(tmp_path / "c.toml", sets=2, controllers=("esc_die_once",))  # 4 runs
     res = tmp_path / "r"
     # the LocalCluster's scheduler runs in this process: no retry of a task whose worker died
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        result = run_cli("run", spec, "--results", res, "--backend", "dask", "--jobs", 2)
+        result = run_cli("run", spec, "--results", res, "--executor", "dask", "--jobs", 2)
     assert result.exit_code == 0, result.output
     frame = rows(res / "c")
     died = frame[frame.status != "ok"]
@@ -285,7 +212,7 @@ def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(
     # queued behind the dying run fails with it (KilledWorker names both): 1 or 2 such rows
     assert len(frame) == 4 and set(died.status) == {"worker_died"} and 1 <= len(died) <= 2
     assert "KilledWorker" in died.message.iloc[0] and marker.exists()
-    result = run_cli("run", spec, "--results", res, "--backend", "dask", "--jobs", 2,
+    result = run_cli("run", spec, "--results", res, "--executor", "dask", "--jobs", 2,
                      "--retry-failed")
     assert result.exit_code == 0, result.output
     clean = run_cli("run", spec, "--results", tmp_path / "clean", "--jobs", 1)
@@ -297,16 +224,14 @@ def test_a_run_whose_dask_worker_dies_is_worker_died_and_retry_failed_reruns_it(
                                   check_exact=True)
 
 
-def test_a_hanging_run_on_dask_ends_as_timeout_and_the_others_go_on(tmp_path, monkeypatch):
+def test_a_hanging_run_on_dask_ends_as_timeout_and_the_others_go_on(tmp_path, register_controller):
     """The per-run limit holds on a cluster too: the task runs in a thread of its
     own and, past the limit, comes back as the local pool's ``timeout`` row; the campaign goes
     on and ends."""
-    from drifteval.control.registry import CONTROLLERS
-
-    monkeypatch.setitem(CONTROLLERS, "sleepy", "tests.fault_plugins:make_sleepy")
+    register_controller("sleepy", "tests.fault_plugins:make_sleepy")
     spec = write_spec(tmp_path / "c.toml", sets=1, speeds=(20,), controllers=("sleepy", "esc"))
     t0 = time.monotonic()
-    result = run_cli("run", spec, "--results", tmp_path / "r", "--backend", "dask", "--jobs", 2,
+    result = run_cli("run", spec, "--results", tmp_path / "r", "--executor", "dask", "--jobs", 2,
                      "--run-timeout", 12)  # ESC: ~1 s a run; slack for a loaded machine
     assert result.exit_code == 0, result.output
     assert time.monotonic() - t0 < 120

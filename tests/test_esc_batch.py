@@ -17,10 +17,9 @@ from drifteval.campaign import runner
 from drifteval.campaign.runner import batch_key
 from drifteval.campaign.spec import load_campaign
 from drifteval.campaign.expand import expand
-from drifteval.control.registry import CONTROLLERS
 from drifteval.sim.metrics import METRIC_COLUMNS
 from tests.fault_plugins import DIE_ONCE_MARKER
-from tests.test_campaign_runs import rows, run_cli, write_spec
+from tests.helpers import rows, run_cli, write_spec
 
 METRICS = [m for m in METRIC_COLUMNS if m != "wall_time_s"]
 
@@ -98,10 +97,10 @@ def test_an_esc_and_mpc_campaign_is_bit_identical_for_jobs_2_jobs_1_and_a_resume
     assert a[a.controller == "mpc"].started_at.nunique() == 6  # one task per MPC run
 
 
-def test_the_progress_counts_every_busy_worker(tmp_path, monkeypatch):
+def test_the_progress_counts_every_busy_worker(tmp_path, register_controller):
     # a worker gets its next run before the results of its last are stored, so while runs are
-    # left the log says both workers are running (it said 1: the count was taken in between)
-    monkeypatch.setitem(CONTROLLERS, "host_esc", "tests.fault_plugins:make_host_esc")
+    # left the log says both workers are running (a count taken in between would say 1)
+    register_controller("host_esc", "tests.fault_plugins:make_host_esc")
     spec = write_spec(tmp_path / "c.toml", sets=4, speeds=(20, 25), controllers=("host_esc",),
                       distance_m=60)
     result = run_cli("run", spec, "--results", tmp_path / "r", "--jobs", 2)
@@ -113,8 +112,8 @@ def test_the_progress_counts_every_busy_worker(tmp_path, monkeypatch):
 
 
 def test_a_worker_killed_in_a_batch_fails_its_runs_and_retry_failed_reruns_them(tmp_path,
-                                                                              monkeypatch):
-    monkeypatch.setitem(CONTROLLERS, "esc_die_in_worker",
+                                                                              monkeypatch, register_controller):
+    register_controller("esc_die_in_worker",
                         "tests.fault_plugins:make_esc_die_in_worker")
     marker = tmp_path / "died"
     monkeypatch.setenv(DIE_ONCE_MARKER, str(marker))
@@ -158,16 +157,17 @@ def test_a_batch_past_its_limit_ends_its_runs_as_timeout(tmp_path, jobs):
     assert sum(r["n_failed"] for r in table) == 2
 
 
-def test_run_on_dask_worker_returns_timeout_rows_past_the_limit(tmp_path, monkeypatch):
+def test_a_remote_task_returns_timeout_rows_past_the_limit(tmp_path, register_controller):
     """The Dask task's own limit, in this process: a run that hangs comes back as a
     ``timeout`` row after the limit, the one a local pool writes."""
-    from drifteval.campaign.pool import run_on_dask_worker
+    from drifteval.campaign.pool import run_task_remotely
+    from drifteval.control.registry import registered
 
-    monkeypatch.setitem(CONTROLLERS, "sleepy", "tests.fault_plugins:make_sleepy")
+    register_controller("sleepy", "tests.fault_plugins:make_sleepy")
     spec = write_spec(tmp_path / "c.toml", sets=1, speeds=(20,), controllers=("sleepy",))
     (run,) = expand(load_campaign(spec))
     t0 = time.monotonic()
-    (result,) = run_on_dask_worker([run], dict(CONTROLLERS), 3.0)
+    (result,) = run_task_remotely([run], registered(), 3.0)
     assert 3.0 <= time.monotonic() - t0 < 10.0
     assert result.row["status"] == "timeout" and result.trace is None
     assert result.row["message"].startswith("no result within the 3 s limit: stopped")
@@ -179,7 +179,7 @@ def test_run_on_dask_worker_returns_timeout_rows_past_the_limit(tmp_path, monkey
 def test_an_alarm_swallowed_by_a_gc_callback_comes_again():
     """A ``--jobs 1`` run's time limit is a SIGALRM raising RunTimeout; where the raise lands in
     a gc callback (JAX has one) Python drops it, so the alarm must repeat until one lands."""
-    from drifteval.campaign.pool import RunTimeout, _raise_timeout
+    from drifteval.campaign.pool import RunTimeout, raise_timeout
 
     landed = []
 
@@ -190,7 +190,7 @@ def test_an_alarm_swallowed_by_a_gc_callback_comes_again():
             while time.perf_counter() < t_end:  # the first alarm (10 ms) lands in here
                 pass
 
-    previous = signal.signal(signal.SIGALRM, _raise_timeout)
+    previous = signal.signal(signal.SIGALRM, raise_timeout)
     caught = False
     try:
         gc.callbacks.append(slow_callback)

@@ -16,16 +16,16 @@ from drifteval.analysis import adaptive
 from drifteval.campaign.launch import load_folder_campaign
 from drifteval.campaign.store import CampaignStore
 from drifteval.pages import report
-from tests.test_adaptive import BASE, SEARCH, STAGES, run_cli
+from tests.helpers import ADAPTIVE_BASE, ADAPTIVE_STAGES, run_cli
 
 PNG = b"\x89PNG\r\n\x1a\n"
 # a sideslip limit of 2 deg: most runs 'fail', so the estimate reaches its estimation stages;
 # a second arm, a softer lane keeper, runs the estimation draws too
-ESTIMATE = BASE.replace('["esc"]', '["esc", "esc-soft"]') + """
+ESTIMATE = ADAPTIVE_BASE.replace('["esc"]', '["esc", "esc-soft"]') + """
 [arms.esc-soft]
 controller = "esc"
-options = {{ k_lk_radpm = 0.045 }}""" + STAGES
-ORDINARY = BASE.replace("[ice]\n", "[ice]\nsets = 4\n")
+options = {{ k_lk_radpm = 0.045 }}""" + ADAPTIVE_STAGES
+ORDINARY = ADAPTIVE_BASE.replace("[ice]\n", "[ice]\nsets = 4\n")
 
 
 def campaign_folder(tmp: Path, text: str, name: str) -> Path:
@@ -41,9 +41,10 @@ def estimated(tmp_path_factory):
     return campaign_folder(tmp_path_factory.mktemp("estimate"), ESTIMATE, "est")
 
 
-@pytest.fixture(scope="module")
-def searched(tmp_path_factory):
-    return campaign_folder(tmp_path_factory.mktemp("search"), SEARCH, "srch")
+@pytest.fixture
+def searched(adaptive_search_folder):
+    """The TPE search ``srch`` (:data:`tests.helpers.ADAPTIVE_SEARCH`), finished."""
+    return adaptive_search_folder
 
 
 def section(page: str, anchor: str) -> str:

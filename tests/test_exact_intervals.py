@@ -20,8 +20,7 @@ from drifteval.campaign.launch import load_folder_campaign
 from drifteval.campaign.store import TIMEOUT, CampaignStore
 from drifteval.cli import app
 from drifteval.pages import report
-from tests.test_arms_downstream import section
-from tests.test_failed_outcomes import blank_metrics, write_folder
+from tests.helpers import blank_metrics, page_section, write_folder
 
 runner = CliRunner()
 SPEC = """
@@ -224,14 +223,14 @@ def test_mcnemar_on_a_folder_pairs_the_counted_runs_and_drops_a_lost_one(s2):
 
 
 def test_the_report_shows_each_share_with_its_interval_and_the_discordant_pairs(s2, page):
-    table = section(page, "Table I")
+    table = page_section(page, "Table I")
     for r in s2["table"].itertuples():
         n = r.n_ok + r.n_ended
         for k in (r.n_departed, r.n_beta_over_10deg):
             share, low, high = (report._percent(x) for x in (k / n, *scipy_ci(k, n)))
             assert f'{k} <span class="ci">{share} [{low}, {high}]</span>' in table
     assert "Clopper–Pearson" in table
-    paired = section(page, "Paired counts")
+    paired = page_section(page, "Paired counts")
     assert "McNemar's exact test" in paired
     b, c = 5, 2  # mpc against esc, departures at 25 m/s (see the folder test)
     assert (f'<td class="num">{b}</td><td class="num">{c}</td> '

@@ -1,11 +1,10 @@
 """The expansion's random draws and run ids are the same bits as numpy's Generators give them:
 the uniform draws of a block of sets are computed without a Generator
-(:func:`drifteval.campaign.expand.first_randoms`), and the ids, the rows' drawn values and the
+(:func:`drifteval.campaign.seeding.first_randoms`), and the ids, the rows' drawn values and the
 dry run's lines of the shipped specs and of specs with [vehicle], base_mu, normal and S3
-distributions stay what they were before that change (digests taken with the earlier
-expansion). JAX is configured before use however it is first imported."""
+distributions are the golden digests below, taken with an expansion that drew every value from
+its own Generator. JAX is configured before use however it is first imported."""
 
-import hashlib
 import json
 import subprocess
 import sys
@@ -16,10 +15,11 @@ import numpy as np
 import pytest
 
 from drifteval.campaign import expand as expand_module
-from drifteval.campaign.expand import (base_mu_of_set, first_randoms, ice_set, iter_run_groups,
-                                       iter_runs, iter_set_draws, other_set, vehicle_set)
-from drifteval.campaign.launch import dry_run_lines
+from drifteval.campaign.expand import (base_mu_of_set, ice_set, iter_run_groups, iter_runs,
+                                       iter_set_draws, other_set, vehicle_set)
+from drifteval.campaign.seeding import first_randoms
 from drifteval.campaign.spec import Normal, Uniform, load_campaign, parse_campaign
+from tests.helpers import digests
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -115,8 +115,8 @@ v_ref_mps = [25]
 """,
 }
 
-# name: (runs, sha256 of the run ids in run order, sha256 of the dry run's lines), from the
-# expansion before first_randoms and iter_run_groups (commit d450c71)
+# name: (runs, sha256 of the run ids in run order, sha256 of the dry run's lines), taken with the
+# expansion that drew every value from its own Generator
 GOLDEN = {
     "drift-vs-nodrift": (90, "14d7ad679ca935e51cfd6eb1", "f67cef671cd9a65d8637ad8c"),
     "paper-table1-lc500-paper": (600, "753965d16b9703accaf50111", "e805bbe16ace71187020ea76"),
@@ -124,8 +124,8 @@ GOLDEN = {
     "s2-lc500-paper": (2, "2a6be9aa66595fb8eb8c64a1", "62e5d55f1bf576392d59baea"),
     "s3-oncoming": (54, "34d89d613d467f21dfde8f48", "c7923f6ae5b57e5281675d95"),
     # sensitivity-s2 with its 27 parameters (the real loop's six added), real-loop and the docs'
-    # spec with its [loop] section: from the expansion of the commit that added [loop] (the
-    # docs' spec without [loop] still gives the 240-run digests of d450c71, checked then)
+    # spec with its [loop] section: taken when [loop] was added (the docs' spec without [loop]
+    # gave the same 240 runs as before it)
     "sensitivity-s2": (448, "dfd5e79f3c6385c3491372ca", "d3d274821a8b1de09d8039f0"),
     "real-loop": (2400, "38e717319388436b8ccf4529", "38bae10e126c67512233bd5e"),
     "smoke": (16, "460016357620eaf93da96180", "a81aacc3dfd3f4ee2ba729e4"),
@@ -161,14 +161,6 @@ def campaigns() -> dict:
 
 
 CAMPAIGNS = campaigns()
-
-
-def digests(campaign) -> tuple[int, str, str]:
-    results = "/nonexistent/drifteval-results"
-    ids = "".join(r.run_id for r in iter_runs(campaign))
-    lines = "\n".join(dry_run_lines(campaign, results)).replace(results, "<results>")
-    return (campaign.n_runs, hashlib.sha256(ids.encode()).hexdigest()[:24],
-            hashlib.sha256(lines.encode()).hexdigest()[:24])
 
 
 def test_every_shipped_spec_has_a_golden_digest():

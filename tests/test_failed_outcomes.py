@@ -16,13 +16,11 @@ from typer.testing import CliRunner
 
 from drifteval.analysis import stats
 from drifteval.campaign.aggregate import summary_table, table_title
-from drifteval.campaign.expand import expand
 from drifteval.campaign.launch import load_folder_campaign
-from drifteval.campaign.runner import config_columns
-from drifteval.campaign.spec import parse_campaign
-from drifteval.campaign.store import TIMEOUT, WORKER_DIED, CampaignStore, metric_fields
+from drifteval.campaign.store import TIMEOUT, WORKER_DIED, CampaignStore
 from drifteval.cli import app
 from drifteval.pages import report
+from tests.helpers import blank_metrics, write_folder
 
 runner = CliRunner()
 SPEC = """
@@ -69,14 +67,6 @@ LOST = {("mpc", 1): TIMEOUT, ("esc", 2): WORKER_DIED, ("mpc", 3): "error"}
 FAILED_MAX_ERR, DIVERGED_MAX_ERR = 6.0, 2.5
 
 
-def blank_metrics():
-    row = {name: (False if str(kind) == "bool" else math.nan) for name, kind in metric_fields()}
-    return {**row, "status": "ok", "error": None, "message": "reached s = 800 m",
-            "host": "testhost", "git_commit": "abc123", "drifteval_version": "0.1.0",
-            "spec_hash": "feedbeef", "wall_time_s": 1.0,
-            "started_at": pd.Timestamp("2025-01-01T00:00:00Z")}
-
-
 def s2_metrics(spec):
     """ok runs: mpc max error 0.2 + 0.1 i, esc twice that (never departed); then the ended and
     lost runs of SOLVER_FAILED, DIVERGED and LOST."""
@@ -100,24 +90,6 @@ def s2_metrics(spec):
                    status=status, message=f"run ended: {status}", error=status)
     row["departed"] = bool(row["max_abs_lat_err_m"] > 1.85)
     return row
-
-
-def write_folder(folder, spec_text, metrics):
-    """A campaign folder holding every run of ``spec_text`` as rows of ``metrics(spec)``."""
-    campaign = parse_campaign(spec_text, source=f"{folder.name}.toml")
-    (folder / "runs").mkdir(parents=True)
-    runs = expand(campaign)
-    manifest = {"format": 1, "campaign": campaign.name, "spec_source": f"{folder.name}.toml",
-                "spec_text": spec_text, "spec": campaign.to_dict(),
-                "spec_hash": campaign.spec_hash(), "n_runs": len(runs),
-                "drifteval_version": "0.1.0", "git_commit": "abc123",
-                "created_at": "2025-01-01T00:00:00+00:00",
-                "updated_at": "2025-01-01T01:00:00+00:00", "history": []}
-    (folder / "manifest.json").write_text(json.dumps(manifest))
-    rows = [{**config_columns(s), **metrics(s)} for s in runs]
-    for row in rows:
-        pd.DataFrame([row]).to_parquet(folder / "runs" / f"{row['run_id']}.parquet", index=False)
-    return folder, pd.DataFrame(rows)
 
 
 @pytest.fixture(scope="module")
@@ -343,10 +315,8 @@ def make_steer_off(scenario=None, **options):
 
 @pytest.mark.slow
 def test_a_run_that_spun_off_and_failed_its_solve_is_a_departed_row_in_the_table(tmp_path,
-                                                                                 monkeypatch):
-    from drifteval.control.registry import CONTROLLERS
-
-    monkeypatch.setitem(CONTROLLERS, "steer_off", "tests.test_failed_outcomes:make_steer_off")
+                                                                                 register_controller):
+    register_controller("steer_off", "tests.test_failed_outcomes:make_steer_off")
     spec = tmp_path / "c.toml"
     spec.write_text("""
 [campaign]

@@ -17,9 +17,8 @@ import pytest
 
 from drifteval.campaign import provenance
 from drifteval.campaign.store import CampaignStore
-from drifteval.control.registry import CONTROLLERS
 from tests.fault_plugins import DIE_ONCE_MARKER
-from tests.test_campaign_runs import DRIFTEVAL, rows, run_cli, write_spec
+from tests.helpers import DRIFTEVAL, one_error_line, rows, run_cli, write_spec
 
 # What a row computed (not where, when or by which process it ran).
 PROVENANCE_COLUMNS = ["host", "worker_pid", "worker_core", "worker_core_shared", "started_at",
@@ -37,22 +36,10 @@ def snapshot(folder: Path) -> dict[str, bytes]:
             if p.is_file()}
 
 
-def one_line_error(result, code: int = 2, *, after_log: bool = False) -> str:
-    """The error line of a failed command: its only stderr line (``after_log``: the last one,
-    after the launch's log lines)."""
-    assert result.exit_code == code, result.output
-    lines = result.stderr.splitlines()
-    errors = [line for line in lines if line.startswith("Error: ")]
-    assert len(errors) == 1 and lines[-1] == errors[0], result.stderr
-    assert after_log or len(lines) == 1, result.stderr
-    assert "Traceback" not in result.output
-    return errors[0]
-
-
 @pytest.fixture
-def plugins(monkeypatch):
-    monkeypatch.setitem(CONTROLLERS, "sleepy", "tests.fault_plugins:make_sleepy")
-    monkeypatch.setitem(CONTROLLERS, "esc_die_once", "tests.fault_plugins:make_esc_die_once")
+def plugins(register_controller):
+    register_controller("sleepy", "tests.fault_plugins:make_sleepy")
+    register_controller("esc_die_once", "tests.fault_plugins:make_esc_die_once")
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +119,7 @@ def test_the_default_run_timeout_comes_from_the_spec(tmp_path):
     spec.write_text(spec.read_text().replace("seed = 1", "seed = 1\nrun_timeout_s = 90"))
     assert run_timeout(load_campaign(spec)) == 90.0
     bad = run_cli("run", spec, "--results", tmp_path / "r", "--run-timeout", "-1")
-    assert "--run-timeout must be a number of seconds > 0" in one_line_error(bad)
+    assert "--run-timeout must be a number of seconds > 0" in one_error_line(bad)
 
 
 # -- 3. a damaged run file -----------------------------------------------------------------------
@@ -192,7 +179,7 @@ def test_a_source_or_version_change_is_refused_on_resume(tmp_path, monkeypatch, 
                           ({"source_hash": "f" * 16}, f"source_hash {real['source_hash']} -> ")]:
         monkeypatch.setattr(provenance, "current", lambda change=change: {**real, **change})
         for args in (["resume", res / "c"], ["run", spec, "--results", res, "--extend"]):
-            err = one_line_error(run_cli(*args, "--jobs", 1))
+            err = one_error_line(run_cli(*args, "--jobs", 1))
             assert words in err and "--allow-code-change" in err
         assert snapshot(res / "c") == before and len(count_runs) == 2
 
@@ -234,7 +221,7 @@ def test_a_query_cannot_write_or_read_outside_the_folder(reference, tmp_path, sq
     monkeypatch.chdir(tmp_path)
     before = snapshot(folder)
     result = run_cli("query", folder, sql.format(folder=folder, run_file=run_file))
-    err = one_line_error(result)
+    err = one_error_line(result)
     assert "read-only" in err or "Permission Error" in err, err
     assert "secret" not in result.output and "root:" not in result.output
     assert snapshot(folder) == before and not list(tmp_path.iterdir())
@@ -264,7 +251,7 @@ def test_a_full_disk_is_one_line_and_leaves_the_store_as_it_was(tmp_path, monkey
     assert run_cli("run", spec, "--results", res, "--jobs", 1, "--max-runs", 2).exit_code == 0
     before = snapshot(res / "c")
     monkeypatch.setattr(pq, "write_table", _no_space)
-    err = one_line_error(run_cli("resume", res / "c", "--jobs", 1), after_log=True)
+    err = one_error_line(run_cli("resume", res / "c", "--jobs", 1), after_log=True)
     assert "No space left on device" in err and "/traces/" in err  # the first write of a run
     assert snapshot(res / "c") == before
 
@@ -272,7 +259,7 @@ def test_a_full_disk_is_one_line_and_leaves_the_store_as_it_was(tmp_path, monkey
     # folder behind
     monkeypatch.undo()
     monkeypatch.setattr(os, "fsync", _no_space)
-    err = one_line_error(run_cli("run", spec, "--results", tmp_path / "new", "--jobs", 1))
+    err = one_error_line(run_cli("run", spec, "--results", tmp_path / "new", "--jobs", 1))
     assert "No space left on device" in err and "nothing was changed" in err
     assert not (tmp_path / "new" / "c").exists()
     monkeypatch.undo()
@@ -282,7 +269,7 @@ def test_a_full_disk_is_one_line_and_leaves_the_store_as_it_was(tmp_path, monkey
     monkeypatch.setattr(store_module, "atomic_write_bytes", lambda path, data: (
         real_bytes(path, data) if path.name != "manifest.json" else store_module._guard(
             path, lambda: _no_space())))
-    err = one_line_error(run_cli("run", spec, "--results", tmp_path / "new", "--jobs", 1),
+    err = one_error_line(run_cli("run", spec, "--results", tmp_path / "new", "--jobs", 1),
                          after_log=False)
     assert "No space left on device" in err and "manifest.json" in err
     assert not (tmp_path / "new" / "c").exists()
@@ -292,9 +279,9 @@ def test_an_unusable_results_folder_or_manifest_is_one_line(tmp_path, reference)
     spec, _ = reference
     afile = tmp_path / "afile"
     afile.write_text("x")
-    assert "--results must be a folder" in one_line_error(
+    assert "--results must be a folder" in one_error_line(
         run_cli("run", spec, "--results", afile))
-    assert "cannot use" in one_line_error(run_cli("run", spec, "--results", afile / "sub"))
+    assert "cannot use" in one_error_line(run_cli("run", spec, "--results", afile / "sub"))
     assert afile.read_text() == "x"
 
     res = tmp_path / "r"
@@ -304,16 +291,17 @@ def test_an_unusable_results_folder_or_manifest_is_one_line(tmp_path, reference)
     before = snapshot(res / "c")
     for args in (["run", spec, "--results", res, "--jobs", 1], ["resume", res / "c"],
                  ["status", res / "c"], ["table", res / "c"]):
-        err = one_line_error(run_cli(*args))
+        err = one_error_line(run_cli(*args))
         assert f"{manifest} is damaged" in err
     assert snapshot(res / "c") == before
     # a query needs no manifest: the rows are still there to read
     assert run_cli("query", res / "c", "SELECT count(*) FROM runs").exit_code == 0
 
     for cmd in ("resume", "status", "table"):
-        err = one_line_error(run_cli(cmd, tmp_path / "nowhere"))
+        err = one_error_line(run_cli(cmd, tmp_path / "nowhere"))
         assert "is not a directory" in err
-    assert "is not a directory" in one_line_error(run_cli("query", tmp_path / "nowhere", "SELECT 1"))
+    refused = one_error_line(run_cli("query", tmp_path / "nowhere", "SELECT 1"))
+    assert "is not a directory" in refused
 
 
 # -- 7. the launcher killed ten times ------------------------------------------------------------
@@ -321,8 +309,8 @@ def test_an_unusable_results_folder_or_manifest_is_one_line(tmp_path, reference)
 
 @pytest.mark.slow
 def test_ten_sigkills_of_the_launcher_then_resume_give_the_uninterrupted_rows(tmp_path):
-    # 480 ESC runs: 30 batches of BATCH_LANES = 16 (a launch stores a batch or two, or three
-    # now that a batch takes well under a second, before its kill)
+    # 480 ESC runs: 30 batches of BATCH_LANES = 16 (a launch stores one to three batches, each
+    # well under a second, before its kill)
     spec = write_spec(tmp_path / "c.toml", sets=240, speeds=(20, 25), distance_m=400)
     reference = run_cli("run", spec, "--results", tmp_path / "ref", "--jobs", 2)
     assert reference.exit_code == 0, reference.output

@@ -130,7 +130,7 @@ def test_a_folder_reads_its_road_from_its_manifest_wherever_it_is_read(work, tmp
     assert out.exit_code == 0 and "2 of 2 runs (complete)" in out.stdout, out.output
     out = runner.invoke(app, ["check", str(folder)])
     assert out.exit_code == 0, out.output
-    assert out.stdout.splitlines() == [f"alone: 4 file(s) read in full, nothing to repair"]
+    assert out.stdout.splitlines() == ["alone: 4 file(s) read in full, nothing to repair"]
     out = runner.invoke(app, ["report", str(folder), "-o", str(tmp_path / "report.html")])
     assert out.exit_code == 0, out.output
     assert "PARTIAL" not in (tmp_path / "report.html").read_text(encoding="utf-8")

@@ -13,7 +13,7 @@ from drifteval.campaign.launch import load_folder_campaign
 from drifteval.campaign.spec import parse_campaign
 from drifteval.campaign.store import CampaignStore
 from drifteval.cli import app
-from tests.test_failed_outcomes import blank_metrics, write_folder
+from tests.helpers import blank_metrics, write_folder
 
 SPEC = """
 [campaign]

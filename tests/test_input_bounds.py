@@ -170,7 +170,7 @@ def test_the_longest_road_is_a_road_and_one_step_longer_is_none():
           suppress_health_check=list(HealthCheck))
 @given(low=st.floats(0.0, MAX_LATENCY_S), high=st.floats(0.0, MAX_LATENCY_S),
        jitter=st.one_of(st.none(), st.floats(0.0, 0.01)))
-@example(low=0.9994, high=0.99999, jitter=None)  # the issue's: rounds to 1 s
+@example(low=0.9994, high=0.99999, jitter=None)  # a latency that rounds to 1 s
 @example(low=0.0, high=0.9986, jitter=0.0012)  # rounds to 0.999 s, and its jitter past 1 s
 def test_a_latency_the_check_accepts_is_a_loop_at_every_draw(low, high, jitter):
     """Whatever the check lets through, each end of the latency's support, rounded to the plant

@@ -12,7 +12,7 @@ from drifteval._jax import jnp
 from drifteval.scenario.scenarios import make_scenario
 from drifteval.sim import closed_loop, metrics
 from drifteval.vehicle.params import LC500
-from tests.test_s3 import state
+from tests.helpers import double_track_state
 
 L, W = LC500.body_length_m, LC500.body_width_m
 
@@ -23,7 +23,7 @@ L, W = LC500.body_length_m, LC500.body_width_m
     (L + 0.4, 0.0, 0.4),  # apart: the clearance
 ])
 def test_the_signed_distance_of_two_bodies(dx, dy, want):
-    ego, other = state(), state(X=dx, Y=dy)
+    ego, other = double_track_state(), double_track_state(X=dx, Y=dy)
     got = metrics.signed_distance(ego[None], other[None], LC500, LC500)[0]
     assert got == pytest.approx(want, abs=1e-12)
     A = metrics.body_rectangle_jax(jnp.asarray(ego), LC500)
@@ -34,8 +34,9 @@ def test_the_signed_distance_of_two_bodies(dx, dy, want):
 
 def test_the_hand_made_pass_margins():
     t = np.arange(5.0)
-    ego = np.stack([state(X=10.0 * k, vx=10.0, e=-1.85, s=10.0 * k) for k in range(5)])
-    hit = np.stack([state(X=40.0 - 10.0 * k, Y=1.0, psi=np.pi, vx=10.0) for k in range(5)])
+    ego = np.stack([double_track_state(X=10.0 * k, vx=10.0, e=-1.85, s=10.0 * k) for k in range(5)])
+    hit = np.stack([double_track_state(X=40.0 - 10.0 * k, Y=1.0, psi=np.pi, vx=10.0)
+                    for k in range(5)])
     kw = dict(e_ref_m=-1.85, lane_half_width_m=1.85, abort_lat_err_m=20.0, left_edge_m=3.7,
               right_edge_m=-3.7, params=LC500)
     m = metrics.state_metrics(t, ego, X_other=hit, **kw)

@@ -11,7 +11,7 @@ from drifteval.vehicle import single_track as st
 from drifteval.vehicle.params import LC500
 
 ROAD = paper_road()
-# the strictest OSQP termination: a tight tolerance, the duality gap too (the pre-issue-14 set)
+# the strictest OSQP termination: a tight tolerance, the duality gap too (OSQP 1.x's defaults)
 TIGHT = dict(osqp_eps=1e-6, osqp_check_dualgap=True, osqp_adaptive_rho=True,
              osqp_check_termination=10, osqp_alpha=1.6, osqp_scaling=10)
 

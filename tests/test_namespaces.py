@@ -77,11 +77,9 @@ v_ref_mps = [20]
 
 
 @pytest.fixture
-def plugin(monkeypatch):
-    from drifteval.control.registry import CONTROLLERS
-
+def plugin(monkeypatch, register_controller):
     # this very module (by the name pytest imported it as), so that PLAN is the tests' own
-    monkeypatch.setitem(CONTROLLERS, "reporter", f"{__name__}:make_reporter")
+    register_controller("reporter", f"{__name__}:make_reporter")
     monkeypatch.setenv("DRIFTEVAL_COMPACT_MIN_FILES", "1000")  # keep one file per run
     monkeypatch.setitem(PLAN, "info", {})
     monkeypatch.setitem(PLAN, "namespace", None)
@@ -220,21 +218,16 @@ def test_a_namespace_that_would_reach_harness_columns_is_refused(namespace, why)
         reports.summary_columns(C(), {"x": 1.0})
 
 
-def test_no_harness_column_starts_with_a_namespace_a_controller_may_use():
-    """Every column of a run row and of a trace, with another car, a real loop, a car grid and
-    a design point, starts with a reserved word: :data:`reports.RESERVED` is complete."""
-    from drifteval.campaign.expand import expand
-    from drifteval.campaign.runner import config_columns
-    from drifteval.campaign.spec import parse_campaign
-
-    spec = parse_campaign("""
+# another car, a real loop and a car grid: the run row and trace with the most harness columns
+EVERY_COLUMN_SPEC = """
 [campaign]
 name = "all"
 seed = 1
 [scenario]
 kind = "s3"
+distance_m = 40
 [ice]
-sets = 1
+sets = 2
 [grid]
 controller = ["esc"]
 v_ref_mps = [20]
@@ -244,14 +237,41 @@ m = [1800, 1900]
 latency_s = 0.02
 [loop.noise]
 r_radps = 0.01
-""")
-    names = set(config_columns(expand(spec)[0])) | set(run_schema(4).names) | set(METRIC_COLUMNS)
+"""
+
+
+@pytest.fixture(scope="module")
+def template():
+    """The runs of :data:`EVERY_COLUMN_SPEC` (4, one arm) and the result of its first, run for
+    real once: the fuzz below stores its row with made-up summaries (no simulation per
+    example), and its row and trace hold every column the harness writes for such a run."""
+    from drifteval.campaign.expand import expand
+    from drifteval.campaign.runner import run_one
+    from drifteval.campaign.spec import parse_campaign
+
+    spec = parse_campaign(EVERY_COLUMN_SPEC)
+    runs = expand(spec)
+    result = run_one(runs[0])
+    assert result.row["status"] == "ok", result.row["message"]
+    return spec, runs, result
+
+
+def test_no_harness_column_starts_with_a_namespace_a_controller_may_use(template):
+    """Every column of a real run's row and trace (:data:`EVERY_COLUMN_SPEC`), of the run
+    schema, and of the rows of a design point, a grid point, a road and a lateral patch, starts
+    with a reserved word: :data:`reports.RESERVED` is complete. The controller's own columns
+    (its namespaces') are not the harness's."""
+    from drifteval.campaign.runner import config_columns
+    from drifteval.control.esc import ESCController
+
+    _, runs, result = template
+    trace = set(result.trace.columns)
+    assert set(closed_loop.LOOP_COLUMNS) <= trace and {"other_X_m", "clearance_m"} <= trace
+    controllers = set(reports.namespaces_of(ESCController))
+    names = {n for n in set(result.row) | trace if n.split("_")[0] not in controllers}
+    names |= set(config_columns(runs[0])) | set(run_schema(4).names) | set(METRIC_COLUMNS)
     names |= {"design_vehicle_m", "grid_point", "road_name", "road_hash", "patch0_side",
-              "patch0_e_from_m", "patch0_e_to_m"}
-    names |= set(closed_loop.LOOP_COLUMNS) | set(closed_loop.INPUT_COLUMNS)
-    names |= set(closed_loop.MU_COLUMNS) | {n for n, _ in outcome._STATE_COLUMNS}
-    names |= {"t_s", "s_m", "e_m", "lat_err_m", "beta_rad", "V_mps", "dphi_rad", "clearance_m",
-              "other_X_m", "other_V_mps"}  # the trace's own columns (outcome._trace_frame)
+              "patch0_e_from_m", "patch0_e_to_m"}  # rows of other specs
     free = [n for n in names if not reports.reserved(n.split("_")[0])]
     assert not free
 
@@ -346,19 +366,6 @@ _VALUES = st.one_of(
 _SUMMARIES = st.lists(st.dictionaries(_KEYS, _VALUES, max_size=4), min_size=1, max_size=4)
 
 
-@pytest.fixture(scope="module")
-def template(tmp_path_factory):
-    """One real run's result and the specs of a few runs of one arm (no simulation per
-    example: the fuzz goes through the closed loop's summary step and the store)."""
-    from drifteval.campaign.expand import expand
-    from drifteval.campaign.runner import run_one
-    from drifteval.campaign.spec import parse_campaign
-
-    spec = parse_campaign(SPEC.format(sets=4).replace('"reporter"', '"esc"'))
-    runs = expand(spec)
-    return spec, runs, run_one(runs[0])
-
-
 class _Plugin:
     name = "fuzzed"
 
@@ -376,7 +383,7 @@ def test_random_summaries_never_corrupt_harness_columns_nor_wedge_the_folder(
     store = CampaignStore(folder)
     harness = {k: v for k, v in base.row.items()}
     for run, summary in zip(runs, summaries):
-        status, message, columns = outcome._summary(_Plugin(), None, "ok", "",
+        status, message, columns = outcome.controller_summary(_Plugin(), None, "ok", "",
                                                     summary_of=lambda _: summary)
         assert all(c.startswith("ctl_") for c in columns)
         row = {**harness, "run_id": run.run_id, "ice_set": run.ice_set, **columns,
@@ -392,18 +399,66 @@ def test_random_summaries_never_corrupt_harness_columns_nor_wedge_the_folder(
     assert run_query(store, "SELECT count(*) AS n FROM runs")["n"][0] == len(summaries)
 
 
-@settings(max_examples=200, deadline=None, derandomize=True)
-@given(summary=st.dictionaries(_KEYS, _VALUES, max_size=6))
-def test_a_summary_is_stored_in_the_namespace_or_refused_as_a_whole(summary):
-    try:
+def _column(key: str) -> str:
+    """The column of a plugin's summary key: its own name in the default namespace, else
+    prefixed with it."""
+    return key if key.startswith("ctl_") and len(key) > 4 else "ctl_" + key
+
+
+# valid summaries: keys of letters, digits and _ naming distinct columns (whatever their case),
+# values numbers (bools, numpy scalars and 0-d arrays among them) or strings
+_GOOD_KEYS = st.from_regex(r"[A-Za-z0-9_]{1,20}", fullmatch=True)
+_GOOD_VALUES = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**30, 10**30),
+    st.booleans(), st.text(max_size=8),
+    st.sampled_from([np.float32(1.5), np.int64(3), np.bool_(True), np.array(2.0)]),
+)
+_GOOD_SUMMARIES = st.dictionaries(_GOOD_KEYS, _GOOD_VALUES, max_size=6).filter(
+    lambda d: len({_column(k).lower() for k in d}) == len(d))
+# one bad entry (key, value, the words of its refusal); a key "mode" comes first for the
+# duplicate, whose column ctl_mode it names again
+_BAD_ENTRIES = st.sampled_from([
+    ("a b", 1.0, "is not a valid column name"), ("", 1.0, "is not a valid column name"),
+    ("x-y", 1.0, "is not a valid column name"), (7, 1.0, "is not a valid column name"),
+    ("k" * 70, 1.0, "makes the column ctl_kkkkkkkkkkkkkkkk... of 74 characters"),
+    ("ctl_mode", 1.0, "names the column 'ctl_mode' as the key 'mode' does"),
+    ("v", None, "has the value None of type NoneType"),
+    ("v", [1], "has the value [1] of type list"), ("v", {"a": 1}, "of type dict"),
+    ("v", 10**400, "of type int; summary values are numbers or strings"),
+    ("v", "\ud800", "has a string that is not valid UTF-8"),
+])
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(summary=_GOOD_SUMMARIES, bad=st.none() | _BAD_ENTRIES, at=st.integers(0, 6))
+def test_a_summary_is_stored_in_the_namespace_or_refused_as_a_whole(summary, bad, at):
+    """A valid summary is stored whole, each key in its column with its value as a float or
+    the string; the same summary with one bad entry is refused, naming that entry's key."""
+    if bad is None:
         columns = reports.summary_columns(_Plugin(), summary)
-    except reports.ReportError as err:
-        assert str(err).startswith("controller 'fuzzed': ")
+        assert list(columns) == [_column(k) for k in summary]
+        assert all(len(c) <= 64 for c in columns)
+        for key, value in summary.items():
+            got = columns[_column(key)]
+            if isinstance(value, str):
+                assert got == value
+            else:
+                assert isinstance(got, float)
+                assert got == float(value) or (math.isnan(got) and math.isnan(float(value)))
+        assert not {c.lower() for c in columns} & {c.lower() for c in run_schema(2).names}
         return
-    assert len(columns) == len(summary)
-    assert all(c.startswith("ctl_") and len(c) <= 64 for c in columns)
-    assert all(isinstance(v, (str, float)) for v in columns.values())
-    assert not {c.lower() for c in columns} & {c.lower() for c in run_schema(2).names}
+    key, value, words = bad
+    entries = [(k, v) for k, v in summary.items()
+               if _column(k).lower() not in {"ctl_v", "ctl_mode"}]
+    if key == "ctl_mode":
+        entries = [*entries, ("mode", 1.0), (key, value)]
+    else:
+        entries.insert(min(at, len(entries)), (key, value))
+    with pytest.raises(reports.ReportError) as err:
+        reports.summary_columns(_Plugin(), dict(entries))
+    shown = key if not isinstance(key, str) or len(key) <= 60 else key[:57] + "..."
+    assert str(err.value).startswith(f"controller 'fuzzed': summary key {shown!r} "), err.value
+    assert words in str(err.value), err.value
 
 
 def test_the_schema_refuses_a_type_change_and_accepts_nulls():

@@ -252,7 +252,7 @@ def test_run_keys_import_nothing_and_have_the_ids_of_the_run_specs(module_plugin
 
 def test_check_code_imports_and_checks_what_the_parse_left_out(module_plugin):
     text = module_plugin.spec(gain=-1).read_text()
-    campaign = parse_campaign(text, "x.toml", check_controllers=True)  # a folder's spec
+    campaign = parse_campaign(text, "x.toml", check_controllers="installed")  # a folder's spec
     assert module_plugin.marked() == []
     with pytest.raises(SpecError, match=r"x.toml: \[arms.mine\].options.gain: must be a number"):
         check_code(campaign)

@@ -237,7 +237,7 @@ def test_small_packing_round_trips_in_vectors_of_at_most_64_doubles():
     bytes each, so it runs the program on the calling thread): every vector is within that,
     no leaf is split, and unpacking gives every leaf back exactly, S3's two cars included."""
     for scenario in (make_scenario("s2", 25.0), make_scenario("s3")):
-        tree = (scenario.vehicle, start._car_envs(scenario), start._limits(scenario))
+        tree = (scenario.vehicle, start.car_envs(scenario), start.run_limits(scenario))
         flats, layout = _pytree.pack_small(tree)
         assert len(flats) >= 2 and all(f.size <= _pytree.SMALL_DOUBLES for f in flats)
         assert sum(f.size for f in flats) == _pytree.pack(tree)[0].size

@@ -145,8 +145,8 @@ def test_closed_loops_have_the_same_bits_traced_compiled_and_loaded(store, monke
         (make_scenario("s2", 25.0, distance_m=300.0, loop=LoopConfig(latency_s=0.02)), "mpc"),
         (make_scenario("s2", 25.0, distance_m=300.0), "esc"),
     ]
-    programs = [period._period, period._start, period._period_loop, period._start_loop,
-                device_loop._device_run]
+    programs = [period.advance_period, period.start_period, period.advance_period_loop,
+                period.start_period_loop, device_loop._device_run]
     results = {}
     for mode in ("1", "verify", "0"):  # the plain jit last: its programs are not stored
         monkeypatch.setenv(pc.ENV, mode)
@@ -155,7 +155,7 @@ def test_closed_loops_have_the_same_bits_traced_compiled_and_loaded(store, monke
         results[mode] = [_outcome_bits(closed_loop.run(sc, ctrl)) for sc, ctrl in cases]
     assert results["0"] == results["1"] == results["verify"]
     assert len(list(store.rglob("*.bin"))) >= 5
-    assert period._period.loaded >= 1 and device_loop._device_run.loaded >= 1
+    assert period.advance_period.loaded >= 1 and device_loop._device_run.loaded >= 1
 
 
 def _toy_files(store, *calls) -> list:

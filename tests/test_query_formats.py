@@ -3,16 +3,24 @@
 width with every digit, a wide DECIMAL as its text, TIMETZ with its offset, INTERVAL with its
 months, nested values recursively; CSV cells are those forms with NULL apart from NaN and
 from the empty text; a refused query says what was refused, exit code 2, one line. The folder
-is a campaign launched with ``--max-runs 0`` (no run: the queries read literals)."""
+is a campaign launched with ``--max-runs 0`` (no run: the queries read literals). At the end:
+:func:`drifteval._io.json_exact` and ``json_safe`` on every Python value a query can give, and
+``--format json`` on a campaign with a run, where inf and nan stay apart from NULL."""
 
 import json
+import math
 import shutil
+import uuid
+from datetime import date, datetime, time, timedelta, timezone
+from decimal import Decimal
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 
-from tests.test_campaign_runs import run_cli, write_spec
-from tests.test_small_fixes import one_error_line
+from drifteval._io import json_exact, json_safe
+from tests.helpers import one_error_line, run_cli, write_spec
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +39,8 @@ def query(folder: Path, sql: str, fmt: str) -> str:
 
 
 UHUGEINT_MAX = 2**128 - 1
-# (SQL of one value, its JSON form); each was a float, a number DuckDB wrapped around, a value
-# with a part dropped, or a traceback
+# (SQL of one value, its JSON form): every digit, every part of the value (a month, an offset),
+# never a float that only rounds to it
 JSON_FORMS = [
     ("170141183460469231731687303715884105727::HUGEINT", 2**127 - 1),
     ("(-170141183460469231731687303715884105727 - 1)::HUGEINT", -2**127),
@@ -134,3 +142,87 @@ def test_a_damaged_manifest_is_named_and_the_rows_still_read(folder, tmp_path):
         f"warning: {manifest} is damaged (Expecting value: line 1 column 23 (char 22)); "
         "nothing was changed: restore it, or move the folder away to start afresh; this query "
         "reads the run files without it"]
+
+
+# -- the JSON of stored values and of a campaign with a run ------------------------------------
+
+
+def test_json_exact_gives_every_value_its_documented_form():
+    value = {
+        "nonfinite": [math.inf, -math.inf, math.nan, np.float32("nan"), Decimal("NaN")],
+        "missing": [None, pd.NA, pd.NaT, np.datetime64("NaT")],
+        "numbers": [np.int8(-3), np.uint64(7), np.bool_(True), Decimal("1.25"),
+                    Decimal("12345678901234567890")],
+        "list": np.ma.MaskedArray([1.5, 2.0, 3.0], mask=[False, True, False]),
+        "nested": np.array([np.array([1, 2]), np.array([3])], dtype=object),
+        "blob": bytearray(b"\xaa\x00"),
+        "uuid": uuid.UUID("12345678-1234-5678-1234-567812345678"),
+        "when": [date(2024, 1, 2), time(12, 34, 56, 500000),
+                 datetime(2024, 1, 2, 3, 4, 5, tzinfo=timezone.utc),
+                 pd.Timestamp("2024-01-02 03:04:05.123456789")],
+        "interval": [pd.Timedelta("33 days 04:00:00"), -timedelta(days=1, seconds=0.5),
+                     np.timedelta64(90, "m")],
+        "map": {1: "one", (2, 3): "pair"},
+    }
+    out = json_exact(value)
+    assert out == {
+        "nonfinite": ["inf", "-inf", "nan", "nan", "nan"],
+        "missing": [None, None, None, None],
+        "numbers": [-3, 7, True, 1.25, 12345678901234567890],
+        "list": [1.5, None, 3.0],
+        "nested": [[1, 2], [3]],
+        "blob": "qgA=",
+        "uuid": "12345678-1234-5678-1234-567812345678",
+        "when": ["2024-01-02", "12:34:56.500000", "2024-01-02T03:04:05+00:00",
+                 "2024-01-02T03:04:05.123456789"],
+        "interval": ["P33DT4H0M0S", "-P1DT0H0M0.5S", "P0DT1H30M0S"],
+        "map": {"1": "one", "[2, 3]": "pair"},
+    }
+    json.dumps(out, allow_nan=False)  # raises on anything JSON does not have
+    # stored metadata keeps its convention (a non-finite float is null) with the same types
+    safe = json_safe(value)
+    assert safe["nonfinite"] == [None] * 5 and safe["blob"] == "qgA=" and safe["list"][1] is None
+    json.dumps(safe, allow_nan=False)
+
+
+# types Python's json module has no form for: each needs json_exact's
+TYPES_SQL = ("SELECT [1, NULL, 3] AS l, '\\xAA\\x00'::BLOB AS b, "
+             "'12345678-1234-5678-1234-567812345678'::UUID AS u, "
+             "INTERVAL '1 month 3 days 4 hours' AS i, TIME '12:34:56' AS t, "
+             "TIMESTAMP '2024-01-02 03:04:05' AS ts, 1.25::DECIMAL(10, 2) AS d, "
+             "{'a': 1, 'b': [1.5, 2.5]} AS s, MAP {'k': 1, 'j': NULL} AS m, "
+             "[{'x': 1}] AS ls, [[1, 2], [3]] AS ll")
+
+
+def test_query_json_gives_lists_blobs_uuids_intervals_and_times_a_json_form(one_run_folder):
+    result = run_cli("query", one_run_folder, TYPES_SQL, "--format", "json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == [{
+        "l": [1, None, 3], "b": "qgA=", "u": "12345678-1234-5678-1234-567812345678",
+        "i": "P1M3DT4H",  # its month kept (JSON_FORMS above has every form)
+        "t": "12:34:56", "ts": "2024-01-02T03:04:05", "d": 1.25,
+        "s": {"a": 1, "b": [1.5, 2.5]}, "m": {"k": 1, "j": None}, "ls": [{"x": 1}],
+        "ll": [[1, 2], [3]]}]
+    for fmt in ("csv", "text"):  # and the other formats print them
+        result = run_cli("query", one_run_folder, TYPES_SQL, "--format", fmt)
+        assert result.exit_code == 0, result.output
+        assert result.stdout.splitlines()[0].split(",")[0].split()[0] == "l"
+
+
+def test_query_json_keeps_inf_and_nan_apart_from_null(one_run_folder):
+    # needs the query's frame to keep NULL apart from NaN (campaign/query.py) and format_frame
+    # to use json_exact for queries
+    sql = ("SELECT k, x, 'inf'::DOUBLE AS p, '-inf'::FLOAT AS n, [1.5, 'nan'::DOUBLE, NULL] AS l, "
+           "DATE '2024-01-02' AS dt FROM (VALUES (1, 'nan'::DOUBLE), (2, NULL)) t(k, x) ORDER BY k")
+    result = run_cli("query", one_run_folder, sql, "--format", "json")
+    assert result.exit_code == 0, result.output
+    common = {"p": "inf", "n": "-inf", "l": [1.5, "nan", None], "dt": "2024-01-02"}
+    assert json.loads(result.stdout) == [{"k": 1, "x": "nan", **common},
+                                         {"k": 2, "x": None, **common}]
+    # a run's metrics: a number, or null where the run has none
+    got = json.loads(run_cli("query", one_run_folder, "SELECT max_abs_lat_err_m AS m, "
+                             "NULL::DOUBLE AS z FROM runs", "--format", "json").stdout)
+    assert isinstance(got[0]["m"], float) and got[0]["z"] is None
+    # the summary table's missing medians stay null (a median over no runs is SQL NULL)
+    table = json.loads(run_cli("table", one_run_folder, "--format", "json").stdout)
+    assert all(isinstance(r["median_max_abs_lat_err_m"], float) for r in table)

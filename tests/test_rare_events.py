@@ -17,7 +17,7 @@ from drifteval.analysis import rare_plan as plan
 from drifteval.analysis.proposals import (CHOICE_FLOOR, BetaShape, ChoiceField,
                                           ClippedNormalField, DensityError, Nominal, NormalShape,
                                           UniformField)
-from drifteval.campaign.spec_types import Choice, Constant, Normal, Uniform
+from drifteval.campaign.spec.types import Choice, Constant, Normal, Uniform
 
 REPEATS = 100  # seeded repeats of a coverage check
 MIN_COVERED = 90  # of REPEATS: a 95 % interval that covers in fewer reports false precision

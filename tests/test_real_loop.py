@@ -12,7 +12,6 @@ import pytest
 from drifteval.campaign.expand import expand, loop_seed
 from drifteval.campaign.spec import SpecError, parse_campaign
 from drifteval.control.base import Command
-from drifteval.control.esc import make_esc
 from drifteval.scenario.loop import Jitter, LoopConfig
 from drifteval.scenario.scenarios import make_scenario
 from drifteval.sim.closed_loop import run
@@ -318,7 +317,7 @@ def test_the_mpc_inverts_a_known_steering_lag_where_planning_through_it_spins():
 
 
 def test_the_docs_spec_without_its_loop_keeps_the_ids_it_had_before_the_loop_existed():
-    from tests.test_expand_draws import digests
+    from tests.helpers import digests
 
     doc = (__import__("pathlib").Path(__file__).parent.parent / "docs" / "interfaces.md")
     spec = doc.read_text().split("```toml\n")[1].split("```")[0]

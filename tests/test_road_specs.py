@@ -1,5 +1,7 @@
-"""Roads, split-mu ice and traffic as campaign data: the spec's [road], a patch's side and band,
-[other] in any scenario; run ids, rows and bad input."""
+"""Roads, split-mu ice and traffic as campaign data: the spec's [road] (a preset, knots inline or
+from a file, segments), a patch's side and band, [other] in any scenario and the ego's lane;
+their run ids, rows and bad input; a split-mu campaign end to end; and the ``road`` command.
+The roads themselves are tests/test_road_construction.py's."""
 
 from __future__ import annotations
 
@@ -65,7 +67,7 @@ def test_a_road_changes_the_run_ids_and_the_rows_say_which_road():
         _consistent(run)
     row = config_columns(mountain[0])
     assert row["road_name"] == "mountain" and len(row["road_hash"]) == 12
-    assert "road_name" not in config_columns(plain[0])  # the paper's rows stay as they were
+    assert "road_name" not in config_columns(plain[0])  # the paper's rows have no road columns
     assert mountain[0].scenario.road.lane_width_m == pytest.approx(3.3528)
     assert mountain[0].scenario.e_ref_m == pytest.approx(-3.3528 / 2)
     assert narrow[0].scenario.road.left_edge_m == 3.0
@@ -152,7 +154,6 @@ def test_a_split_mu_campaign_runs_and_its_folder_stands_alone(tmp_path, monkeypa
     (tmp_path / "m.csv").unlink()
     row = CampaignStore(res / "r").read_rows().to_pylist()[0]
     assert row["road_name"] == "mine" and row["patch0_side"] == "left" and row["status"] == "ok"
-    trace = CampaignStore(res / "r").read_rows()  # noqa: F841 - the rows read; now the trace
     import pyarrow.parquet as pq
 
     t = pq.read_table(CampaignStore(res / "r").trace_path(row["run_id"])).to_pandas()

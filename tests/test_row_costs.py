@@ -16,7 +16,7 @@ from drifteval.control.esc import ESCController
 from drifteval.scenario.scenarios import make_scenario
 from drifteval.sim import closed_loop
 from drifteval.sim.status import RunStatus
-from tests.test_campaign_runs import run_cli, write_spec
+from tests.helpers import run_cli, write_spec
 
 
 class HostESC(ESCController):

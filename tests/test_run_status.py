@@ -18,7 +18,7 @@ from drifteval.campaign.spec import parse_campaign
 from drifteval.scenario.scenarios import make_scenario
 from drifteval.sim import closed_loop
 from drifteval.sim.status import CLOSED_LOOP, LOST, RunStatus
-from tests.test_campaign_store import SPEC
+from tests.helpers import TWO_RUN_SPEC
 
 DOC = (Path(__file__).resolve().parent.parent / "docs" / "interfaces.md").read_text()
 
@@ -48,7 +48,7 @@ def test_an_outcome_has_a_member_and_its_metrics_the_plain_string():
 
 
 def test_a_stored_row_and_trace_hold_the_status_as_a_plain_string(tmp_path):
-    run = expand(parse_campaign(SPEC))[0]
+    run = expand(parse_campaign(TWO_RUN_SPEC))[0]
     row = config_columns(run)
     message = "no result within the 1 s limit: stopped"
     # as the pool writes a run that gave no result of its own: the member itself in the row

@@ -17,6 +17,7 @@ from drifteval.sim.closed_loop import read_trace, run
 from drifteval.sim.other_vehicle import HumanDriver, initial_state
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle.params import LC500
+from tests.helpers import double_track_state
 
 runner = CliRunner()
 L, W = LC500.body_length_m, LC500.body_width_m
@@ -44,13 +45,6 @@ def other_alone(**other):
     outcome = run(scenario, Parked(), trace_every=1)
     assert outcome.status == "ok" and outcome.message.startswith("time limit"), outcome.message
     return outcome.trace, scenario
-
-
-def state(X=0.0, Y=0.0, psi=0.0, vx=0.0, vy=0.0, r=0.0, s=0.0, e=0.0, theta=0.0):
-    x = np.zeros(dt.NX)
-    x[[dt.IX, dt.IY, dt.IPSI, dt.IVX, dt.IVY, dt.IR, dt.IS, dt.IE, dt.ITHETA]] = (
-        X, Y, psi, vx, vy, r, s, e, theta)
-    return x
 
 
 # -- the other car and its driver ---------------------------------------------------------------
@@ -120,7 +114,7 @@ def test_other_car_slides_into_the_ego_lane_on_ice_and_steers_back(slide):
 def test_prediction_of_a_braking_car_stops_instead_of_reversing():
     straight = Road(knots_s=(0.0, 1000.0), knots_kappa=(0.0, 0.0))
     for theta, sign in ((0.0, 1.0), (np.pi, -1.0)):  # along the road and oncoming
-        x = state(vx=10.0, s=500.0, theta=theta, psi=theta)
+        x = double_track_state(vx=10.0, s=500.0, theta=theta, psi=theta)
         xdot = np.zeros(dt.NX)
         xdot[dt.IVX] = -5.0  # stops after 2 s, 10 m on
         xdot[dt.IS], xdot[dt.IE] = sign * 10.0, 0.0
@@ -139,7 +133,7 @@ def test_prediction_keeps_a_lane_keeping_car_in_its_lane_on_a_curve():
     kappa = 1.0 / 198.0  # on the left-hand arc 385-455 m
     V, e0, s0 = 25.0, 1.85, 450.0
     s_dot = -V / (1.0 - kappa * e0)
-    x = state(vx=V, r=kappa * s_dot, s=s0, e=e0, theta=np.pi)
+    x = double_track_state(vx=V, r=kappa * s_dot, s=s0, e=e0, theta=np.pi)
     xdot = np.zeros(dt.NX)
     xdot[dt.IS] = s_dot
     np.testing.assert_allclose(path_accelerations(road, x, xdot), 0.0, atol=1e-12)
@@ -178,7 +172,7 @@ def test_path_accelerations_agree_with_the_plant_along_a_slide():
 
 
 def box(X, Y, psi):
-    return metrics.body_rectangle(state(X=X, Y=Y, psi=psi)[None], LC500)
+    return metrics.body_rectangle(double_track_state(X=X, Y=Y, psi=psi)[None], LC500)
 
 
 def test_rectangle_clearance_of_known_geometry():
@@ -213,11 +207,11 @@ def test_separating_axis_needs_both_rectangles_axes():
 def test_clearance_against_a_brute_force_oracle():
     rng = np.random.default_rng(5)
     n = 60
-    A = metrics.body_rectangle(np.stack([state(psi=p) for p in rng.uniform(-np.pi, np.pi, n)]),
-                               LC500)
+    A = metrics.body_rectangle(np.stack([
+        double_track_state(psi=p) for p in rng.uniform(-np.pi, np.pi, n)]), LC500)
     B = metrics.body_rectangle(np.stack([
-        state(X=x, Y=y, psi=p) for x, y, p in zip(rng.uniform(-7, 7, n), rng.uniform(-5, 5, n),
-                                                  rng.uniform(-np.pi, np.pi, n))]), LC500)
+        double_track_state(X=x, Y=y, psi=p) for x, y, p in zip(
+            rng.uniform(-7, 7, n), rng.uniform(-5, 5, n), rng.uniform(-np.pi, np.pi, n))]), LC500)
     got = metrics.rectangle_clearance(A, B)
     u = np.linspace(0.0, 1.0, 200, endpoint=False)[:, None]
 
@@ -240,9 +234,11 @@ def test_clearance_against_a_brute_force_oracle():
 
 def test_collision_metrics_of_a_hand_made_pass():
     t = np.arange(5.0)
-    ego = np.stack([state(X=10.0 * k, vx=10.0, e=-1.85, s=10.0 * k) for k in range(5)])
-    close = np.stack([state(X=40.0 - 10.0 * k, Y=3.5, psi=np.pi, vx=10.0) for k in range(5)])
-    hit = np.stack([state(X=40.0 - 10.0 * k, Y=1.0, psi=np.pi, vx=10.0) for k in range(5)])
+    ego = np.stack([double_track_state(X=10.0 * k, vx=10.0, e=-1.85, s=10.0 * k) for k in range(5)])
+    close = np.stack([double_track_state(X=40.0 - 10.0 * k, Y=3.5, psi=np.pi, vx=10.0)
+                      for k in range(5)])
+    hit = np.stack([double_track_state(X=40.0 - 10.0 * k, Y=1.0, psi=np.pi, vx=10.0)
+                    for k in range(5)])
     kw = dict(e_ref_m=-1.85, lane_half_width_m=1.85, abort_lat_err_m=20.0, left_edge_m=3.7,
               right_edge_m=-3.7, params=LC500)
     m = metrics.state_metrics(t, ego, X_other=close, **kw)

@@ -10,10 +10,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from tests.test_adaptive import BASE, rows, run_cli
+from tests.helpers import ADAPTIVE_BASE, reproducible_rows, run_cli
 
 # two random parameters: the patch's length and its friction
-SEARCH = BASE.replace("length_m = {{ uniform = [5, 40] }} }}",
+SEARCH = ADAPTIVE_BASE.replace("length_m = {{ uniform = [5, 40] }} }}",
                       "length_m = {{ uniform = [5, 40] }}, mu = {{ uniform = [0.05, 0.3] }} }}"
                       ) + """
 [search]
@@ -57,7 +57,7 @@ def test_a_cmaes_search_samples_with_cmaes_and_resumes_to_the_same_rows(tmp_path
                      "--jobs", 1)
     assert result.exit_code == 0, result.output
     assert optuna_warnings == []
-    frame = rows(tmp_path / "r" / "cma")
+    frame = reproducible_rows(tmp_path / "r" / "cma")
     assert len(frame) == 8 and sorted(frame.ice_set) == list(range(8))
 
     # the same search with optuna's RandomSampler: CmaEsSampler draws its first round (no
@@ -66,14 +66,14 @@ def test_a_cmaes_search_samples_with_cmaes_and_resumes_to_the_same_rows(tmp_path
                      "--jobs", 1)
     assert result.exit_code == 0, result.output
     cma = frame.sort_values("ice_set")[POINT].to_numpy()
-    rnd = rows(tmp_path / "r" / "rnd").sort_values("ice_set")[POINT].to_numpy()
+    rnd = reproducible_rows(tmp_path / "r" / "rnd").sort_values("ice_set")[POINT].to_numpy()
     assert (cma[:4] == rnd[:4]).all()
     assert (cma[4:] != rnd[4:]).all()
 
     stopped = run_cli("run", spec(tmp_path / "again", "cma", "cmaes"), "--results",
                       tmp_path / "again" / "r", "--jobs", 1, "--max-runs", 6)
     assert stopped.exit_code == 0, stopped.output
-    assert len(rows(tmp_path / "again" / "r" / "cma")) == 6
+    assert len(reproducible_rows(tmp_path / "again" / "r" / "cma")) == 6
     resumed = run_cli("resume", tmp_path / "again" / "r" / "cma", "--jobs", 1)
     assert resumed.exit_code == 0, resumed.output
-    pd.testing.assert_frame_equal(rows(tmp_path / "again" / "r" / "cma"), frame)
+    pd.testing.assert_frame_equal(reproducible_rows(tmp_path / "again" / "r" / "cma"), frame)

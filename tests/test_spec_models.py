@@ -9,10 +9,10 @@ import tomllib
 import pytest
 from pydantic import TypeAdapter, ValidationError
 
-from drifteval.campaign import spec_models
+from drifteval.campaign.spec import models as spec_models
 from drifteval.campaign.spec import (Choice, Constant, Normal, SpecError, Uniform,
                                      campaign_from_data, parse_campaign, to_toml)
-from drifteval.campaign.spec_types import spec_key
+from drifteval.campaign.spec.types import spec_key
 
 BASE = """
 [campaign]

@@ -116,7 +116,7 @@ def test_sides_follow_the_scenarios_lane_centre():
 def test_host_controller_path_records_split_mu_too():
     """A host-side controller (the bench's lane keeper): the per-period host path and its trace."""
     sc = _scenario(IcePatch("both", PATCH_S0, PATCH_LEN, side="left"))
-    out = closed_loop.run(sc, bench_plant._LaneKeeper(sc))
+    out = closed_loop.run(sc, bench_plant.LaneKeeper(sc))
     on = _on_patch_rows(out.trace)
     assert len(on) >= 5
     assert (on[["mu_fl", "mu_rl"]] == 0.1).all().all()
@@ -147,7 +147,7 @@ def test_full_width_closed_loop_is_bit_identical_to_the_by_s_reading(monkeypatch
     assert all(p.full_width for p in sc.patches)
 
     def runs():
-        host = bench_plant._LaneKeeper(sc)
+        host = bench_plant.LaneKeeper(sc)
         return [closed_loop.run(sc, "esc").trace, closed_loop.run(sc, host).trace]
 
     by_se = runs()

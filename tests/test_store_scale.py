@@ -14,10 +14,9 @@ from drifteval.campaign.aggregate import expected_runs, status_table, summary_ta
 from drifteval.campaign.expand import expand
 from drifteval.campaign.spec import parse_campaign
 from drifteval.campaign.store import CampaignStore
-from tests.test_campaign_runs import run_cli
-from tests.test_campaign_store import SPEC, fake_result
+from tests.helpers import TWO_RUN_SPEC, fake_result, run_cli
 
-SPEC_40 = SPEC.replace("sets = 2", "sets = 20").replace("v_ref_mps = [20]", "v_ref_mps = [20, 25]")
+SPEC_40 = TWO_RUN_SPEC.replace("sets = 2", "sets = 20").replace("v_ref_mps = [20]", "v_ref_mps = [20, 25]")
 
 
 @pytest.fixture

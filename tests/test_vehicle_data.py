@@ -11,7 +11,14 @@ from drifteval.control.mpc.controller import make_mpc
 from drifteval.scenario.scenarios import Scenario, make_scenario
 from drifteval.sim import closed_loop, device_loop, period
 from drifteval.vehicle import double_track as dt
-from drifteval.vehicle.params import LC500, PRESETS, VehicleParamError, VehicleParams
+from drifteval.vehicle.params import (
+    G,
+    LC500,
+    PRESETS,
+    VehicleParamError,
+    VehicleParams,
+    preset,
+)
 
 C_R_SWEEP = (90e3, 100e3, 110e3, 122e3, 135e3)
 
@@ -21,7 +28,7 @@ def test_scenario_round_trips_its_car():
     scen = make_scenario("s2", 25.0, vehicle=car)
     back = Scenario.from_dict(scen.to_dict())
     assert back.vehicle == car and back == scen
-    # traces written before the car was data read back as LC500
+    # a scenario stored without its car (an older trace) reads back as LC500
     old = scen.to_dict()
     del old["vehicle"]
     assert Scenario.from_dict(old).vehicle == LC500
@@ -48,16 +55,23 @@ def test_unknown_field_names_the_allowed_ones():
         LC500.replace(mass=2000.0)
 
 
-def test_presets_validate():
-    for car in PRESETS.values():
-        car.validate()
+def test_presets_are_valid_understeering_cars():
+    """Each preset passes its own checks and reads back from its JSON (which checks again), its
+    static axle loads carry its weight, its body is longer than its wheelbase, and it
+    understeers (K_us > 0: stable at every speed)."""
+    for name, car in PRESETS.items():
+        assert preset(name) is car and car.validate() is car
+        assert VehicleParams.from_dict(car.to_dict()) == car
+        assert car.Fz_front_static + car.Fz_rear_static == pytest.approx(car.m * G, rel=1e-12)
+        assert car.body_length_m > car.L
+        assert car.K_us > 0.0, name
 
 
 def _compile_counts():
     """Compilations of the closed loop's period (host-side controllers), of its whole-run loop
     (device controllers: the ESC) and of the MPC linearisation."""
     lin = ocp_mod._compiled(32, 3.0)["linearise"]
-    return (period._period._cache_size(), device_loop._device_run._cache_size(),
+    return (period.advance_period._cache_size(), device_loop._device_run._cache_size(),
             lin._cache_size())
 
 

@@ -72,8 +72,8 @@ from pydantic import AfterValidator, Discriminator, Field, Tag, ValidationError
 from drifteval._io import json_safe
 from drifteval._lock import try_lock, unlock
 from drifteval.campaign.hashing import canonical_hash
-from drifteval.campaign.spec_models import TAG, Number, Table, Text, integer, refuse, translate
-from drifteval.campaign.spec_types import show, spec_key
+from drifteval.campaign.spec.models import TAG, Number, Table, Text, integer, refuse, translate
+from drifteval.campaign.spec.types import show, spec_key
 from drifteval.vehicle import params as vehicle_params
 
 _PATCH = re.compile(r"s2\.patches\[(\d)\]\.length_m")
@@ -360,12 +360,25 @@ def _off_road_sides(trace, scenario) -> tuple[float, float]:
 
 
 def trial_outputs(folders: dict[str, Path]) -> dict[str, Any]:
-    """The outputs the objective reads, from the trial's campaign folders (kind -> folder):
-    ``s2_<arm>_<region>_<metric>`` (:func:`drifteval.analysis.sensitivity.trace_region_outputs`),
-    ``s2_<arm>_max_off_road_m``, ``s1_mpc_*`` and ``s3_mpc_*`` (right / left off road from the
-    trace), and ``n_failed`` (runs not ok)."""
+    """The outputs the objective reads (:data:`TARGETS`), from the trial's campaign folders
+    (``folders``: scenario kind, ``"s1"``, ``"s2"`` or ``"s3"``, -> its folder).
+
+    Returns a flat dict; for every stored run, with ``<pre> = <kind>_<arm>_``:
+
+    - ``<pre>max_abs_lat_err_m``, ``max_abs_beta_deg``, ``max_off_road_m``, ``min_speed_mps``,
+      ``collided``, ``departed``, ``wall_time_s``: the row's metrics as floats (NaN where the
+      row has none; ``collided`` and ``departed`` 0.0 or 1.0);
+    - ``<pre>right_off_road_m``, ``<pre>left_off_road_m``: how far the body got beyond the
+      right and the left road edge over the trace [m, 0 if never];
+    - S2 only: ``<pre><region>_max_abs_beta_deg``, ``_max_abs_lat_err_m``, ``_max_off_road_m``
+      per ice-patch region (:func:`drifteval.analysis.sensitivity.trace_region_outputs`, NaN
+      for a region the run did not reach);
+
+    and ``n_failed`` (how many runs are not ``ok``) and ``run_ids`` (every run read, in the
+    folders' order; a list, the only value that is not a number). A folder with several runs
+    of one arm keeps the last one's values."""
     from drifteval.analysis.sensitivity import regions, trace_region_outputs
-    from drifteval.campaign.launch import load_folder_campaign
+    from drifteval.campaign.folder import load_folder_campaign
     from drifteval.campaign.store import CampaignStore
     from drifteval.sim.closed_loop import read_trace
 
@@ -630,20 +643,3 @@ def load_study(folder: str | Path):
     folder = Path(folder)
     meta = json.loads((folder / "calibration.json").read_text())
     return optuna.load_study(study_name=meta["name"], storage=_storage(folder))
-
-
-def best_trial(folder: str | Path) -> dict[str, Any]:
-    """The best complete trial of a calibration folder: number, objective, values (fixed ones
-    included), terms, outputs, folders."""
-    import optuna
-
-    folder = Path(folder)
-    spec = parse_calibration(json.loads((folder / "calibration.json").read_text())["spec_text"])
-    study = load_study(folder)
-    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
-    if not done:
-        raise CalibrationError(f"{folder}: no complete trial")
-    best = min(done, key=lambda t: t.value)
-    return {"number": best.number, "objective": best.value,
-            "values": {**dict(spec.fixed), **best.params}, "terms": best.user_attrs["terms"],
-            "outputs": best.user_attrs["outputs"], "folders": best.user_attrs["folders"]}

@@ -12,7 +12,6 @@ one numeric axis (:func:`drifteval.plots.grid.plot_along_axis`).
 from __future__ import annotations
 
 import re
-from pathlib import Path
 from typing import Any
 
 import numpy as np

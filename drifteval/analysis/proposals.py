@@ -5,7 +5,7 @@ Notation, shared with :mod:`~drifteval.analysis.rare_events`:
 
 - a run's random parameters are a row ``x: (d,)`` of floats, one column per random field, in the
   order the fields were given to :meth:`Nominal.from_fields`; a batch is ``X: (n, d)``. A
-  :class:`~drifteval.campaign.spec_types.Choice` field's column holds the INDEX of its value
+  :class:`~drifteval.campaign.spec.types.Choice` field's column holds the INDEX of its value
   (0.0, 1.0, ...); a ``Constant`` has no column (:meth:`Nominal.parameters` puts it back).
 - ``p`` is the nominal density, the product of the spec's per-field distributions; a proposal
   ``q`` (:class:`Proposal`) is a product of the same form. ``log_p(X)`` and ``log_q(X)`` are
@@ -67,7 +67,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 from scipy import special
 
-from drifteval.campaign.spec_types import Choice, Constant, Normal, Uniform
+from drifteval.campaign.spec.types import Choice, Constant, Normal, Uniform
 
 BETA_SD_FLOOR = 0.1  # a beta refit's sd >= this fraction of the uniform's
 NORMAL_SD_FLOOR = 1.0  # a normal refit's sd >= this fraction of the nominal sd (docstring)

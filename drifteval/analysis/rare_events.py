@@ -48,7 +48,7 @@ import numpy as np
 from scipy import special, stats
 
 from drifteval.analysis.proposals import Nominal, Proposal
-from drifteval.campaign.intervals import clopper_pearson  # noqa: F401 - this module's users read it here
+from drifteval.campaign.intervals import clopper_pearson
 
 CONFIDENCE = 0.95
 MIN_ESS = 50.0  # below it the CLT interval of a weighted estimate is flagged

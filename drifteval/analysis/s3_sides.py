@@ -34,6 +34,10 @@ Method, at each instant ``t`` of a window around the decision (:func:`compare_si
    defects of order 1, as in the MPC's own real-time plans); costs are compared as the MPC
    sees them, and differences of less than a factor of ~1.5 mean nothing.
 
+``drifteval analyze sides`` runs :func:`compare_sides` for each car asked and prints
+:func:`side_costs` and :func:`summary_table`; :func:`drifteval.plots.s3_sides.plot_costs`
+draws the costs (its ``--plot``).
+
 The cost terms (per stage, summed over the horizon; :func:`drifteval.control.mpc.ocp.stage_residual`):
 ``path`` W_e (e - e_ref)^2, ``speed`` W_V (V - V_ref)^2, ``heading`` W_dphi dphi^2, ``input``
 u'Ru, ``rate`` udot'S udot, ``road`` W_road (circle penetration beyond an edge)^2,
@@ -329,10 +333,6 @@ class SidesResult:
     plans: dict = field(default_factory=dict, repr=False)
     recorder: Any = field(default=None, repr=False)
 
-    def at_decision(self) -> pd.DataFrame:
-        t = self.table
-        return t[np.isclose(t["t_s"], self.t_decision_s)]
-
 
 def compare_sides(scenario, *, times_s=None, every_s: float = 0.2, label: str = "",
                   iters: int = SQP_ITERS, **mpc_options: Any) -> SidesResult:
@@ -435,29 +435,3 @@ def summary_table(results: dict[str, SidesResult]) -> pd.DataFrame:
             "closed_loop_min_clearance_m": res.metrics.get("min_clearance_m"),
         })
     return pd.DataFrame.from_records(rows)
-
-
-def plot_costs(results: dict[str, SidesResult]):
-    """The best left and right costs over the window after the decision, one panel per car."""
-    import matplotlib.pyplot as plt
-
-    from drifteval.plots.compare import RC
-
-    with plt.rc_context(RC):
-        fig, axes = plt.subplots(1, len(results), figsize=(3.5 * len(results), 2.4),
-                                 layout="constrained", squeeze=False)
-        for ax, (label, res) in zip(axes[0], results.items()):
-            t = res.table
-            for side, colour in (("left", "tab:red"), ("right", "tab:green")):
-                sel = t[t["side"] == side]
-                ax.plot(sel["t_s"] - res.t_decision_s, sel["cost"], "o-", ms=3, color=colour,
-                        label=f"best {side}")
-            sel = t[t["side"] == "left"]
-            ax.plot(sel["t_s"] - res.t_decision_s, sel["mpc_plan_cost"], "k:", lw=0.8,
-                    label="MPC's plan (RTI)")
-            ax.set_yscale("log")
-            ax.set_xlabel("t - t_decision [s]")
-            ax.set_ylabel("OCP cost")
-            ax.set_title(label or res.vehicle_preset)
-            ax.legend(frameon=False)
-    return fig

@@ -11,7 +11,7 @@ parameter normalised to ``[0, 1]`` over its declared range, so ``mu_star`` is in
 units per full range of the parameter, comparable across parameters of one output.
 
 The problem and the design ``X`` are rebuilt from the folder's manifest (its ``spec_text``,
-:func:`drifteval.campaign.launch.load_folder_campaign`) and :func:`drifteval.campaign.expand.design`;
+:func:`drifteval.campaign.folder.load_folder_campaign`) and :func:`drifteval.campaign.expand.design`;
 rows are matched to design points by ``ice_set`` (and checked against their ``design_*``
 columns, so a folder whose design would not reproduce is refused).
 
@@ -45,7 +45,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -178,7 +178,7 @@ def trace_region_outputs(trace: pd.DataFrame, scenario, spans: list[tuple[str, f
 def run_outputs(folder: str | Path, campaign: Campaign | None = None) -> pd.DataFrame:
     """One row per stored run of ``folder``: ``run_id, arm, ice_set, status``, the whole-run
     outputs (:data:`WHOLE_RUN_OUTPUTS`) and the per-region ones (module docstring)."""
-    from drifteval.campaign.launch import load_folder_campaign
+    from drifteval.campaign.folder import load_folder_campaign
     from drifteval.campaign.store import CampaignStore
     from drifteval.sim.closed_loop import read_trace
 
@@ -262,22 +262,14 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
     Returns ``(table, notes)`` (:class:`SensitivityResult`). ``columns``: the outputs to
     analyse (default: every output column). ``rows``: the runs' rows, to check their design
     columns against the rebuilt design."""
-    from SALib.analyze import morris
-
-    from drifteval.campaign import expand
-
     if campaign.sensitivity is None:
         raise SensitivityError(f"{campaign.name} has no [sensitivity] section")
     if incomplete not in INCOMPLETE_POLICIES:
         raise ValueError(f"incomplete must be one of {', '.join(INCOMPLETE_POLICIES)}, "
                          f"got {incomplete!r}")
-    sens = campaign.sensitivity
-    problem = problem_of(campaign)
-    X = expand.design(campaign)
+    design = _design_of(campaign)
     if rows is not None and len(rows):
-        _check_design(rows, X, campaign)
-    k, r = len(sens.parameters), sens.trajectories
-    size = k + 1
+        _check_design(rows, design.X, campaign)
     if len(campaign.vehicle_grid) > 1 or len(campaign.other_grid) > 1:
         raise SensitivityError(f"{campaign.name}: [vehicle] or [other] grid axes (lists) make "
                                "several runs per design point and arm; use constants there")
@@ -286,70 +278,121 @@ def analyse(campaign: Campaign, outputs: pd.DataFrame, *, columns: list[str] | N
     notes: list[str] = []
     records = []
     for arm, speed in [(a, v) for a in campaign.arm_names for v in campaign.v_ref_mps]:
-        mine = outputs[(outputs["arm"] == arm) & np.isclose(outputs["v_ref_mps"], speed)]
-        mine = mine.set_index("ice_set")
-        if len(campaign.v_ref_mps) > 1:
-            arm_label = f"{arm} at {speed:g} m/s"
-        else:
-            arm_label = arm
-        status = mine["status"].reindex(range(len(X)))
-        # a run the controller or plant ended is an outcome (its outputs up to its end count);
-        # only a run the harness lost, or a missing one, leaves its trajectory out
-        counted = status.isin(("ok", *ENDED_STATUSES)).to_numpy()
-        bad_points = np.flatnonzero(~counted | status.isna().to_numpy())
-        if len(bad_points) and incomplete == "refuse":
-            shown = ", ".join(f"set {i} ({status.iloc[i] if isinstance(status.iloc[i], str) else 'missing'})"
-                              for i in bad_points[:10])
-            raise SensitivityError(f"{campaign.name}: arm {arm_label!r} has {len(bad_points)} design "
-                                   f"point(s) without an ok or controller-ended run: {shown}; resume the campaign "
-                                   "(--retry-failed) or analyse with incomplete='drop'")
-        bad_traj = sorted({int(i) // size for i in bad_points})
-        if bad_traj:
-            notes.append(f"{arm_label}: trajectories {bad_traj} left out (a run missing or not "
-                         f"ok: {_describe_bad(status, bad_points)})")
+        runs = _arm_runs(campaign, design, outputs, arm, speed, incomplete, notes)
         for col in columns:
-            y = mine[col].reindex(range(len(X))).to_numpy(float) if col in mine else np.full(
-                len(X), np.nan)
-            keep = []
-            nan_traj = []
-            for t in range(r):
-                if t in bad_traj:
-                    continue
-                if not np.all(np.isfinite(y[t * size:(t + 1) * size])):
-                    nan_traj.append(t)
-                    continue
-                keep.append(t)
-            if nan_traj:
-                notes.append(f"{arm_label} {col}: trajectories {nan_traj} left out (no value: the run "
-                             "ended before the region)")
-            if len(keep) < 2:
-                notes.append(f"{arm_label} {col}: {len(keep)} complete trajectory(ies), not analysed")
-                continue
-            idx = np.concatenate([np.arange(t * size, (t + 1) * size) for t in keep])
-            res = morris.analyze(problem, X[idx], y[idx], num_resamples=num_resamples,
-                                 conf_level=conf_level, num_levels=sens.levels,
-                                 seed=campaign.seed % 2**32)
-            for j, name in enumerate(problem["names"]):
-                records.append({
-                    "arm": arm, "v_ref_mps": float(speed), "output": col, "parameter": name,
-                    "applies": _applies(name, arm, campaign),
-                    "mu": float(res["mu"][j]), "mu_star": float(res["mu_star"][j]),
-                    "mu_star_conf": float(res["mu_star_conf"][j]),
-                    "sigma": float(res["sigma"][j]), "n_trajectories": len(keep),
-                    "n_trajectories_design": r,
-                })
+            records += _morris_records(campaign, design, runs, col, notes, num_resamples,
+                                       conf_level)
+    return _ranked(records, notes), notes
+
+
+class _Design(NamedTuple):
+    """A campaign's Morris design: SALib's ``problem``, the points ``X: (r (k+1), k)`` (row
+    ``i`` is ice set ``i``), ``size = k + 1`` points per trajectory, ``r`` trajectories."""
+
+    problem: dict
+    X: np.ndarray
+    size: int
+    trajectories: int
+    levels: int
+
+
+class _ArmRuns(NamedTuple):
+    """One arm's runs at one speed, indexed by ice set (design point), and the trajectories
+    left out because a run of theirs is lost or missing."""
+
+    arm: str
+    speed: float
+    label: str  # the arm, with the speed when the campaign has several
+    runs: pd.DataFrame
+    lost_trajectories: list[int]
+
+
+def _design_of(campaign: Campaign) -> _Design:
+    from drifteval.campaign import expand
+
+    sens = campaign.sensitivity
+    return _Design(problem_of(campaign), expand.design(campaign), len(sens.parameters) + 1,
+                   sens.trajectories, sens.levels)
+
+
+def _arm_runs(campaign: Campaign, design: _Design, outputs: pd.DataFrame, arm: str,
+              speed: float, incomplete: str, notes: list[str]) -> _ArmRuns:
+    """The runs of ``arm`` at ``speed``. A run the controller or plant ended is an outcome (its
+    outputs up to its end count); only a run the harness lost, or a missing one, leaves its
+    trajectory out (a note), or with ``incomplete="refuse"`` raises."""
+    mine = outputs[(outputs["arm"] == arm) & np.isclose(outputs["v_ref_mps"], speed)]
+    mine = mine.set_index("ice_set")
+    label = f"{arm} at {speed:g} m/s" if len(campaign.v_ref_mps) > 1 else arm
+    status = mine["status"].reindex(range(len(design.X)))
+    counted = status.isin(("ok", *ENDED_STATUSES)).to_numpy()
+    bad_points = np.flatnonzero(~counted | status.isna().to_numpy())
+    if len(bad_points) and incomplete == "refuse":
+        shown = ", ".join(f"set {i} ({status.iloc[i] if isinstance(status.iloc[i], str) else 'missing'})"
+                          for i in bad_points[:10])
+        raise SensitivityError(f"{campaign.name}: arm {label!r} has {len(bad_points)} design "
+                               f"point(s) without an ok or controller-ended run: {shown}; resume the campaign "
+                               "(--retry-failed) or analyse with incomplete='drop'")
+    lost = sorted({int(i) // design.size for i in bad_points})
+    if lost:
+        notes.append(f"{label}: trajectories {lost} left out (a run missing or not "
+                     f"ok: {_describe_bad(status, bad_points)})")
+    return _ArmRuns(arm, speed, label, mine, lost)
+
+
+def _morris_records(campaign: Campaign, design: _Design, runs: _ArmRuns, col: str,
+                    notes: list[str], num_resamples: int, conf_level: float) -> list[dict]:
+    """Morris statistics of output ``col`` of one arm's runs, a record per parameter, over the
+    trajectories with a value at every point; none (a note) with fewer than two of them."""
+    from SALib.analyze import morris
+
+    size, n_points = design.size, len(design.X)
+    mine = runs.runs
+    y = mine[col].reindex(range(n_points)).to_numpy(float) if col in mine else np.full(
+        n_points, np.nan)
+    keep = []
+    nan_traj = []
+    for t in range(design.trajectories):
+        if t in runs.lost_trajectories:
+            continue
+        if not np.all(np.isfinite(y[t * size:(t + 1) * size])):
+            nan_traj.append(t)
+            continue
+        keep.append(t)
+    if nan_traj:
+        notes.append(f"{runs.label} {col}: trajectories {nan_traj} left out (no value: the run "
+                     "ended before the region)")
+    if len(keep) < 2:
+        notes.append(f"{runs.label} {col}: {len(keep)} complete trajectory(ies), not analysed")
+        return []
+    idx = np.concatenate([np.arange(t * size, (t + 1) * size) for t in keep])
+    res = morris.analyze(design.problem, design.X[idx], y[idx], num_resamples=num_resamples,
+                         conf_level=conf_level, num_levels=design.levels,
+                         seed=campaign.seed % 2**32)
+    return [{"arm": runs.arm, "v_ref_mps": float(runs.speed), "output": col, "parameter": name,
+             "applies": _applies(name, runs.arm, campaign),
+             "mu": float(res["mu"][j]), "mu_star": float(res["mu_star"][j]),
+             "mu_star_conf": float(res["mu_star_conf"][j]),
+             "sigma": float(res["sigma"][j]), "n_trajectories": len(keep),
+             "n_trajectories_design": design.trajectories}
+            for j, name in enumerate(design.problem["names"])]
+
+
+def _ranked(records: list[dict], notes: list[str]) -> pd.DataFrame:
+    """The table of :func:`analyse`: per arm, speed and output the parameters by falling mu*,
+    ranked; a note if a parameter moved an arm it does not apply to."""
     table = pd.DataFrame.from_records(records, columns=[c for c in TABLE_COLUMNS if c != "rank"])
-    if len(table):
-        table = table.sort_values(["arm", "v_ref_mps", "output", "mu_star"],
-                                  ascending=[True, True, True, False], ignore_index=True)
-        table["rank"] = table.groupby(["arm", "v_ref_mps", "output"]).cumcount() + 1
-        leak = table[~table["applies"] & (table["mu_star"] > 0)]
-        if len(leak):
-            worst = leak.sort_values("mu_star").iloc[-1]
-            notes.append(f"parameters of other arms moved an arm's output (not deterministic?): "
-                         f"max mu* {worst.mu_star:.3g} of {worst.parameter} on {worst.arm} "
-                         f"{worst.output}")
-    return table[list(TABLE_COLUMNS)] if len(table) else table, notes
+    if not len(table):
+        return table
+    table = table.sort_values(["arm", "v_ref_mps", "output", "mu_star"],
+                              ascending=[True, True, True, False], ignore_index=True)
+    table["rank"] = table.groupby(["arm", "v_ref_mps", "output"]).cumcount() + 1
+    leak = table[~table["applies"] & (table["mu_star"] > 0)]
+    if len(leak):
+        worst = leak.sort_values("mu_star").iloc[-1]
+        notes.append(f"parameters of other arms moved an arm's output (not deterministic?): "
+                     f"max mu* {worst.mu_star:.3g} of {worst.parameter} on {worst.arm} "
+                     f"{worst.output}")
+    return table[list(TABLE_COLUMNS)]
 
 
 def analyse_folder(folder: str | Path, *, columns: list[str] | None = None,
@@ -360,7 +403,7 @@ def analyse_folder(folder: str | Path, *, columns: list[str] | None = None,
     Raises :class:`SensitivityError` for a folder without a [sensitivity] spec, a design that
     does not match its rows, too few complete trajectories, or (``incomplete="refuse"``) any
     design point without an ok or controller-ended run."""
-    from drifteval.campaign.launch import load_folder_campaign
+    from drifteval.campaign.folder import load_folder_campaign
     from drifteval.campaign.store import CampaignStore
 
     folder = Path(folder)

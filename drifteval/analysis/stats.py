@@ -133,18 +133,11 @@ def table_one(folder: str | Path) -> pd.DataFrame:
     or the S3 collision table) per speed and arm, with ``n_ok, n_ended, n_lost, n_failed, n_done,
     n_expected``."""
     from drifteval.campaign.aggregate import summary_table
-    from drifteval.campaign.launch import load_folder_campaign
+    from drifteval.campaign.folder import load_folder_campaign
     from drifteval.campaign.store import CampaignStore
 
     return with_arm(summary_table(load_folder_campaign(folder, check_controllers=False),
                                   CampaignStore(folder)))
-
-
-def ok_runs(runs: pd.DataFrame) -> pd.DataFrame:
-    """The rows with status ``ok`` (the statistics are over :func:`counted_runs`)."""
-    if not len(runs) or "status" not in runs:
-        return runs.iloc[0:0]
-    return runs[runs["status"] == "ok"]
 
 
 def outcome(runs: pd.DataFrame) -> pd.Series:
@@ -168,13 +161,6 @@ def counted_runs(runs: pd.DataFrame) -> pd.DataFrame:
     if not len(runs) or "status" not in runs:
         return runs.iloc[0:0]
     return runs[outcome(runs).isin(("ok", "ended")).to_numpy()]
-
-
-def ended_runs(runs: pd.DataFrame) -> pd.DataFrame:
-    """The rows of runs the controller or the plant ended, with their metrics (counted)."""
-    if not len(runs) or "status" not in runs:
-        return runs.iloc[0:0]
-    return runs[(outcome(runs) == "ended").to_numpy()]
 
 
 def lost_runs(runs: pd.DataFrame) -> pd.DataFrame:

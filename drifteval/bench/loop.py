@@ -26,7 +26,7 @@ LATENCY_S = 0.02
 
 
 def run_loop_bench(repeats: int = 3, core: int | None = None) -> dict:
-    from drifteval.bench.plant import _LaneKeeper
+    from drifteval.bench.plant import LaneKeeper
     from drifteval.scenario.loop import LoopConfig
     from drifteval.scenario.scenarios import make_scenario
     from drifteval.sim import closed_loop
@@ -56,7 +56,7 @@ def run_loop_bench(repeats: int = 3, core: int | None = None) -> dict:
                         periods = sum(o.metrics["sim_time_s"] for o in outs) / 0.02
                         value = 1e3 * cpu / periods
                     else:
-                        ctrl = "mpc" if what == "mpc" else _LaneKeeper(sc)
+                        ctrl = "mpc" if what == "mpc" else LaneKeeper(sc)
                         t0 = time.process_time()
                         o = closed_loop.run(sc, ctrl)
                         value = per_period(o, time.process_time() - t0)

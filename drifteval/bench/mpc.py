@@ -150,9 +150,9 @@ def _closed_loop(scenario, trace_every: int = 1, **mpc_options) -> dict:
     run(scenario.replace(distance_m=20.0), ctl)  # compile outside the clock
     timers = _Timers()
     timers.wrap(ctl, "step", "controller")
-    timers.wrap_bound(host_loop, "_period", "plant_period")
+    timers.wrap_bound(host_loop, "advance_period", "plant_period")
     timers.wrap(host_loop._Rows, "add", "trace")
-    timers.wrap(host_loop, "_trace_frame", "trace")
+    timers.wrap(host_loop, "trace_frame", "trace")
     timers.wrap(host_loop.run_metrics, "from_accumulators", "metrics")
     try:
         out = run(scenario, ctl, trace_every=trace_every)

@@ -53,7 +53,6 @@ from statistics import median
 
 import numpy as np
 
-from drifteval._jax import jax, jnp
 from drifteval._jax import pinned_to_one_core
 
 CHUNK_STEPS = 20  # plant steps per advance call: the closed loop's 20 ms at 1 ms
@@ -275,7 +274,7 @@ def format_friction_read(f: dict) -> str:
 # -- the closed loop and the ESC ------------------------------------------------------------------
 
 
-class _LaneKeeper:
+class LaneKeeper:
     """The bench's numpy lane keeper as a host-side controller (the protocol of
     :mod:`drifteval.control.base`): what the closed loop costs around a trivial controller."""
 
@@ -319,7 +318,7 @@ def measure_closed_loop(repeats: int = 5, core: int | None = None) -> dict:
             for axle, start in (("front", 147.0), ("rear", 415.0), ("both", 600.0))))
         for _ in range(closed_loop.BATCH_LANES)
     ]
-    host = _LaneKeeper(scenario)
+    host = LaneKeeper(scenario)
 
     def timed(fn):
         fn()  # compile

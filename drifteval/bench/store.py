@@ -2,11 +2,12 @@
 
 ``drifteval bench store N`` makes a campaign of N runs (S2, ESC and MPC at two speeds: N/4 ice
 sets) and writes a fake row for every run through the store: the first ``per_run_files`` with
-:meth:`CampaignStore.write_result` (one file per run, as the pool's parent does; each is fsynced,
-a few ms on this disk) and then compacted as a launch does, the rest straight into parts of
-``chunk`` rows (:meth:`CampaignStore.add_part`, what compaction writes; the same rows as
-:meth:`CampaignStore.row_table`), so that 10^5 rows take minutes, not an hour. Then it times, each in a fresh ``drifteval`` process as a user runs them (interpreter start-up and
-imports included), and in this process:
+:meth:`CampaignStore.write_result` (one file per run, as the pool's parent does) and then
+compacted as a launch does, the rest straight into parts of ``chunk`` rows
+(:meth:`CampaignStore.add_part`, what compaction writes; the same rows as
+:meth:`CampaignStore.row_table`): each per-run file is fsynced, so writing every row that way
+would time the disk's fsync rather than the store. Then it times, each in a fresh ``drifteval``
+process as a user runs them (interpreter start-up and imports included), and in this process:
 
 - ``table``: Table I of all N runs (DuckDB over the compacted parts);
 - ``status``: the status table;
@@ -25,7 +26,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -33,7 +33,7 @@ import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 SPEC = """\
 [campaign]
@@ -107,99 +107,155 @@ def _timed_process(args: list[str]) -> dict[str, float]:
 def run_store_bench(n_runs: int = 100_000, *, folder: str | Path | None = None,
                     chunk: int = 10_000, per_run_files: int = 2_000,
                     dry_run_runs: int = 1_000_000, keep: bool = False) -> dict[str, Any]:
-    import numpy as np
-    import pyarrow as pa
-
-    from drifteval.campaign import provenance
-    from drifteval.campaign.aggregate import (expected_runs, status_table, summary_table,
-                                              write_expected)
-    from drifteval.campaign.launch import _manifest, plan, run_source
-    from drifteval.campaign.spec import parse_campaign
+    """The benchmark of the module docstring: a campaign of ``n_runs`` fake runs in ``folder``
+    (None: a temporary folder, removed afterwards unless ``keep``), written, then read back.
+    Returns the timings by name (:func:`format_store_bench` prints them)."""
+    from drifteval.campaign.planning import run_source
     from drifteval.campaign.store import CampaignStore
 
     work = Path(folder) if folder else Path(tempfile.mkdtemp(prefix="drifteval-bench-store-"))
     work.mkdir(parents=True, exist_ok=True)
     out: dict[str, Any] = {"n_runs": n_runs, "folder": str(work)}
     try:
-        sets = max(1, math.ceil(n_runs / RUNS_PER_SET))
-        spec_path = work / "bench.toml"
-        spec_path.write_text(SPEC.format(name="bench", sets=sets))
-        campaign = parse_campaign(spec_path.read_text(), str(spec_path))
+        campaign = _bench_campaign(work, "bench", n_runs)
         out["n_runs"] = campaign.n_runs
         store = CampaignStore(work / "results" / "bench")
-        prov = provenance.current()
         runs = run_source(campaign)
-
-        t0 = time.perf_counter()
-        expected = expected_runs(campaign, runs=runs)
-        out["expand_s"] = time.perf_counter() - t0
-        store.acquire_lock()
-        try:
-            store.write_manifest(_manifest(campaign, expected.num_rows, prov))
-            write_expected(campaign, store, expected)
-            rng = np.random.default_rng(1)
-            spec_hash = campaign.spec_hash()
-            source = runs()
-            # the first rows one file each, as the pool's parent writes them, then compacted
-            n_files = min(per_run_files, campaign.n_runs)
-            t0 = time.perf_counter()
-            for spec in itertools.islice(source, n_files):
-                store.write_result(_fake_result(spec, rng), spec, spec_hash=spec_hash,
-                                   provenance=prov)
-            t1 = time.perf_counter()
-            store.compact(min_files=1)
-            t2 = time.perf_counter()
-            out["n_written_as_files"] = n_files
-            out["write_ms_per_run"] = 1e3 * (t1 - t0) / n_files
-            out["compact_ms_per_run"] = 1e3 * (t2 - t1) / n_files
-            # the check of each row against the campaign's schema that write_result makes
-            sample = [store.row_table(_fake_result(s, rng), s, spec_hash=spec_hash,
-                                      provenance=prov) for s in itertools.islice(runs(), 500)]
-            declared = store.declared_schema()
-            t0 = time.perf_counter()
-            for table in sample:
-                if declared.misfit(table.schema) is None:
-                    declared.add(table.schema, "bench")
-            out["schema_check_us_per_run"] = 1e6 * (time.perf_counter() - t0) / len(sample)
-            # the rest in bulk, ``chunk`` rows per part (what compaction writes): same rows
-            t0 = time.perf_counter()
-            while True:
-                batch = list(itertools.islice(source, chunk))
-                if not batch:
-                    break
-                rows = [store.row_table(_fake_result(s, rng), s, spec_hash=spec_hash,
-                                        provenance=prov) for s in batch]
-                store.add_part(pa.concat_tables(rows, promote_options="permissive"))
-            out["bulk_write_s"] = time.perf_counter() - t0
-        finally:
-            store.release_lock()
+        out.update(_write_store(campaign, store, runs, chunk=chunk, per_run_files=per_run_files))
         out["n_parts"] = len(store.part_files())
         out["parts_mib"] = sum(p.stat().st_size for p in store.part_files()) / 2**20
-
-        # in this process (imports done)
-        for name, call in (("table", lambda: summary_table(campaign, store)),
-                           ("status", lambda: status_table(campaign, store)),
-                           ("resume_check", lambda: plan(campaign, store=store, runs=runs))):
-            t0 = time.perf_counter()
-            call()
-            out[f"{name}_in_process_s"] = time.perf_counter() - t0
-        # as a user runs them
-        out["table_cli"] = _timed_process(["table", str(store.folder)])
-        out["status_cli"] = _timed_process(["status", str(store.folder)])
-        out["resume_check_cli"] = _timed_process(["resume", str(store.folder), "--jobs", "1",
-                                                  "--allow-code-change"])  # edits meanwhile
-
+        out.update(_time_reads(campaign, store, runs))
         if dry_run_runs:
-            dry = work / "dry.toml"
-            dry_sets = max(1, math.ceil(dry_run_runs / RUNS_PER_SET))
-            dry.write_text(SPEC.format(name="dry", sets=dry_sets))
-            out["dry_run_runs"] = dry_sets * RUNS_PER_SET
-            out["dry_run_cli"] = _timed_process(["run", str(dry), "--dry-run", "--results",
-                                                 str(work / "results")])
+            out.update(_time_dry_run(work, dry_run_runs))
     finally:
         if not keep and folder is None:
             shutil.rmtree(work, ignore_errors=True)
     return out
+
+
+class _RowMaker(NamedTuple):
+    """What a fake row of the campaign is written with: the store, the spec's hash, the
+    provenance and the generator of the fake metrics."""
+
+    store: Any
+    spec_hash: str
+    provenance: Any
+    rng: Any
+
+    def row_table(self, spec):
+        return self.store.row_table(_fake_result(spec, self.rng), spec,
+                                    spec_hash=self.spec_hash, provenance=self.provenance)
+
+
+def _bench_campaign(work: Path, name: str, n_runs: int):
+    """The campaign of :data:`SPEC` with at least ``n_runs`` runs, its spec in ``work``."""
+    from drifteval.campaign.spec import parse_campaign
+
+    spec_path = work / f"{name}.toml"
+    spec_path.write_text(SPEC.format(name=name, sets=max(1, math.ceil(n_runs / RUNS_PER_SET))))
+    return parse_campaign(spec_path.read_text(), str(spec_path))
+
+
+def _write_store(campaign, store, runs, *, chunk: int, per_run_files: int) -> dict[str, Any]:
+    """Every run's fake row into ``store``, under its lock: the expansion, the manifest, the
+    first ``per_run_files`` rows one file each and compacted, the check of a row against the
+    schema, the rest in parts of ``chunk`` rows. Returns their timings."""
+    import numpy as np
+
+    from drifteval.campaign import provenance
+    from drifteval.campaign.aggregate import expected_runs, write_expected
+    from drifteval.campaign.folder import new_manifest
+
+    prov = provenance.current()
+    out: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    expected = expected_runs(campaign, runs=runs)
+    out["expand_s"] = time.perf_counter() - t0
+    store.acquire_lock()
+    try:
+        store.write_manifest(new_manifest(campaign, expected.num_rows, prov))
+        write_expected(campaign, store, expected)
+        maker = _RowMaker(store, campaign.spec_hash(), prov, np.random.default_rng(1))
+        source = runs()
+        out.update(_write_files_and_compact(maker, source, min(per_run_files, campaign.n_runs)))
+        out["schema_check_us_per_run"] = _time_schema_check(maker, runs)
+        out["bulk_write_s"] = _write_parts(maker, source, chunk)
+    finally:
+        store.release_lock()
+    return out
+
+
+def _write_files_and_compact(maker: _RowMaker, source, n_files: int) -> dict[str, Any]:
+    """The next ``n_files`` rows of ``source`` one file each, as the pool's parent writes
+    them, then compacted as a launch does."""
+    store = maker.store
+    t0 = time.perf_counter()
+    for spec in itertools.islice(source, n_files):
+        store.write_result(_fake_result(spec, maker.rng), spec, spec_hash=maker.spec_hash,
+                           provenance=maker.provenance)
+    t1 = time.perf_counter()
+    store.compact(min_files=1)
+    t2 = time.perf_counter()
+    return {"n_written_as_files": n_files, "write_ms_per_run": 1e3 * (t1 - t0) / n_files,
+            "compact_ms_per_run": 1e3 * (t2 - t1) / n_files}
+
+
+def _time_schema_check(maker: _RowMaker, runs, n_rows: int = 500) -> float:
+    """Microseconds per row of the check against the campaign's schema that
+    :meth:`CampaignStore.write_result` makes, over the first ``n_rows`` runs."""
+    sample = [maker.row_table(s) for s in itertools.islice(runs(), n_rows)]
+    declared = maker.store.declared_schema()
+    t0 = time.perf_counter()
+    for table in sample:
+        if declared.misfit(table.schema) is None:
+            declared.add(table.schema, "bench")
+    return 1e6 * (time.perf_counter() - t0) / len(sample)
+
+
+def _write_parts(maker: _RowMaker, source, chunk: int) -> float:
+    """The rest of ``source`` in parts of ``chunk`` rows (what compaction writes: the same
+    rows); seconds taken."""
+    import pyarrow as pa
+
+    t0 = time.perf_counter()
+    while True:
+        batch = list(itertools.islice(source, chunk))
+        if not batch:
+            break
+        rows = [maker.row_table(s) for s in batch]
+        maker.store.add_part(pa.concat_tables(rows, promote_options="permissive"))
+    return time.perf_counter() - t0
+
+
+def _time_reads(campaign, store, runs) -> dict[str, Any]:
+    """Table I, the status table and the resume check: in this process (imports done), then
+    each as a user runs it, in a fresh process."""
+    from drifteval.campaign.aggregate import status_table, summary_table
+    from drifteval.campaign.planning import plan
+
+    out: dict[str, Any] = {}
+    for name, call in (("table", lambda: summary_table(campaign, store)),
+                       ("status", lambda: status_table(campaign, store)),
+                       ("resume_check", lambda: plan(campaign, store=store, runs=runs))):
+        t0 = time.perf_counter()
+        call()
+        out[f"{name}_in_process_s"] = time.perf_counter() - t0
+    out["table_cli"] = _timed_process(["table", str(store.folder)])
+    out["status_cli"] = _timed_process(["status", str(store.folder)])
+    out["resume_check_cli"] = _timed_process(["resume", str(store.folder), "--jobs", "1",
+                                              "--allow-code-change"])  # edits meanwhile
+    return out
+
+
+def _time_dry_run(work: Path, dry_run_runs: int) -> dict[str, Any]:
+    """``drifteval run --dry-run`` of a spec of at least ``dry_run_runs`` runs, in a fresh
+    process: wall time and peak memory."""
+    dry = work / "dry.toml"
+    dry_sets = max(1, math.ceil(dry_run_runs / RUNS_PER_SET))
+    dry.write_text(SPEC.format(name="dry", sets=dry_sets))
+    return {"dry_run_runs": dry_sets * RUNS_PER_SET,
+            "dry_run_cli": _timed_process(["run", str(dry), "--dry-run", "--results",
+                                           str(work / "results")])}
 
 
 def format_store_bench(d: dict[str, Any]) -> str:

@@ -1,4 +1,5 @@
-"""Tables from the run rows: the paper's Table I, campaign status, SQL queries.
+"""Tables from the run rows: the paper's Table I, campaign status, the forms tables and query
+results are written in (text, md, csv, json).
 
 Table I (paper Sec. VI-B) per ``(v_ref_mps, arm)`` (an arm is a named controller with its
 options; a spec or rows from before arms: the controller): the median over runs of
@@ -451,14 +452,6 @@ def status_lines(campaign: Campaign, store: CampaignStore) -> list[str]:
     if left:
         lines.append(f"resume with: drifteval resume {store.folder}")
     return lines
-
-
-def query(store: CampaignStore, sql: str) -> pd.DataFrame:
-    """Read-only DuckDB ``sql`` over the views ``runs`` and ``traces``
-    (:func:`drifteval.campaign.query.run_query`)."""
-    from drifteval.campaign.query import run_query
-
-    return run_query(store, sql)
 
 
 # -- formats -----------------------------------------------------------------------------------

@@ -42,7 +42,7 @@ def check_folder(store: CampaignStore) -> Check:
     """Read every file of ``store``'s folder (:class:`~drifteval.campaign.store.StoreError`
     for a manifest or a spec that does not read: nothing else can be checked then)."""
     from drifteval.campaign.aggregate import expected_runs
-    from drifteval.campaign.launch import load_folder_campaign
+    from drifteval.campaign.folder import load_folder_campaign
 
     out = Check()
     campaign = load_folder_campaign(store.folder, check_controllers=False)

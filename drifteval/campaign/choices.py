@@ -1,20 +1,34 @@
 """The fixed names the campaign layer accepts from its callers: the output formats of its tables
-and queries, the pool backends.
+and queries, and the executors (where a launch's runs go).
 
-A leaf module (it imports nothing), so a command line can offer them as choices without loading
-pandas, pyarrow or DuckDB.
+It imports only :mod:`.deprecation`, a leaf, so a command line can offer these as choices
+without loading pandas, pyarrow or DuckDB.
+
+An executor is the user's choice of where the runs go; the pool then picks the backend
+(:class:`drifteval.campaign.pool.tasks.Backend`) that carries them out. The choice was called
+"backend" before 0.1.0: :data:`BACKENDS`, :data:`BACKEND_ALIASES` and :func:`backend_name` are
+its deprecated names.
 """
+
+from drifteval._deprecation import former_names
 
 TABLE_FORMATS = ("text", "md", "csv", "json")  # campaign.aggregate.format_frame
 QUERY_FORMATS = ("text", "csv", "json")
 # campaign.launch.launch: worker processes on this machine, or a Dask cluster
-BACKENDS = ("local", "dask")
-# Other names accepted for a backend: "loky", the local backend's former name (it never used
+EXECUTORS = ("local", "dask")
+# Other names accepted for an executor: "loky", the local executor's former name (it never used
 # joblib's loky: its workers are spawned multiprocessing processes).
-BACKEND_ALIASES = {"loky": "local"}
+EXECUTOR_ALIASES = {"loky": "local"}
 
 
-def backend_name(name: str) -> str | None:
-    """The backend of :data:`BACKENDS` that ``name`` names (an alias resolved), else None."""
-    name = BACKEND_ALIASES.get(name, name)
-    return name if name in BACKENDS else None
+def executor_name(name: str) -> str | None:
+    """The executor of :data:`EXECUTORS` that ``name`` names (an alias resolved), else None."""
+    name = EXECUTOR_ALIASES.get(name, name)
+    return name if name in EXECUTORS else None
+
+
+__getattr__ = former_names(__name__, {
+    "BACKENDS": ("EXECUTORS", lambda: EXECUTORS),
+    "BACKEND_ALIASES": ("EXECUTOR_ALIASES", lambda: EXECUTOR_ALIASES),
+    "backend_name": ("executor_name", lambda: executor_name),
+})

@@ -1,5 +1,5 @@
 """The exceptions of launching a campaign, in one module that imports nothing of drifteval, so
-:mod:`drifteval.campaign.launch`, :mod:`drifteval.campaign.dask_backend` and the command line
+:mod:`drifteval.campaign.launch`, :mod:`drifteval.campaign.pool.dask` and the command line
 share them without importing each other."""
 
 from __future__ import annotations

@@ -20,10 +20,8 @@
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
-import math
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -32,9 +30,14 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from drifteval.campaign.expand_beliefs import ArmBeliefs, belief_label
-from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json  # noqa: F401
-from drifteval.campaign.spec import (PATCH_PARAMETER, PATCH_SIDE, Campaign, Constant, Uniform,
-                                    loop_jitter)
+from drifteval.campaign.given_sets import (PointScope, apply_design, design_point, option_kinds,
+                                          point_scope, sample_json, set_loop_seed)
+# their old path: imported from here by callers of this module
+from drifteval.campaign.given_sets import LOOP_SEED as LOOP_SEED, design as design
+from drifteval.campaign.hashing import RUN_ID_HEX, canonical_hash, canonical_json
+from drifteval.campaign.run_json import FrictionFormat, ScenarioTemplate
+from drifteval.campaign.seeding import first_randoms, first_randoms_hold
+from drifteval.campaign.spec import Campaign, Constant, Uniform, loop_jitter
 from drifteval.scenario.friction import IcePatch
 from drifteval.scenario.loop import LoopConfig, round_latency
 from drifteval.scenario.scenarios import Scenario, make_scenario
@@ -202,102 +205,14 @@ def base_mu_of_set(campaign: Campaign, i: int) -> float | None:
 
 # -- per-set draws, a block of sets at a time --------------------------------------------------
 #
-# The first value of ``default_rng(key).random()`` is the first 64-bit output of a PCG64 seeded
-# by ``SeedSequence(key)``; a uniform draw ``Generator.uniform(low, high)`` is
-# ``low + (high - low) * random()``. Constructing a Generator costs ~20 us, a run of S2 with
-# three random patch lengths needs three per set: at 10^6 runs that alone was a minute. So the
-# uniform draws of a block of sets are computed here directly, SeedSequence's hash vectorised
-# over the block with numpy and PCG64's first step in Python integers (numpy's
-# bit_generator.pyx and pcg64.h, in their order): the same bits (tests/test_expand_draws.py
-# compares them with numpy's for many keys; :func:`_fast_draws_hold` checks a few at first
-# use and falls back to numpy's Generators if they ever differ). Normal draws use numpy's
-# Generator as before.
+# A uniform draw of a block of sets is ``low + (high - low) * u`` with ``u`` the first random()
+# of each set's Generator, computed without one (:mod:`drifteval.campaign.seeding`); the other
+# forms are drawn by numpy's Generators, as :func:`_draw` draws them.
 
-_SS_INIT_A, _SS_MULT_A = 0x43B0D7E5, 0x931E8875  # SeedSequence's hash constants
-_SS_INIT_B, _SS_MULT_B = 0x8B51F9DD, 0x58F38DED
-_SS_MIX_L, _SS_MIX_R = 0xCA01F9DD, 0x4973F715
-_PCG64_MULT = (2549297995355413924 << 64) + 4865540595714422341  # PCG_DEFAULT_MULTIPLIER_128
-_M32, _M64, _M128 = (1 << 32) - 1, (1 << 64) - 1, (1 << 128) - 1
 DRAW_BLOCK = 2048  # sets per block of draws
-
-
-def _uint32_words(n: int) -> list[int]:
-    """An entropy integer as SeedSequence reads it: 32-bit words, least significant first."""
-    words = [n & _M32]
-    while n > _M32:
-        n >>= 32
-        words.append(n & _M32)
-    return words
-
-
-def first_randoms(prefix: tuple[int, ...], sets: range, suffix: tuple[int, ...]) -> list[float]:
-    """``default_rng([*prefix, i, *suffix]).random()`` for each ``i`` of ``sets`` (each
-    ``0 <= i < 2**32``, every key word a non-negative integer), without a Generator."""
-    n = len(sets)
-    if n == 0:
-        return []
-    if sets.start < 0 or sets[-1] > _M32 or sets.step != 1:
-        raise ValueError(f"set indices must be consecutive in [0, 2**32), got {sets}")
-    u32 = np.uint32
-    cols = [np.full(n, w, u32) for x in prefix for w in _uint32_words(x)]
-    cols.append(np.arange(sets.start, sets.stop, dtype=u32))
-    cols += [np.full(n, w, u32) for x in suffix for w in _uint32_words(x)]
-    hash_const = _SS_INIT_A
-
-    def hashmix(value):
-        nonlocal hash_const
-        value = value ^ u32(hash_const)
-        hash_const = (hash_const * _SS_MULT_A) & _M32
-        value = value * u32(hash_const)
-        return value ^ (value >> u32(16))
-
-    def mix(x, y):
-        result = x * u32(_SS_MIX_L) - y * u32(_SS_MIX_R)
-        return result ^ (result >> u32(16))
-
-    # SeedSequence.mix_entropy, pool size 4
-    pool = [hashmix(cols[k] if k < len(cols) else np.zeros(n, u32)) for k in range(4)]
-    for src in range(4):
-        for dst in range(4):
-            if src != dst:
-                pool[dst] = mix(pool[dst], hashmix(pool[src]))
-    for src in range(4, len(cols)):
-        for dst in range(4):
-            pool[dst] = mix(pool[dst], hashmix(cols[src]))
-    # SeedSequence.generate_state(4, np.uint64): 8 words, paired little-endian
-    hash_const, words = _SS_INIT_B, []
-    for k in range(8):
-        value = pool[k % 4] ^ u32(hash_const)
-        hash_const = (hash_const * _SS_MULT_B) & _M32
-        value = value * u32(hash_const)
-        words.append((value ^ (value >> u32(16))).astype(np.uint64))
-    state = [(words[2 * k] | (words[2 * k + 1] << np.uint64(32))).tolist() for k in range(4)]
-    out = []
-    for s0, s1, s2, s3 in zip(*state):
-        # pcg64_set_seed (srandom: state 0, step, add the seed, step), then one step and the
-        # XSL-RR output; next_double keeps its top 53 bits
-        inc = ((((s2 << 64) | s3) << 1) | 1) & _M128
-        s = (inc + ((s0 << 64) | s1)) & _M128
-        s = (s * _PCG64_MULT + inc) & _M128
-        s = (s * _PCG64_MULT + inc) & _M128
-        x, rot = (s >> 64) ^ (s & _M64), s >> 122
-        x = ((x >> rot) | (x << (64 - rot))) & _M64
-        out.append((x >> 11) * (1.0 / 9007199254740992.0))
-    return out
-
-
-@functools.lru_cache(maxsize=1)
-def _fast_draws_hold() -> bool:
-    """Whether :func:`first_randoms` and ``low + (high - low) * u`` give numpy's bits here
-    (a few keys, once per process)."""
-    keys = ((2025,), (0,), (2**63 - 1,), (2**32,))
-    for prefix in keys:
-        got = first_randoms(prefix, range(3, 7), (1, 300))
-        for i, u in zip(range(3, 7), got):
-            rng = np.random.default_rng([*prefix, i, 1, 300])
-            if float(rng.uniform(0.1, 14.7)) != 0.1 + (14.7 - 0.1) * u:
-                return False
-    return True
+# Whether the fast draws give numpy's bits here: a name of this module, which _column reads,
+# so that a test can take the Generators' path.
+_fast_draws_hold = first_randoms_hold
 
 
 def _column(seed: int, dist, suffix: tuple[int, ...], sets: range) -> list[float]:
@@ -383,131 +298,6 @@ def iter_set_draws(campaign: Campaign, sets: range | None = None,
             )
 
 
-_DESIGNS: dict[str, np.ndarray] = {}
-
-
-def design(campaign: Campaign) -> np.ndarray:
-    """The [sensitivity] design, ``(n_points, k)``: SALib's Morris trajectories (r of them,
-    ``levels`` grid levels) seeded by the campaign seed, so a resume or another worker gets the
-    same points. Computed once per process and spec."""
-    from SALib.sample import morris
-
-    sens = campaign.sensitivity
-    key = campaign.spec_hash()
-    if key not in _DESIGNS:
-        problem = {"num_vars": len(sens.parameters), "names": [n for n, _, _ in sens.parameters],
-                   "bounds": [[lo, hi] for _, lo, hi in sens.parameters]}
-        _DESIGNS[key] = morris.sample(problem, N=sens.trajectories, num_levels=sens.levels,
-                                      seed=campaign.seed % 2**32)
-    return _DESIGNS[key]
-
-
-def design_point(campaign: Campaign, i: int) -> dict[str, float | str]:
-    """The values set ``i`` is given instead of its draws ({} for a set that keeps them): a
-    [sensitivity] design point, a search's or an estimate's point (``campaign.points``) or a
-    fixed set (``[[fixed_sets]]``, its ``loop.seed`` apart: :func:`set_loop_seed`)."""
-    if campaign.points:
-        return dict(campaign.points[i]["values"])
-    if campaign.fixed_sets:
-        return {k: v for k, v in campaign.fixed_sets[i] if k != LOOP_SEED}
-    if campaign.sensitivity is None:
-        return {}
-    row = design(campaign)[i]
-    return {name: float(x) for (name, _, _), x in zip(campaign.sensitivity.parameters, row)}
-
-
-LOOP_SEED = "loop.seed"  # a fixed set's noise seed: the set it was exported from had it
-
-
-def set_loop_seed(campaign: Campaign, i: int, drawn: int) -> int:
-    """The loop's noise seed of set ``i``: a fixed set's own ``loop.seed``, else ``drawn``."""
-    if campaign.fixed_sets:
-        return int(dict(campaign.fixed_sets[i]).get(LOOP_SEED, drawn))
-    return drawn
-
-
-class PointScope(NamedTuple):
-    """Which runs of a point's set there are: a search's or an estimate's point is run at one
-    speed and [loop] grid point, by some arms (its stage's)."""
-
-    v_ref_mps: float
-    grid_point: str
-    arms: frozenset[str]
-
-
-def point_scope(campaign: Campaign, i: int) -> PointScope | None:
-    """The scope of set ``i`` (None: every speed, grid point and arm, as any other set)."""
-    if not campaign.points:
-        return None
-    point = campaign.points[i]
-    return PointScope(float(point["v_ref_mps"]), point["grid_point"], frozenset(point["arms"]))
-
-
-def sample_json(campaign: Campaign, i: int) -> str:
-    """An estimate's point's sample columns as JSON ("" for any other set)."""
-    if not campaign.points or "stage" not in campaign.points[i]:
-        return ""
-    point = campaign.points[i]
-    return json.dumps({"sample_stage": int(point["stage"]), "sample_log_p": point["log_p"],
-                       "sample_log_q": point["log_q"]}, sort_keys=True)
-
-
-def _apply_design(point: dict[str, float], patches: list[dict[str, Any]],
-                  option_kinds: dict[str, dict[str, str]], options):
-    """Split a design point into car fields, base_mu, patches, other-car fields, [loop] values,
-    per-arm options (integer options rounded; ``option_kinds``: arm -> option -> declared
-    kind) and belief factors."""
-    car, other, loop, base_mu, patches, options = {}, {}, {}, None, [dict(p) for p in patches], {
-        k: dict(v) for k, v in options.items()}
-    belief = {}
-    for name, value in point.items():
-        head, _, tail = name.partition(".")
-        if head == "vehicle":
-            car[tail] = value
-        elif head == "belief":
-            belief[tail] = value
-        elif head == "loop":
-            loop[tail] = value
-        elif head == "other":
-            other[tail] = value
-        elif head == "scenario":
-            base_mu = value
-        elif head == "ice" and PATCH_SIDE.fullmatch(name):  # a side of a Choice
-            patches[int(PATCH_SIDE.fullmatch(name).group(1))]["side"] = str(value)
-        elif head == "ice":
-            j, field = PATCH_PARAMETER.fullmatch(name).groups()
-            patches[int(j)][field] = float(value)
-        elif head in options:  # an option of an arm
-            kind = option_kinds[head].get(tail)
-            options[head][tail] = int(round(value)) if kind == "int" else value
-    return car, other, loop, base_mu, tuple(patches), options, belief
-
-
-def _option_kinds(campaign: Campaign, *, load_code: bool = True) -> dict[str, dict[str, str]]:
-    """Declared kind of every option, per arm (read once per expansion, not per set); ``{}``
-    for an arm the design does not screen. ``load_code`` False: an import-path arm whose options
-    the design screens raises :class:`~drifteval.control.registry.CodeNotLoaded` (its integer
-    options are rounded, which changes the run ids, and only its code declares which they are)."""
-    from drifteval.control.registry import CodeNotLoaded, resolve
-
-    if campaign.sensitivity is None:
-        return {}
-    screened = {n.partition(".")[0] for n, _, _ in campaign.sensitivity.parameters}
-    kinds = {}
-    for a in campaign.arms:
-        info = resolve(a.controller)
-        if a.name not in screened:
-            kinds[a.name] = {}
-        elif info.is_import_path and not load_code:
-            raise CodeNotLoaded(
-                f"[sensitivity] screens options of arm {a.name!r}, whose run ids depend on the "
-                f"kinds its controller declares; it names the import path {a.controller!r}, "
-                "code imported only when runs are launched (drifteval run or resume)")
-        else:
-            kinds[a.name] = {o.name: o.kind for o in info.options}
-    return kinds
-
-
 def arm_cost(campaign: Campaign, *, load_code: bool = True) -> dict[str, float]:
     """Relative run time per arm (its controller's ``relative_cost``; 1 if it cannot load).
     ``load_code`` False: 1 for an arm that names an import path too, whose module is not
@@ -522,65 +312,6 @@ def arm_cost(campaign: Campaign, *, load_code: bool = True) -> dict[str, float]:
         except ControllerError:
             costs[arm.name] = 1.0
     return costs
-
-
-class _Template:
-    """The JSON of one speed's scenario with its per-set parts left open, so a run's scenario
-    JSON and its id's canonical JSON are a ``str.format`` of fixed text and three small dumps
-    instead of a Scenario, a dict and a whole canonical encoding per run (10^6 runs must expand
-    in seconds). ``run_id`` stays the hash of :func:`run_config`'s canonical JSON: this is the
-    same string, assembled (checked against the plain path in tests/test_campaign_spec.py)."""
-
-    OPEN = ("friction", "vehicle", "other")
-
-    def __init__(self, scenario: dict[str, Any]) -> None:
-        # "loop" and "belief" are open only where the scenario has them: a campaign without
-        # [loop] keeps its JSON, a run whose controller knows the true car has no "belief"
-        optional = tuple(key for key in ("loop", "belief") if key in scenario)
-        marks = {key: f"\x00{key}\x00" for key in self.OPEN + optional}
-        filled = {**scenario, **marks}
-        self.plain = self._format(json.dumps(filled, sort_keys=True), marks)
-        self.canon = self._format(canonical_json(filled), marks)
-        no_car = {k: v for k, v in filled.items() if k != "vehicle"}
-        self.canon_no_car = self._format(canonical_json(no_car), marks)
-
-    @staticmethod
-    def _format(text: str, marks: dict[str, str]) -> str:
-        """``text`` as a format string: its braces doubled, each quoted mark ``{key}``."""
-        text = text.replace("{", "{{").replace("}", "}}")
-        for key, mark in marks.items():
-            quoted = json.dumps(mark)
-            if text.count(quoted) > 1:
-                raise ValueError(f"the scenario holds {key!r} twice")
-            text = text.replace(quoted, "{" + key + "}")
-        return text
-
-
-class _FrictionFormat:
-    """The friction's JSON for the campaign's patches (their axles fixed), as
-    ``json.dumps(sort_keys=True)`` and as :func:`canonical_json` would write it (keys sorted:
-    axle, length_m, mu, start_m; floats by ``repr``): one %-format each, filled per set."""
-
-    def __init__(self, axles: list[str], lateral: bool = False) -> None:
-        self.lateral = lateral  # patches with a side or a band: written by json, not a template
-        self.plain = ('{"base_mu": %r, "patches": [' + ", ".join(
-            '{"axle": "%s", "length_m": %%r, "mu": %%r, "start_m": %%r}' % a for a in axles)
-            + "]}")
-        self.canon = ('{"base_mu":%r,"patches":[' + ",".join(
-            '{"axle":"%s","length_m":%%r,"mu":%%r,"start_m":%%r}' % a for a in axles) + "]}")
-
-    def json(self, base_mu: float, patches: tuple[dict[str, Any], ...]) -> tuple[dict, dict]:
-        if self.lateral:
-            friction = {"base_mu": base_mu, "patches": list(patches)}
-            return ({"friction": json.dumps(friction, sort_keys=True)},
-                    {"friction": canonical_json(friction)})
-        values = [base_mu]
-        for p in patches:
-            values += (p["length_m"], p["mu"], p["start_m"])
-        if not all(map(math.isfinite, values)):
-            raise ValueError("a drawn ice patch is not finite")  # validation makes this impossible
-        values = tuple(values)
-        return {"friction": self.plain % values}, {"friction": self.canon % values}
 
 
 class RunKey(NamedTuple):
@@ -654,146 +385,211 @@ def iter_run_groups(campaign: Campaign, *, specs: bool = True) -> Iterator[RunGr
     module an import-path arm names. Run keys are for the dry run, ``status`` and the tables,
     which import no such module: those arms count as cost 1, so their keys may come in another
     order than their specs (with the same ids), and a [sensitivity] design that screens their
-    options raises :class:`~drifteval.control.registry.CodeNotLoaded` (:func:`_option_kinds`).
+    options raises :class:`~drifteval.control.registry.CodeNotLoaded`
+    (:func:`~.given_sets.option_kinds`).
     Built-in and entry-point arms are ordered alike either way."""
-    costs = arm_cost(campaign, load_code=specs)
-    arms = sorted(campaign.arms, key=lambda a: -costs[a.name])  # stable: grid order within
-    car0 = preset(campaign.vehicle_preset).to_dict()
-    design_fields = tuple(n.partition(".")[2] for n, _, _ in (
-        campaign.sensitivity.parameters if campaign.sensitivity else ()) if n.startswith("vehicle."))
-    fields = tuple(sorted({*campaign.vehicle_fields, *design_fields}))
-    base_options = {a.name: campaign.options_for(a.name) for a in arms}
-    option_kinds = _option_kinds(campaign, load_code=specs)
-    scen_opts = campaign.scenario_kwargs()
-    speeds, other0, base_mu0 = [], None, None
-    loop0 = {"loop": LoopConfig()} if campaign.has_loop else {}
-    beliefs = ArmBeliefs(campaign) if campaign.has_belief else None
-    for v in campaign.v_ref_mps:  # validated (spec), then opened
-        scenario = make_scenario(campaign.kind, v, patches=(), **scen_opts, **loop0).to_dict()
-        believing = _Template({**scenario, "belief": {}}) if beliefs else None
-        speeds.append((float(v), _Template(scenario), believing))
-        other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
-    vehicle_grid, other_grid, conditions = (campaign.vehicle_grid, campaign.other_grid,
-                                            condition_grid(campaign))
-    dumps = json.dumps
-    form = _RunForm(campaign, specs, fields, campaign.belief_fields,
-                    f"{float(campaign.seed)!r}", float(campaign.failure.spin_limit_deg))
+    expansion = _Expansion(campaign, specs)
+    for i, drawn in enumerate(iter_set_draws(campaign)):
+        given = expansion.set_values(i, drawn)
+        parts = _OpenParts(*expansion.friction.json(given.base_mu, given.patches))
+        for car_point in expansion.vehicle_grid:
+            car = expansion.put_car(parts, given.car, car_point)
+            for point in expansion.other_grid:
+                expansion.put_other(parts, given.other, point)
+                yield RunGroup(i, given.patches, given.base_mu, car,
+                               expansion.point_runs(given, car, parts))
 
-    def arm_parts(options: dict[str, dict[str, Any]]) -> list[tuple[Any, str, str]]:
+
+class _SetValues(NamedTuple):
+    """What set ``i`` gives its runs: its draws, with a design point's or a given set's values
+    in their place (:func:`~.given_sets.apply_design`), and the parts of its runs' ids and rows that are
+    the set's."""
+
+    index: int
+    scope: PointScope | None  # a search's or an estimate's point: which runs it has
+    arms: list  # (arm, options JSON, head of the id's JSON) per arm: _Expansion.arm_parts
+    patches: tuple[dict[str, Any], ...]
+    base_mu: float
+    car: dict[str, float]  # the [vehicle] values, drawn or given
+    other: dict[str, float]  # the [other] values, drawn or given
+    loop: dict[str, float]  # the drawn [loop] values
+    given_loop: dict[str, float]  # a design point's [loop] values, over the grid point's
+    belief: dict[str, float]  # a design point's belief factors
+    loop_seed: int  # the drawn noise and jitter seed
+    design_json: str
+    sample: str
+    set_json: str  # the id's canonical JSON from the set index to its scenario
+
+
+class _OpenParts:
+    """The open parts of a run's scenario (:class:`~.run_json.ScenarioTemplate`), as
+    ``json.dumps`` (:attr:`plain`) and :func:`canonical_json` (:attr:`canon`) write them; set
+    part by part as the expansion goes through a set's grid points."""
+
+    __slots__ = ("plain", "canon", "default_car")
+
+    def __init__(self, plain: dict[str, str], canon: dict[str, str]) -> None:
+        self.plain, self.canon = plain, canon
+        self.default_car = False  # the car is LC500's default: left out of the id
+
+    def put(self, key: str, value: Any) -> None:
+        self.plain[key] = json.dumps(value, sort_keys=True)
+        self.canon[key] = canonical_json(value)
+
+
+class _Expansion:
+    """What every run of one expansion of ``campaign`` shares, read once (the arms in cost
+    order, each speed's scenario templates, the grid points), and the steps that make a set's
+    runs from it; ``specs``: :class:`RunSpec` (True) or :class:`RunKey` (False)."""
+
+    def __init__(self, campaign: Campaign, specs: bool) -> None:
+        self.campaign, self.specs = campaign, specs
+        costs = arm_cost(campaign, load_code=specs)
+        self.arms = sorted(campaign.arms, key=lambda a: -costs[a.name])  # stable: grid order
+        self.car0 = preset(campaign.vehicle_preset).to_dict()
+        design_fields = tuple(n.partition(".")[2] for n, _, _ in (
+            campaign.sensitivity.parameters if campaign.sensitivity else ())
+            if n.startswith("vehicle."))
+        self.fields = tuple(sorted({*campaign.vehicle_fields, *design_fields}))
+        self.base_options = {a.name: campaign.options_for(a.name) for a in self.arms}
+        self.option_kinds = option_kinds(campaign, load_code=specs)
+        self.beliefs = ArmBeliefs(campaign) if campaign.has_belief else None
+        self.speeds, self.other0, self.base_mu0 = self._speeds()
+        self.vehicle_grid, self.other_grid = campaign.vehicle_grid, campaign.other_grid
+        self.conditions = condition_grid(campaign)
+        self.fixed_arms = (self.arm_parts(self.base_options) if campaign.sensitivity is None
+                           else None)
+        self.given_sets = bool(campaign.points or campaign.fixed_sets)  # values given, options not
+        self.screen_seed = loop_seed(campaign.seed, 0) if campaign.has_loop else 0
+        self.friction = FrictionFormat([p.axle for p in campaign.patches],
+                                       any(p.lateral for p in campaign.patches))
+        self.seed_json = f"{float(campaign.seed)!r}"
+        self.spin_limit = float(campaign.failure.spin_limit_deg)
+        self._cars: dict[tuple, tuple[str, str, bool, dict[str, Any]]] = {}
+
+    def _speeds(self) -> tuple[list, Any, float]:
+        """Per speed ``(v, template, template with a belief or None)``, and the scenario's
+        oncoming car and snow friction before a set's values."""
+        c = self.campaign
+        loop0 = {"loop": LoopConfig()} if c.has_loop else {}
+        speeds, other0, base_mu0 = [], None, None
+        for v in c.v_ref_mps:  # validated (spec), then opened
+            scenario = make_scenario(c.kind, v, patches=(), **c.scenario_kwargs(),
+                                     **loop0).to_dict()
+            believing = ScenarioTemplate({**scenario, "belief": {}}) if self.beliefs else None
+            speeds.append((float(v), ScenarioTemplate(scenario), believing))
+            other0, base_mu0 = scenario["other"], scenario["friction"]["base_mu"]
+        return speeds, other0, base_mu0
+
+    def arm_parts(self, options: dict[str, dict[str, Any]]) -> list[tuple[Any, str, str]]:
         """Per arm: the arm, its options' JSON and the head of its id's canonical JSON: the
         canonical JSON of :func:`run_config` (keys sorted: controller, controller_options,
         ice_set, scenario, seed) is ``head + set index + scenario + seed``."""
+        dumps = json.dumps
         return [(arm, dumps(options[arm.name], sort_keys=True),
                  f'{{"controller":{dumps(arm.controller)},"controller_options":'
-                 f'{canonical_json(options[arm.name])},"ice_set":') for arm in arms]
+                 f'{canonical_json(options[arm.name])},"ice_set":') for arm in self.arms]
 
-    fixed_arms = arm_parts(base_options) if campaign.sensitivity is None else None
-    given_sets = bool(campaign.points or campaign.fixed_sets)  # values given, options not
-    screen_seed = loop_seed(campaign.seed, 0) if campaign.has_loop else 0
-    friction_format = _FrictionFormat([p.axle for p in campaign.patches],
-                                      any(p.lateral for p in campaign.patches))
-    car_json: dict[tuple, tuple[str, str, bool, dict[str, Any]]] = {}
-    for i, drawn in enumerate(iter_set_draws(campaign)):
-        scope = point_scope(campaign, i)
-        if fixed_arms is not None and not given_sets:  # the draws, the same options every set
-            design_json, arm_info = "", fixed_arms
+    def set_values(self, i: int, drawn: SetDraws) -> _SetValues:
+        """Set ``i``'s values: its draws, or (a design point, a fixed set's, a search's point)
+        the values it is given in their place, arms' options too."""
+        c = self.campaign
+        if self.fixed_arms is not None and not self.given_sets:  # the same options every set
+            design_json, arms = "", self.fixed_arms
             d_car, d_other, d_loop, d_mu, patches = {}, {}, {}, None, tuple(drawn.patches)
             d_belief = {}
-        else:  # given values: a design point (options too), a fixed set's, a search's point
-            dpoint = design_point(campaign, i)
-            design_json = dumps(dpoint, sort_keys=True) if dpoint else ""
-            d_car, d_other, d_loop, d_mu, patches, options, d_belief = _apply_design(
-                dpoint, drawn.patches, option_kinds, base_options)
-            arm_info = fixed_arms if fixed_arms is not None else arm_parts(options)
-        sample = sample_json(campaign, i)
-        drawn_other = {**drawn.other, **d_other}
-        drawn_car = {**drawn.vehicle, **d_car}
+        else:
+            dpoint = design_point(c, i)
+            design_json = json.dumps(dpoint, sort_keys=True) if dpoint else ""
+            d_car, d_other, d_loop, d_mu, patches, options, d_belief = apply_design(
+                dpoint, drawn.patches, self.option_kinds, self.base_options)
+            arms = self.fixed_arms if self.fixed_arms is not None else self.arm_parts(options)
         mu = drawn.base_mu if d_mu is None else d_mu
-        base_mu = float(base_mu0 if mu is None else mu)
-        open_plain, open_canon = friction_format.json(base_mu, patches)
-        set_json = f'{float(i)!r},"scenario":'
-        for car_point in vehicle_grid:
-            changes = tuple(sorted((k, float(x)) for k, x in {**drawn_car, **car_point}.items()))
-            if changes not in car_json:  # one car for every set unless the spec varies it
-                if len(car_json) > 64:
-                    car_json.clear()
-                car = {**car0, **dict(changes)}
-                car_json[changes] = (dumps(car, sort_keys=True), canonical_json(car),
-                                     car == _DEFAULT_CAR, car)
-            open_plain["vehicle"], open_canon["vehicle"], default_car, car = car_json[changes]
-            for point in other_grid:
-                if other0 is not None:
-                    other = {**other0, **{k: float(x) for k, x in {**drawn_other, **point}.items()}}
-                    open_plain["other"] = dumps(other, sort_keys=True)
-                    open_canon["other"] = canonical_json(other)
-                else:
-                    open_plain["other"] = open_canon["other"] = "null"
-                runs = []
-                for loop_point, belief_point, label in conditions:
-                    if scope is not None and label != scope.grid_point:
-                        continue
-                    believed = (beliefs.of_set(car, i, belief_point, d_belief) if beliefs
-                                else None)
-                    if campaign.has_loop:
-                        # a screening's points share one noise stream (paired differences)
-                        seed = (set_loop_seed(campaign, i, drawn.loop_seed)
-                                if fixed_arms is not None else screen_seed)
-                        loop = loop_config(campaign, {**drawn.loop, **loop_point, **d_loop},
-                                           seed).to_dict()
-                        open_plain["loop"] = dumps(loop, sort_keys=True)
-                        open_canon["loop"] = canonical_json(loop)
-                    for v, plain_tmpl, belief_tmpl in speeds:
-                        if scope is not None and v != scope.v_ref_mps:
-                            continue
-                        in_scope = (arm_info if scope is None else
-                                    [a for a in arm_info if a[0].name in scope.arms])
-                        runs += form.runs(
-                            (plain_tmpl, belief_tmpl), _by_belief(in_scope, believed),
-                            open_plain, open_canon, default_car, set_json, v, i, label,
-                            design_json, sample)
-                yield RunGroup(i, patches, base_mu, car, runs)
+        return _SetValues(
+            i, point_scope(c, i), arms, patches, float(self.base_mu0 if mu is None else mu),
+            {**drawn.vehicle, **d_car}, {**drawn.other, **d_other}, drawn.loop, d_loop,
+            d_belief, drawn.loop_seed, design_json, sample_json(c, i),
+            f'{float(i)!r},"scenario":')
 
+    def put_car(self, parts: _OpenParts, given: dict[str, float],
+                car_point: dict[str, float]) -> dict[str, Any]:
+        """Open the car of ``given`` values at ``car_point`` in ``parts``; the car (every
+        field). Kept by its values: one car for every set unless the spec varies it."""
+        changes = tuple(sorted((k, float(x)) for k, x in {**given, **car_point}.items()))
+        if changes not in self._cars:
+            if len(self._cars) > 64:
+                self._cars.clear()
+            car = {**self.car0, **dict(changes)}
+            self._cars[changes] = (json.dumps(car, sort_keys=True), canonical_json(car),
+                                   car == _DEFAULT_CAR, car)
+        parts.plain["vehicle"], parts.canon["vehicle"], parts.default_car, car = (
+            self._cars[changes])
+        return car
 
-@dataclass(frozen=True)
-class _RunForm:
-    """What every run of an expansion shares, and the step that makes one speed's runs of one
-    set and grid point from the scenario's open parts (:meth:`runs`)."""
+    def put_other(self, parts: _OpenParts, given: dict[str, float],
+                  point: dict[str, float]) -> None:
+        """Open the oncoming car of ``given`` values at the [other] grid ``point`` in
+        ``parts`` (``null`` where the scenario has none)."""
+        if self.other0 is None:
+            parts.plain["other"] = parts.canon["other"] = "null"
+            return
+        parts.put("other", {**self.other0, **{k: float(x)
+                                              for k, x in {**given, **point}.items()}})
 
-    campaign: Campaign
-    specs: bool  # RunSpec (True) or RunKey (False)
-    fields: tuple[str, ...]  # the row's vehicle_<field> columns
-    belief_fields: tuple[str, ...]  # the row's belief_<field> columns
-    seed_json: str
-    spin_limit: float
+    def point_runs(self, s: _SetValues, car: dict[str, Any], parts: _OpenParts) -> list:
+        """The runs of set ``s`` at one [vehicle] and [other] grid point (``car``, opened in
+        ``parts``): every [loop] and [belief] grid point, speed and arm in its scope."""
+        runs: list = []
+        for loop_point, belief_point, label in self.conditions:
+            if s.scope is not None and label != s.scope.grid_point:
+                continue
+            believed = (self.beliefs.of_set(car, s.index, belief_point, s.belief)
+                        if self.beliefs else None)
+            if self.campaign.has_loop:
+                parts.put("loop", self.loop(s, loop_point).to_dict())
+            for v, plain_tmpl, belief_tmpl in self.speeds:
+                if s.scope is not None and v != s.scope.v_ref_mps:
+                    continue
+                in_scope = (s.arms if s.scope is None else
+                            [a for a in s.arms if a[0].name in s.scope.arms])
+                runs += self.speed_runs((plain_tmpl, belief_tmpl),
+                                        _by_belief(in_scope, believed), parts, s, v, label)
+        return runs
 
-    def runs(self, templates: tuple, groups: list, open_plain: dict, open_canon: dict,
-             default_car: bool, set_json: str, v: float, i: int, label: str,
-             design_json: str, sample: str) -> list:
+    def loop(self, s: _SetValues, loop_point: dict[str, float]) -> LoopConfig:
+        """The loop of set ``s`` at a [loop] grid point; a screening's points share one noise
+        stream (paired differences)."""
+        seed = (set_loop_seed(self.campaign, s.index, s.loop_seed)
+                if self.fixed_arms is not None else self.screen_seed)
+        return loop_config(self.campaign, {**s.loop, **loop_point, **s.given_loop}, seed)
+
+    def speed_runs(self, templates: tuple, groups: list, parts: _OpenParts, s: _SetValues,
+                   v: float, label: str) -> list:
         """The runs of ``groups`` (arms grouped by their believed car's JSON parts,
-        :func:`_by_belief`) at speed ``v`` of set ``i`` and grid point ``label``:
-        ``templates`` the speed's scenario without and with a belief, ``set_json`` the id's
-        canonical JSON from the set index on."""
+        :func:`_by_belief`) at speed ``v`` of set ``s`` and grid point ``label``:
+        ``templates`` the speed's scenario without and with a belief."""
         sha256, c = hashlib.sha256, self.campaign
         out: list = []
         for belief_json, arms_of_it in groups:
             tmpl = templates[0] if belief_json is None else templates[1]
             if belief_json is not None:
-                open_plain["belief"], open_canon["belief"] = belief_json
-            canon_format = tmpl.canon_no_car if default_car else tmpl.canon
-            tail = f'{set_json}{canon_format.format_map(open_canon)},"seed":{self.seed_json}}}'
+                parts.plain["belief"], parts.canon["belief"] = belief_json
+            canon_format = tmpl.canon_no_car if parts.default_car else tmpl.canon
+            tail = (f'{s.set_json}{canon_format.format_map(parts.canon)},'
+                    f'"seed":{self.seed_json}}}')
             if not self.specs:
                 out += [RunKey(sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
-                               arm.name, arm.controller, v, i, label)
+                               arm.name, arm.controller, v, s.index, label)
                         for arm, _, head in arms_of_it]
                 continue
-            scenario_json = tmpl.plain.format_map(open_plain)
+            scenario_json = tmpl.plain.format_map(parts.plain)
             out += [RunSpec(
                 run_id=sha256((head + tail).encode()).hexdigest()[:RUN_ID_HEX],
-                campaign=c.name, seed=c.seed, ice_set=i, controller=arm.controller,
+                campaign=c.name, seed=c.seed, ice_set=s.index, controller=arm.controller,
                 v_ref_mps=v, scenario_json=scenario_json, controller_options_json=options_plain,
                 trace_every=c.trace_every, arm=arm.name, vehicle_preset=c.vehicle_preset,
-                vehicle_fields=self.fields, belief_fields=self.belief_fields,
-                design_json=design_json, grid_point=label, sample_json=sample,
+                vehicle_fields=self.fields, belief_fields=c.belief_fields,
+                design_json=s.design_json, grid_point=label, sample_json=s.sample,
                 spin_limit_deg=self.spin_limit,
             ) for arm, options_plain, head in arms_of_it]
         return out

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from drifteval.campaign.hashing import canonical_json
-from drifteval.campaign.spec_types import Campaign, Constant
+from drifteval.campaign.spec.types import Campaign, Constant
 from drifteval.vehicle.belief import believed_car
 from drifteval.vehicle.params import VehicleParams
 

@@ -143,7 +143,7 @@ def _session(store: CampaignStore, sql: str, warn) -> Iterator[tuple[Any, Any]]:
                                   "(UNION ALL, WITH)" if statements else ""))
         con.register("runs", store.read_rows())
         # the traces view only for a query that names it: checking every trace file's frame
-        # costs about 60 us a file, a query of the runs alone need not pay it
+        # reads each file, which a query of the runs alone need not pay for
         all_files = store.trace_files() if "traces" in sql.lower() else []
         files = _good_traces(store, all_files, warn)
         if all_files and not files:  # every trace damaged: an empty view, not none

@@ -48,7 +48,9 @@ from drifteval.scenario.road import PAPER_ROAD_NAME, road_columns
 from drifteval.sim.status import RunStatus
 from drifteval.vehicle.params import LC500, VehicleParams
 
-_CORE: dict[str, Any] = {"core": None, "fd": None, "shared": False, "saved": None}
+# This process's core: the one it is pinned to, its lock file, whether it shares the core
+# with another process, and the affinity it had before (the Dask workers report it too)
+CORE: dict[str, Any] = {"core": None, "fd": None, "shared": False, "saved": None}
 # What a run's code may raise and the run survives as an ``error`` row: a plugin's sys.exit()
 # too, which would otherwise end an in-process (--jobs 1) campaign silently. Not Ctrl-C, nor
 # the pool's own RunTimeout (both BaseExceptions, handled by the pool).
@@ -71,16 +73,16 @@ def core_lock_dir() -> Path:
 
 def pin_to_free_core() -> int | None:
     """Pin this process to a core no other drifteval worker holds (idempotent); the core."""
-    if _CORE["core"] is not None:
-        return _CORE["core"]
+    if CORE["core"] is not None:
+        return CORE["core"]
     try:
         cores = sorted(os.sched_getaffinity(0))
     except (AttributeError, OSError):  # not Linux
         return None
     if len(cores) == 1:
-        _CORE["core"] = cores[0]
+        CORE["core"] = cores[0]
         return cores[0]
-    _CORE["saved"] = set(cores)
+    CORE["saved"] = set(cores)
     lock_dir = core_lock_dir()
     lock_dir.mkdir(parents=True, exist_ok=True)
     for core in cores:
@@ -88,11 +90,11 @@ def pin_to_free_core() -> int | None:
         if fd is None:
             continue
         _pin_threads({core})
-        _CORE.update(core=core, fd=fd, shared=False)
+        CORE.update(core=core, fd=fd, shared=False)
         return core
     core = cores[os.getpid() % len(cores)]
     _pin_threads({core})
-    _CORE.update(core=core, fd=None, shared=True)
+    CORE.update(core=core, fd=None, shared=True)
     return core
 
 
@@ -108,11 +110,11 @@ def _pin_threads(cores: set[int]) -> None:
 
 def release_core() -> None:
     """Undo :func:`pin_to_free_core` (for a parent process that ran runs itself)."""
-    if _CORE["fd"] is not None:
-        unlock(_CORE["fd"])
-    if _CORE["saved"]:
-        _pin_threads(_CORE["saved"])
-    _CORE.update(core=None, fd=None, shared=False, saved=None)
+    if CORE["fd"] is not None:
+        unlock(CORE["fd"])
+    if CORE["saved"]:
+        _pin_threads(CORE["saved"])
+    CORE.update(core=None, fd=None, shared=False, saved=None)
 
 
 def die_with_parent() -> None:
@@ -159,7 +161,7 @@ def prepare_process() -> None:
         import jax
 
         jax.jit(lambda x: x + 1.0).lower(0.0)  # lowering imports the dialects, no compile
-    except _RUN_FAILURES:  # noqa: BLE001 - run_task meets it again and says so per run
+    except _RUN_FAILURES:
         return
     _PREPARED = True
 
@@ -178,9 +180,9 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
     (:func:`batch_columns`)."""
     started_at = datetime.now(timezone.utc)
     wall0 = time.perf_counter()
-    if worker and _CORE["core"] is None:
+    if worker and CORE["core"] is None:
         die_with_parent()
-    core = pin_to_free_core() if worker else _CORE["core"]
+    core = pin_to_free_core() if worker else CORE["core"]
     rows = [config_columns(spec) for spec in specs]
     traces: list[Any] = [None] * len(specs)
     simulated: dict[int, float] = {}  # each simulated run's share of its call's wall time
@@ -198,12 +200,12 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
                 prepared[i] = prepare(spec.scenario, spec.controller, trace_every=spec.trace_every,
                                       **spec.controller_options)
                 by_trace.setdefault(spec.trace_every, []).append(i)
-            except _RUN_FAILURES as exc:  # noqa: BLE001 - a failing run is a result, not a crash
+            except _RUN_FAILURES as exc:
                 _error(rows[i], exc)
         for trace_every, members in by_trace.items():
             try:
                 outcomes = run_prepared([prepared[i] for i in members], trace_every=trace_every)
-            except _RUN_FAILURES as exc:  # noqa: BLE001
+            except _RUN_FAILURES as exc:
                 for i in members:
                     _error(rows[i], exc)
                     batches[i] = members  # the runs of the call that failed
@@ -220,7 +222,7 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
                 traces[i] = outcome.trace
                 simulated[i] = outcome.metrics["wall_time_s"]
                 batches[i] = [members[j] for j in outcome.batch]
-    except _RUN_FAILURES as exc:  # noqa: BLE001 - e.g. an import failing on this worker
+    except _RUN_FAILURES as exc:
         for row in rows:
             if "status" not in row:
                 _error(row, exc)
@@ -230,7 +232,7 @@ def run_task(specs: list[RunSpec], worker: bool = False) -> list[RunResult]:
         row["host"] = socket.gethostname()
         row["worker_pid"] = os.getpid()
         row["worker_core"] = core
-        row["worker_core_shared"] = bool(_CORE["shared"]) if core is not None else None
+        row["worker_core_shared"] = bool(CORE["shared"]) if core is not None else None
         row["started_at"] = started_at
         row["wall_time_s"] = simulated.get(i, 0.0) + rest
         row.update(batch_columns([specs[j] for j in batches.get(i, [i])]))

@@ -5,13 +5,13 @@ hold them (:mod:`drifteval.campaign.store` keeps the folder; this module knows n
   :data:`REQUIRED_COLUMNS`, what a run file must have to count), and the campaign's declared
   schema (:class:`CampaignSchema`): every other column with the type of the first stored row
   that has it; two types fit when the readers' permissive concatenation merges them
-  (:func:`_promotable`, :func:`_unify`).
-- A run's row as a table of that schema (:func:`_row_table`), and the row stored instead when a
-  column would not fit (:func:`_refuse`).
+  (:func:`_promotable`, :func:`concat_rows`).
+- A run's row as a table of that schema (:func:`run_row_table`), and the row stored instead when a
+  column would not fit (:func:`refused_row`).
 - The checks of a run file and a compacted part (:func:`check_run_file`,
   :func:`check_part_file`; a trace's are :func:`drifteval.sim.trace_io.trace_run_id`'s), the
   readers of their tables, and the live row of each run among the tables read
-  (:func:`_live_rows`).
+  (:func:`live_rows`).
 """
 
 from __future__ import annotations
@@ -154,7 +154,9 @@ class CampaignSchema:
 # -- rows and files --------------------------------------------------------------------------------
 
 
-def _row_table(row: dict[str, Any], run_spec) -> pa.Table:
+def run_row_table(row: dict[str, Any], run_spec) -> pa.Table:
+    """One run's row as a one-row table of :func:`run_schema` for its patches, with the
+    columns of the row's other keys."""
     n_patches = len(run_spec.patches)
     base = set(run_schema(n_patches).names)
     schema = run_schema(n_patches, {k: v for k, v in row.items() if k not in base})
@@ -181,7 +183,7 @@ def check_run_file(path: Path, *, full: bool = False,
     except FileNotFoundError:
         return None if not path.exists() else "vanished"
     except (OSError, pa.ArrowException, ValueError, IndexError) as err:
-        return _reason(err)
+        return error_reason(err)
 
 
 def check_part_file(path: Path, *, schema: CampaignSchema | None = None) -> str | None:
@@ -197,7 +199,7 @@ def check_part_file(path: Path, *, schema: CampaignSchema | None = None) -> str 
     except FileNotFoundError:
         return None if not path.exists() else "vanished"
     except (OSError, pa.ArrowException, ValueError) as err:
-        return _reason(err)
+        return error_reason(err)
 
 
 def _fits(file_schema: pa.Schema, schema: CampaignSchema | None, origin: str) -> str | None:
@@ -210,7 +212,7 @@ def _fits(file_schema: pa.Schema, schema: CampaignSchema | None, origin: str) ->
     return None
 
 
-def _refuse(row: dict[str, Any], column: str, why: str) -> dict[str, Any]:
+def refused_row(row: dict[str, Any], column: str, why: str) -> dict[str, Any]:
     """``row`` as an ``error`` without ``column``, whose type does not fit the campaign's."""
     row = {k: v for k, v in row.items() if k != column}
     message = (f"controller {row.get('controller')!r} of arm {row.get('arm')!r}: {why}; a "
@@ -229,7 +231,8 @@ def _missing_columns(f: pq.ParquetFile) -> str | None:
     return f"no column {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"
 
 
-def _reason(err: BaseException) -> str:
+def error_reason(err: BaseException) -> str:
+    """``err`` as a damaged file's reason: one line of at most 160 characters."""
     text = " ".join(str(err).split()) or type(err).__name__
     return text if len(text) <= 160 else text[:157] + "..."
 
@@ -241,7 +244,7 @@ def load_run_file(path: Path) -> tuple[pa.Table | None, str | None]:
     except FileNotFoundError:
         return None, "vanished"
     except (OSError, pa.ArrowException, ValueError) as err:
-        return None, _reason(err)
+        return None, error_reason(err)
     names = set(table.column_names)
     missing = [c for c in REQUIRED_COLUMNS if c not in names]
     if missing:
@@ -253,7 +256,8 @@ def load_run_file(path: Path) -> tuple[pa.Table | None, str | None]:
     return table, None
 
 
-def _read_loose(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, pa.Schema] | None:
+def read_loose_file(path: Path, columns: list[str] | None = None
+                    ) -> tuple[pa.Table, pa.Schema] | None:
     """A loose run file's table (all columns, or those of ``columns`` it has) and the file's
     schema; None if it is damaged or gone. With ``columns`` only they are read (the checks of
     :func:`load_run_file` on the footer and the run id): an adaptive campaign reads a few
@@ -275,7 +279,7 @@ def _read_loose(path: Path, columns: list[str] | None = None) -> tuple[pa.Table,
     return table, schema
 
 
-def _read_columns(path: Path, columns: list[str] | None) -> pa.Table:
+def read_parquet_columns(path: Path, columns: list[str] | None) -> pa.Table:
     """``columns`` of one Parquet file (those it has; None: all). Read as one file, not through
     ``pq.read_table``'s datasets, which import pandas: ``status`` reads rows without it."""
     with pq.ParquetFile(path) as f:
@@ -285,24 +289,26 @@ def _read_columns(path: Path, columns: list[str] | None) -> pa.Table:
         return f.read(columns=[c for c in columns if c in names])
 
 
-def _read_part_ids(part: Path) -> list[str]:
-    table = _read_part(part, ["run_id"])
+def read_part_ids(part: Path) -> list[str]:
+    """The run ids of a part ([] if it is damaged or gone)."""
+    table = read_part(part, ["run_id"])
     return [] if table is None else table["run_id"].to_pylist()
 
 
-def _read_part(part: Path, columns: list[str] | None) -> pa.Table | None:
+def read_part(part: Path, columns: list[str] | None) -> pa.Table | None:
     """A part's table (``columns`` of them that exist), None if it is damaged or gone."""
     try:
-        return _read_columns(part, columns)
+        return read_parquet_columns(part, columns)
     except (OSError, pa.ArrowException, ValueError):
         return None
 
 
-def _unify(tables: list[pa.Table]) -> pa.Table:
+def concat_rows(tables: list[pa.Table]) -> pa.Table:
+    """``tables`` as one, their types promoted where they differ (a column a file lacks)."""
     return tables[0] if len(tables) == 1 else pa.concat_tables(tables, promote_options="permissive")
 
 
-def _live_rows(table: pa.Table) -> pa.Table:
+def live_rows(table: pa.Table) -> pa.Table:
     """One row per run id, the last one in ``table`` (later files shadow earlier ones), sorted
     by run id."""
     import numpy as np

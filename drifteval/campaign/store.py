@@ -58,11 +58,10 @@ import pyarrow.parquet as pq
 
 from drifteval._io import atomic_write, fsync_dir
 from drifteval._lock import lock_fd, unlock
-from drifteval.campaign.provenance import git_commit, source_hash  # noqa: F401
-from drifteval.campaign.schema import (CampaignSchema, _live_rows, _read_columns, _read_loose,
-                                       _read_part, _read_part_ids, _reason, _refuse, _row_table,
-                                       _unify, check_part_file, check_run_file, load_run_file,
-                                       run_schema)
+from drifteval.campaign.schema import (CampaignSchema, check_part_file, check_run_file,
+                                       concat_rows, error_reason, live_rows, load_run_file,
+                                       read_loose_file, read_parquet_columns, read_part,
+                                       read_part_ids, refused_row, run_row_table, run_schema)
 # the row schema's names that callers import from the store
 from drifteval.campaign.schema import REQUIRED_COLUMNS, fixed_type, metric_fields  # noqa: F401
 from drifteval.sim.status import RunStatus
@@ -129,7 +128,7 @@ class CampaignStore:
         try:
             manifest = json.loads(self.manifest_path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, ValueError) as err:
-            raise StoreError(f"{self.manifest_path} is damaged ({_reason(err)}); nothing was "
+            raise StoreError(f"{self.manifest_path} is damaged ({error_reason(err)}); nothing was "
                              f"changed: restore it, or move the folder away to start "
                              f"afresh") from None
         if not isinstance(manifest, dict) or not isinstance(manifest.get("spec"), dict):
@@ -173,7 +172,7 @@ class CampaignStore:
         damaged files aside; readers such as :meth:`read_rows` skip them)."""
         ids = {p.stem for p in self.loose_files()}
         for part in self.part_files():
-            ids.update(_read_part_ids(part))
+            ids.update(read_part_ids(part))
         return ids
 
     def scan(self, *, quarantine: bool = False, full: bool = False,
@@ -247,7 +246,7 @@ class CampaignStore:
             except FileNotFoundError:
                 continue
             except (OSError, pa.ArrowException, ValueError) as err:
-                reason = _reason(err)
+                reason = error_reason(err)
             if reason is not None:
                 out.append((path, reason))
         return out
@@ -305,13 +304,13 @@ class CampaignStore:
             row["git_commit"] = git_commit
             row["source_hash"] = source_hash
         declared = self.declared_schema()
-        table = _row_table(row, run_spec)
+        table = run_row_table(row, run_spec)
         refused = declared.misfit(table.schema)
         while refused is not None:  # a column would change its type: the run is an error
-            row = _refuse(row, *refused)
+            row = refused_row(row, *refused)
             result.row.pop(refused[0], None)  # what the caller counts says so too
             result.row.update(status=row["status"], error=row["error"], message=row["message"])
-            table = _row_table(row, run_spec)
+            table = run_row_table(row, run_spec)
             refused = declared.misfit(table.schema)
         if result.trace is not None:
             from drifteval.sim.closed_loop import write_trace
@@ -329,7 +328,7 @@ class CampaignStore:
     def row_table(self, result, run_spec, *, spec_hash: str,
                   provenance: dict[str, Any]) -> pa.Table:
         """The one-row table :meth:`write_result` would store (without its metadata)."""
-        return _row_table({**result.row, "spec_hash": spec_hash, **provenance}, run_spec)
+        return run_row_table({**result.row, "spec_hash": spec_hash, **provenance}, run_spec)
 
     def read_rows(self, run_ids: Iterable[str] | None = None,
                   columns: list[str] | None = None) -> pa.Table:
@@ -347,7 +346,7 @@ class CampaignStore:
                 continue
             if declared.misfit(schema) is not None:
                 continue
-            table = _read_part(part, columns)
+            table = read_part(part, columns)
             if table is not None:
                 declared.add(schema, part.name)
                 tables.append(table)
@@ -355,7 +354,7 @@ class CampaignStore:
         for path in self.loose_in_order():
             if wanted is not None and path.stem not in wanted:
                 continue
-            read = _read_loose(path, columns)
+            read = read_loose_file(path, columns)
             if read is not None and declared.misfit(read[1]) is None:
                 declared.add(read[1], path.name)
                 tables.append(read[0])
@@ -364,18 +363,13 @@ class CampaignStore:
             empty = run_schema(0).empty_table()
             return empty if columns is None else empty.select(
                 [c for c in columns if c in empty.column_names])
-        table = _live_rows(_unify(tables))
+        table = live_rows(concat_rows(tables))
         if run_ids is not None:
             import pyarrow.compute as pc
 
             wanted = pa.array(sorted(set(run_ids)), pa.string())
             table = table.filter(pc.is_in(table["run_id"], value_set=wanted))
         return table
-
-    def row_files(self) -> tuple[list[Path], list[Path], list[tuple[Path, str]]]:
-        """(parts, readable loose files, damaged loose files): what a reader reads."""
-        scan = self.scan()
-        return scan.parts, scan.loose, scan.damaged
 
     # -- compaction ----------------------------------------------------------------------------
 
@@ -404,11 +398,11 @@ class CampaignStore:
             if not tables:
                 return 0
             try:
-                table = _live_rows(_unify(tables))
+                table = live_rows(concat_rows(tables))
             except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as err:
                 if log is not None:
                     log(f"warning: compaction skipped, the run files do not share one schema "
-                        f"({_reason(err)})")
+                        f"({error_reason(err)})")
                 return 0
             path = self.add_part(table)
             for p in read:  # only now: the part is durable
@@ -423,7 +417,7 @@ class CampaignStore:
     def add_part(self, table: pa.Table) -> Path:
         """Write ``table`` (rows of runs) as the next part, durably (lock held); its path."""
         path = self._next_part(self.part_files())
-        atomic_write_parquet(path, _live_rows(table), page_checksum=True, durable=True)
+        atomic_write_parquet(path, live_rows(table), page_checksum=True, durable=True)
         return path
 
     def _next_part(self, parts: list[Path]) -> Path:
@@ -432,7 +426,8 @@ class CampaignStore:
 
     def _merge(self, parts: list[Path]) -> None:
         """All parts into one (the newest row of each run wins), then remove the old ones."""
-        table = _live_rows(_unify([pq.read_table(p).replace_schema_metadata(None) for p in parts]))
+        table = live_rows(concat_rows([pq.read_table(p).replace_schema_metadata(None)
+                                       for p in parts]))
         path = self._next_part(parts)
         atomic_write_parquet(path, table, page_checksum=True, durable=True)
         for p in parts:
@@ -454,7 +449,7 @@ class CampaignStore:
         try:
             points = json.loads(self.points_path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, ValueError) as err:
-            raise StoreError(f"{self.points_path} is damaged ({_reason(err)}); nothing was "
+            raise StoreError(f"{self.points_path} is damaged ({error_reason(err)}); nothing was "
                              "changed: remove it, and the next run decides the points again "
                              "from the stored rows") from None
         if not isinstance(points, list):
@@ -468,7 +463,7 @@ class CampaignStore:
     def read_expected(self, key: dict[str, Any]) -> pa.Table | None:
         """The cached expected-runs table if it was made for ``key`` (spec and source hash)."""
         try:
-            table = _read_columns(self.expected_path, None)
+            table = read_parquet_columns(self.expected_path, None)
             meta = json.loads((table.schema.metadata or {}).get(EXPECTED_META_KEY, b"null"))
         except (OSError, ValueError, pa.ArrowException):
             return None
@@ -501,7 +496,7 @@ class CampaignStore:
             os.close(probe)
         except OSError as err:
             raise StoreError(f"cannot use {self.folder} as a campaign folder: "
-                             f"{err.strerror or _reason(err)}"
+                             f"{err.strerror or error_reason(err)}"
                              f"{f' ({err.filename})' if err.filename else ''}") from None
         while True:
             fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -524,7 +519,7 @@ class CampaignStore:
             alive = _pid_alive(previous.get("pid")) and previous.get("host") == socket.gethostname()
             state = "still running but not holding it" if alive else "no longer running"
             note = f"took over a stale lock of {_describe_holder(previous)} ({state})"
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "started_at": _now()}
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "started_at": utc_now()}
         try:
             os.ftruncate(fd, 0)
             os.pwrite(fd, json.dumps(info).encode(), 0)
@@ -533,7 +528,7 @@ class CampaignStore:
             if not existed:
                 self.lock_path.unlink(missing_ok=True)
             unlock(fd)
-            raise StoreError(f"cannot write {self.lock_path}: {err.strerror or _reason(err)}; "
+            raise StoreError(f"cannot write {self.lock_path}: {err.strerror or error_reason(err)}; "
                              f"nothing was changed") from None
         self._lock_fd = fd
         return note
@@ -587,8 +582,8 @@ def _guard(path: Path, write) -> None:
     except OSError as err:
         for tmp in path.parent.glob(f".{path.name}.*.tmp") if path.parent.is_dir() else ():
             tmp.unlink(missing_ok=True)
-        raise StoreError(f"cannot write {path}: {err.strerror or _reason(err)}; what was stored "
-                         f"before is unchanged") from None
+        raise StoreError(f"cannot write {path}: {err.strerror or error_reason(err)}; what was "
+                         f"stored before is unchanged") from None
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -604,7 +599,8 @@ def atomic_write_parquet(path: Path, table: pa.Table, *, page_checksum: bool = F
         durable=durable))
 
 
-def _now() -> str:
+def utc_now() -> str:
+    """The time now in UTC, to the second, as ISO 8601: the manifest's and the lock's stamps."""
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 

@@ -8,7 +8,7 @@ campaign        ``run``, ``resume``, ``status``, ``table``, ``query``  ``campaig
 check           ``check``                                             ``campaign.check``
 failures        ``estimate``, ``failures``                            ``analysis.adaptive``
 controllers     ``controllers``                                       ``control.registry``
-analyze         ``analyze stability``, ``report``                     ``analysis``
+analyze         ``analyze stability | grid | sides``, ``report``      ``analysis``
 plot            ``plot trace | snapshots | compare | campaign``       ``plots``
 bench           ``bench plant | mpc | store``                         ``bench``
 study           ``sensitivity``, ``calibrate``                        ``analysis``

@@ -50,6 +50,22 @@ def number_or_text(text: str) -> Any:
         return text
 
 
+def controller_options(ref: str, texts: dict[str, str]) -> dict[str, Any]:
+    """``--option`` strings typed by controller ``ref``'s own declaration (undeclared ones of an
+    open-ended factory as numbers where they read as one); bad input names ``--controller`` or
+    ``--option``. They are checked again when the controller is built."""
+    from drifteval.control.options import OptionError
+    from drifteval.control.registry import ControllerError, resolve
+
+    with bad_input("--controller", ControllerError):
+        info = resolve(ref)
+        declared = {o.name: o for o in info.options}
+    with bad_input("--option", OptionError):
+        values = {k: declared[k].parse(v) if k in declared else number_or_text(v)
+                  for k, v in texts.items()}
+        return info.check_options(values)
+
+
 def ending_in(*suffixes: str) -> Callable[[str], Path]:
     """A parser of an output path that must end in one of ``suffixes``."""
     def parse(text: str) -> Path:
@@ -179,16 +195,32 @@ def s_range(text: str) -> SRange:
     return SRange(lo, hi)
 
 
+class Instants(tuple):
+    """Times in s."""
+
+
+def instants(text: str) -> Instants:
+    try:
+        values = Instants(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        values = Instants()
+    if not values or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"must be comma-separated numbers in s (got {text!r})")
+    return values
+
+
 FolderArg = Annotated[Path, typer.Argument(
     metavar="FOLDER", parser=folder, help="A campaign results folder, e.g. results/paper-table1.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")]
 
 
-def load_folder(path: Path, *, check_controllers: bool = True):
+def load_folder(path: Path, *, check_controllers: str | bool = "installed"):
     """The campaign of a results folder (the spec in its manifest); bad input otherwise.
-    ``check_controllers=False`` for commands that only read its rows (``status``, ``table``)."""
+    ``check_controllers``: ``"installed"`` checks the arms whose controllers are installed
+    (import-path arms are imported when they run); ``False`` for commands that only read its
+    rows (``status``, ``table``)."""
     from drifteval.campaign.errors import CampaignError
-    from drifteval.campaign.launch import load_folder_campaign
+    from drifteval.campaign.folder import load_folder_campaign
     from drifteval.campaign.spec import SpecError
     from drifteval.campaign.store import StoreError
 

@@ -1,4 +1,5 @@
-"""``drifteval analyze stability`` and ``drifteval report``: analyses of stored runs."""
+"""``drifteval analyze stability | grid | sides`` and ``drifteval report``: analyses of stored
+runs, and of S3's escape sides."""
 
 from __future__ import annotations
 
@@ -8,11 +9,14 @@ from typing import Annotated, Literal, Optional
 
 import typer
 
-from drifteval.cli._common import App, bad_input
-from drifteval.cli._inputs import (FolderArg, JsonOpt, SRange, ending_in, figure_path, load_folder,
-                                   read_runs, read_store, s_range, trace_file, writing)
+from drifteval.cli._common import App, bad_input, fail, one_line
+from drifteval.cli._inputs import (FolderArg, Instants, JsonOpt, KeyValue, SRange, as_dict,
+                                   controller_options, ending_in, figure_path, instants,
+                                   key_value, load_folder, read_runs, read_store, s_range,
+                                   trace_file, writing)
+from drifteval.vehicle.params import DEFAULT_PRESET, PRESETS
 
-app = App(help="Analyses of stored runs.")
+app = App(help="Analyses of stored runs, and of S3's escape sides.")
 report_app = App()  # 'drifteval report', a command of its own
 
 
@@ -156,6 +160,78 @@ def analyze_grid_cmd(
         done, expected = int(summary.n_done.sum()), int(summary.n_expected.sum())
         short = f"{campaign.name}: {done} of {expected} runs; ended runs counted"
         figure = plot_along_axis(summary, axis, title=short)
+        with writing("--plot", plot):
+            save_figure(figure, plot)
+        typer.echo(f"figure: {plot}")
+
+
+SIDE_COLUMNS = ["t_s", "s_m", "e_m", "J_left", "J_right", "right_over_left", "cheaper", "mpc_side",
+                "mpc_plan_cost"]
+
+
+def preset_name(text: str) -> str:
+    """A name of :data:`drifteval.vehicle.params.PRESETS`."""
+    if text not in PRESETS:
+        raise ValueError(f"must be one of {', '.join(PRESETS)} (got {text!r})")
+    return text
+
+
+@app.command("sides")
+def analyze_sides_cmd(
+    presets: Annotated[Optional[list[str]], typer.Option(
+        "--vehicle-preset", metavar="NAME", parser=preset_name, help=f"A car to run (repeatable): "
+        f"{', '.join(PRESETS)}; default {DEFAULT_PRESET}.")] = None,
+    times: Annotated[Optional[Instants], typer.Option(
+        metavar="T1,T2,...", parser=instants, help="The instants in s; default: from the first "
+        "control step at which the MPC's plan meets the other car's prediction to the closest "
+        "approach, every --every.")] = None,
+    every: Annotated[float, typer.Option(
+        metavar="S", min=0.01, max=5.0, help="Spacing of the default instants.")] = 0.2,
+    iters: Annotated[Optional[int], typer.Option(
+        metavar="N", min=1, max=1000, help="SQP iterations per side and start; default 150 "
+        "(s3_sides.SQP_ITERS).")] = None,
+    option: Annotated[Optional[list[KeyValue]], typer.Option(
+        "--option", metavar="KEY=VALUE", parser=key_value, help="An MPC option (repeatable), "
+        "as 'drifteval simulate --controller mpc --option' takes it.")] = None,
+    plot: Annotated[Optional[Path], typer.Option(
+        metavar="FILE", parser=figure_path, help="Figure of both sides' costs and the MPC's "
+        "plan's against the time since the threat, a panel per car (.png or .svg).")] = None,
+    fmt: Annotated[Literal["text", "md", "csv"], typer.Option(
+        "--format", help="Output format.")] = "text",
+) -> None:
+    """S3's escapes compared: the optimal cost of the best left and the best right plan.
+
+    For each car the MPC drives S3 once (recorded, unchanged); then at each instant its own OCP
+    (paper eq. (5)) is solved from the recorded state with each side of the oncoming car forced
+    (drifteval.analysis.s3_sides). Prints per car and instant both costs, their ratio, the
+    cheaper side and the side the MPC took, then a row per car. Slow: each instant and side
+    takes up to two SQP solves (from the MPC's warm start and from that side's previous
+    plan), each a guide phase and up to --iters iterations."""
+    from drifteval.analysis import s3_sides
+    from drifteval.campaign.aggregate import format_frame
+    from drifteval.scenario.options import scenario_from_options
+
+    mpc_options = controller_options("mpc", as_dict("--option", option))
+    results = {}
+    for preset in dict.fromkeys(presets or [DEFAULT_PRESET]):
+        scenario_obj = scenario_from_options("s3", vehicle_preset=preset)
+        try:
+            results[preset] = s3_sides.compare_sides(
+                scenario_obj, times_s=times, every_s=every, label=preset,
+                iters=iters or s3_sides.SQP_ITERS, **mpc_options)
+        except ValueError as err:  # the MPC never met the other car: no decision to compare
+            fail("--vehicle-preset", f"{preset}: {one_line(err)}")
+        costs = s3_sides.side_costs(results[preset])[SIDE_COLUMNS]
+        typer.echo(format_frame(costs, fmt, title=f"{preset}: best left and right plans' costs"
+                                if fmt != "csv" else None))
+        typer.echo("")
+    typer.echo(format_frame(s3_sides.summary_table(results), fmt,
+                            title="per car" if fmt != "csv" else None))
+    if plot is not None:
+        from drifteval.plots.road import save_figure
+        from drifteval.plots.s3_sides import plot_costs
+
+        figure = plot_costs(results)
         with writing("--plot", plot):
             save_figure(figure, plot)
         typer.echo(f"figure: {plot}")

@@ -20,14 +20,14 @@ from typing import Annotated, Iterator, Literal, Optional
 
 import typer
 
-from drifteval.campaign.choices import BACKENDS, QUERY_FORMATS, TABLE_FORMATS, backend_name
+from drifteval.campaign.choices import EXECUTORS, QUERY_FORMATS, TABLE_FORMATS, executor_name
 from drifteval.cli._common import App, bad_input, fail, one_line
 from drifteval.cli._inputs import FolderArg, load_folder, not_a_file, read_store
 
 app = App()
 
-LAUNCH_OPTIONS = {"backend": "--backend", "scheduler": "--scheduler", "jax_cache": "--jax-cache",
-                  "run_timeout_s": "--run-timeout"}
+LAUNCH_OPTIONS = {"executor": "--executor", "backend": "--backend", "scheduler": "--scheduler",
+                  "jax_cache": "--jax-cache", "run_timeout_s": "--run-timeout"}
 JobsOpt = Annotated[Optional[int], typer.Option(
     "--jobs", "-j", metavar="N", min=1, help="Worker processes (one per core, each pinned to "
     "its own core); default: the number of cores.")]
@@ -37,23 +37,28 @@ MaxRunsOpt = Annotated[Optional[int], typer.Option(
     "--max-runs", metavar="N", min=0, help="Run at most N of the remaining runs, then stop.")]
 
 
-def backend_choice(text: str) -> str:
-    """A backend's name, ``loky`` (the local backend's former name) read as ``local``."""
-    name = backend_name(text)
+def executor_choice(text: str) -> str:
+    """An executor's name, ``loky`` (the local executor's former name) read as ``local``."""
+    name = executor_name(text)
     if name is None:
-        raise ValueError(f"must be one of {', '.join(BACKENDS)} (got {text!r})")
+        raise ValueError(f"must be one of {', '.join(EXECUTORS)} (got {text!r})")
     return name
 
 
-BackendOpt = Annotated[str, typer.Option(
-    "--backend", metavar=f"<{'|'.join(BACKENDS)}>", parser=backend_choice, help="local: worker "
-    "processes on this machine (also accepted as loky, its former name); dask: a Dask cluster "
-    "(extra 'dask', see --scheduler), this process still the only writer of the results.")]
+ExecutorOpt = Annotated[Optional[str], typer.Option(
+    "--executor", metavar=f"<{'|'.join(EXECUTORS)}>", parser=executor_choice, help="Where the "
+    "runs go. local (the default): worker processes on this machine (also accepted as loky, "
+    "its former name); dask: a Dask cluster (extra 'dask', see --scheduler), this process "
+    "still the only writer of the results.")]
+# --executor's former name, for one more release (a deprecation line on stderr)
+BackendOpt = Annotated[Optional[str], typer.Option(
+    "--backend", metavar=f"<{'|'.join(EXECUTORS)}>", parser=executor_choice, hidden=True,
+    help="Deprecated: the former name of --executor.")]
 SchedulerOpt = Annotated[Optional[str], typer.Option(
-    "--scheduler", metavar="tcp://HOST:PORT", help="With --backend dask: the Dask scheduler's "
+    "--scheduler", metavar="tcp://HOST:PORT", help="With --executor dask: the Dask scheduler's "
     "address; default: a local cluster of --jobs worker processes on 127.0.0.1.")]
 JaxCacheOpt = Annotated[Optional[Path], typer.Option(
-    "--jax-cache", metavar="DIR", parser=not_a_file, help="With --backend dask: the workers' "
+    "--jax-cache", metavar="DIR", parser=not_a_file, help="With --executor dask: the workers' "
     "JAX compilation cache, e.g. on shared storage; default: each worker's "
     "DRIFTEVAL_JAX_CACHE or ~/.cache/drifteval/jax.")]
 RunTimeoutOpt = Annotated[Optional[float], typer.Option(
@@ -108,12 +113,13 @@ def without_code(campaign, *, listing: bool = False) -> Iterator[None]:
 
 def launch_and_report(campaign, results: Path, *, jobs: int | None = None, extend: bool = False,
                       retry_failed: bool = False, max_runs: int | None = None,
-                      backend: str = "local", scheduler: str | None = None,
+                      executor: str | None = None, scheduler: str | None = None,
                       jax_cache: Path | None = None, run_timeout: float | None = None,
-                      allow_code_change: bool = False,
-                      folder: Path | None = None) -> None:
+                      allow_code_change: bool = False, folder: Path | None = None,
+                      backend: str | None = None) -> None:
     """Launch (:func:`drifteval.campaign.launch.launch`), then print Table I and the rate;
-    ``folder``: resume that folder (whatever its name)."""
+    ``folder``: resume that folder (whatever its name). ``backend``: the former name of
+    ``executor`` (deprecated; the launch's messages then name ``--backend``)."""
     from drifteval.campaign.aggregate import format_frame, table_title
     from drifteval.campaign.errors import CampaignError, LaunchArgumentError
     from drifteval.campaign.intervals import interval_columns
@@ -122,13 +128,17 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
     from drifteval.campaign.store import LockError, StoreError
 
     n_jobs = jobs or default_jobs()
-    again = "" if backend == "local" else (
-        f" --backend {backend}" + (f" --scheduler {scheduler}" if scheduler else ""))
+    chosen = executor or backend or "local"
+    again = "" if chosen == "local" else (
+        f" --executor {chosen}" + (f" --scheduler {scheduler}" if scheduler else ""))
+    # the former name goes to the launch as given, so that its messages name the option typed
+    named = {"executor": executor} if backend is None else {"backend": backend}
+
     def do_launch(spec, max_runs=max_runs):
         return launch(spec, results, jobs=n_jobs, extend=extend, retry_failed=retry_failed,
-                      max_runs=max_runs, backend=backend, scheduler=scheduler,
-                      jax_cache=jax_cache, run_timeout_s=run_timeout,
-                      allow_code_change=allow_code_change, folder=folder)
+                      max_runs=max_runs, scheduler=scheduler, jax_cache=jax_cache,
+                      run_timeout_s=run_timeout, allow_code_change=allow_code_change,
+                      folder=folder, **named)
 
     try:
         if campaign.search is not None or campaign.estimate is not None:
@@ -169,10 +179,17 @@ def launch_and_report(campaign, results: Path, *, jobs: int | None = None, exten
 
 
 def _launch_options(ctx: typer.Context) -> dict:
-    """The options 'run' and 'resume' share, as given."""
-    return {name: ctx.params[name] for name in ("jobs", "retry_failed", "max_runs", "backend",
-                                                "scheduler", "jax_cache", "run_timeout",
-                                                "allow_code_change")}
+    """The options 'run' and 'resume' share, as given; a deprecation line on stderr for
+    ``--backend``, the former name of ``--executor`` (bad input with both)."""
+    from drifteval._deprecation import deprecation_message
+
+    if ctx.params["backend"] is not None:
+        if ctx.params["executor"] is not None:
+            fail("--backend", "is the former name of --executor: give only --executor")
+        typer.echo(f"warning: {deprecation_message('--backend', '--executor')}", err=True)
+    return {name: ctx.params[name] for name in ("jobs", "retry_failed", "max_runs", "executor",
+                                                "backend", "scheduler", "jax_cache",
+                                                "run_timeout", "allow_code_change")}
 
 
 @app.command("run")
@@ -190,19 +207,21 @@ def run_cmd(
         "the folder's.")] = False,
     retry_failed: RetryOpt = False,
     max_runs: MaxRunsOpt = None,
-    backend: BackendOpt = "local",
+    executor: ExecutorOpt = None,
     scheduler: SchedulerOpt = None,
     jax_cache: JaxCacheOpt = None,
     run_timeout: RunTimeoutOpt = None,
     allow_code_change: AllowCodeChangeOpt = False,
+    backend: BackendOpt = None,
 ) -> None:
     """Run a campaign, then print its Table I.
 
     Every (ice set, arm, speed) of the spec on a pool of workers, one Parquet row per run under
     DIR/<name>/runs/. Running it again resumes it."""
+    options = _launch_options(ctx)
     campaign = load_spec(spec)
     if dry_run:
-        from drifteval.campaign.launch import dry_run_lines
+        from drifteval.campaign.planning import dry_run_lines
 
         with without_code(campaign, listing=True):
             lines = dry_run_lines(campaign, results, retry_failed=retry_failed)
@@ -212,7 +231,7 @@ def run_cmd(
                     return
                 sys.stdout.write("\n".join(block) + "\n")
     import_code(campaign)
-    launch_and_report(campaign, results, extend=extend, **_launch_options(ctx))
+    launch_and_report(campaign, results, extend=extend, **options)
 
 
 @app.command()
@@ -222,16 +241,18 @@ def resume(
     jobs: JobsOpt = None,
     retry_failed: RetryOpt = False,
     max_runs: MaxRunsOpt = None,
-    backend: BackendOpt = "local",
+    executor: ExecutorOpt = None,
     scheduler: SchedulerOpt = None,
     jax_cache: JaxCacheOpt = None,
     run_timeout: RunTimeoutOpt = None,
     allow_code_change: AllowCodeChangeOpt = False,
+    backend: BackendOpt = None,
 ) -> None:
     """Resume a campaign from its folder (the spec stored in its manifest): run what is left."""
+    options = _launch_options(ctx)
     campaign = load_folder(folder)  # its import-path arms not imported yet
     import_code(campaign)
-    launch_and_report(campaign, folder.parent, folder=folder, **_launch_options(ctx))
+    launch_and_report(campaign, folder.parent, folder=folder, **options)
 
 
 @app.command()

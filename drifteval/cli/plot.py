@@ -3,15 +3,15 @@ results."""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import typer
 
 from drifteval.cli._common import App, bad_input, fail, one_line
-from drifteval.cli._inputs import (FolderArg, SRange, figure_path, load_folder, not_a_file,
-                                   read_runs, read_store, s_range, trace_file, writing)
+from drifteval.cli._inputs import (FolderArg, Instants, SRange, figure_path, instants,
+                                   load_folder, not_a_file, read_runs, read_store, s_range,
+                                   trace_file, writing)
 from drifteval.plots.compare import LAYOUTS
 from drifteval.plots.road import FIGURE_SUFFIXES
 from drifteval.plots.snapshots import WINDOW_S
@@ -26,20 +26,6 @@ TracesArg = Annotated[list[Path], typer.Argument(
     "ESC run ('simulate --trace').")]
 FigureOpt = Annotated[Path, typer.Option(
     "--output", "-o", metavar="FILE", parser=figure_path, help="Figure file, .png or .svg.")]
-
-
-class Instants(tuple):
-    """Times in s."""
-
-
-def instants(text: str) -> Instants:
-    try:
-        values = Instants(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        values = Instants()
-    if not values or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"must be comma-separated numbers in s (got {text!r})")
-    return values
 
 
 def figure_formats(text: str) -> str:

@@ -8,7 +8,6 @@ texts take their numbers from the scenario and friction modules.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional
 
@@ -16,8 +15,9 @@ import typer
 
 from drifteval.cli._common import App, bad_input, fail
 from drifteval.cli._inputs import (BELIEF_HELP, KeyValue, RoadFileOpt, RoadPresetOpt, as_dict,
-                                   belief_columns, believed_scenario, ending_in, figure_path,
+                                   believed_scenario, controller_options, ending_in, figure_path,
                                    key_value, number_or_text, road_or_fail, writing)
+from drifteval.cli._simulate_output import print_run
 from drifteval.scenario import friction, scenarios
 from drifteval.scenario import loop as loop_config
 from drifteval.scenario.scenarios import OtherVehicle, Scenario
@@ -63,6 +63,22 @@ FIELD_OPTIONS = {"kind": "--scenario", "v_ref_mps": "--speed", "friction": "--ic
                  "loop": "--latency"}
 CHANNEL_LIST = ", ".join(loop_config.CHANNELS)
 
+# The real loop's options (the ideal loop without any): latency, jitter, sensor noise and bias.
+LatencyOpt = Annotated[Optional[float], typer.Option(
+    "--latency", metavar="S", help="Loop latency: the command computed from the measurement "
+    "at t acts from t + S (a whole number of 1 ms plant steps, below 1 s; default 0). "
+    "The MPC compensates it unless --option compensate_latency=false.")]
+JitterOpt = Annotated[Optional[str], typer.Option(
+    "--jitter", metavar="DIST", help="Extra delay per control step: uniform:LOW:HIGH or "
+    "normal:MEAN:SD in seconds (a normal is clipped at 0), drawn from --loop-seed.")]
+NoiseOpt = Annotated[Optional[list[KeyValue]], typer.Option(
+    "--noise", metavar="CHANNEL=SD", parser=key_value, help=f"Gaussian sensor noise on a "
+    f"measured channel (repeatable), the standard deviation in the channel's unit; channels: "
+    f"{CHANNEL_LIST}. E.g. --noise beta_deg=0.3 --noise e_m=0.03.")]
+BiasOpt = Annotated[Optional[list[KeyValue]], typer.Option(
+    "--bias", metavar="CHANNEL=VALUE", parser=key_value, help="A constant sensor offset on "
+    "a measured channel (repeatable), same channels and units as --noise.")]
+
 
 def _other(option: str) -> Any:
     field, metavar, text = OTHER_OPTIONS[option]
@@ -75,7 +91,7 @@ def scenario_or_fail(kind: str, **options: Any) -> Scenario:
     """:func:`scenario_from_options`, its errors as bad input of the option they concern."""
     from drifteval.scenario.options import scenario_from_options
 
-    from drifteval.campaign.spec_types import MAX_TIME_S
+    from drifteval.campaign.spec.types import MAX_TIME_S
 
     try:
         scen = scenario_from_options(kind, **options)
@@ -153,20 +169,10 @@ def simulate(
     other_delay: Annotated[Optional[float], _other("--other-delay")] = None,
     other_brake: Annotated[Optional[float], _other("--other-brake")] = None,
     other_steer_gain: Annotated[Optional[float], _other("--other-steer-gain")] = None,
-    latency: Annotated[Optional[float], typer.Option(
-        "--latency", metavar="S", help="Loop latency: the command computed from the measurement "
-        "at t acts from t + S (a whole number of 1 ms plant steps, below 1 s; default 0). "
-        "The MPC compensates it unless --option compensate_latency=false.")] = None,
-    jitter: Annotated[Optional[str], typer.Option(
-        "--jitter", metavar="DIST", help="Extra delay per control step: uniform:LOW:HIGH or "
-        "normal:MEAN:SD in seconds (a normal is clipped at 0), drawn from --loop-seed.")] = None,
-    noise: Annotated[Optional[list[KeyValue]], typer.Option(
-        "--noise", metavar="CHANNEL=SD", parser=key_value, help=f"Gaussian sensor noise on a "
-        f"measured channel (repeatable), the standard deviation in the channel's unit; channels: "
-        f"{CHANNEL_LIST}. E.g. --noise beta_deg=0.3 --noise e_m=0.03.")] = None,
-    bias: Annotated[Optional[list[KeyValue]], typer.Option(
-        "--bias", metavar="CHANNEL=VALUE", parser=key_value, help="A constant sensor offset on "
-        "a measured channel (repeatable), same channels and units as --noise.")] = None,
+    latency: LatencyOpt = None,
+    jitter: JitterOpt = None,
+    noise: NoiseOpt = None,
+    bias: BiasOpt = None,
     loop_seed: Annotated[int, typer.Option(
         "--loop-seed", metavar="N", min=0, max=2**32 - 1,
         help="Seed of the sensor noise and jitter.")] = 0,
@@ -188,10 +194,10 @@ def simulate(
         loop=_loop_options(latency, jitter, noise, bias, loop_seed),
         road=road_or_fail(road_preset, road_file))
     scenario_obj = believed_scenario(scenario_obj, belief)
-    options = _controller_options(controller, as_dict("--option", option))
+    options = controller_options(controller, as_dict("--option", option))
     with bad_input("--option", OptionError), bad_input("--controller", ControllerError):
         outcome = run(scenario_obj, controller, trace_every=trace_every, **options)
-    _print_run(outcome, scenario_obj, controller, trace, as_json)
+    print_run(outcome, scenario_obj, controller, trace, as_json)
     if outcome.status != "ok":
         raise typer.Exit(code=3)
 
@@ -217,43 +223,6 @@ def _loop_options(latency, jitter, noise, bias, seed) -> dict[str, Any]:
     if loop:
         loop["seed"] = seed
     return loop
-
-
-def _controller_options(ref: str, texts: dict[str, str]) -> dict[str, Any]:
-    """``--option`` strings typed by the controller's own declaration (undeclared ones of an
-    open-ended factory as numbers where they read as one); checked again when it is built."""
-    from drifteval.control.options import OptionError
-    from drifteval.control.registry import ControllerError, resolve
-
-    with bad_input("--controller", ControllerError):
-        declared = {o.name: o for o in resolve(ref).options}
-    with bad_input("--option", OptionError):
-        return {k: declared[k].parse(v) if k in declared else number_or_text(v)
-                for k, v in texts.items()}
-
-
-def _print_run(outcome, scenario_obj: Scenario, controller: str, trace: Path | None,
-               as_json: bool) -> None:
-    import pandas as pd
-
-    from drifteval._io import json_safe
-    from drifteval.campaign.aggregate import format_frame
-    from drifteval.scenario.options import describe_scenario
-    from drifteval.sim.closed_loop import write_trace
-
-    row = {"scenario": scenario_obj.kind, "controller": controller,
-           "v_ref_mps": scenario_obj.v_ref_mps, **belief_columns(scenario_obj),
-           **json_safe(outcome.metrics)}
-    if trace is not None:
-        with writing("--trace", trace):
-            write_trace(trace, outcome.trace, scenario_obj, metrics=row, controller=controller)
-    if as_json:
-        typer.echo(json.dumps(row, allow_nan=False))
-        return
-    typer.echo(f"{controller} on {describe_scenario(scenario_obj)}")
-    typer.echo(format_frame(pd.DataFrame({"metric": list(row), "value": list(row.values())}),
-                            "text"))
-    typer.echo(f"{outcome.status}: {outcome.message}" + (f"\ntrace: {trace}" if trace else ""))
 
 
 @app.command()

@@ -6,6 +6,9 @@ A controller reference (in a spec's ``[grid] controller`` / ``[arms.X] controlle
 - a built-in name: ``mpc``, ``esc`` (:data:`BUILTIN`);
 - a name an installed package registers in the entry-point group ``drifteval.controllers``
   (``[project.entry-points."drifteval.controllers"] mylk = "mypkg.lk:make_controller"``);
+- a name registered at run time with :func:`register` (``register("mylk",
+  "mypkg.lk:make_controller")``), in this process and the workers its campaigns start
+  (a pool hands its workers :func:`registered` and they :func:`adopt` it);
 - an import path ``"package.module:factory"`` (the module must be importable in the workers:
   installed, or on ``PYTHONPATH``).
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import importlib
 import re
+from collections.abc import MutableMapping
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
@@ -33,6 +37,7 @@ from functools import lru_cache
 from importlib import metadata
 from typing import Any, Iterator
 
+from drifteval._deprecation import warn_deprecated
 from drifteval.control.base import Controller
 from drifteval.control.options import Option, OptionError, check_all, from_signature
 
@@ -40,7 +45,11 @@ BUILTIN: dict[str, str] = {
     "esc": "drifteval.control.esc:make_esc",
     "mpc": "drifteval.control.mpc:make_mpc",
 }
-CONTROLLERS = BUILTIN  # the name of this table before plugins existed
+# What the built-in names mean. BUILTIN stays writable for one release (deprecated: plugins go
+# through register()); a name written into it at run time differs from this copy, so it
+# resolves as a plugin, not as a built-in.
+_BUILTIN_TARGETS = dict(BUILTIN)
+_REGISTERED: dict[str, str] = {}  # register()'s plugins: name -> "module:factory"
 _BUILTIN_DOCS = {
     "esc": "Baseline (paper Sec. VI): lane keeping and cruise control with an ESC yaw-rate filter.",
     "mpc": "Drift-capable nonlinear MPC (paper Sec. III): real-time SQP over OSQP, JAX derivatives.",
@@ -81,7 +90,7 @@ class ControllerInfo:
 
     ref: str  # as written by the user
     target: str  # "module:factory"
-    source: str  # "built-in", "entry point <dist>", "import path"
+    source: str  # "built-in", "plugin" (register()), "entry point (<dist>)", "import path"
 
     @property
     def is_import_path(self) -> bool:
@@ -140,7 +149,11 @@ def resolve(ref: str) -> ControllerInfo:
     if not isinstance(ref, str) or not ref:
         raise ControllerError(f"a controller must be a name or 'package.module:factory', got {ref!r}")
     if ref in BUILTIN:
-        return ControllerInfo(ref, BUILTIN[ref], "built-in")
+        target = BUILTIN[ref]
+        return ControllerInfo(ref, target, "built-in" if _BUILTIN_TARGETS.get(ref) == target
+                              else "plugin")
+    if ref in _REGISTERED:
+        return ControllerInfo(ref, _REGISTERED[ref], "plugin")
     if ":" in ref:
         if not _IMPORT_PATH.fullmatch(ref):
             raise ControllerError(f"controller {ref!r} is not an import path 'package.module:factory'")
@@ -149,16 +162,137 @@ def resolve(ref: str) -> ControllerInfo:
     if ref in plugins:
         target, dist = plugins[ref]
         return ControllerInfo(ref, target, f"entry point ({dist})")
-    known = ", ".join([*BUILTIN, *sorted(plugins)])
+    known = ", ".join([*BUILTIN, *sorted(set(_REGISTERED) | set(plugins))])
     raise ControllerError(
         f"unknown controller {ref!r}; available: {known} (or an import path 'package.module:factory')"
     )
 
 
 def available() -> list[ControllerInfo]:
-    """Every built-in and installed controller (import paths are open-ended, not listed)."""
+    """Every built-in, registered and installed controller (import paths are open-ended, not
+    listed)."""
+    others = (set(_REGISTERED) | set(entry_points())) - set(BUILTIN)
+    return [resolve(name) for name in [*BUILTIN, *sorted(others)]]
+
+
+def register(name: str, factory: str | ControllerInfo | Any, *,
+             replace: bool = False) -> ControllerInfo:
+    """Make ``name`` a controller of this process: the way a plugin that is not an installed
+    package registers (tests, notebooks, a script that starts a campaign).
+
+    ``factory``: its ``"package.module:factory"`` path, a :class:`ControllerInfo` (its target),
+    or the factory itself, which must be importable by that path (a module-level function, not
+    a lambda or a nested function): the pools' workers import it by its path. Nothing is
+    imported for a path until the controller is used. It resolves with source ``"plugin"``.
+
+    Raises :class:`ControllerError` for a name that is not valid (:func:`valid_name`), that is a
+    built-in's or an installed entry point's, or that is registered already with another factory
+    (unless ``replace``). Not thread-safe: register before starting a campaign; the workers
+    started afterwards get the table (:func:`registered`)."""
+    if not valid_name(name):
+        raise ControllerError(f"cannot register controller {name!r}: a name is letters, digits, "
+                              "'.', '_' and '-', starting with a letter or digit, at most 64 "
+                              "characters")
+    target = _target_of(name, factory)
+    if name in _BUILTIN_TARGETS:
+        raise ControllerError(f"cannot register controller {name!r}: it is a built-in "
+                              f"({_BUILTIN_TARGETS[name]}); choose another name")
     plugins = entry_points()
-    return [resolve(name) for name in [*BUILTIN, *sorted(set(plugins) - set(BUILTIN))]]
+    if name in plugins:
+        raise ControllerError(f"cannot register controller {name!r}: the installed package "
+                              f"{plugins[name][1]} registers it ({plugins[name][0]}); choose "
+                              "another name")
+    if not replace and _REGISTERED.get(name, target) != target:
+        raise ControllerError(f"cannot register controller {name!r} as {target}: it is "
+                              f"registered as {_REGISTERED[name]} (replace=True replaces it)")
+    _REGISTERED[name] = target
+    return resolve(name)
+
+
+def unregister(name: str) -> None:
+    """Forget a controller :func:`register` added (``KeyError`` if it did not)."""
+    del _REGISTERED[name]
+
+
+def _target_of(name: str, factory: Any) -> str:
+    """The ``module:factory`` path of what :func:`register` was given."""
+    if isinstance(factory, ControllerInfo):
+        return factory.target
+    if isinstance(factory, str):
+        if not _IMPORT_PATH.fullmatch(factory):
+            raise ControllerError(f"cannot register controller {name!r}: {factory!r} is not an "
+                                  "import path 'package.module:factory'")
+        return factory
+    if not callable(factory):
+        raise ControllerError(f"cannot register controller {name!r}: give a factory, its "
+                              f"'package.module:factory' path or a ControllerInfo, not "
+                              f"{type(factory).__name__}")
+    target = f"{getattr(factory, '__module__', '')}:{getattr(factory, '__qualname__', '')}"
+    if not _importable_as(factory, target, name):
+        raise ControllerError(f"cannot register controller {name!r}: the factory {target} is not "
+                              "importable by that path (a module-level function of an importable "
+                              "module is; the workers import it); give its path instead")
+    return target
+
+
+def _importable_as(factory: Any, target: str, name: str) -> bool:
+    """Whether importing ``target`` gives ``factory`` back, in a worker as here (``__main__`` is
+    another module there)."""
+    if _IMPORT_PATH.fullmatch(target) is None or target.startswith("__main__:"):
+        return False
+    try:
+        return _load(target, name) is factory
+    except ControllerError:
+        return False
+
+
+def registered() -> dict[str, str]:
+    """The controllers this process knows beyond its installed packages' entry points: the
+    built-ins and the registered plugins, name -> ``module:factory``. What a pool hands the
+    workers it starts (:func:`adopt`)."""
+    return {**BUILTIN, **_REGISTERED}
+
+
+def adopt(table: dict[str, str]) -> None:
+    """Make this process's controllers those of ``table`` (another process's
+    :func:`registered`): the names beyond the built-ins become registered plugins."""
+    for name, target in table.items():
+        if name in BUILTIN or name in _BUILTIN_TARGETS:
+            BUILTIN[name] = target
+        else:
+            _REGISTERED[name] = target
+
+
+class _DeprecatedTable(MutableMapping):
+    """What the name ``CONTROLLERS`` gives for one release: the built-ins and the registered
+    plugins; a write registers a plugin (or, for a built-in's name, changes :data:`BUILTIN`),
+    without :func:`register`'s checks, as a write to that table always did."""
+
+    def __getitem__(self, name: str) -> str:
+        return BUILTIN[name] if name in BUILTIN else _REGISTERED[name]
+
+    def __setitem__(self, name: str, target: str) -> None:
+        adopt({name: target})
+
+    def __delitem__(self, name: str) -> None:
+        if name in _REGISTERED:
+            del _REGISTERED[name]
+        else:
+            del BUILTIN[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(registered())
+
+    def __len__(self) -> int:
+        return len(registered())
+
+
+def __getattr__(name: str) -> Any:
+    if name == "CONTROLLERS":
+        warn_deprecated("drifteval.control.registry.CONTROLLERS",
+                        "drifteval.control.registry.register", stacklevel=3)
+        return _DeprecatedTable()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @lru_cache(maxsize=None)
@@ -187,8 +321,8 @@ def make_controller(ref: str, scenario: Any, **options: Any) -> Controller:
 
     :class:`ControllerError` if it cannot be resolved or imported, if the factory raises, or if
     what it returns lacks ``init``/``step``; :class:`OptionError` (a ``ValueError``) for a bad
-    option. ``params`` (a car) is passed through to the factory for callers of the earlier
-    registry; new code puts the car in ``scenario.vehicle``.
+    option. ``params`` (a car) goes to the factory unchecked, for a factory that takes the car
+    apart from the scenario; otherwise the car is ``scenario.vehicle``.
     """
     info = resolve(ref)
     factory = info.factory

@@ -68,11 +68,6 @@ def namespaces_of(ctrl: Any) -> tuple[str, ...]:
     return tuple(_checked_namespace(ctrl, ns) for ns in words)
 
 
-def namespace_of(ctrl: Any) -> str:
-    """The namespace of ``ctrl`` that its unprefixed keys go to."""
-    return namespaces_of(ctrl)[0]
-
-
 def _checked_namespace(ctrl: Any, ns: Any) -> str:
     if not isinstance(ns, str) or not _NAMESPACE.fullmatch(ns):
         raise ReportError(f"controller {controller_name(ctrl)!r}: namespace {ns!r} is not a "

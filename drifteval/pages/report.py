@@ -486,7 +486,7 @@ def _worst_sets(folder: Path, campaign) -> dict[str, Any]:
 def _adaptive_campaign(folder: Path, manifest: dict[str, Any]):
     """The campaign of a folder whose spec has [estimate] or [search] (with the points run so
     far); None for any other, whose page has neither section."""
-    from drifteval.campaign.launch import load_folder_campaign
+    from drifteval.campaign.folder import load_folder_campaign
 
     spec = manifest.get("spec") or {}
     if "estimate" not in spec and "search" not in spec:

@@ -97,6 +97,19 @@ def _clip(frame: pd.DataFrame, s_range):
     return frame[(s >= s_range[0]) & (s <= s_range[1])]
 
 
+# the state panels of plot_runs: panel -> the line it draws of a trace (of scenario)
+STATE_LINES = {
+    "V": lambda tr, scenario: tr["V_mps"],
+    "e": lambda tr, scenario: tr["e_m"] - scenario.e_ref_m,
+    "beta": lambda tr, scenario: np.degrees(tr["beta_rad"]),
+    "r": lambda tr, scenario: tr["r_radps"],
+    "delta": lambda tr, scenario: tr["delta_rad"],
+}
+PANEL_YLABELS = {"V": "V [m/s]", "e": r"$e - e_\mathrm{ref}$ [m]", "beta": r"$\beta$ [deg]",
+                 "r": "r [rad/s]", "delta": r"$\delta$ [rad]", "tau": r"$\tau$ [kN m]"}
+BRAKE_COLUMNS = ("tau_brake_fl_Nm", "tau_brake_fr_Nm", "tau_brake_rl_Nm", "tau_brake_rr_Nm")
+
+
 def plot_runs(traces: dict[str, pd.DataFrame], scenario: Scenario, layout: str = "compare",
               s_range: tuple[float, float] | None = None, title: str | None = None) -> Figure:
     """Overlay ``traces`` (label -> :func:`drifteval.sim.closed_loop.run` trace, all of
@@ -118,55 +131,14 @@ def plot_runs(traces: dict[str, pd.DataFrame], scenario: Scenario, layout: str =
         colours = label_colours(traces)
         for label, trace in traces.items():
             tr = _clip(trace, s_range)
-            s = tr["s_m"].to_numpy()
-            c = "k" if single else colours[label]
-            kw = {"color": c, "linewidth": 0.9, "label": label}
-            if "V" in ax_of:
-                ax_of["V"].plot(s, tr["V_mps"], **kw)
-            if "e" in ax_of:
-                ax_of["e"].plot(s, tr["e_m"] - scenario.e_ref_m, **kw)
-            if "beta" in ax_of:
-                ax_of["beta"].plot(s, np.degrees(tr["beta_rad"]), **kw)
-            if "r" in ax_of:
-                ax_of["r"].plot(s, tr["r_radps"], **kw)
-            if "delta" in ax_of:
-                ax_of["delta"].plot(s, tr["delta_rad"], **kw)
+            colour = "k" if single else colours[label]
+            _draw_states(ax_of, tr, scenario, colour, label)
             if "tau" in ax_of:
-                ax = ax_of["tau"]
                 if single:
-                    from drifteval.plots.trace import BRAKE_STYLES
-
-                    ax.plot(s, tr["tau_eng_Nm"] / 1e3, color="k", linewidth=0.9, label="engine")
-                    for column, name, colour, style in BRAKE_STYLES:
-                        if column in tr:
-                            ax.plot(s, tr[column] / 1e3, color=colour, linestyle=style,
-                                    linewidth=0.8, label=name)
+                    _draw_each_torque(ax_of["tau"], tr)
                 else:
-                    brake = sum(tr[col] for col in ("tau_brake_fl_Nm", "tau_brake_fr_Nm",
-                                                    "tau_brake_rl_Nm", "tau_brake_rr_Nm"))
-                    ax.plot(s, tr["tau_eng_Nm"] / 1e3, color=c, linewidth=0.9,
-                            label=f"{label} engine")
-                    ax.plot(s, brake / 1e3, color=c, linewidth=0.8, linestyle="--",
-                            label=f"{label} brakes")
-        if "V" in ax_of:
-            ax_of["V"].axhline(scenario.v_ref_mps, color="0.5", linewidth=0.6, linestyle=":")
-            ax_of["V"].set_ylabel("V [m/s]")
-        if "e" in ax_of:
-            for bound in (-scenario.lane_half_width_m, scenario.lane_half_width_m):
-                ax_of["e"].axhline(bound, color="0.5", linewidth=0.6, linestyle=":")
-            ax_of["e"].set_ylabel(r"$e - e_\mathrm{ref}$ [m]")
-        if "beta" in ax_of:
-            ax_of["beta"].set_ylabel(r"$\beta$ [deg]")
-        if "r" in ax_of:
-            ax_of["r"].set_ylabel("r [rad/s]")
-        if "delta" in ax_of:
-            ax_of["delta"].set_ylabel(r"$\delta$ [rad]")
-        if "tau" in ax_of:
-            ax_of["tau"].set_ylabel(r"$\tau$ [kN m]")
-            # framed and placed where it hides least: the torques fill most of the panel
-            ax_of["tau"].legend(loc="best", ncol=3 if single else 2, fontsize=FONTSIZE - 2,
-                                frameon=True, framealpha=0.85, edgecolor="none",
-                                handlelength=1.5, columnspacing=0.8, borderpad=0.2)
+                    _draw_engine_and_brakes(ax_of["tau"], tr, colour, label)
+        _label_panels(ax_of, scenario, single)
         for ax in ax_of.values():
             _shade(ax, scenario, s_range)
             ax.grid(True, linewidth=0.3, color="0.85")
@@ -180,6 +152,51 @@ def plot_runs(traces: dict[str, pd.DataFrame], scenario: Scenario, layout: str =
         if title:
             fig.suptitle(title)
     return fig
+
+
+def _draw_states(ax_of: dict, tr: pd.DataFrame, scenario: Scenario, colour, label: str) -> None:
+    """One run's line in each state panel of ``ax_of`` (:data:`STATE_LINES`)."""
+    s = tr["s_m"].to_numpy()
+    for panel, line in STATE_LINES.items():
+        if panel in ax_of:
+            ax_of[panel].plot(s, line(tr, scenario), color=colour, linewidth=0.9, label=label)
+
+
+def _draw_each_torque(ax, tr: pd.DataFrame) -> None:
+    """A single run's engine torque and each wheel's brake torque [kN m]."""
+    from drifteval.plots.trace import BRAKE_STYLES
+
+    s = tr["s_m"].to_numpy()
+    ax.plot(s, tr["tau_eng_Nm"] / 1e3, color="k", linewidth=0.9, label="engine")
+    for column, name, colour, style in BRAKE_STYLES:
+        if column in tr:
+            ax.plot(s, tr[column] / 1e3, color=colour, linestyle=style, linewidth=0.8, label=name)
+
+
+def _draw_engine_and_brakes(ax, tr: pd.DataFrame, colour, label: str) -> None:
+    """One of several runs' engine torque (solid) and total brake torque (dashed) [kN m]."""
+    s = tr["s_m"].to_numpy()
+    brake = sum(tr[col] for col in BRAKE_COLUMNS)
+    ax.plot(s, tr["tau_eng_Nm"] / 1e3, color=colour, linewidth=0.9, label=f"{label} engine")
+    ax.plot(s, brake / 1e3, color=colour, linewidth=0.8, linestyle="--",
+            label=f"{label} brakes")
+
+
+def _label_panels(ax_of: dict, scenario: Scenario, single: bool) -> None:
+    """Each panel's y label; the reference speed and the lane's half width as dotted lines; the
+    torque panel's legend."""
+    if "V" in ax_of:
+        ax_of["V"].axhline(scenario.v_ref_mps, color="0.5", linewidth=0.6, linestyle=":")
+    if "e" in ax_of:
+        for bound in (-scenario.lane_half_width_m, scenario.lane_half_width_m):
+            ax_of["e"].axhline(bound, color="0.5", linewidth=0.6, linestyle=":")
+    for panel, ax in ax_of.items():
+        ax.set_ylabel(PANEL_YLABELS[panel])
+    if "tau" in ax_of:
+        # framed and placed where it hides least: the torques fill most of the panel
+        ax_of["tau"].legend(loc="best", ncol=3 if single else 2, fontsize=FONTSIZE - 2,
+                            frameon=True, framealpha=0.85, edgecolor="none",
+                            handlelength=1.5, columnspacing=0.8, borderpad=0.2)
 
 
 def plot_stability(tables: dict[str, pd.DataFrame], scenario: Scenario,

@@ -14,10 +14,11 @@ split into ``n_panels`` panels of ``per_panel`` instants each.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
 
+from drifteval.plots.compare import RC
 from drifteval.plots.road import FONTSIZE
 
 if TYPE_CHECKING:
@@ -66,86 +67,34 @@ def plot_snapshots(
     Raises ``ValueError`` for a trace without the other car's columns.
     """
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon
 
     missing = [c for c in REQUIRED if c not in trace]
     if missing:
         raise ValueError(f"trace has no other car (missing columns {', '.join(missing)}); "
                          f"snapshots need an S3 run")
     panels = _panel_times(trace, times, n_panels, per_panel)
-    t = trace["t_s"].to_numpy()
-    road = scenario.road
     car = scenario.vehicle  # the run's own car (both cars of S3 are the same car)
-    half_l, half_w = 0.5 * car.body_length_m, 0.5 * car.body_width_m
-    rc = {"font.size": FONTSIZE, "axes.titlesize": FONTSIZE, "axes.labelsize": FONTSIZE,
-          "legend.fontsize": FONTSIZE - 1, "xtick.labelsize": FONTSIZE,
-          "ytick.labelsize": FONTSIZE}
-    with plt.rc_context(rc):
+    half_size = (0.5 * car.body_length_m, 0.5 * car.body_width_m)
+    rows = [_rows_at(trace, instants) for instants in panels]
+    spans = [_cars_span_m(r) for r in rows]  # the length of road each panel needs
+    with plt.rc_context(RC):
         fig = plt.figure(figsize=(7.0, 1.9 * len(panels) + 0.6), layout="constrained")
         axes = np.atleast_1d(fig.subplots(len(panels), 1))
-        spans = []  # the length of road each panel needs
-        for instants in panels:
-            rows = trace.iloc[[int(np.abs(t - ti).argmin()) for ti in instants]]
-            d = np.hypot(np.r_[rows["X_m"], rows["other_X_m"]][:, None]
-                         - np.r_[rows["X_m"], rows["other_X_m"]][None, :],
-                         np.r_[rows["Y_m"], rows["other_Y_m"]][:, None]
-                         - np.r_[rows["Y_m"], rows["other_Y_m"]][None, :])
-            spans.append(float(d.max()))
         for k, (ax, instants) in enumerate(zip(axes, panels)):
-            half_span = max(0.5 * spans[k] + MARGIN_M + half_l, MIN_HALF_SPAN_M)
-            rows = trace.iloc[[int(np.abs(t - ti).argmin()) for ti in instants]]
-            # the view: centred on the cars of this panel, road direction along +x
-            cx = float(np.mean(np.r_[rows["X_m"], rows["other_X_m"]]))
-            cy = float(np.mean(np.r_[rows["Y_m"], rows["other_Y_m"]]))
-            s_mid = float(road.xy_to_frenet(cx, cy)[0])
-            rot = -float(road.heading(s_mid))
-
-            def view(X, Y, cx=cx, cy=cy, rot=rot):
-                X, Y = np.asarray(X) - cx, np.asarray(Y) - cy
-                return X * np.cos(rot) - Y * np.sin(rot), X * np.sin(rot) + Y * np.cos(rot)
-
-            ego_v = view(rows["X_m"], rows["Y_m"])
-            oth_v = view(rows["other_X_m"], rows["other_Y_m"])
-            px_all, py_all = np.r_[ego_v[0], oth_v[0]], np.r_[ego_v[1], oth_v[1]]
-            x_mid = 0.5 * (px_all.min() + px_all.max())
-            x_lo, x_hi = x_mid - half_span, x_mid + half_span
-            # the road edges across this stretch, and the cars, fix the vertical extent
-            s_in = np.linspace(s_mid + x_lo, s_mid + x_hi, 50)
-            edge_y = np.r_[view(*road.frenet_to_xy(s_in, np.full_like(s_in, road.left_edge_m)))[1],
-                           view(*road.frenet_to_xy(s_in, np.full_like(s_in, road.right_edge_m)))[1]]
-            y_lo = min(edge_y.min(), py_all.min() - half_l) - 3.0
-            y_hi = max(edge_y.max(), py_all.max() + half_l) + 1.5
-            s = np.linspace(s_mid + x_lo - 20.0, s_mid + x_hi + 20.0, 400)
-            for e_line, style in ((road.left_edge_m, "-"), (road.right_edge_m, "-"),
-                                  (0.0, (0, (4, 3)))):
-                ax.plot(*view(*road.frenet_to_xy(s, np.full_like(s, e_line))), color="k",
-                        linewidth=0.8 if style == "-" else 0.6, linestyle=style)
+            half_span = max(0.5 * spans[k] + MARGIN_M + half_size[0], MIN_HALF_SPAN_M)
+            view = _panel_view(scenario.road, rows[k])
+            x_lo, x_hi, y_lo, y_hi = _panel_extent(scenario.road, rows[k], view, half_span,
+                                                    half_size[0])
+            _draw_road(ax, scenario.road, view, x_lo, x_hi)
             if scenario.other is not None:
-                patch = scenario.other.ice_patch
-                si = np.linspace(patch.start_m, patch.end_m, 30)
-                outer = view(*road.frenet_to_xy(si, np.full_like(si, road.left_edge_m)))
-                inner = view(*road.frenet_to_xy(si, np.zeros_like(si)))
-                ax.add_patch(Polygon(np.c_[np.r_[outer[0], inner[0][::-1]],
-                                           np.r_[outer[1], inner[1][::-1]]],
-                                     color=ICE_COLOUR, alpha=0.35, linewidth=0,
-                                     label="ice (other car)" if k == 0 else None))
-            window = (t >= instants[0] - 0.5) & (t <= instants[-1] + 0.5)
-            for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
-                ax.plot(*view(trace[f"{prefix}X_m"][window], trace[f"{prefix}Y_m"][window]),
-                        color=colour, linewidth=0.6, alpha=0.6)
-            for i, (_, row) in enumerate(rows.iterrows()):
-                alpha = 0.25 + 0.75 * (i + 1) / len(rows)
-                for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
-                    _draw_car(ax, row, prefix, colour, alpha, (half_l, half_w), view, rot)
-                px, py = view(row["X_m"], row["Y_m"])
-                ax.text(px, py - 2.6, f"{row['t_s']:.1f} s\n{np.degrees(row['beta_rad']):.0f}°",
-                        ha="center", va="top", fontsize=FONTSIZE - 2, color=EGO_COLOUR,
-                        zorder=6)
+                _draw_other_ice(ax, scenario.road, scenario.other.ice_patch, view, first=k == 0)
+            _draw_paths(ax, trace, instants, view)
+            _draw_cars(ax, rows[k], view, half_size)
             ax.set_xlim(x_lo, x_hi)
             ax.set_ylim(y_lo, y_hi)
             ax.set_aspect("equal", adjustable="box")
             ax.set_ylabel("[m]")
-            ax.set_title(f"t = {instants[0]:.1f}-{instants[-1]:.1f} s, s = {s_mid:.0f} m",
+            ax.set_title(f"t = {instants[0]:.1f}-{instants[-1]:.1f} s, s = {view.s_mid:.0f} m",
                          loc="left")
             ax.grid(True, linewidth=0.3, color="0.9")
         axes[-1].set_xlabel("[m] along the road (view rotated; ego drives left to right)")
@@ -155,6 +104,100 @@ def plot_snapshots(
         if title:
             fig.suptitle(title)
     return fig
+
+
+class PanelView(NamedTuple):
+    """A panel's view of the road: global coordinates shifted to the cars' centre
+    ``(cx, cy)`` and rotated by ``rot`` [rad] so that the road at ``s_mid`` runs along +x."""
+
+    cx: float
+    cy: float
+    rot: float
+    s_mid: float
+
+    def __call__(self, X, Y):
+        X, Y = np.asarray(X) - self.cx, np.asarray(Y) - self.cy
+        return (X * np.cos(self.rot) - Y * np.sin(self.rot),
+                X * np.sin(self.rot) + Y * np.cos(self.rot))
+
+
+def _rows_at(trace: pd.DataFrame, instants: Sequence[float]) -> pd.DataFrame:
+    """The trace rows nearest to ``instants``."""
+    t = trace["t_s"].to_numpy()
+    return trace.iloc[[int(np.abs(t - ti).argmin()) for ti in instants]]
+
+
+def _cars_span_m(rows: pd.DataFrame) -> float:
+    """The largest distance between any two car positions of ``rows`` (both cars)."""
+    X, Y = np.r_[rows["X_m"], rows["other_X_m"]], np.r_[rows["Y_m"], rows["other_Y_m"]]
+    return float(np.hypot(X[:, None] - X[None, :], Y[:, None] - Y[None, :]).max())
+
+
+def _panel_view(road, rows: pd.DataFrame) -> PanelView:
+    """The view centred on the cars of a panel, road direction along +x."""
+    cx = float(np.mean(np.r_[rows["X_m"], rows["other_X_m"]]))
+    cy = float(np.mean(np.r_[rows["Y_m"], rows["other_Y_m"]]))
+    s_mid = float(road.xy_to_frenet(cx, cy)[0])
+    return PanelView(cx, cy, -float(road.heading(s_mid)), s_mid)
+
+
+def _panel_extent(road, rows: pd.DataFrame, view: PanelView, half_span: float,
+                  half_length: float) -> tuple[float, float, float, float]:
+    """``(x_lo, x_hi, y_lo, y_hi)`` of a panel: ``half_span`` either side of the cars, and
+    vertically the road edges across that stretch and the cars."""
+    ego_v = view(rows["X_m"], rows["Y_m"])
+    oth_v = view(rows["other_X_m"], rows["other_Y_m"])
+    px_all, py_all = np.r_[ego_v[0], oth_v[0]], np.r_[ego_v[1], oth_v[1]]
+    x_mid = 0.5 * (px_all.min() + px_all.max())
+    x_lo, x_hi = x_mid - half_span, x_mid + half_span
+    s_in = np.linspace(view.s_mid + x_lo, view.s_mid + x_hi, 50)
+    edge_y = np.r_[view(*road.frenet_to_xy(s_in, np.full_like(s_in, road.left_edge_m)))[1],
+                   view(*road.frenet_to_xy(s_in, np.full_like(s_in, road.right_edge_m)))[1]]
+    y_lo = min(edge_y.min(), py_all.min() - half_length) - 3.0
+    y_hi = max(edge_y.max(), py_all.max() + half_length) + 1.5
+    return x_lo, x_hi, y_lo, y_hi
+
+
+def _draw_road(ax, road, view: PanelView, x_lo: float, x_hi: float) -> None:
+    """Both road edges and the centre line, 20 m beyond the panel on each side."""
+    s = np.linspace(view.s_mid + x_lo - 20.0, view.s_mid + x_hi + 20.0, 400)
+    for e_line, style in ((road.left_edge_m, "-"), (road.right_edge_m, "-"),
+                          (0.0, (0, (4, 3)))):
+        ax.plot(*view(*road.frenet_to_xy(s, np.full_like(s, e_line))), color="k",
+                linewidth=0.8 if style == "-" else 0.6, linestyle=style)
+
+
+def _draw_other_ice(ax, road, patch, view: PanelView, first: bool) -> None:
+    """The other car's ice patch, shaded across its lane (labelled in the first panel)."""
+    from matplotlib.patches import Polygon
+
+    si = np.linspace(patch.start_m, patch.end_m, 30)
+    outer = view(*road.frenet_to_xy(si, np.full_like(si, road.left_edge_m)))
+    inner = view(*road.frenet_to_xy(si, np.zeros_like(si)))
+    ax.add_patch(Polygon(np.c_[np.r_[outer[0], inner[0][::-1]], np.r_[outer[1], inner[1][::-1]]],
+                         color=ICE_COLOUR, alpha=0.35, linewidth=0,
+                         label="ice (other car)" if first else None))
+
+
+def _draw_paths(ax, trace: pd.DataFrame, instants: Sequence[float], view: PanelView) -> None:
+    """Both cars' paths from 0.5 s before the panel's first instant to 0.5 s after its last."""
+    t = trace["t_s"].to_numpy()
+    window = (t >= instants[0] - 0.5) & (t <= instants[-1] + 0.5)
+    for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
+        ax.plot(*view(trace[f"{prefix}X_m"][window], trace[f"{prefix}Y_m"][window]),
+                color=colour, linewidth=0.6, alpha=0.6)
+
+
+def _draw_cars(ax, rows: pd.DataFrame, view: PanelView, half_size) -> None:
+    """Both cars at each instant of ``rows``, later ones darker, the ego's time and sideslip
+    written under it."""
+    for i, (_, row) in enumerate(rows.iterrows()):
+        alpha = 0.25 + 0.75 * (i + 1) / len(rows)
+        for prefix, colour in (("", EGO_COLOUR), ("other_", OTHER_COLOUR)):
+            _draw_car(ax, row, prefix, colour, alpha, half_size, view, view.rot)
+        px, py = view(row["X_m"], row["Y_m"])
+        ax.text(px, py - 2.6, f"{row['t_s']:.1f} s\n{np.degrees(row['beta_rad']):.0f}°",
+                ha="center", va="top", fontsize=FONTSIZE - 2, color=EGO_COLOUR, zorder=6)
 
 
 def _panel_times(trace: pd.DataFrame, times, n_panels: int, per_panel: int) -> list[list[float]]:

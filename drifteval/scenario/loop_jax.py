@@ -24,6 +24,7 @@ import numpy as np
 from drifteval._jax import jax, jnp
 from drifteval.scenario.loop import CHANNELS, PLANT_STEP_S, LoopConfig
 from drifteval.vehicle import double_track as dt
+from drifteval.vehicle import single_track as st
 
 N_CHANNELS = len(CHANNELS)
 _CH = {name: i for i, name in enumerate(CHANNELS)}
@@ -162,12 +163,12 @@ def measure(static: LoopStatic, data: LoopData, p, x, u_applied, k):
     err = data.noise * z[:N_CHANNELS] + data.bias
     w = x[dt.IW] + data.noise[_CH["omega_radps"]] * jnp.concatenate(
         [z[_CH["omega_radps"]][None], z[N_CHANNELS:]]) + data.bias[_CH["omega_radps"]]
-    r = x_st[0] + err[_CH["r_radps"]]
-    beta = x_st[1] + err[_CH["beta_deg"]]
-    V = x_st[2] + err[_CH["V_mps"]]
-    s = x_st[6] + err[_CH["s_m"]]
-    dphi = x_st[7] + err[_CH["dphi_deg"]]
-    e = x_st[8] + err[_CH["e_m"]]
+    r = x_st[st.IR] + err[_CH["r_radps"]]
+    beta = x_st[st.IBETA] + err[_CH["beta_deg"]]
+    V = x_st[st.IV] + err[_CH["V_mps"]]
+    s = x_st[st.IS] + err[_CH["s_m"]]
+    dphi = x_st[st.IDPHI] + err[_CH["dphi_deg"]]
+    e = x_st[st.IE] + err[_CH["e_m"]]
     theta = dphi - beta
     heading = x[dt.IPSI] - x[dt.ITHETA]  # the road's heading at the car
     ds, de = s - x[dt.IS], e - x[dt.IE]
@@ -176,6 +177,8 @@ def measure(static: LoopStatic, data: LoopData, p, x, u_applied, k):
     xm = xm.at[dt.IPSI].add(theta - x[dt.ITHETA])
     xm = xm.at[dt.IVX].set(V * jnp.cos(beta)).at[dt.IVY].set(V * jnp.sin(beta)).at[dt.IR].set(r)
     xm = xm.at[dt.IW].set(w).at[dt.IS].set(s).at[dt.IE].set(e).at[dt.ITHETA].set(theta)
-    x_st_m = jnp.stack([r, beta, V, x_st[3], 0.5 * (w[0] + w[1]), 0.5 * (w[2] + w[3]), s, dphi, e])
+    # in single_track's order, its axle wheel speeds the means of w's fl, fr and rl, rr
+    x_st_m = jnp.stack([r, beta, V, x_st[st.IDFZ], 0.5 * (w[0] + w[1]), 0.5 * (w[2] + w[3]), s,
+                        dphi, e])
     u_m = u_applied.at[0].add(err[_CH["delta_deg"]])
     return xm, x_st_m, u_m

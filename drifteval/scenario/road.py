@@ -24,12 +24,12 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Callable, Iterable, Mapping
 
-from drifteval.scenario.road_geometry import (_PAPER_KAPPA, _PAPER_S, LANE_WIDTH_M,
+from drifteval.scenario.road_geometry import (PAPER_KAPPA, PAPER_S, LANE_WIDTH_M,
                                               LANE_WIDTH_RANGE_M, MAX_ROAD_LENGTH_M,
                                               MIN_ROAD_RADIUS_M, PAPER_ROAD_NAME, Road,
-                                              RoadError, _radius_text, length_text)
+                                              RoadError, radius_text, length_text)
 # the geometry's names that callers import from here
-from drifteval.scenario.road_geometry import (_PAPER_KNOTS, CUSTOM_ROAD_NAME,  # noqa: F401
+from drifteval.scenario.road_geometry import (PAPER_KNOTS, CUSTOM_ROAD_NAME,  # noqa: F401
                                               MIN_RADIUS_M, NAME_PATTERN, ROAD_HASH_HEX,
                                               TABLE_STEP_M, Arc, RoadOutline, RoadTable,
                                               kappa_at)
@@ -88,7 +88,7 @@ MAX_KNOTS_FILE_BYTES = 1 << 20
 
 def paper_road() -> Road:
     """The paper's NY-DOT-based road: R_min = 198 m, clothoid transitions, 1000 m long."""
-    return Road(knots_s=_PAPER_S, knots_kappa=_PAPER_KAPPA)
+    return Road(knots_s=PAPER_S, knots_kappa=PAPER_KAPPA)
 
 
 @functools.lru_cache(maxsize=1)
@@ -404,7 +404,7 @@ def _signed_curvature(at: str, seg: Mapping[str, Any], key: str, r_car: float) -
 def _check_radius(key: str, kappa: float, r_car: float | None) -> None:
     """A curvature is refused beyond the road-rules floor and beyond the car's turning circle."""
     if abs(kappa) * MIN_ROAD_RADIUS_M > 1.0 or (r_car is not None and abs(kappa) * r_car > 1.0):
-        raise RoadError(key, _radius_text(kappa, r_car))
+        raise RoadError(key, radius_text(kappa, r_car))
 
 
 def _check_rate(key: str, s0: float, kappa0: float, s1: float, kappa1: float) -> None:

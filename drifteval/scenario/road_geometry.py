@@ -49,7 +49,7 @@ LANE_WIDTH_M = 3.7
 #   lie on their arcs (385-455 m, 595-645 m) (paper Sec. V-B);
 # - 60-70 m clothoids, cf. AASHTO Green Book spiral lengths for 55 mph and R = 198 m;
 # - 1000 m long, so an 800 m run (paper Sec. VI-B) still has the MPC's 96 m horizon on the road.
-_PAPER_KNOTS = (
+PAPER_KNOTS = (
     (0.0, 0.0),
     (60.0, 0.0),
     (125.0, -1.0),
@@ -195,7 +195,7 @@ class Road:
                                 "between two of them overflows a float")
         for i, k in enumerate(knots_kappa):
             if abs(k) * MIN_ROAD_RADIUS_M > 1.0:
-                raise RoadError(f"knots_kappa[{i}]", _radius_text(k, None))
+                raise RoadError(f"knots_kappa[{i}]", radius_text(k, None))
         lo, hi = LANE_WIDTH_RANGE_M
         width = self.lane_width_m
         if isinstance(width, bool) or not isinstance(width, (int, float)) or not lo <= width <= hi:
@@ -223,7 +223,7 @@ class Road:
     @property
     def default_name(self) -> str:
         """The name of this road when none is given: ``"paper"`` for the paper's layout."""
-        same = (self.knots_s == _PAPER_S and self.knots_kappa == _PAPER_KAPPA
+        same = (self.knots_s == PAPER_S and self.knots_kappa == PAPER_KAPPA
                 and self.lane_width_m == LANE_WIDTH_M and self.n_lanes_each_way == 1)
         return PAPER_ROAD_NAME if same else CUSTOM_ROAD_NAME
 
@@ -412,8 +412,8 @@ class Road:
 
 # The paper's knots in 1/m: a Road of them with the paper's lanes is named "paper"
 # (Road.default_name); drifteval.scenario.road.paper_road builds it.
-_PAPER_S = tuple(float(s) for s, _ in _PAPER_KNOTS)
-_PAPER_KAPPA = tuple(k / MIN_RADIUS_M for _, k in _PAPER_KNOTS)
+PAPER_S = tuple(float(s) for s, _ in PAPER_KNOTS)
+PAPER_KAPPA = tuple(k / MIN_RADIUS_M for _, k in PAPER_KNOTS)
 
 
 def length_text(s_m: float) -> str:
@@ -422,7 +422,7 @@ def length_text(s_m: float) -> str:
             f"{MAX_ROAD_LENGTH_M:.6g} m (a run drives at most 3600 s at up to 37 m/s)")
 
 
-def _radius_text(kappa: float, r_car: float | None) -> str:
+def radius_text(kappa: float, r_car: float | None) -> str:
     """Why curvature ``kappa`` is refused: below the road minimum, else below the car's turning
     radius ``r_car`` (:class:`Road`'s check and the builders' of :mod:`drifteval.scenario.road`)."""
     radius = 1.0 / abs(kappa)

@@ -61,14 +61,15 @@ from __future__ import annotations
 import time
 from typing import Any
 
+from drifteval._deprecation import warn_deprecated
 from drifteval._jax import xla_on_callers_core
 from drifteval._pytree import pack as _pack
 from drifteval.control.base import Controller
 from drifteval.scenario import loop_jax
 from drifteval.scenario.scenarios import Scenario
 from drifteval.sim import plant
-from drifteval.sim.device_loop import _run_device
-from drifteval.sim.host_loop import _run_host
+from drifteval.sim.device_loop import run_device
+from drifteval.sim.host_loop import run_host
 from drifteval.sim.outcome import INPUT_COLUMNS, LOOP_COLUMNS, MU_COLUMNS, RunOutcome  # noqa: F401
 from drifteval.sim.period import R_DIVERGED_RADPS, V_DIVERGED_MPS  # noqa: F401
 from drifteval.sim.start import initial_input, initial_state, input_limits  # noqa: F401
@@ -97,19 +98,23 @@ def run(
     """Simulate ``controller`` (a controller reference, see
     :func:`drifteval.control.registry.make_controller`, or an object) on ``scenario``.
 
-    The car is ``scenario.vehicle``; ``params`` (kept for callers of the earlier signature)
-    replaces it, as ``scenario.replace(vehicle=params)`` would. ``trace_every``: keep every n-th
-    control step in the trace (5 -> 10 Hz at 20 ms); 0 keeps only the first and last instants.
-    ``controller_options`` go to the factory (with ``params``, the car, unless given). Bad
-    arguments raise; nothing after the start does.
+    The car is ``scenario.vehicle``; ``params``, deprecated, replaces it, as
+    ``run(scenario.replace(vehicle=params), ...)`` does.
+    ``trace_every``: keep every n-th control step in the trace (the default 5 keeps 10 instants
+    a second at the default 20 ms period); 0 keeps only the first and last instants.
+    ``controller_options`` go to the factory. Bad arguments raise; nothing after the start
+    does.
     """
+    if params is not None:
+        warn_deprecated("run(params=...)", "run(scenario.replace(vehicle=params), ...)",
+                        stacklevel=3)
     wall0 = time.perf_counter()
     scenario, ctrl = _prepare(scenario, controller, trace_every, params, controller_options)
     device = _device_policy(ctrl, scenario)
     with xla_on_callers_core():  # the loop's XLA calls stay on one core (no-op in a worker)
         if device is not None:
-            return _run_device([scenario], [device], trace_every, wall0, [ctrl])[0]
-        return _run_host(scenario, ctrl, trace_every, wall0)
+            return run_device([scenario], [device], trace_every, wall0, [ctrl])[0]
+        return run_host(scenario, ctrl, trace_every, wall0)
 
 
 def run_batch(
@@ -186,7 +191,7 @@ def _run_prepared(prepared: list[tuple[Scenario, Controller]],
     for i, (sc, ctrl) in enumerate(prepared):
         device = _device_policy(ctrl, sc)
         if device is None:
-            outcomes[i] = _run_host(sc, ctrl, trace_every, time.perf_counter())
+            outcomes[i] = run_host(sc, ctrl, trace_every, time.perf_counter())
             outcomes[i].batch = (i,)
             continue
         devices[i] = device
@@ -195,7 +200,7 @@ def _run_prepared(prepared: list[tuple[Scenario, Controller]],
         for start in range(0, len(members), BATCH_LANES):
             chunk = members[start : start + BATCH_LANES]
             lanes = chunk + [chunk[0]] * (BATCH_LANES - len(chunk))  # padding, discarded
-            batch = _run_device([prepared[i][0] for i in lanes], [devices[i] for i in lanes],
+            batch = run_device([prepared[i][0] for i in lanes], [devices[i] for i in lanes],
                                 trace_every, time.perf_counter(), [prepared[i][1] for i in lanes],
                                 n_runs=len(chunk))
             for i, out in zip(chunk, batch):

@@ -30,6 +30,7 @@ and an estimator can rank runs by it:
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 
@@ -294,10 +295,9 @@ ACC_FIELDS = (
 )
 N_ACC = len(ACC_FIELDS)
 LIMIT_FIELDS = ("e_ref_m", "left_edge_m", "right_edge_m")
-
-
-def limits_array(e_ref_m: float, left_edge_m: float, right_edge_m: float):
-    return np.array([e_ref_m, left_edge_m, right_edge_m], dtype=float)
+# Where each field is in ``acc`` and in ``lim``.
+_ACC = namedtuple("AccIndex", ACC_FIELDS)(*range(N_ACC))
+_LIM = namedtuple("LimitIndex", LIMIT_FIELDS)(*range(len(LIMIT_FIELDS)))
 
 
 def _state_terms(x, lim, params: VehicleParams):
@@ -309,9 +309,9 @@ def _state_terms(x, lim, params: VehicleParams):
     xc = jnp.stack([half_l, half_l, -half_l, -half_l])
     yc = jnp.stack([half_w, -half_w, half_w, -half_w])
     e_c = e + xc * jnp.sin(th) + yc * jnp.cos(th)
-    beyond = jnp.max(jnp.maximum(e_c - lim[1], lim[2] - e_c))
+    beyond = jnp.max(jnp.maximum(e_c - lim[_LIM.left_edge_m], lim[_LIM.right_edge_m] - e_c))
     return (
-        jnp.abs(e - lim[0]),
+        jnp.abs(e - lim[_LIM.e_ref_m]),
         jnp.abs(jnp.arctan2(x[dt.IVY], x[dt.IVX])),
         jnp.abs(e),
         beyond,
@@ -337,10 +337,11 @@ def accumulate(acc, x, lim, params: VehicleParams, gap=None):
     lat, beta, abs_e, beyond, speed = _state_terms(x, lim, params)
     gap = jnp.inf if gap is None else gap
     return jnp.stack([
-        acc[0] + 0.5 * (lat + acc[1]), lat,
-        jnp.maximum(acc[2], lat), jnp.maximum(acc[3], beta), jnp.maximum(acc[4], abs_e),
-        jnp.maximum(acc[5], beyond), jnp.minimum(acc[6], speed), jnp.minimum(acc[7], gap),
-        acc[8] + 1.0,
+        acc[_ACC.lat_sum] + 0.5 * (lat + acc[_ACC.lat_prev]), lat,
+        jnp.maximum(acc[_ACC.max_lat], lat), jnp.maximum(acc[_ACC.max_abs_beta], beta),
+        jnp.maximum(acc[_ACC.max_abs_e], abs_e), jnp.maximum(acc[_ACC.max_beyond], beyond),
+        jnp.minimum(acc[_ACC.min_speed], speed), jnp.minimum(acc[_ACC.min_gap], gap),
+        acc[_ACC.n_states] + 1.0,
     ])
 
 
@@ -356,25 +357,26 @@ def from_accumulators(
 ) -> dict[str, float | bool]:
     """The metrics of :func:`state_metrics` from accumulators ``acc: (N_ACC,)`` over states at a
     uniform step ``dt_s``; ``x_first, x_last: (15,)`` the first and last state."""
-    acc = np.asarray(acc, dtype=float)
-    n = int(round(acc[8]))
+    a = dict(zip(ACC_FIELDS, np.asarray(acc, dtype=float)))
+    n = int(round(a["n_states"]))
     duration = dt_s * (n - 1)  # as state_metrics' t[-1] - t[0] with t = dt_s * arange(n)
-    mean_lat = float(acc[0] * dt_s / duration) if duration > 0.0 else float(acc[1])
-    max_lat = float(acc[2])
+    mean_lat = float(a["lat_sum"] * dt_s / duration) if duration > 0.0 else float(a["lat_prev"])
+    max_lat = float(a["max_lat"])
+    max_beta_deg = float(np.degrees(a["max_abs_beta"]))
     return {
         "mean_abs_lat_err_m": mean_lat,
         "max_abs_lat_err_m": max_lat,
-        "max_abs_beta_deg": float(np.degrees(acc[3])),
+        "max_abs_beta_deg": max_beta_deg,
         "departed": bool(max_lat > lane_half_width_m),
-        "aborted": bool(acc[4] > abort_lat_err_m),
-        "max_off_road_m": float(max(0.0, acc[5])),
-        "collided": bool(other and acc[7] <= 0.0),
-        "min_clearance_m": float(max(0.0, acc[7])) if other else float("nan"),
+        "aborted": bool(a["max_abs_e"] > abort_lat_err_m),
+        "max_off_road_m": float(max(0.0, a["max_beyond"])),
+        "collided": bool(other and a["min_gap"] <= 0.0),
+        "min_clearance_m": float(max(0.0, a["min_gap"])) if other else float("nan"),
         "margin_departed_m": float(lane_half_width_m - max_lat),
-        "margin_off_road_m": float(-acc[5]),
-        "margin_collided_m": float(acc[7]) if other else float("nan"),
-        "margin_spun_deg": spin_margin(float(np.degrees(acc[3]))),
-        "min_speed_mps": float(acc[6]),
+        "margin_off_road_m": float(-a["max_beyond"]),
+        "margin_collided_m": float(a["min_gap"]) if other else float("nan"),
+        "margin_spun_deg": spin_margin(max_beta_deg),
+        "min_speed_mps": float(a["min_speed"]),
         "distance_m": float(x_last[dt.IS] - x_first[dt.IS]),
         "sim_time_s": float(duration),
     }

@@ -12,7 +12,7 @@ import pandas as pd
 from drifteval.control import reports
 from drifteval.scenario.scenarios import Scenario
 from drifteval.sim import metrics as run_metrics
-from drifteval.sim.period import _DIVERGED_OTHER, R_DIVERGED_RADPS, V_DIVERGED_MPS
+from drifteval.sim.period import DIVERGED_OTHER, R_DIVERGED_RADPS, V_DIVERGED_MPS
 from drifteval.sim.status import RunStatus
 from drifteval.vehicle import double_track as dt
 from drifteval.vehicle import single_track
@@ -31,7 +31,7 @@ MU_COLUMNS = ("mu_fl", "mu_fr", "mu_rl", "mu_rr")
 # which acts latency_s later) and the measured single-track channels the controller saw.
 LOOP_COLUMNS = tuple(f"cmd_{name}" for name in INPUT_COLUMNS) + (
     "meas_beta_rad", "meas_r_radps", "meas_V_mps", "meas_e_m", "meas_dphi_rad", "meas_s_m")
-_MEAS_INDEX = (single_track.IBETA, single_track.IR, single_track.IV, single_track.IE,
+MEAS_INDEX = (single_track.IBETA, single_track.IR, single_track.IV, single_track.IE,
                single_track.IDPHI, single_track.IS)
 
 
@@ -50,7 +50,7 @@ class RunOutcome:
     batch: tuple[int, ...] = (0,)
 
 
-def _summary(ctrl, cstate, status: RunStatus, message: str, summary_of=None):
+def controller_summary(ctrl, cstate, status: RunStatus, message: str, summary_of=None):
     """``(status, message, columns)``: the controller's summary as row columns in its namespace
     (:mod:`drifteval.control.reports`). A summary that raises ends an ``ok`` run as ``error``;
     one with a key or value that cannot be stored ends any run as ``error`` with why, without
@@ -68,7 +68,7 @@ def _summary(ctrl, cstate, status: RunStatus, message: str, summary_of=None):
         return RunStatus.ERROR, str(err), {}
 
 
-def _info_trace(ctrl, columns: dict[str, list], status: RunStatus, message: str):
+def info_trace(ctrl, columns: dict[str, list], status: RunStatus, message: str):
     """``(columns, status, message)``: the controller's info columns in its namespace; one that
     cannot be stored ends the run as ``error`` with why, and the trace keeps the harness's
     columns only."""
@@ -78,13 +78,13 @@ def _info_trace(ctrl, columns: dict[str, list], status: RunStatus, message: str)
         return {}, RunStatus.ERROR, str(err)
 
 
-def _where(t: float, x: np.ndarray) -> str:
+def where_text(t: float, x: np.ndarray) -> str:
     return f"t = {t:.2f} s, s = {x[dt.IS]:.1f} m"
 
 
-def _diverged_message(code: int, t_bad: float, t: float, x: np.ndarray) -> str:
-    which = "other car's plant" if code == _DIVERGED_OTHER else "plant"
-    return (f"{which} state diverged at t = {t_bad:.3f} s after {_where(t, x)} "
+def diverged_message(code: int, t_bad: float, t: float, x: np.ndarray) -> str:
+    which = "other car's plant" if code == DIVERGED_OTHER else "plant"
+    return (f"{which} state diverged at t = {t_bad:.3f} s after {where_text(t, x)} "
             f"(non-finite or beyond {V_DIVERGED_MPS:g} m/s, {R_DIVERGED_RADPS:g} rad/s)")
 
 
@@ -100,13 +100,13 @@ def never_ran(status: RunStatus, message: str, t_end: float,
     return status, message
 
 
-def _end_message(x: np.ndarray, t: float, s_end: float, abort: float) -> str:
+def end_message(x: np.ndarray, t: float, s_end: float, abort: float) -> str:
     if abs(x[dt.IE]) > abort:
-        return f"aborted: |e| = {abs(x[dt.IE]):.2f} m > {abort:g} m at {_where(t, x)}"
+        return f"aborted: |e| = {abs(x[dt.IE]):.2f} m > {abort:g} m at {where_text(t, x)}"
     return f"reached s = {s_end:g} m at t = {t:.2f} s"
 
 
-def _info_columns(infos: list[dict[str, Any]], raw: bool = False) -> dict[str, Any]:
+def info_columns(infos: list[dict[str, Any]], raw: bool = False) -> dict[str, Any]:
     """Columns of a list of per-row dicts (keys in order of first appearance, nan if absent),
     as float arrays, or (``raw``) as lists of the values as given."""
     keys = list(dict.fromkeys(key for d in infos for key in d))
@@ -115,7 +115,7 @@ def _info_columns(infos: list[dict[str, Any]], raw: bool = False) -> dict[str, A
     return {key: np.array([d.get(key, np.nan) for d in infos], dtype=float) for key in keys}
 
 
-def _trace_frame(T, X, XST, U, MU, info: dict[str, np.ndarray], scenario: Scenario,
+def trace_frame(T, X, XST, U, MU, info: dict[str, np.ndarray], scenario: Scenario,
                  XO=None, info_o: dict[str, np.ndarray] | None = None) -> pd.DataFrame:
     """The trace (columns: :mod:`drifteval.sim.closed_loop`) from its rows as arrays: times
     ``(n,)``, plant states ``(n, 15)``, single-track states ``(n, 9)``, inputs ``(n, 6)``,

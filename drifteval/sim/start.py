@@ -59,7 +59,7 @@ def input_limits(params: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _input_limits_jax(params: VehicleParams):
+def input_limits_jax(params: VehicleParams):
     """:func:`input_limits` of a traced car (the device loop's)."""
     bf, br = 0.5 * params.tau_brake_f_max, 0.5 * params.tau_brake_r_max
     zero = 0.0 * bf
@@ -68,7 +68,7 @@ def _input_limits_jax(params: VehicleParams):
     return lo, hi
 
 
-def _limits(scenario: Scenario) -> np.ndarray:
+def run_limits(scenario: Scenario) -> np.ndarray:
     """``lim`` of :func:`drifteval.sim.period._integrate` (order
     :data:`drifteval.sim.period._LIMITS`)."""
     road = scenario.road
@@ -76,7 +76,7 @@ def _limits(scenario: Scenario) -> np.ndarray:
                      road.left_edge_m, road.right_edge_m], dtype=float)
 
 
-def _car_envs(scenario: Scenario) -> plant.Env:
+def car_envs(scenario: Scenario) -> plant.Env:
     """The cars' environments, friction stacked on a leading car axis (the ego first)."""
     frictions = [scenario.friction]
     if scenario.other is not None:

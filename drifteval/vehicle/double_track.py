@@ -113,9 +113,9 @@ def wheel_forces(p: VehicleParams, x, u, mu):
 # The tyre of :mod:`drifteval.vehicle.tire` (eqs. (2)-(4)), the same formulas arranged for the
 # plant's inner loop: each division or square root whose value has several users becomes one
 # reciprocal followed by products. XLA does not duplicate such "expensive" values into their
-# users' fused kernels, so each one costs a kernel launch of its own, which at four wheels is
-# most of the time of a plant step (measured: 81 -> 57 kernels per RK4 step, 2x faster). Equal
-# to ``tire.slips`` / ``tire.forces`` to round-off (tests/test_plant.py).
+# users' fused kernels, so each one costs a kernel launch of its own, and at four wheels the
+# launches, not the arithmetic, are most of the time of a plant step: fewer such values, fewer
+# kernels. Equal to ``tire.slips`` / ``tire.forces`` to round-off (tests/test_plant.py).
 
 
 def _slips(v_wx, v_wy, omega, R, v_floor):

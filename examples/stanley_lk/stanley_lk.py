@@ -44,7 +44,7 @@ class StanleyLaneKeeper:
     namespace = "stanley"  # its row and trace columns: stanley_* (else ctl_*)
 
     def __init__(self, scenario, k_stanley=3.0, k_heading=1.0, v_soft_mps=1.0,
-                 k_speed_Npmps=3000.0):  # noqa: D107
+                 k_speed_Npmps=3000.0):
         self.car = scenario.vehicle
         self.k_stanley, self.k_heading = k_stanley, k_heading
         self.v_soft, self.k_speed = v_soft_mps, k_speed_Npmps

@@ -8,11 +8,11 @@ with ``run(specs, deliver)`` (:class:`~drifteval.campaign.pool.tasks.Backend`), 
 
 - :class:`~drifteval.campaign.pool.inline.InlineRunner` (``--jobs 1``): in this process, the
   time limit a ``SIGALRM``;
-- :class:`~drifteval.campaign.pool.local.LocalPool` (``--jobs N > 1``, backend ``local``):
+- :class:`~drifteval.campaign.pool.local.LocalPool` (``--jobs N > 1``, executor ``local``):
   spawned worker processes of this machine, each handed one task at a time, a worker that dies
   or passes its limit replaced;
-- :class:`~drifteval.campaign.pool.remote.DaskBackend` (backend ``dask``: joblib's dask backend
-  made active by :mod:`drifteval.campaign.dask_backend`) and
+- :class:`~drifteval.campaign.pool.remote.DaskBackend` (executor ``dask``: joblib's dask backend
+  made active by :mod:`drifteval.campaign.pool.dask`) and
   :class:`~drifteval.campaign.pool.remote.JoblibBackend` (any other joblib backend): each task
   as :func:`~drifteval.campaign.pool.remote.run_task_remotely` on workers this process does not
   manage.
@@ -35,21 +35,24 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
+from drifteval._deprecation import former_names
 from drifteval.campaign.expand import RunSpec
-from drifteval.campaign.pool.inline import InlineRunner, _raise_timeout  # noqa: F401
+from drifteval.campaign.pool.inline import InlineRunner, raise_timeout  # noqa: F401
 from drifteval.campaign.pool.local import LocalPool, describe_exit, discard_prestarted  # noqa: F401
 from drifteval.campaign.pool.local import keep_workers, start_early, warm_up  # noqa: F401
 from drifteval.campaign.pool.progress import Progress, RichProgress  # noqa: F401
 from drifteval.campaign.pool.remote import DaskBackend, JoblibBackend, run_task_remotely
 from drifteval.campaign.pool.remote import active_backend as _backend
-from drifteval.campaign.pool.signals import HeldInterrupts, _StopRequest  # noqa: F401
+from drifteval.campaign.pool.signals import HeldInterrupts, StopRequest  # noqa: F401
 from drifteval.campaign.pool.signals import defer_interrupts  # noqa: F401
 from drifteval.campaign.pool.tasks import Backend, RunTimeout, Tasks, failed_result  # noqa: F401
 from drifteval.campaign.pool.tasks import limit_text, task_limit  # noqa: F401
 from drifteval.campaign.runner import RunResult
 
-# The former name of run_task_remotely, which serves every joblib backend, not only Dask's.
-run_on_dask_worker = run_task_remotely
+# run_on_dask_worker: the former name of run_task_remotely, which serves every joblib backend,
+# not only Dask's (deprecated)
+__getattr__ = former_names(__name__, {"run_on_dask_worker": ("run_task_remotely",
+                                                              lambda: run_task_remotely)})
 
 
 @dataclass
@@ -100,7 +103,7 @@ def run_pool(
         progress.update(counts["done"], counts["failed"], running, result if failed else None)
 
     interrupted = False
-    stop = _StopRequest()
+    stop = StopRequest()
     try:
         progress.start(total, jobs)
         pick_backend(jobs, run_timeout_s, stop).run(specs, deliver)
@@ -122,7 +125,7 @@ def prestart(jobs: int) -> None:
         start_early(jobs)
 
 
-def pick_backend(jobs: int, run_timeout_s: float | None, stop: _StopRequest) -> Backend:
+def pick_backend(jobs: int, run_timeout_s: float | None, stop: StopRequest) -> Backend:
     """The backend of a pool of ``jobs`` workers: joblib's active one when it is Dask or
     another than its default, else this process for one job and local workers for more."""
     kind, client = _backend()

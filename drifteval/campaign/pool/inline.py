@@ -12,7 +12,7 @@ from datetime import datetime, timezone
 from typing import Iterable
 
 from drifteval.campaign.expand import RunSpec
-from drifteval.campaign.pool.signals import _StopRequest
+from drifteval.campaign.pool.signals import StopRequest
 from drifteval.campaign.pool.tasks import Deliver, RunTimeout, Tasks, failed_result, limit_text
 from drifteval.campaign.pool.tasks import task_limit
 from drifteval.campaign.runner import RunResult, pin_to_free_core, prepare_process, release_core
@@ -24,7 +24,7 @@ class InlineRunner:
     """The tasks one after the other in this process, each under its limit when there is one
     and this is the main thread (where a ``SIGALRM`` can be handled)."""
 
-    def __init__(self, run_timeout_s: float | None, stop: _StopRequest) -> None:
+    def __init__(self, run_timeout_s: float | None, stop: StopRequest) -> None:
         self.run_timeout_s = run_timeout_s
         self.stop = stop
 
@@ -66,7 +66,7 @@ def _can_alarm() -> bool:
 class _Alarm:
     """The time limit of a task run in this process: a ``SIGALRM`` past the limit, then every
     :attr:`REPEAT_S` until the task ends, whose handler raises :class:`RunTimeout`
-    (:func:`_raise_timeout`) only inside the task (:func:`_in_limit` on the stack). An alarm
+    (:func:`raise_timeout`) only inside the task (:func:`_in_limit` on the stack). An alarm
     that comes as the task ends, or before it starts (a limit of a microsecond; the next one
     lands in the task), is ignored: raised there, it would escape the code that disarms the
     timer, which, once the default handler is back, would then kill the process."""
@@ -95,7 +95,7 @@ class _Alarm:
         while frame is not None:
             if frame.f_code is _in_limit.__code__:
                 self.fired = True
-                _raise_timeout(signum, frame)
+                raise_timeout(signum, frame)
             frame = frame.f_back
 
     def close(self) -> None:
@@ -108,7 +108,7 @@ def _in_limit(task: list[RunSpec]) -> list[RunResult]:
     return run_task(task, worker=False)
 
 
-def _raise_timeout(signum, frame):
+def raise_timeout(signum, frame):
     # Python drops an exception raised where it cannot propagate (a gc callback such as JAX's,
     # a __del__), and the run would then go on past its limit: the alarm repeats every 50 ms
     # until the caller has caught one and disarmed it.

@@ -13,8 +13,8 @@ waits on the pipes and the processes together, so it always knows which runs are
 Each worker pins itself to a free core on its first run (:func:`runner.pin_to_free_core`), dies
 with this process (``PR_SET_PDEATHSIG``), ignores Ctrl-C (this process stops it), keeps its
 compiled functions for every later run, and gets the controllers registered in this process
-(:data:`drifteval.control.registry.CONTROLLERS`, e.g. a plugin added at run time). Workers can be
-started before the pool that uses them (:func:`start_early`), so that they import while this
+(:func:`drifteval.control.registry.registered`, e.g. a plugin registered at run time). Workers
+can be started before the pool that uses them (:func:`start_early`), so that they import while this
 process reads the folder and expands the spec; such a worker gets the controllers in a
 ``("controllers", mapping)`` message before its first task. Within :func:`keep_workers` (the
 rounds of an adaptive campaign, one pool each), a pool that ends without an interruption leaves
@@ -31,7 +31,7 @@ from datetime import datetime, timezone
 from typing import Any, Iterable
 
 from drifteval.campaign.expand import RunSpec
-from drifteval.campaign.pool.signals import _StopRequest
+from drifteval.campaign.pool.signals import StopRequest
 from drifteval.campaign.pool.tasks import Deliver, Tasks, failed_result, limit_text, task_limit
 from drifteval.campaign.runner import run_task
 from drifteval.campaign.store import TIMEOUT, WORKER_DIED
@@ -61,11 +61,11 @@ def _worker_main(conn, controllers: dict[str, str]) -> None:
     """A worker: one task (a list of runs) at a time from ``conn``, ``("started", run ids)``
     then ``("result", [RunResult, ...])`` back; exits when the pipe closes or on ``None``."""
     from drifteval.campaign.runner import die_with_parent
-    from drifteval.control.registry import CONTROLLERS
+    from drifteval.control.registry import adopt
 
     die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    CONTROLLERS.update(controllers)
+    adopt(controllers)
     warm_up()
     while True:
         try:
@@ -75,7 +75,7 @@ def _worker_main(conn, controllers: dict[str, str]) -> None:
         if task is None:
             return
         if isinstance(task, tuple) and task[0] == "controllers":  # a worker started early
-            CONTROLLERS.update(task[1])
+            adopt(task[1])
             continue
         conn.send(("started", [spec.run_id for spec in task]))
         conn.send(("result", run_task(task, worker=True)))
@@ -84,8 +84,8 @@ def _worker_main(conn, controllers: dict[str, str]) -> None:
 def warm_up() -> None:
     """What every worker needs before its first run, done while it waits for it: the simulator
     and the built-in controllers imported (JAX configured with them)."""
-    import drifteval.campaign.runner  # noqa: F401
-    import drifteval.control.esc  # noqa: F401
+    import drifteval.campaign.runner
+    import drifteval.control.esc
     import drifteval.control.mpc.controller  # noqa: F401
 
 
@@ -181,7 +181,7 @@ class _Worker:
 class LocalPool:
     """The tasks on ``jobs`` worker processes of this machine, spawned as needed."""
 
-    def __init__(self, jobs: int, run_timeout_s: float | None, stop: _StopRequest) -> None:
+    def __init__(self, jobs: int, run_timeout_s: float | None, stop: StopRequest) -> None:
         import multiprocessing
 
         self.jobs = jobs
@@ -213,19 +213,19 @@ class LocalPool:
             self._stop()
 
     def _spawn(self) -> _Worker:
-        from drifteval.control.registry import CONTROLLERS
+        from drifteval.control.registry import registered
 
         while _KEPT or _EARLY:  # kept or started early: told the controllers registered since
             worker = (_KEPT or _EARLY).pop(0)
             if not worker.process.is_alive():
                 continue
             try:
-                worker.conn.send(("controllers", dict(CONTROLLERS)))
+                worker.conn.send(("controllers", registered()))
             except OSError:
                 continue  # it died waiting
             self.workers.append(worker)
             return worker
-        worker = _start_worker(self.ctx, dict(CONTROLLERS))
+        worker = _start_worker(self.ctx, registered())
         self.workers.append(worker)
         return worker
 
@@ -256,7 +256,7 @@ class LocalPool:
                 elif kind == "result":
                     task, w.task = w.task, None
                     # hand out the next task before storing these results (the store syncs
-                    # each file: about 20 ms a run, a worker's idle time otherwise), which
+                    # each file to disk, time the worker would otherwise wait idle), which
                     # also makes the progress's count of running runs include it
                     self._dispatch(self.source)
                     for result, spec in zip(payload, task):

@@ -2,7 +2,7 @@
 (:class:`DaskBackend`) or any other joblib backend (:class:`JoblibBackend`).
 
 - Dask (the caller made joblib's ``dask`` backend active with ``parallel_config``,
-  :mod:`drifteval.campaign.dask_backend`): every task is submitted at once as its own future
+  :mod:`drifteval.campaign.pool.dask`): every task is submitted at once as its own future
   through the backend's ``distributed.Client``; the scheduler retries a task whose worker died
   (``distributed.scheduler.allowed-failures``), and one that still fails (``KilledWorker``) ends
   its runs as ``worker_died``, as on the local pool.
@@ -23,7 +23,7 @@ from datetime import datetime, timezone
 from typing import Any, Iterable
 
 from drifteval.campaign.expand import RunSpec
-from drifteval.campaign.pool.signals import _StopRequest
+from drifteval.campaign.pool.signals import StopRequest
 from drifteval.campaign.pool.tasks import Deliver, RunTimeout, Tasks, failed_result, limit_text
 from drifteval.campaign.pool.tasks import task_limit
 from drifteval.campaign.runner import RunResult, prepare_process, run_task
@@ -46,9 +46,9 @@ def active_backend() -> tuple[str, Any]:
 
 
 def _registered() -> dict[str, str]:
-    from drifteval.control.registry import CONTROLLERS
+    from drifteval.control.registry import registered
 
-    return dict(CONTROLLERS)
+    return registered()
 
 
 def run_task_remotely(task: list[RunSpec] | RunSpec, controllers: dict[str, str],
@@ -57,9 +57,9 @@ def run_task_remotely(task: list[RunSpec] | RunSpec, controllers: dict[str, str]
     controllers, in a thread of its own under the task's limit (:func:`task_limit`): past it,
     its runs are ``timeout`` rows, as on the local pool, and the thread is asked to stop
     (:func:`_stop_thread`)."""
-    from drifteval.control.registry import CONTROLLERS
+    from drifteval.control.registry import adopt
 
-    CONTROLLERS.update(controllers)
+    adopt(controllers)
     task = [task] if isinstance(task, RunSpec) else list(task)
     limit = task_limit(run_timeout_s, task)
     if limit is None:
@@ -76,7 +76,7 @@ def run_task_remotely(task: list[RunSpec] | RunSpec, controllers: dict[str, str]
             box["error"] = exc
 
     started_at, t0 = datetime.now(timezone.utc), time.perf_counter()
-    # a new thread inherits this thread's core affinity (dask_backend.pin_worker_process)
+    # a new thread inherits this thread's core affinity (pool.dask.pin_worker_process)
     thread = threading.Thread(target=target, name="drifteval-run", daemon=True)
     thread.start()
     thread.join(limit)
@@ -106,7 +106,7 @@ class DaskBackend:
     as they free up or join; a future that failed because its workers died makes its runs
     ``worker_died`` rows."""
 
-    def __init__(self, client, run_timeout_s: float | None, stop: _StopRequest) -> None:
+    def __init__(self, client, run_timeout_s: float | None, stop: StopRequest) -> None:
         self.client = client
         self.run_timeout_s = run_timeout_s
         self.stop = stop
@@ -125,7 +125,7 @@ class DaskBackend:
             by_key[future.key] = task
             futures.append(future)
         running = sum(len(task) for task in by_key.values())
-        # the backend's client is not the process default (dask_backend opens it with
+        # the backend's client is not the process default (pool.dask opens it with
         # set_as_default=False, so a user's own client is left alone): make it current here
         with client.as_current():
             try:
@@ -154,7 +154,7 @@ class DaskBackend:
 class JoblibBackend:
     """A joblib backend other than loky, sequential and dask: one ``Parallel`` over the tasks."""
 
-    def __init__(self, jobs: int, run_timeout_s: float | None, stop: _StopRequest) -> None:
+    def __init__(self, jobs: int, run_timeout_s: float | None, stop: StopRequest) -> None:
         self.jobs = jobs
         self.run_timeout_s = run_timeout_s
         self.stop = stop

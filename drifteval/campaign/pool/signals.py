@@ -1,6 +1,6 @@
 """Ctrl-C (SIGINT) and SIGTERM around a pool.
 
-While a pool runs (:class:`_StopRequest`), a request raises KeyboardInterrupt: the results that
+While a pool runs (:class:`StopRequest`), a request raises KeyboardInterrupt: the results that
 arrived are already stored, the workers are stopped (a second Ctrl-C meanwhile does not cut that
 short), and :func:`drifteval.campaign.pool.run_pool` returns with ``interrupted = True``, also
 when Python dropped the KeyboardInterrupt in a finalizer. What the caller does next (the tables)
@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from typing import Any, Iterator
 
 
-class _StopRequest:
+class StopRequest:
     """Ctrl-C (SIGINT) and SIGTERM while a pool runs: the handler raises KeyboardInterrupt
     and remembers that it did. Python drops an exception raised where it cannot propagate (a
     ``__del__`` such as pyarrow's ``ParquetWriter.__del__``, a gc callback such as JAX's; seen
@@ -56,6 +56,8 @@ class _StopRequest:
         for signum, handler in self.previous.items():
             # None: a handler not set from Python, which cannot be put back; the default then
             signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+
+
 
 
 class HeldInterrupts:

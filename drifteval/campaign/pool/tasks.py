@@ -37,14 +37,38 @@ Deliver = Callable[[RunResult, RunSpec, int], None]
 
 class Backend(Protocol):
     """What runs a pool's tasks: the inline runner (``--jobs 1``), the local worker processes,
-    a Dask cluster or another joblib backend."""
+    a Dask cluster or another joblib backend. One object serves one :func:`run` call of the
+    pool; it is built and used by one thread, the pool's caller (usually the main thread), and
+    is not safe to share between threads or processes.
+
+    The promises every backend keeps:
+
+    - every spec of ``specs`` is delivered, as a :class:`~drifteval.campaign.runner.RunResult`
+      (a run that could not run, a worker that died, a task past its limit: a failed result
+      with its status, never a missing one); a task retried after its worker was lost may
+      deliver a run twice, and the pool keeps the first;
+    - the runs of one task are delivered together, one after the other, so that a stop between
+      two tasks never splits a batch's rows;
+    - ``deliver`` is called in the thread that called :meth:`run`, never concurrently, so it may
+      write to the store without a lock of its own;
+    - results are the same bits whichever backend runs them (the same ``run_task`` on the same
+      specs; tests compare the local pool, inline and loopback Dask).
+    """
 
     def run(self, specs: Iterable[RunSpec], deliver: Deliver) -> None:
-        """Run every spec of ``specs`` (consumed as workers free up, grouped by :class:`Tasks`)
-        and call ``deliver`` once per run as its task finishes; return when every run was
-        delivered. A KeyboardInterrupt or an exception of ``deliver`` propagates once the
-        backend's workers are stopped."""
+        """Run every spec of ``specs`` and call ``deliver(result, spec, n_running)`` once per run
+        as its task finishes; return when every run was delivered.
 
+        ``specs`` is consumed lazily, as workers free up, grouped into tasks by :class:`Tasks`
+        (a batch of device runs of one key, or one run), so a stream of 10^6 specs is never held
+        whole. ``n_running``: about how many runs are in flight, for the progress line.
+
+        Raises: :class:`KeyboardInterrupt` (or the pool's stop request, between two tasks), any
+        exception of ``deliver``, and a cluster's own failure (a Dask future lost other than by
+        its workers dying), each only after the backend's workers are stopped and its own
+        resources released. A run's own failure (its controller raising, its time limit, its
+        worker dying) never raises here: it is a failed result.
+        """
 
 class RunTimeout(BaseException):
     """A task past its limit: raised by the ``SIGALRM`` of an in-process run, or in the thread of

@@ -21,12 +21,13 @@ import numpy as np
 
 from drifteval.control.base import Command, Measurement
 import drifteval.control.mpc.latency as latency
-from drifteval.control.mpc.ocp import NP, NX, NZ, OCP, P_EREF, P_VREF, PAPER_EDGES_M
+from drifteval.control.mpc.ocp import NP, NX, OCP, P_EREF, P_VREF, PAPER_EDGES_M
 from drifteval.control.mpc.params import OPTIONS, MPCParams
 from drifteval.control.options import check_all
 from drifteval.control.mpc.sqp import STATUS_OK, SQPSolver
 from drifteval.scenario.loop import PLANT_STEP_S
 from drifteval.vehicle.actuators import command_bounds, held_command_for, held_command_within
+from drifteval.vehicle import single_track as st
 from drifteval.vehicle.params import LC500, VehicleParams
 
 _OCP_CACHE: dict[tuple, OCP] = {}
@@ -149,7 +150,7 @@ class MPCController:
         """Hold the measured state and input, advancing ``s`` at the current speed."""
         N, dt = self.mp.N, self.mp.dt_s
         Z = np.tile(np.concatenate([x, u]), (N + 1, 1))
-        Z[:, 6] = x[6] + x[2] * dt * np.arange(N + 1)
+        Z[:, st.IS] = x[st.IS] + x[st.IV] * dt * np.arange(N + 1)
         return Z
 
     def step(self, state: MPCState, meas: Measurement):
@@ -209,8 +210,8 @@ class MPCController:
             "mpc_cost": info.cost,
         }
         if state.loop is not None:  # the state planned from (predicted at the command's action)
-            diag.update(mpc_plan_r_radps=x[0], mpc_plan_beta_rad=x[1], mpc_plan_V_mps=x[2],
-                        mpc_plan_s_m=x[6], mpc_plan_e_m=x[8])
+            diag.update(mpc_plan_r_radps=x[st.IR], mpc_plan_beta_rad=x[st.IBETA],
+                        mpc_plan_V_mps=x[st.IV], mpc_plan_s_m=x[st.IS], mpc_plan_e_m=x[st.IE])
         return cmd, new, diag
 
     def _command(self, state: MPCState, Z, u_meas, u_applied, u_start) -> Command:

@@ -13,7 +13,7 @@ loop has no jitter.
 
 from __future__ import annotations
 
-from functools import lru_cache, partial
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -103,12 +103,12 @@ def _predict(data, inp, us, ue, layout, static, steps: int):
 
     def body(carry, i):
         x, a = carry
-        c0, ch, c1 = loop_jax.command_on_step(static, queue, g0 + i)
+        c0, _, c1 = loop_jax.command_on_step(static, queue, g0 + i)  # (start, middle, end)
         if static.actuators:
             a1 = actuators.follow(vp, a, c0, c1, PLANT_STEP_S)
-            u0, uh, u1 = a, 0.5 * (a + a1), a1
+            u0, u1 = a, a1
         else:
-            a1, (u0, uh, u1) = c1, (c0, ch, c1)
+            a1, u0, u1 = c1, c0, c1
         x = heun_step(f, x, u0, u1, PLANT_STEP_S)
         return (x, a1), None
 

@@ -86,22 +86,18 @@ class MPCParams:
     osqp_eps: float = static_field(1e-3)  # OSQP eps_abs = eps_rel
     osqp_warm_duals: bool = static_field(True)  # warm-start OSQP's multipliers (primal: 0)
     # The cap bounds the replan's tail: with the settings below S2 at 15 and 20 m/s needs at
-    # most 20 iterations, S1 at 32 m/s 40, S2 at 25 m/s about 120 for its p99 (200 before).
+    # most 20 iterations, S1 at 32 m/s 40, S2 at 25 m/s about 120 for its p99.
     osqp_max_iter: int = static_field(100)  # OSQP iteration cap per QP (x10 at a cold start)
     # A run ends as solver_failed after this many failed replans in a row (each falls back to
     # the shifted previous plan): 25 periods = 0.5 s without a solution. None in paper-table1.
     max_consecutive_fallbacks: int = static_field(25)
-    # OSQP's ADMM settings, chosen on S1 at 32 m/s and S2 at 25 m/s (measured with bench mpc
-    # and replays of the QPs of those runs). OSQP 1.x also requires the duality gap below eps
-    # (check_dualgap): on these RTI QPs that test alone took S1 from 29 to 100 iterations per
-    # QP on average (S2: 29 to 40) and capped 114 of S1's 1330 QPs at 200 iterations; without
-    # it the criterion is OSQP 0.6's (primal and dual residuals below eps). Adaptive rho moved
-    # rho to 0.03-2.5 (median 0.46) and kept it for the next replans (OSQP carries it over),
-    # where it capped more QPs than the fixed rho = 3 (S1 114 against 39). Over-relaxation 1.4
-    # instead of 1.6 meets the same residual test in 15-21 iterations instead of 25-30.
-    # Closed-loop errors stay within the start-to-start spread of the tight solve (bench mpc,
-    # default vs tight); tests/test_mpc_osqp.py compares single steps with the strictest solve.
-    osqp_scaling: int = static_field(3)  # OSQP's Ruiz passes on ocp.D_STAGE (10: +0.1 ms/update)
+    # OSQP's ADMM settings, chosen on S1 at 32 m/s and S2 at 25 m/s with bench mpc and replays of
+    # those runs' QPs (docs/models.md, "MPC tuning"): OSQP 0.6's termination test (no duality
+    # gap, which alone more than tripled S1's iterations), a fixed rho (adaptive rho drifted and
+    # carried its rho into later replans, capping more QPs) and over-relaxation 1.4 (the same
+    # residuals in fewer iterations than 1.6). The closed loop stays within the start-to-start
+    # spread of a tight solve; tests/test_mpc_osqp.py compares single steps with the strictest.
+    osqp_scaling: int = static_field(3)  # OSQP's Ruiz passes on top of ocp.D_STAGE
     osqp_rho: float = static_field(3.0)  # ADMM rho (fixed, adaptive rho off); 2-3 best on S1, S2
     osqp_adaptive_rho: bool = static_field(False)  # OSQP's adaptive rho (fixed interval, sqp.py)
     osqp_check_dualgap: bool = static_field(False)  # OSQP 1.x: also require the duality gap < eps

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import osqp
 
-from drifteval.control.mpc.ocp import OCP, D_STAGE, NZ, split_packed
+from drifteval.control.mpc.ocp import OCP, D_STAGE, split_packed
 
 # OSQP 1.x status values (osqp.ext_builtin.osqp_status_type)
 OSQP_SOLVED, OSQP_SOLVED_INACCURATE, OSQP_MAX_ITER_REACHED = 1, 2, 7

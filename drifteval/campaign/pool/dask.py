@@ -1,4 +1,5 @@
-"""Run a campaign's runs on a Dask cluster, through joblib's dask backend (extra ``dask``).
+"""Run a campaign's runs on a Dask cluster, through joblib's dask backend (extra ``dask``): the
+executor ``dask`` of :func:`drifteval.campaign.launch.launch`.
 
 drifteval does not grow its own distributed system: :func:`dask_parallel` connects a
 ``distributed.Client`` to an existing scheduler (or starts a ``LocalCluster`` on loopback when no
@@ -24,7 +25,7 @@ which a batch-queued cluster needs.
   with ``distributed.worker.multiprocessing-method: spawn`` (distributed's default, forced because
   this process has JAX loaded); ``dask worker`` processes are the user's, started fresh.
 - Same results as on one machine: every worker must run the same drifteval sources
-  (:func:`drifteval.campaign.store.source_hash`) and the same numerical packages as this process
+  (:func:`drifteval.campaign.provenance.source_hash`) and the same numerical packages as this process
   (:func:`check_workers`), else nothing is run. XLA compiles for the host's instruction set, so
   workers with different CPU models get a warning (their rows may differ in the last digits).
 - Retries: a task whose worker dies is rescheduled by the scheduler (up to
@@ -74,7 +75,7 @@ class WorkerSetup(_worker_plugin_base()):
     ``jax_cache``: the JAX compilation cache folder for the workers (None: their default).
     ``pin``: pin a one-thread worker to a free core of its machine, like a local pool worker.
     ``profile``: keep the worker's statistical profiler (the dashboard's profile page); it walks
-    the running thread's stack every 10 ms, which made ESC runs up to 8 % slower.
+    the running thread's stack every 10 ms, which slows the runs down.
     """
 
     name = PLUGIN_NAME
@@ -141,7 +142,7 @@ def environment() -> dict[str, Any]:
     from importlib.metadata import PackageNotFoundError, version
 
     import drifteval
-    from drifteval.campaign.store import source_hash
+    from drifteval.campaign.provenance import source_hash
 
     env: dict[str, Any] = {"drifteval": f"{drifteval.__version__} (sources {source_hash()})"}
     for name in NUMERIC_PACKAGES:
@@ -157,10 +158,10 @@ def worker_info() -> dict[str, Any]:
     CPU model."""
     from drifteval._jax import jax
 
-    from drifteval.campaign.runner import _CORE
+    from drifteval.campaign.runner import CORE
 
     return {"environment": _WORKER_ENVIRONMENT or environment(), "host": socket.gethostname(),
-            "pid": os.getpid(), "core": _CORE["core"], "cpu": cpu_model(),
+            "pid": os.getpid(), "core": CORE["core"], "cpu": cpu_model(),
             "jax_cache": jax.config.jax_compilation_cache_dir}
 
 
@@ -213,7 +214,7 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
         import dask
         from distributed import Client, LocalCluster
     except ImportError:
-        raise DaskBackendError("--backend dask needs the 'dask' extra: pip install "
+        raise DaskBackendError("--executor dask needs the 'dask' extra: pip install "
                                "'drifteval[dask]' (dask[distributed])") from None
     from joblib import parallel_config
 
@@ -242,7 +243,7 @@ def dask_parallel(scheduler: str | None, *, jobs: int, jax_cache: str | Path | N
             _let_workers_arrive(client)
         try:  # a worker's exception in setup (or in unpickling the plugin) is raised here
             client.register_plugin(WorkerSetup(cache, pin=pin), name=PLUGIN_NAME)
-        except Exception as err:  # noqa: BLE001 - whatever failed on the worker
+        except Exception as err:
             raise DaskBackendError(f"drifteval could not set up the Dask workers (is it "
                                    f"installed there?): {type(err).__name__}: {err}") from err
         infos = client.run(worker_info)

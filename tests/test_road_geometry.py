@@ -1,9 +1,11 @@
-"""Geometry of the paper road: curvature profile, heading and position integrals, projection."""
+"""Geometry of a road given by its curvature (drifteval.scenario.road), on the paper's road:
+its layout, a continuous and bounded curvature, heading and position as the integrals of
+curvature, a straight road and a circle in closed form, the Frenet projection round trip, the
+edges a lane width from the centre, the same curvature under jit."""
 
 import numpy as np
 import pytest
 
-import drifteval  # noqa: F401  (float64 for jax)
 from drifteval.scenario.road import MIN_RADIUS_M, Road, kappa_at, paper_road
 
 

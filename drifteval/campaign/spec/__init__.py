@@ -97,10 +97,12 @@ search's or an estimate's stages (which decide their number: ``sets`` is 0 as pa
 ``[ice] sets`` is refused) or ``[[fixed_sets]]``; the last three address the random parameters
 (:meth:`Campaign.random_parameters`, named as [sensitivity] names them).
 
-The tables are validated by the pydantic models of :mod:`.spec_models` (shape, types, bounds and
-the value forms), then by the checks of :mod:`.spec_checks` (what joins sections: arms and their
-controllers, the scenario at every corner of the varied ranges, the patches on the road); a spec
-given as data rather than TOML takes the same path (:func:`campaign_from_data`). Every error is
+The tables are validated by the pydantic models of :mod:`.models` (shape, types, bounds and
+the value forms), then by the checks of :mod:`.checks` (what joins sections: the arms, the
+scenario at every corner of the varied ranges, the patches on the road), :mod:`.sets` (how the
+sets are chosen), :mod:`.controllers` (the arms' controllers) and :mod:`.beliefs`; a spec given
+as data rather than TOML takes the same path (:func:`campaign_from_data`). The dataclasses it
+gives are :mod:`.types`'. Every error is
 a :class:`SpecError` whose text names the file, the key and what is allowed, e.g.
 ``campaigns/x.toml: [grid].v_ref_mps[1]: must be in (0, 60] m/s, got -3``; a distribution whose
 support leaves a field's valid range is refused.
@@ -120,35 +122,33 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from drifteval.campaign.spec_checks import (check_code, code_arms, code_arms_of_spec, code_note,
-                                            controller_option_names, import_line,
-                                            other_extremes, stored_road)
-from drifteval.campaign.spec_types import (DEFAULT_BASELINE, DISTRIBUTION_FORMS,
-                                           ESTIMATE_METHODS, FAILURE_EVENTS, LOOP_SEED,
-                                           MAX_RUN_TIMEOUT_S, MAX_SETS, MAX_TIME_S, NAME_PATTERN,
-                                           PATCH_PARAMETER, PATCH_SIDE, SEARCH_METHODS, SECTIONS,
-                                           SENSITIVITY_METHODS, Arm, Campaign, Choice, Constant,
-                                           Distribution, EstimateSpec, Failure, Normal,
-                                           PatchSpec, Search, Sensitivity, SpecError, Uniform,
+from drifteval.campaign.spec.checks import other_extremes, stored_road
+from drifteval.campaign.spec.controllers import (check_code, code_arms, code_arms_of_spec,
+                                                 code_note, controller_option_names,
+                                                 import_line)
+from drifteval.campaign.spec.types import (CHECK_ALL, CHECK_INSTALLED, DEFAULT_BASELINE,
+                                           DISTRIBUTION_FORMS, ESTIMATE_METHODS, FAILURE_EVENTS,
+                                           LOOP_SEED, MAX_RUN_TIMEOUT_S, MAX_SETS, MAX_TIME_S,
+                                           NAME_PATTERN, PATCH_PARAMETER, PATCH_SIDE,
+                                           SEARCH_METHODS, SECTIONS, SENSITIVITY_METHODS, Arm,
+                                           Campaign, Choice, Constant, Distribution,
+                                           EstimateSpec, Failure, Normal, PatchSpec, Search,
+                                           Sensitivity, SpecError, Uniform, controller_checks,
                                            loop_jitter, resolve_baseline)
 
 __all__ = [
     "CHECK_ALL", "CHECK_INSTALLED", "DEFAULT_BASELINE", "DISTRIBUTION_FORMS", "ESTIMATE_METHODS",
     "FAILURE_EVENTS", "LOOP_SEED", "MAX_RUN_TIMEOUT_S", "MAX_SETS", "MAX_TIME_S", "NAME_PATTERN",
     "PATCH_PARAMETER", "PATCH_SIDE", "SEARCH_METHODS", "SECTIONS", "SENSITIVITY_METHODS", "Arm",
-    "Campaign", "Choice", "Constant", "Distribution", "EstimateSpec", "Failure", "Normal", "PatchSpec",
-    "Search", "Sensitivity", "SpecError", "Uniform", "campaign_from_data", "check_code",
-    "code_arms", "code_arms_of_spec", "code_note", "controller_option_names", "import_line",
-    "load_campaign", "loop_jitter", "other_extremes", "parse_campaign", "resolve_baseline",
-    "stored_road", "to_toml",
+    "Campaign", "Choice", "Constant", "Distribution", "EstimateSpec", "Failure", "Normal",
+    "PatchSpec", "Search", "Sensitivity", "SpecError", "Uniform", "campaign_from_data",
+    "check_code", "code_arms", "code_arms_of_spec", "code_note", "controller_option_names",
+    "import_line", "load_campaign", "loop_jitter", "other_extremes", "parse_campaign",
+    "resolve_baseline", "stored_road", "to_toml",
 ]
 
-# parse_campaign's check_controllers: build every arm's controller, importing import paths (what
-# a launch checks), or only the built-in and installed (entry-point) ones
-CHECK_ALL, CHECK_INSTALLED = "all", "installed"
 
-
-def load_campaign(path: str | Path, *, check_controllers: bool | str = CHECK_ALL) -> Campaign:
+def load_campaign(path: str | Path, *, check_controllers: str | bool = CHECK_ALL) -> Campaign:
     """Read and validate the spec at ``path``; :class:`SpecError` for anything wrong with it
     (``check_controllers``: see :func:`parse_campaign`)."""
     path = Path(path)
@@ -163,16 +163,17 @@ def load_campaign(path: str | Path, *, check_controllers: bool | str = CHECK_ALL
 
 
 def parse_campaign(text: str, source: str = "<spec>", *,
-                   check_controllers: bool | str = CHECK_ALL) -> Campaign:
+                   check_controllers: str | bool = CHECK_ALL) -> Campaign:
     """Validate TOML ``text``; ``source`` names it in error messages. ``check_controllers``:
 
     - ``"all"`` (the default, what a launch checks): also build each arm's controller from its
       options, importing the module of an arm that names an import path;
-    - ``"installed"``, or ``True``: only the arms of built-in and entry-point controllers; an
-      import-path arm's options (and its [sensitivity] ranges) are left to :func:`check_code`,
-      run by the launch. ``True`` is how a results folder's spec is read back
-      (:func:`drifteval.campaign.launch.load_folder_campaign`): a folder may come from someone
-      else, and reading it must run none of their code;
+    - ``"installed"``: only the arms of built-in and entry-point controllers; an import-path
+      arm's options (and its [sensitivity] ranges) are left to :func:`check_code`, run by the
+      launch. It is how a results folder's spec is read back
+      (:func:`drifteval.campaign.folder.load_folder_campaign`): a folder may come from someone
+      else, and reading it must run none of their code (``True``, its former spelling, is
+      deprecated);
     - ``False``: no controller is built (a spec read back only to make its tables: it was
       checked when the folder was made, and a plugin since removed does not hide them)."""
     try:
@@ -183,25 +184,19 @@ def parse_campaign(text: str, source: str = "<spec>", *,
 
 
 def campaign_from_data(data: dict[str, Any], source: str = "<spec>", *, text: str | None = None,
-                       check_controllers: bool | str = CHECK_ALL) -> Campaign:
+                       check_controllers: str | bool = CHECK_ALL) -> Campaign:
     """Validate a spec given as data: the tables a TOML spec reads as (``{"campaign": {"name":
     ...}, "grid": {...}, ...}``), validated as :func:`parse_campaign` validates its text.
     ``text`` is the campaign's spec as written (what a results folder stores and reads back);
     None: :func:`to_toml` of ``data``."""
-    if check_controllers is True:
-        check_controllers = CHECK_INSTALLED
-    if check_controllers not in (CHECK_ALL, CHECK_INSTALLED, False):
-        raise ValueError(f"check_controllers must be {CHECK_ALL!r}, {CHECK_INSTALLED!r}, True or "
-                         f"False, got {check_controllers!r}")
+    check_controllers = controller_checks(check_controllers)
     # pydantic is imported by the first parse, not by every module that uses a Campaign
-    from drifteval.campaign import spec_checks, spec_models
+    from drifteval.campaign.spec import checks, models
 
-    load_code = check_controllers == CHECK_ALL
-    model = spec_models.validate(data, source)
-    campaign = spec_checks.campaign_of(model, source, to_toml(data) if text is None else text,
-                                       load_code=load_code)
-    spec_checks.check_campaign(campaign, check_controllers=bool(check_controllers),
-                               load_code=load_code)
+    model = models.validate(data, source)
+    campaign = checks.campaign_of(model, source, to_toml(data) if text is None else text,
+                                  load_code=check_controllers == CHECK_ALL)
+    checks.check_campaign(campaign, check_controllers=check_controllers)
     return campaign
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import itertools
 from typing import Any
 
-from drifteval.campaign.spec_types import Campaign, axis_ends, entry_json, fail, show
+from drifteval.campaign.spec.types import Campaign, axis_ends, entry_json, fail, show
 from drifteval.vehicle import belief as belief_model
 from drifteval.vehicle import params as vehicle_params
 
@@ -30,7 +30,7 @@ def beliefs_of(table: Any) -> Belief | None:
 
 
 def check_beliefs(campaign: Campaign, source: str) -> None:
-    """Refuse (:func:`~.spec_types.fail`) the beliefs of ``campaign`` that cannot be run or
+    """Refuse (:func:`~.types.fail`) the beliefs of ``campaign`` that cannot be run or
     paired; see the module's docstring."""
     gridded = [k for k, (_, e) in campaign.belief if isinstance(e, tuple)]
     varied = {k for k, v in campaign.vehicle if not _constant(v)}
