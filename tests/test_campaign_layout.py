@@ -220,7 +220,8 @@ def test_check_controllers_true_is_deprecated_for_installed():
     installed = parse_campaign(SPEC, check_controllers=CHECK_INSTALLED)
     message = deprecation_message("check_controllers=True", 'check_controllers="installed"')
     assert _deprecations(lambda: parse_campaign(SPEC, check_controllers=True)) == [message]
-    assert parse_campaign(SPEC, check_controllers=True) == installed
+    with pytest.warns(DeprecationWarning):
+        assert parse_campaign(SPEC, check_controllers=True) == installed
     for given in ("all", "installed", False):
         assert _deprecations(lambda: check_campaign(installed, check_controllers=given)) == []
     assert _deprecations(lambda: check_campaign(installed, check_controllers=True)) == [message]

@@ -6,7 +6,7 @@ import pytest
 
 from drifteval.control.base import Measurement
 from drifteval.control.esc import FL, FR, INFO_KEYS, RL, RR, ESCController, make_esc
-from drifteval.control.registry import CONTROLLERS, make_controller
+from drifteval.control.registry import make_controller, resolve
 from drifteval.scenario.road import Road
 from drifteval.scenario.scenarios import make_scenario
 from drifteval.vehicle import double_track as dt
@@ -37,7 +37,7 @@ def step(ctrl, sc, meas):
 
 def test_registry_builds_esc_and_rejects_unknown_names():
     sc = scenario_on(0.0)
-    assert "esc" in CONTROLLERS
+    assert resolve("esc").source == "built-in"
     assert isinstance(make_controller("esc", sc, k_lk_radpm=0.05), ESCController)
     with pytest.raises(ValueError, match="esc"):
         make_controller("pid", sc)
