@@ -140,10 +140,11 @@ def test_closed_loops_have_the_same_bits_traced_compiled_and_loaded(store, monke
     """An MPC run, an MPC run with a latency (the real loop's period and prediction) and an ESC
     run (the device loop): traced by jax.jit (the store off), compiled afresh and stored, and
     loaded from the store with every load checked against a fresh trace (verify)."""
+    # 180 m: through the front patch (147 m) and a little after it
     cases = [
-        (make_scenario("s2", 25.0, distance_m=300.0), "mpc"),
-        (make_scenario("s2", 25.0, distance_m=300.0, loop=LoopConfig(latency_s=0.02)), "mpc"),
-        (make_scenario("s2", 25.0, distance_m=300.0), "esc"),
+        (make_scenario("s2", 25.0, distance_m=180.0), "mpc"),
+        (make_scenario("s2", 25.0, distance_m=180.0, loop=LoopConfig(latency_s=0.02)), "mpc"),
+        (make_scenario("s2", 25.0, distance_m=180.0), "esc"),
     ]
     programs = [period.advance_period, period.start_period, period.advance_period_loop,
                 period.start_period_loop, device_loop._device_run]

@@ -53,6 +53,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from drifteval.vehicle import single_track as st
+
 SIDES = ("left", "right")
 SQP_ITERS = 150
 SQP_STEP_TOL = 1e-4  # scaled step inf-norm
@@ -154,7 +156,7 @@ def obstacle_centres(mp, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
 def _side_rows(mp, Z: np.ndarray, P: np.ndarray, side: str):
     """Stages that pass the other car and the bound on their ``e``: ``(stages, lo, hi)``."""
     s_o, e_lo, e_hi = obstacle_centres(mp, P)
-    s_ego = Z[:, 6]
+    s_ego = Z[:, st.IS]
     passing = np.flatnonzero(np.isfinite(s_o) & (np.abs(s_ego - s_o) < PASS_WINDOW_M))
     passing = passing[passing > 0]  # stage 0 is the measurement
     if side == "right":
@@ -292,7 +294,7 @@ def solve_side(ocp_obj, Z0: np.ndarray, P: np.ndarray, x: np.ndarray, u: np.ndar
         active = bool(np.min(gap) < 1e-3)
     terms = term_costs(mp, Z, P, ocp_obj.edges_m)
     max_def = float(np.max(np.abs(np.asarray(ocp_obj.jitted_defects(Z)) / D_STAGE[None, :NX])))
-    e, theta = Z[:, 8], Z[:, 7] - Z[:, 1]
+    e, theta = Z[:, st.IE], Z[:, st.IDPHI] - Z[:, st.IBETA]
     offs = np.array([mp.circle_offset_m, -mp.circle_offset_m])
     e_c = e[:, None] + offs[None, :] * np.sin(theta[:, None])
     left, right = ocp_obj.edges_m
@@ -302,7 +304,7 @@ def solve_side(ocp_obj, Z0: np.ndarray, P: np.ndarray, x: np.ndarray, u: np.ndar
                     converged=converged, iterations=n_it, bound_active=active,
                     max_defect=max_def, max_off_road_m=off, min_e_m=float(e.min()),
                     max_e_m=float(e.max()),
-                    max_abs_beta_deg=float(np.degrees(np.abs(Z[:, 1]).max())),
+                    max_abs_beta_deg=float(np.degrees(np.abs(Z[:, st.IBETA]).max())),
                     status=status, Z=Z)
 
 
@@ -310,7 +312,7 @@ def side_of_plan(mp, Z: np.ndarray, P: np.ndarray) -> str:
     """Which side of the other car a plan passes ("left", "right", or "none" if it never comes
     within :data:`PASS_WINDOW_M` of it)."""
     s_o, e_lo, e_hi = obstacle_centres(mp, P)
-    near = np.isfinite(s_o) & (np.abs(Z[:, 6] - s_o) < PASS_WINDOW_M)
+    near = np.isfinite(s_o) & (np.abs(Z[:, st.IS] - s_o) < PASS_WINDOW_M)
     if not near.any():
         return "none"
     mid = 0.5 * (e_lo + e_hi)
@@ -384,7 +386,7 @@ def compare_sides(scenario, *, times_s=None, every_s: float = 0.2, label: str = 
                 best = plan
             previous[side] = (sn.t_s, best.Z)
             plans[(sn.t_s, side)] = best
-            records.append({"t_s": sn.t_s, "s_m": float(sn.x[6]), "e_m": float(sn.x[8]),
+            records.append({"t_s": sn.t_s, "s_m": float(sn.x[st.IS]), "e_m": float(sn.x[st.IE]),
                             "side": side, "cost": best.cost, **best.terms,
                             "converged": best.converged, "iterations": best.iterations,
                             "bound_active": best.bound_active, "max_defect": best.max_defect,
