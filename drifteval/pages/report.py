@@ -36,7 +36,6 @@ import math
 import re
 import socket
 import sys
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
@@ -44,6 +43,7 @@ import pandas as pd
 
 from drifteval.analysis import stats
 from drifteval.campaign.aggregate import ENDED_STATUSES
+from drifteval.campaign.store import utc_now
 
 N_OUTLIERS = 10
 TEMPLATES = Path(__file__).with_name("templates")
@@ -374,8 +374,7 @@ def _provenance(manifest: dict[str, Any], runs: pd.DataFrame) -> list[dict[str, 
         ("runs started", f"{_when(started.min())} to {_when(started.max())}"
                          if len(started) else "–", False),
         ("total run wall time", _duration(wall), False),
-        ("report generated", f"{datetime.now(timezone.utc).isoformat(timespec='seconds')} on "
-                             f"{socket.gethostname()}", False),
+        ("report generated", f"{utc_now()} on {socket.gethostname()}", False),
     ]
     if "vehicle_preset" in runs:
         items.insert(11, ("vehicle presets of the runs", distinct("vehicle_preset"), False))
